@@ -1,0 +1,24 @@
+"""The pure formation control core: standard library, numpy and scipy only.
+
+Public contract (stable; the daemon, the batch engine and outside checks call it):
+
+- :class:`FcsParams` - Table 1 parameters and the ablation switches.
+- :func:`compute_accelerations` - Eq. 4-17 for any subset of rows.
+- :func:`plant_step` - Eq. 2-3, the one plant model.
+- :class:`GuidePath` - trigger points and per-vehicle trigger state (Eq. 6-7).
+"""
+
+from fcs_companion.core.fcm import compute_accelerations, unit
+from fcs_companion.core.guide_path import GuidePath
+from fcs_companion.core.params import FcsParams
+from fcs_companion.core.plant import hold_accelerations, plant_step, saturate
+
+__all__ = [
+    "FcsParams",
+    "GuidePath",
+    "compute_accelerations",
+    "hold_accelerations",
+    "plant_step",
+    "saturate",
+    "unit",
+]

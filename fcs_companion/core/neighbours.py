@@ -1,0 +1,72 @@
+"""Neighbour pairs for the FCM, in one canonical order.
+
+The FCM only ever needs vehicles closer than a bounded radius (Table 1's
+interaction radii, and the escape system's one-tick reach), so pairs come from
+a k-d tree rather than a dense N x N matrix. The pairs are returned sorted by
+(row, neighbour index): every per-row sum then adds the same terms in the same
+order whichever rows were asked for, which makes a single-row result (the
+daemon's) bit-identical to the same row of an all-rows result (the batch
+engine's).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import cKDTree
+
+__all__ = ["NeighbourPairs", "neighbour_pairs"]
+
+IntArray = NDArray[np.int64]
+
+
+@dataclass(frozen=True, slots=True)
+class NeighbourPairs:
+    """Directed pairs (row r, vehicle j), r indexing the requested rows.
+
+    Attributes:
+        row: index into the requested rows, sorted ascending, shape (P,).
+        other: index of the neighbouring vehicle, ascending within a row.
+        n_rows: number of requested rows.
+    """
+
+    row: IntArray
+    other: IntArray
+    n_rows: int
+
+    def segments(self) -> tuple[IntArray, IntArray]:
+        """(rows that have at least one pair, index of each such row's first pair)."""
+        starts = np.flatnonzero(np.r_[True, self.row[1:] != self.row[:-1]]) if len(self.row) else \
+            np.zeros(0, dtype=np.int64)
+        return self.row[starts], starts
+
+
+def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: float) -> NeighbourPairs:
+    """All pairs (r, j), j != rows[r], with |P_rows[r] - P_j| <= radius_m (or a hair more).
+
+    The tree search is padded by a relative 1e-9 so that no pair the caller's
+    own distance test would accept is lost to rounding inside the tree; the
+    caller's masks decide membership.
+    """
+    n = len(pos_ne_m)
+    m = len(rows)
+    search_r = radius_m * (1.0 + 1e-9) + 1e-9
+    if n < 2 or m == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return NeighbourPairs(empty, empty, m)
+    tree = cKDTree(pos_ne_m)
+    if m == n and np.array_equal(rows, np.arange(n)):
+        half = tree.query_pairs(search_r, output_type="ndarray").astype(np.int64)
+        r = np.concatenate([half[:, 0], half[:, 1]])
+        j = np.concatenate([half[:, 1], half[:, 0]])
+    else:
+        rec = cKDTree(pos_ne_m[rows]).sparse_distance_matrix(tree, search_r, output_type="ndarray")
+        r = rec["i"].astype(np.int64)
+        j = rec["j"].astype(np.int64)
+        keep = rows[r] != j
+        r, j = r[keep], j[keep]
+    key = np.sort(r * n + j)
+    r = key // n
+    return NeighbourPairs(r, key - r * n, m)

@@ -1,0 +1,86 @@
+"""The FCM's tunable parameters, defaults exactly Table 1 of the paper.
+
+One frozen value object, validated at construction, shared by the daemon, the
+batch engine and the task controller (which builds a new one with
+:func:`dataclasses.replace` and lets validation refuse a bad value).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+from fcs_companion.errors import ParameterError
+
+__all__ = ["FcsParams"]
+
+
+@dataclass(frozen=True, slots=True)
+class FcsParams:
+    """Parameters of the formation control module (ALGORITHM.md sections 3-7).
+
+    Radii are in metres, weights are dimensionless. The three booleans switch
+    the paper's ablations off (``True`` is the full FCM).
+    """
+
+    separation_radius_m: float = 50.0
+    """Rs: separation neighbourhood and the linear separation factor's scale (Eq. 5, 14)."""
+    alignment_radius_m: float = 75.0
+    """Ra: outer edge of the alignment ring Rs < d <= Ra (Eq. 10)."""
+    cohesion_radius_m: float = 90.0
+    """Rc: cohesion neighbourhood 0 < d <= Rc (Eq. 12)."""
+    trigger_radius_m: float = 50.0
+    """Rtp: a trigger point closer than this is consumed (Eq. 6-7)."""
+    escape_radius_m: float = 3.0
+    """Re: a predicted gap below this fires the escape system (Eq. 15-17)."""
+    w_separation: float = 1.2
+    """ws (Eq. 13)."""
+    w_guidance: float = 1.0
+    """wg (Eq. 13)."""
+    w_alignment: float = 0.1
+    """wa (Eq. 13)."""
+    w_cohesion: float = 0.1
+    """wc (Eq. 13)."""
+    dt_s: float = 0.1
+    """Control period; the paper's tick (10 Hz)."""
+    escape_headings: int = 72
+    """K: number of evenly spaced candidate headings of the escape search (Eq. 17)."""
+    linear_separation: bool = True
+    """False: ablation "without linear separation" (a_i = 1 in Eq. 13)."""
+    escape: bool = True
+    """False: ablation "without escape system" (Eq. 15-17 skipped)."""
+    local_interaction: bool = True
+    """False: ablation "without local interaction" (alignment and cohesion terms dropped)."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.type in ("bool", bool):
+                if not isinstance(value, bool):
+                    raise ParameterError(f.name, value, "true or false")
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ParameterError(f.name, value, "a number")
+            if not math.isfinite(value):
+                raise ParameterError(f.name, value, "a finite number")
+        for name in ("separation_radius_m", "alignment_radius_m", "cohesion_radius_m",
+                     "trigger_radius_m", "escape_radius_m", "dt_s"):
+            if getattr(self, name) <= 0:
+                raise ParameterError(name, getattr(self, name), "a number > 0")
+        for name in ("w_separation", "w_guidance", "w_alignment", "w_cohesion"):
+            if getattr(self, name) < 0:
+                raise ParameterError(name, getattr(self, name), "a number >= 0")
+        if self.weight_sum <= 0:
+            raise ParameterError("w_guidance", self.w_guidance, "weights whose sum is > 0")
+        if self.alignment_radius_m < self.separation_radius_m:
+            raise ParameterError("alignment_radius_m", self.alignment_radius_m,
+                                 f">= separation_radius_m ({self.separation_radius_m})")
+        if not isinstance(self.escape_headings, int) or not 4 <= self.escape_headings <= 3600:
+            raise ParameterError("escape_headings", self.escape_headings, "an integer in 4..3600")
+        if self.dt_s > 1.0:
+            raise ParameterError("dt_s", self.dt_s, "a control period <= 1 s")
+
+    @property
+    def weight_sum(self) -> float:
+        """ws + wg + wa + wc, the normalisation of Eq. 13 (kept in every ablation)."""
+        return self.w_separation + self.w_guidance + self.w_alignment + self.w_cohesion

@@ -1,0 +1,347 @@
+"""The mission file model: one validated pydantic model per section.
+
+A mission says where the swarm flies (origin, guide paths), who flies
+(formations and their vehicles), what changes in flight (events: the task
+controller's updates, splits and merges) and, for the harness, how a run is
+simulated. ``docs/mission-format.md`` documents every field; the JSON Schema in
+``mission_files/mission.schema.json`` is generated from these classes.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal, Self
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from fcs_companion.core import FcsParams
+
+__all__ = [
+    "EventSelect",
+    "EventSet",
+    "FcsSection",
+    "Formation",
+    "GuidePathSpec",
+    "Mission",
+    "MissionEvent",
+    "Origin",
+    "SimSection",
+    "Spawn",
+    "TriggerCondition",
+    "VehicleOverride",
+    "Vehicles",
+]
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Name = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$")]
+Sysid = Annotated[int, Field(ge=1, le=250)]
+PointNE = Annotated[tuple[Finite, Finite], Field(description="[north_m, east_m] about the origin")]
+PointLatLon = tuple[Annotated[float, Field(ge=-90, le=90, allow_inf_nan=False)],
+                    Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False)]]
+# A limit is a fixed number or a [low, high] range drawn uniformly per vehicle.
+Limit = Positive | tuple[Positive, Positive]
+
+
+def _check_range(value: Limit | tuple[float, float], what: str) -> None:
+    if isinstance(value, tuple) and value[0] > value[1]:
+        raise ValueError(f"{what} range [{value[0]}, {value[1]}] has low > high")
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=False)
+
+
+class Origin(_Model):
+    """The mission origin: every north/east coordinate is metres about it."""
+
+    lat_deg: float = Field(ge=-90, le=90, allow_inf_nan=False, description="Latitude [deg, WGS-84]")
+    lon_deg: float = Field(ge=-180, le=180, allow_inf_nan=False, description="Longitude [deg, WGS-84]")
+    alt_m: Finite = Field(0.0, description="Altitude of the origin [m AMSL]; formation altitudes are above it")
+
+
+class GuidePathSpec(_Model):
+    """A guide path: a polyline in north/east metres or in lat/lon, cut into trigger points."""
+
+    name: Name = Field(description="Unique name, referred to by formations and events")
+    points_ne_m: list[PointNE] | None = Field(
+        None, description="Vertices [[north_m, east_m], ...] about the origin (give this or points_latlon_deg)")
+    points_latlon_deg: list[PointLatLon] | None = Field(
+        None, description="Vertices [[lat_deg, lon_deg], ...] (give this or points_ne_m)")
+    trigger_spacing_m: Positive = Field(10.0, description="Spacing of trigger points along the path [m]")
+    loop: bool = Field(False, description="Closed track: flown lap after lap, restarting at the first point")
+
+    @model_validator(mode="after")
+    def _one_kind_of_points(self) -> Self:
+        given = [p for p in (self.points_ne_m, self.points_latlon_deg) if p is not None]
+        if len(given) != 1:
+            raise ValueError("give exactly one of points_ne_m or points_latlon_deg")
+        if len(given[0]) < 2:
+            raise ValueError("a guide path needs at least 2 points")
+        return self
+
+
+class VehicleOverride(_Model):
+    """Limits of one vehicle that differ from its formation's."""
+
+    sysid: Sysid = Field(description="MAVLink system id of the vehicle")
+    vmax_mps: Positive | None = Field(None, description="Maximum speed [m/s]")
+    amax_mps2: Positive | None = Field(None, description="Maximum acceleration [m/s^2]")
+    radius_m: Positive | None = Field(None, description="Vehicle disc radius [m]")
+
+
+class Vehicles(_Model):
+    """The vehicles of a formation: explicit sysids or a count, and their limits."""
+
+    count: int | None = Field(None, ge=1, le=10000, description="Number of vehicles (sysids assigned in file order)")
+    sysids: list[Sysid] | None = Field(None, min_length=1, description="Explicit MAVLink system ids")
+    vmax_mps: Limit = Field((7.0, 10.0), description="Max speed [m/s]: a number, or [low, high] drawn per vehicle")
+    amax_mps2: Limit = Field((7.0, 10.0), description="Max acceleration [m/s^2]: a number or [low, high]")
+    radius_m: Positive = Field(1.0, description="Vehicle disc radius R_i [m]")
+    overrides: list[VehicleOverride] = Field(default_factory=list, description="Per-vehicle limits")
+
+    @model_validator(mode="after")
+    def _count_or_sysids(self) -> Self:
+        if (self.count is None) == (self.sysids is None):
+            raise ValueError("give exactly one of count or sysids")
+        if self.sysids is not None and len(set(self.sysids)) != len(self.sysids):
+            raise ValueError("sysids must be unique within a formation")
+        _check_range(self.vmax_mps, "vmax_mps")
+        _check_range(self.amax_mps2, "amax_mps2")
+        return self
+
+    @property
+    def size(self) -> int:
+        """Number of vehicles in the formation."""
+        return self.count if self.sysids is None else len(self.sysids)  # type: ignore[return-value]
+
+
+class Spawn(_Model):
+    """Where and how a formation's vehicles start (random, seeded per vehicle)."""
+
+    center_ne_m: PointNE = Field((0.0, 0.0), description="Centre of the spawn disc [north_m, east_m]")
+    radius_m: NonNegative = Field(40.0, description="Radius of the spawn disc [m]; positions uniform in it")
+    min_spacing_m: NonNegative = Field(
+        3.0, description="Smallest distance between spawned vehicles [m] (redrawn until met)")
+    speed_mps: tuple[NonNegative, NonNegative] = Field(
+        (0.0, 3.0), description="Initial speed range [m/s]; heading uniform")
+    start_s: NonNegative = Field(0.0, description="Time the first vehicle appears [s]")
+    join_interval_s: NonNegative = Field(
+        0.0, description="Later vehicles appear this many seconds apart (0: all at start_s)")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> Self:
+        _check_range(self.speed_mps, "speed_mps")
+        return self
+
+
+EndAction = Literal["hold", "land", "rtl", "mission"]
+
+
+class Formation(_Model):
+    """A formation: vehicles that align and cohere with one another and share a guide path."""
+
+    name: Name = Field(description="Unique name, referred to by events")
+    altitude_m: Finite = Field(30.0, description="Altitude the companion holds [m above the origin]")
+    guide_path: Name = Field(description="Name of the guide path the formation follows")
+    end_action: EndAction = Field("hold", description="What a vehicle does after its last trigger point")
+    vehicles: Vehicles = Field(description="The formation's vehicles and their limits")
+    spawn: Spawn = Field(default_factory=Spawn, description="Start area and initial velocities (harness)")
+
+
+class FcsSection(_Model):
+    """FCM parameters (Table 1 defaults); dt is 1 / rate_hz."""
+
+    separation_radius_m: Positive = 50.0
+    alignment_radius_m: Positive = 75.0
+    cohesion_radius_m: Positive = 90.0
+    trigger_radius_m: Positive = 50.0
+    escape_radius_m: Positive = 3.0
+    w_separation: NonNegative = 1.2
+    w_guidance: NonNegative = 1.0
+    w_alignment: NonNegative = 0.1
+    w_cohesion: NonNegative = 0.1
+    escape_headings: int = Field(72, ge=4, le=3600)
+    linear_separation: bool = True
+    escape: bool = True
+    local_interaction: bool = True
+
+    def to_params(self, rate_hz: float) -> FcsParams:
+        """The core's parameter object (raises ParameterError on inconsistent values)."""
+        return FcsParams(dt_s=1.0 / rate_hz, **self.model_dump())
+
+
+class ParamsPatch(_Model):
+    """A partial FCM parameter change (only the named fields change)."""
+
+    separation_radius_m: Positive | None = None
+    alignment_radius_m: Positive | None = None
+    cohesion_radius_m: Positive | None = None
+    trigger_radius_m: Positive | None = None
+    escape_radius_m: Positive | None = None
+    w_separation: NonNegative | None = None
+    w_guidance: NonNegative | None = None
+    w_alignment: NonNegative | None = None
+    w_cohesion: NonNegative | None = None
+
+
+class EventSelect(_Model):
+    """Which vehicles an event applies to (all conditions must hold)."""
+
+    formation: Name | None = Field(None, description="Vehicles currently in this formation")
+    sysids: list[Sysid] | None = Field(None, min_length=1, description="Only these vehicles")
+    probability: float = Field(1.0, ge=0, le=1, allow_inf_nan=False,
+                               description="Each selected vehicle takes part with this probability (seeded)")
+
+
+class TriggerCondition(_Model):
+    """Fires for a vehicle when it has triggered a given point of a guide path."""
+
+    guide_path: Name = Field(description="The guide path the vehicle must be following")
+    trigger_index: int = Field(ge=0, description="0-based index of the trigger point")
+
+
+class EventSet(_Model):
+    """What an event changes for each vehicle it applies to (the task controller's update)."""
+
+    formation: Name | None = Field(None, description="New formation")
+    guide_path: Name | None = Field(None, description="New guide path (trigger state restarts)")
+    vmax_mps: Limit | None = Field(None, description="New max speed: number or [low, high] redrawn")
+    amax_mps2: Limit | None = Field(None, description="New max acceleration: number or [low, high] redrawn")
+    params: ParamsPatch | None = Field(None, description="FCM parameter changes")
+
+    @model_validator(mode="after")
+    def _not_empty(self) -> Self:
+        if all(v is None for v in (self.formation, self.guide_path, self.vmax_mps, self.amax_mps2,
+                                   self.params)):
+            raise ValueError("an event must set at least one of formation, guide_path, vmax_mps, "
+                             "amax_mps2, params")
+        for name in ("vmax_mps", "amax_mps2"):
+            v = getattr(self, name)
+            if v is not None:
+                _check_range(v, name)
+        return self
+
+
+class MissionEvent(_Model):
+    """A timed (``at_s``) or trigger-driven (``when``) change of vehicles' data."""
+
+    name: str | None = Field(None, max_length=64, description="Label for logs")
+    at_s: NonNegative | None = Field(None, description="Mission time the event fires [s]")
+    when: TriggerCondition | None = Field(None, description="Fires per vehicle at a trigger point")
+    select: EventSelect = Field(default_factory=EventSelect, description="Which vehicles it applies to")
+    set: EventSet = Field(description="What changes")
+
+    @model_validator(mode="after")
+    def _timed_or_triggered(self) -> Self:
+        if (self.at_s is None) == (self.when is None):
+            raise ValueError("give exactly one of at_s or when")
+        return self
+
+
+class SimSection(_Model):
+    """How the harness simulates the mission (ignored by a daemon in real flight)."""
+
+    duration_s: Positive = Field(300.0, description="Simulated time [s]")
+    warmup_s: NonNegative = Field(20.0, description="Start-up transient left out of the metrics [s]")
+    seed: int = Field(1, ge=0, description="Seed of every random draw of a run")
+    disturbance: float = Field(0.0, ge=0, le=1, allow_inf_nan=False,
+                               description="Velocity noise each tick, max as a fraction of Vmax (Exp. 5)")
+    param_update_period_s: Positive | None = Field(
+        None, description="Redraw every vehicle's Vmax/Amax in its range at this period (Exp. 5 PU)")
+    window: Literal["until_first_finish", "all"] = Field(
+        "until_first_finish", description="Metric window end: first vehicle finished, or the whole run")
+    stop_when_finished: bool = Field(True, description="End the run once every vehicle has finished")
+
+
+class Mission(_Model):
+    """A whole mission file."""
+
+    version: Literal[1] = Field(1, description="Format version")
+    name: Name = Field(description="Mission name")
+    description: str = Field("", max_length=4000, description="Free text")
+    origin: Origin = Field(description="Mission origin")
+    rate_hz: float = Field(10.0, ge=2, le=50, allow_inf_nan=False, description="Control rate [Hz]")
+    closed_swarm: bool = Field(True, description="Peers whose sysid is not in the mission are rejected")
+    fcs: FcsSection = Field(default_factory=FcsSection, description="FCM parameters (Table 1 defaults)")
+    guide_paths: list[GuidePathSpec] = Field(min_length=1, description="Guide paths")
+    formations: list[Formation] = Field(min_length=1, description="Formations")
+    events: list[MissionEvent] = Field(default_factory=list, description="In-flight changes")
+    sim: SimSection = Field(default_factory=SimSection, description="Harness settings")
+
+    @field_validator("rate_hz")
+    @classmethod
+    def _rate(cls, v: float) -> float:
+        if not math.isfinite(v):
+            raise ValueError("rate_hz must be finite")
+        return v
+
+    @model_validator(mode="after")
+    def _cross_references(self) -> Self:
+        problems: list[str] = []
+        paths = [p.name for p in self.guide_paths]
+        forms = [f.name for f in self.formations]
+        for kind, names in (("guide path", paths), ("formation", forms)):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            if dup:
+                problems.append(f"duplicate {kind} name(s): {', '.join(dup)}")
+        for f in self.formations:
+            if f.guide_path not in paths:
+                problems.append(f"formation {f.name!r} names unknown guide path {f.guide_path!r} "
+                                f"(known: {', '.join(paths)})")
+        seen: dict[int, str] = {}
+        for f, ids in zip(self.formations, self.sysids_by_formation(), strict=True):
+            for s in ids:
+                if s in seen:
+                    problems.append(f"sysid {s} is in formation {seen[s]!r} and {f.name!r}")
+                seen[s] = f.name
+            for o in f.vehicles.overrides:
+                if o.sysid not in ids:
+                    problems.append(f"override for sysid {o.sysid} in formation {f.name!r}, "
+                                    f"which has no such vehicle")
+        if any(s > 250 for s in seen):
+            problems.append("more than 250 vehicles: MAVLink sysids run out (give sysids explicitly)")
+        for k, e in enumerate(self.events):
+            refs = [("formation", e.select.formation, forms), ("formation", e.set.formation, forms),
+                    ("guide path", e.set.guide_path, paths)]
+            if e.when is not None:
+                refs.append(("guide path", e.when.guide_path, paths))
+            for kind, ref, known in refs:
+                if ref is not None and ref not in known:
+                    problems.append(f"event {k} names unknown {kind} {ref!r} (known: {', '.join(known)})")
+            for s in e.select.sysids or []:
+                if s not in seen:
+                    problems.append(f"event {k} selects sysid {s}, which is in no formation")
+        try:
+            self.fcs.to_params(self.rate_hz)
+        except ValueError as exc:
+            problems.append(f"fcs: {exc}")
+        if problems:
+            raise ValueError("; ".join(problems))
+        return self
+
+    def sysids_by_formation(self) -> list[list[int]]:
+        """Each formation's sysids; counted formations take the next free ids in file order."""
+        explicit = {s for f in self.formations for s in (f.vehicles.sysids or [])}
+        nxt = 1
+        out: list[list[int]] = []
+        for f in self.formations:
+            if f.vehicles.sysids is not None:
+                out.append(list(f.vehicles.sysids))
+                continue
+            ids = []
+            while len(ids) < (f.vehicles.count or 0):
+                if nxt not in explicit:
+                    ids.append(nxt)
+                nxt += 1
+            out.append(ids)
+        return out
+
+    def path_index(self, name: str) -> int:
+        """Index of a guide path by name (the task controller's FCS_PATH value)."""
+        return [p.name for p in self.guide_paths].index(name)
+
+    def formation_index(self, name: str) -> int:
+        """Index of a formation by name (the task controller's FCS_FORM value)."""
+        return [f.name for f in self.formations].index(name)
