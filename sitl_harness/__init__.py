@@ -1,0 +1,3 @@
+"""The SITL harness: emulated vehicles behind real MAVLink, the batch engine, metrics."""
+
+__all__: list[str] = []

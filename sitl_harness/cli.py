@@ -1,0 +1,58 @@
+"""``fcs-sitl``: the harness's command line (thin: parse, set up logging, call a function).
+
+Each subcommand lives in the module that implements it, which exposes
+``register(subparsers)``; the parser built there sets ``func`` to a callable
+taking the parsed arguments and returning the exit code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+from collections.abc import Sequence
+
+from fcs_companion import __version__
+
+__all__ = ["build_parser", "main"]
+
+# Subcommand modules, in the order `fcs-sitl --help` lists them.
+_COMMAND_MODULES = (
+    "sitl_harness.batch",
+    "sitl_harness.bench",
+    "sitl_harness.vehicle",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The full ``fcs-sitl`` parser with every available subcommand."""
+    parser = argparse.ArgumentParser(prog="fcs-sitl", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"fcs-sitl {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for name in _COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:  # a subcommand still being built
+            if exc.name != name:
+                raise
+            continue
+        module.register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``fcs-sitl``; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
