@@ -17,14 +17,17 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from fcs_companion.core import FcsParams
 
 __all__ = [
+    "EndAction",
     "EventSelect",
     "EventSet",
     "FcsSection",
     "Formation",
     "GuidePathSpec",
+    "Limit",
     "Mission",
     "MissionEvent",
     "Origin",
+    "ParamsPatch",
     "SimSection",
     "Spawn",
     "TriggerCondition",
@@ -300,8 +303,6 @@ class Mission(_Model):
                 if o.sysid not in ids:
                     problems.append(f"override for sysid {o.sysid} in formation {f.name!r}, "
                                     f"which has no such vehicle")
-        if any(s > 250 for s in seen):
-            problems.append("more than 250 vehicles: MAVLink sysids run out (give sysids explicitly)")
         for k, e in enumerate(self.events):
             refs = [("formation", e.select.formation, forms), ("formation", e.set.formation, forms),
                     ("guide path", e.set.guide_path, paths)]

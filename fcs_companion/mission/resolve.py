@@ -1,0 +1,171 @@
+"""From a validated mission to the numbers a run flies with.
+
+Every random draw is seeded per vehicle from ``(seed, purpose, sysid)``, so a
+vehicle's limits are the same whether the batch engine draws all of them or a
+companion daemon draws only its own, and adding a vehicle never changes the
+others' draws.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fcs_companion.core import FcsParams, GuidePath
+from fcs_companion.errors import MissionError
+from fcs_companion.geodesy import LocalFrame
+from fcs_companion.mission.model import GuidePathSpec, Limit, Mission, Spawn
+
+__all__ = ["ResolvedMission", "VehicleSpec", "build_path", "draw_limit", "limit_rng", "resolve", "with_count"]
+
+# Purposes of the per-vehicle random streams (the second seed word).
+_LIMITS, _SPAWN, _EVENT, _UPDATE = 1, 2, 3, 4
+
+
+def limit_rng(seed: int, sysid: int, purpose: int = _LIMITS, *extra: int) -> np.random.Generator:
+    """The random stream of one vehicle for one purpose (limits, spawn, events, updates)."""
+    return np.random.default_rng([seed, purpose, sysid, *extra])
+
+
+def draw_limit(limit: Limit, rng: np.random.Generator) -> float:
+    """A number is itself; a [low, high] range is drawn uniformly."""
+    if isinstance(limit, tuple):
+        return float(rng.uniform(limit[0], limit[1]))
+    return float(limit)
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleSpec:
+    """One vehicle as a run starts it."""
+
+    sysid: int
+    formation: int
+    """Index into ``mission.formations``."""
+    guide_path: int
+    """Index into ``mission.guide_paths``."""
+    vmax_mps: float
+    amax_mps2: float
+    radius_m: float
+    altitude_m: float
+    spawn_pos_ne_m: tuple[float, float]
+    spawn_vel_ne_mps: tuple[float, float]
+    join_s: float
+    """Mission time the vehicle appears (harness)."""
+
+
+@dataclass(frozen=True, slots=True)
+class ResolvedMission:
+    """A mission with its geometry built and its vehicles drawn for one seed."""
+
+    mission: Mission
+    seed: int
+    frame: LocalFrame
+    params: FcsParams
+    paths: tuple[GuidePath, ...]
+    vehicles: tuple[VehicleSpec, ...]
+
+    def vehicle(self, sysid: int) -> VehicleSpec:
+        """The vehicle with this sysid (KeyError if none)."""
+        for v in self.vehicles:
+            if v.sysid == sysid:
+                return v
+        raise KeyError(sysid)
+
+    def arrays(self) -> dict[str, NDArray[np.float64] | NDArray[np.int64]]:
+        """Column arrays of the vehicle table, in vehicle order."""
+        vs = self.vehicles
+        return {
+            "sysid": np.array([v.sysid for v in vs], dtype=np.int64),
+            "formation": np.array([v.formation for v in vs], dtype=np.int64),
+            "guide_path": np.array([v.guide_path for v in vs], dtype=np.int64),
+            "vmax_mps": np.array([v.vmax_mps for v in vs], dtype=np.float64),
+            "amax_mps2": np.array([v.amax_mps2 for v in vs], dtype=np.float64),
+            "radius_m": np.array([v.radius_m for v in vs], dtype=np.float64),
+            "altitude_m": np.array([v.altitude_m for v in vs], dtype=np.float64),
+            "pos_ne_m": np.array([v.spawn_pos_ne_m for v in vs], dtype=np.float64).reshape(-1, 2),
+            "vel_ne_mps": np.array([v.spawn_vel_ne_mps for v in vs], dtype=np.float64).reshape(-1, 2),
+            "join_s": np.array([v.join_s for v in vs], dtype=np.float64),
+        }
+
+
+def build_path(spec: GuidePathSpec, frame: LocalFrame) -> GuidePath:
+    """A guide path in north/east metres, converting lat/lon vertices about the origin."""
+    if spec.points_ne_m is not None:
+        pts = np.asarray(spec.points_ne_m, dtype=np.float64)
+    else:
+        ll = np.asarray(spec.points_latlon_deg, dtype=np.float64)
+        pts = frame.to_ned(ll[:, 0], ll[:, 1], np.full(len(ll), frame.alt_m))[:, :2]
+    return GuidePath(pts, spec.trigger_spacing_m, spec.loop)
+
+
+def _spawn(spawn: Spawn, n: int, rng: np.random.Generator) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Positions uniform in the spawn disc, at least ``min_spacing_m`` apart; random velocities.
+
+    Rejection sampling, one vehicle at a time (start-up only, not a hot path).
+    If the disc is too crowded for the spacing after many tries, the spacing
+    requirement is relaxed for that vehicle rather than looping for ever.
+    """
+    centre = np.asarray(spawn.center_ne_m, dtype=np.float64)
+    pos = np.zeros((n, 2))
+    for k in range(n):
+        for _ in range(200):
+            r = spawn.radius_m * np.sqrt(rng.uniform())
+            a = rng.uniform(0.0, 2.0 * np.pi)
+            cand = centre + r * np.array([np.cos(a), np.sin(a)])
+            if k == 0 or np.min(np.hypot(*(pos[:k] - cand).T)) >= spawn.min_spacing_m:
+                break
+        pos[k] = cand
+    speed = rng.uniform(spawn.speed_mps[0], spawn.speed_mps[1], n)
+    heading = rng.uniform(0.0, 2.0 * np.pi, n)
+    return pos, np.stack([speed * np.cos(heading), speed * np.sin(heading)], axis=1)
+
+
+def resolve(mission: Mission, seed: int | None = None) -> ResolvedMission:
+    """Build guide paths and draw every vehicle's limits and spawn state for ``seed``.
+
+    ``seed`` defaults to the mission's ``sim.seed``.
+    """
+    seed = mission.sim.seed if seed is None else seed
+    o = mission.origin
+    frame = LocalFrame(o.lat_deg, o.lon_deg, o.alt_m)
+    paths = tuple(build_path(p, frame) for p in mission.guide_paths)
+    vehicles: list[VehicleSpec] = []
+    for fi, (form, ids) in enumerate(zip(mission.formations, mission.sysids_by_formation(), strict=True)):
+        pos, vel = _spawn(form.spawn, len(ids), np.random.default_rng([seed, _SPAWN, fi]))
+        overrides = {o.sysid: o for o in form.vehicles.overrides}
+        for k, sysid in enumerate(ids):
+            rng = limit_rng(seed, sysid)
+            vmax = draw_limit(form.vehicles.vmax_mps, rng)
+            amax = draw_limit(form.vehicles.amax_mps2, rng)
+            radius = form.vehicles.radius_m
+            ov = overrides.get(sysid)
+            if ov is not None:
+                vmax = ov.vmax_mps or vmax
+                amax = ov.amax_mps2 or amax
+                radius = ov.radius_m or radius
+            vehicles.append(VehicleSpec(
+                sysid=sysid, formation=fi, guide_path=mission.path_index(form.guide_path),
+                vmax_mps=vmax, amax_mps2=amax, radius_m=radius, altitude_m=form.altitude_m,
+                spawn_pos_ne_m=(float(pos[k, 0]), float(pos[k, 1])),
+                spawn_vel_ne_mps=(float(vel[k, 0]), float(vel[k, 1])),
+                join_s=form.spawn.start_s + k * form.spawn.join_interval_s))
+    return ResolvedMission(mission, seed, frame, mission.fcs.to_params(mission.rate_hz), paths,
+                           tuple(vehicles))
+
+
+def with_count(mission: Mission, n: int) -> Mission:
+    """The mission with its single formation resized to ``n`` vehicles (``--n``)."""
+    if len(mission.formations) != 1:
+        raise MissionError([f"--n needs a mission with exactly one formation; "
+                            f"{mission.name!r} has {len(mission.formations)}"])
+    form = mission.formations[0]
+    if form.vehicles.sysids is not None:
+        raise MissionError([f"--n cannot resize formation {form.name!r}: it lists explicit sysids"])
+    data = mission.model_dump(mode="python")
+    data["formations"][0]["vehicles"]["count"] = n
+    try:
+        return Mission.model_validate(data)
+    except ValueError as exc:
+        raise MissionError([f"--n {n}: {exc}"]) from exc
