@@ -62,7 +62,7 @@ class GuidePath:
         n = max(1, math.ceil(length / spacing_m - 1e-9))
         self.spacing_m = length / n
         # A loop's last point would coincide with its first one: leave it out.
-        s = self.spacing_m * np.arange(n if loop else n + 1)
+        s = self.spacing_m * np.arange(n if loop else n + 1, dtype=np.float64)
         self.trigger_points_ne_m: FloatArray = self._point_at(s, np.cumsum(np.r_[0.0, seg_len]))
         self.trigger_points_ne_m.setflags(write=False)
 
@@ -76,6 +76,20 @@ class GuidePath:
     def n_points(self) -> int:
         """Number of trigger points Nt."""
         return len(self.trigger_points_ne_m)
+
+    def _ahead(self, k: IntArray) -> NDArray[np.bool_]:
+        """(M, Nt) mask of the untriggered points each vehicle may trigger or steer to.
+
+        On an open path that is every index >= k. On a loop the closing points of
+        the lap lie next to its start, so a vehicle starting a lap is within Rtp of
+        them: consuming them would end the lap at once, on every tick. A loop
+        therefore only looks half a lap ahead, ``k <= index < k + Nt // 2``.
+        """
+        idx = np.arange(self.n_points)
+        ok = idx[None, :] >= k[:, None]
+        if self.loop:
+            ok &= idx[None, :] < k[:, None] + max(1, self.n_points // 2)
+        return ok
 
     def _distances(self, pos_ne_m: ArrayLike) -> FloatArray:
         p = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
@@ -98,7 +112,7 @@ class GuidePath:
         k = np.asarray(next_index, dtype=np.int64).reshape(-1)
         lap = np.asarray(laps, dtype=np.int64).reshape(-1)
         idx = np.arange(self.n_points)
-        hit = (self._distances(pos_ne_m) <= trigger_radius_m) & (idx[None, :] >= k[:, None])
+        hit = (self._distances(pos_ne_m) <= trigger_radius_m) & self._ahead(k)
         furthest = np.where(hit, idx[None, :], -1).max(axis=1, initial=-1)
         k_new = np.where(furthest >= 0, furthest + 1, k)
         if self.loop:
@@ -114,8 +128,7 @@ class GuidePath:
         has finished its navigation phase and has no guidance target.
         """
         k = np.asarray(next_index, dtype=np.int64).reshape(-1)
-        idx = np.arange(self.n_points)
-        d = np.where(idx[None, :] >= k[:, None], self._distances(pos_ne_m), np.inf)
+        d = np.where(self._ahead(k), self._distances(pos_ne_m), np.inf)
         best = np.argmin(d, axis=1)
         out = self.trigger_points_ne_m[best].copy()
         out[k >= self.n_points] = np.nan

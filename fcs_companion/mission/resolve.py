@@ -9,6 +9,7 @@ others' draws.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -73,7 +74,7 @@ class ResolvedMission:
                 return v
         raise KeyError(sysid)
 
-    def arrays(self) -> dict[str, NDArray[np.float64] | NDArray[np.int64]]:
+    def arrays(self) -> dict[str, NDArray[Any]]:
         """Column arrays of the vehicle table, in vehicle order."""
         vs = self.vehicles
         return {

@@ -1,0 +1,451 @@
+"""The batch engine: a whole mission flown in-process with the core FCM.
+
+Every vehicle is computed each tick from the previous tick's states, all rows
+at once (one :func:`compute_accelerations` call per distinct parameter set),
+then moved by the one plant model. Nothing here loops over vehicles in Python
+on the hot path: trigger points are advanced per guide path, events are
+applied with masks.
+
+Used by ``fcs-sitl batch`` for single runs and repetitions, by the benchmark,
+and by the experiment sweeps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import platform
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from fcs_companion import __version__
+from fcs_companion.core import FcsParams, compute_accelerations, plant_step
+from fcs_companion.mission import ResolvedMission, load_mission, resolve, with_count
+from fcs_companion.mission.model import Mission, MissionEvent
+from fcs_companion.mission.resolve import draw_limit, limit_rng
+from sitl_harness.metrics import Metrics, MetricsAccumulator
+from sitl_harness.observation import ExactObservation, Observation, WireObservation
+
+__all__ = ["BatchEngine", "RunResult", "Trajectory", "register", "run_batch"]
+
+log = logging.getLogger(__name__)
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
+
+_EVENT_STREAM, _UPDATE_STREAM, _NOISE_STREAM = 3, 4, 5
+
+
+@dataclass
+class Trajectory:
+    """Recorded states, one row per tick (float32 to halve the memory)."""
+
+    t_s: list[float] = field(default_factory=list)
+    pos_ne_m: list[NDArray[np.float32]] = field(default_factory=list)
+    vel_ne_mps: list[NDArray[np.float32]] = field(default_factory=list)
+    active: list[BoolArray] = field(default_factory=list)
+    guide_path: list[NDArray[np.int16]] = field(default_factory=list)
+
+    def arrays(self) -> dict[str, NDArray[Any]]:
+        """Stacked arrays: t (T,), pos/vel (T, N, 2), active (T, N), guide_path (T, N)."""
+        return {"t_s": np.asarray(self.t_s), "pos_ne_m": np.stack(self.pos_ne_m),
+                "vel_ne_mps": np.stack(self.vel_ne_mps), "active": np.stack(self.active),
+                "guide_path": np.stack(self.guide_path)}
+
+
+@dataclass
+class RunResult:
+    """What one run produced."""
+
+    metrics: Metrics
+    settings: dict[str, Any]
+    finish_time_s: dict[str, float]
+    """Per formation: time its last vehicle finished its guide path (NaN if it did not)."""
+    ticks: int
+    wall_s: float
+    trajectory: Trajectory | None
+    sysid: IntArray
+    formation: IntArray
+
+
+class BatchEngine:
+    """State of one batch run; :meth:`run` flies it to the end.
+
+    Args:
+        resolved: the mission with its vehicles drawn for a seed.
+        duration_s: simulated time (default: the mission's ``sim.duration_s``).
+        record: keep the trajectory (for ``--out`` plots and files).
+        wire: wire-faithful observation (GLOBAL_POSITION_INT quantisation,
+            float32 setpoints), as the MAVLink swarm sees the world.
+        metrics: accumulate the paper's metrics (off for pure speed runs).
+    """
+
+    def __init__(self, resolved: ResolvedMission, *, duration_s: float | None = None,
+                 record: bool = False, wire: bool = False, metrics: bool = True) -> None:
+        self.r = resolved
+        m = resolved.mission
+        self.mission: Mission = m
+        self.params: FcsParams = resolved.params
+        self.dt = self.params.dt_s
+        self.duration_s = m.sim.duration_s if duration_s is None else duration_s
+        cols = resolved.arrays()
+        order = np.argsort(cols["sysid"], kind="stable")  # same neighbour order as a daemon's table
+        self.sysid: IntArray = cols["sysid"][order]
+        self.formation: IntArray = cols["formation"][order].copy()
+        self.path: IntArray = cols["guide_path"][order].copy()
+        self.vmax: FloatArray = cols["vmax_mps"][order].copy()
+        self.amax: FloatArray = cols["amax_mps2"][order].copy()
+        self.radius: FloatArray = cols["radius_m"][order]
+        self.altitude: FloatArray = cols["altitude_m"][order].copy()
+        self.pos: FloatArray = cols["pos_ne_m"][order].copy()
+        self.vel: FloatArray = cols["vel_ne_mps"][order].copy()
+        self.join_s: FloatArray = cols["join_s"][order]
+        n = len(self.sysid)
+        self.n = n
+        self.next_index: IntArray = np.zeros(n, dtype=np.int64)
+        self.laps: IntArray = np.zeros(n, dtype=np.int64)
+        self.active: BoolArray = np.zeros(n, dtype=bool)
+        self.finished: BoolArray = np.zeros(n, dtype=bool)
+        self.finish_t: FloatArray = np.full(n, np.nan)
+        self.param_sets: list[FcsParams] = [self.params]
+        self.param_group: IntArray = np.zeros(n, dtype=np.int64)
+        self.obs: Observation = WireObservation(resolved.frame) if wire else ExactObservation()
+        self.wire = wire
+        self.noise_rng = np.random.default_rng([resolved.seed, _NOISE_STREAM])
+        self.record = Trajectory() if record else None
+        self.acc = MetricsAccumulator(n, self.params.escape_radius_m, self.dt) if metrics else None
+        self.max_dev = 0.0
+        self.first_finish_s = np.inf
+        self.t = 0.0
+        self.tick = 0
+        self._update_count = 0
+        self._fired_timed: set[int] = set()
+
+    # -- events (the task controller's updates, ALGORITHM.md / MAVLINK.md) -------------------------
+
+    def _select(self, k: int, ev: MissionEvent, candidates: BoolArray) -> BoolArray:
+        sel = candidates & self.active
+        if ev.select.formation is not None:
+            sel &= self.formation == self.mission.formation_index(ev.select.formation)
+        if ev.select.sysids is not None:
+            sel &= np.isin(self.sysid, ev.select.sysids)
+        if ev.select.probability < 1.0:
+            # One draw per (vehicle, event, lap): independent of which other vehicles exist.
+            idx = np.flatnonzero(sel)
+            draws = np.array([limit_rng(self.r.seed, int(self.sysid[i]), _EVENT_STREAM, k,
+                                        int(self.laps[i])).uniform() for i in idx])
+            sel[idx] = draws < ev.select.probability
+        return sel
+
+    def _apply(self, k: int, ev: MissionEvent, sel: BoolArray) -> None:
+        if not sel.any():
+            return
+        s = ev.set
+        if s.formation is not None:
+            self.formation[sel] = self.mission.formation_index(s.formation)
+        if s.guide_path is not None:
+            self.path[sel] = self.mission.path_index(s.guide_path)
+            self.next_index[sel] = 0
+            self.laps[sel] = 0
+            self.finished[sel] = False
+        for name, arr in (("vmax_mps", self.vmax), ("amax_mps2", self.amax)):
+            limit = getattr(s, name)
+            if limit is not None:
+                for i in np.flatnonzero(sel):  # event time only, not per tick
+                    arr[i] = draw_limit(limit, limit_rng(self.r.seed, int(self.sysid[i]),
+                                                         _EVENT_STREAM, k, 1 + (name == "amax_mps2")))
+        if s.params is not None:
+            patch = s.params.model_dump(exclude_none=True)
+            for g in np.unique(self.param_group[sel]):
+                new = dataclasses.replace(self.param_sets[g], **patch)
+                if new not in self.param_sets:
+                    self.param_sets.append(new)
+                self.param_group[sel & (self.param_group == g)] = self.param_sets.index(new)
+        log.debug("t=%.1f event %d (%s) applied to %d vehicles", self.t, k, ev.name or "", int(sel.sum()))
+
+    def _timed_events(self) -> None:
+        for k, ev in enumerate(self.mission.events):
+            if ev.at_s is not None and k not in self._fired_timed and ev.at_s <= self.t + 1e-9:
+                self._fired_timed.add(k)
+                self._apply(k, ev, self._select(k, ev, np.ones(self.n, dtype=bool)))
+
+    def _parameter_update(self) -> None:
+        """Experiment 5 PU: every vehicle's Vmax/Amax redrawn in its formation's range."""
+        period = self.mission.sim.param_update_period_s
+        if period is None or self.t < (self._update_count + 1) * period - 1e-9:
+            return
+        self._update_count += 1
+        for i in range(self.n):  # once per update period, not per tick
+            veh = self.mission.formations[int(self.formation[i])].vehicles
+            rng = limit_rng(self.r.seed, int(self.sysid[i]), _UPDATE_STREAM, self._update_count)
+            self.vmax[i] = draw_limit(veh.vmax_mps, rng)
+            self.amax[i] = draw_limit(veh.amax_mps2, rng)
+
+    # -- one tick ----------------------------------------------------------------------------------
+
+    def _advance_triggers(self, obs_pos: FloatArray) -> FloatArray:
+        """Eq. 6-7 for every guide path; fires trigger-driven events; returns Ptp per vehicle."""
+        live = self.active & ~self.finished
+        for p_idx, path in enumerate(self.r.paths):
+            rows = np.flatnonzero(live & (self.path == p_idx))
+            if len(rows) == 0:
+                continue
+            old_k, old_lap = self.next_index[rows], self.laps[rows]
+            new_k, new_lap = path.advance(obs_pos[rows], old_k, old_lap, self.params.trigger_radius_m)
+            self.next_index[rows], self.laps[rows] = new_k, new_lap
+            for k, ev in enumerate(self.mission.events):
+                if ev.when is None or self.mission.path_index(ev.when.guide_path) != p_idx:
+                    continue
+                ti = ev.when.trigger_index
+                crossed = np.where(new_lap > old_lap, (ti >= old_k) | (ti < new_k),
+                                   (old_k <= ti) & (ti < new_k))
+                if crossed.any():
+                    cand = np.zeros(self.n, dtype=bool)
+                    cand[rows[crossed]] = True
+                    self._apply(k, ev, self._select(k, ev, cand))
+        target = np.full((self.n, 2), np.nan)
+        for p_idx, path in enumerate(self.r.paths):
+            rows = np.flatnonzero(self.active & (self.path == p_idx))
+            if len(rows):
+                target[rows] = path.target(obs_pos[rows], self.next_index[rows])
+                done = path.finished(self.next_index[rows]) & ~self.finished[rows]
+                self.finished[rows[done]] = True
+                self.finish_t[rows[done]] = self.t
+        return target
+
+    def _accelerations(self, obs_pos: FloatArray, obs_vel: FloatArray,
+                       target: FloatArray) -> tuple[FloatArray, BoolArray]:
+        act = np.flatnonzero(self.active)
+        accel = np.zeros((self.n, 2))
+        escaped = np.zeros(self.n, dtype=bool)
+        if len(act) == 0:
+            return accel, escaped
+        sub = (obs_pos[act], obs_vel[act], self.formation[act], self.vmax[act], self.amax[act], target[act])
+        groups = self.param_group[act]
+        for g in np.unique(groups):
+            rows = None if len(self.param_sets) == 1 else np.flatnonzero(groups == g)
+            a, e = compute_accelerations(*sub, self.param_sets[g], rows=rows)
+            dest = act if rows is None else act[rows]
+            accel[dest], escaped[dest] = a, e
+        return accel, escaped
+
+    def _disturbance(self) -> FloatArray | None:
+        """Experiment 5: uniform velocity noise, magnitude up to ``disturbance * Vmax``, any direction."""
+        frac = self.mission.sim.disturbance
+        if frac <= 0:
+            return None
+        mag = self.noise_rng.uniform(0.0, 1.0, self.n) * frac * self.vmax
+        ang = self.noise_rng.uniform(0.0, 2.0 * np.pi, self.n)
+        return np.stack([mag * np.cos(ang), mag * np.sin(ang)], axis=1)
+
+    def step(self) -> None:
+        """One control tick: events, triggers, FCM on previous states, plant step, metrics."""
+        # A vehicle is in the airspace from its join time until it finishes its guide path:
+        # its end action (hold, land, RTL, hand-off) takes it out of the formation flight.
+        self.active = (self.join_s <= self.t + 1e-9) & ~self.finished
+        self._timed_events()
+        self._parameter_update()
+        obs_pos, obs_vel = self.obs.observe(self.pos, self.vel, self.altitude)
+        target = self._advance_triggers(obs_pos)
+        self.active &= ~self.finished
+        if self.finished.any() and not np.isfinite(self.first_finish_s):
+            self.first_finish_s = self.t
+        accel, escaped = self._accelerations(obs_pos, obs_vel, target)
+        accel = self.obs.command(accel)
+        noise = self._disturbance()
+        prev_vel = self.vel
+        new_pos, new_vel = plant_step(self.pos, self.vel, accel, self.vmax, self.dt, noise)
+        act = self.active
+        self.pos = np.where(act[:, None], new_pos, self.pos)
+        self.vel = np.where(act[:, None], new_vel, self.vel)
+        self.tick += 1
+        self.t = self.tick * self.dt
+        self._measure(prev_vel, escaped)
+
+    def _in_window(self) -> bool:
+        sim = self.mission.sim
+        return self.t >= sim.warmup_s - 1e-9 and (sim.window == "all" or not np.isfinite(self.first_finish_s))
+
+    def _measure(self, prev_vel: FloatArray, escaped: BoolArray) -> None:
+        in_window = self._in_window()
+        if self.acc is not None:
+            self.acc.add_tick(self.t, self.pos, self.vel, prev_vel, self.vmax, self.amax, self.radius,
+                              self.active, in_window, escaped)
+            if in_window:
+                for p_idx, path in enumerate(self.r.paths):
+                    rows = np.flatnonzero(self.active & ~self.finished & (self.path == p_idx))
+                    if len(rows):
+                        self.max_dev = max(self.max_dev, float(path.distance_to_path(self.pos[rows]).max()))
+        if self.record is not None:
+            rec = self.record
+            rec.t_s.append(self.t)
+            rec.pos_ne_m.append(self.pos.astype(np.float32))
+            rec.vel_ne_mps.append(self.vel.astype(np.float32))
+            rec.active.append(self.active.copy())
+            rec.guide_path.append(self.path.astype(np.int16))
+
+    def done(self) -> bool:
+        """Duration reached, or every vehicle has joined and finished (``sim.stop_when_finished``)."""
+        if self.t >= self.duration_s - 1e-9:
+            return True
+        return bool(self.mission.sim.stop_when_finished and self.finished.all())
+
+    def run(self, progress: Callable[[float], None] | None = None) -> RunResult:
+        """Fly to the end; ``progress`` is called with the simulated time every 10 s of it."""
+        wall0 = time.perf_counter()
+        every = max(1, round(10.0 / self.dt))
+        while not self.done():
+            self.step()
+            if progress is not None and self.tick % every == 0:
+                progress(self.t)
+        wall = time.perf_counter() - wall0
+        return self._result(wall)
+
+    def _result(self, wall_s: float) -> RunResult:
+        finish: dict[str, float] = {}
+        lengths: dict[str, float] = {}
+        for form, ids in zip(self.mission.formations, self.mission.sysids_by_formation(), strict=True):
+            mine = np.isin(self.sysid, ids)
+            ft = self.finish_t[mine]
+            finish[form.name] = float(ft.max()) if len(ft) and np.all(np.isfinite(ft)) else float("nan")
+            lengths[form.name] = self.r.paths[self.mission.path_index(form.guide_path)].length_m
+        if self.acc is not None:
+            metrics = self.acc.result(run_time_s=finish, path_length_m=lengths,
+                                      max_path_deviation_m=self.max_dev)
+        else:
+            metrics = MetricsAccumulator(self.n, self.params.escape_radius_m, self.dt).result()
+        return RunResult(metrics=metrics, settings=self.settings(), finish_time_s=finish, ticks=self.tick,
+                         wall_s=wall_s, trajectory=self.record, sysid=self.sysid, formation=self.formation)
+
+    def settings(self) -> dict[str, Any]:
+        """Everything needed to reproduce this run."""
+        return {"mission": self.mission.name, "seed": self.r.seed, "n_vehicles": self.n,
+                "duration_s": self.duration_s, "dt_s": self.dt, "wire": self.wire,
+                "params": dataclasses.asdict(self.params), "sim": self.mission.sim.model_dump()}
+
+
+def run_batch(mission: Mission, *, seed: int | None = None, duration_s: float | None = None,
+              record: bool = False, wire: bool = False,
+              progress: Callable[[float], None] | None = None) -> RunResult:
+    """Resolve ``mission`` for ``seed`` and fly it with the batch engine."""
+    engine = BatchEngine(resolve(mission, seed), duration_s=duration_s, record=record, wire=wire)
+    return engine.run(progress)
+
+
+# -- command line ---------------------------------------------------------------------------------
+
+def versions() -> dict[str, str]:
+    """Versions of everything that shapes a result."""
+    import scipy
+
+    return {"fcs_companion": __version__, "python": sys.version.split()[0], "numpy": np.__version__,
+            "scipy": scipy.__version__, "platform": platform.platform()}
+
+
+def _summarise(results: list[RunResult]) -> dict[str, Any]:
+    per_rep = [r.metrics.as_dict() for r in results]
+    keys = per_rep[0].keys()
+    mean = {k: float(np.nanmean([p[k] for p in per_rep])) if any(np.isfinite(p[k]) for p in per_rep)
+            else float("nan") for k in keys}
+    for k in ("collisions", "escapes", "samples"):
+        if k in mean:
+            mean[k] = float(np.mean([p[k] for p in per_rep]))
+    std = {k: float(np.nanstd([p[k] for p in per_rep])) if any(np.isfinite(p[k]) for p in per_rep)
+           else float("nan") for k in keys}
+    return {**mean, "std": std, "per_rep": per_rep}
+
+
+def format_table(summary: dict[str, Any], reps: int) -> str:
+    """The metric table printed by ``fcs-sitl batch``."""
+    rows = [("AMD", "m", "{:.2f}"), ("AVIR", "", "{:.4f}"), ("AVCR", "", "{:.4f}"), ("AWR", "", "{:.5f}"),
+            ("ACR", "", "{:.5f}"), ("AESR", "", "{:.4f}"), ("ART_s_per_km", "s/km", "{:.1f}"),
+            ("collisions", "", "{:.1f}"), ("escapes", "", "{:.1f}"), ("max_path_deviation_m", "m", "{:.2f}")]
+    lines = [f"{'metric':<22}{'mean':>12}{'std':>12}   (over {reps} rep{'s' if reps != 1 else ''})"]
+    for key, unit, fmt in rows:
+        name = f"{key} [{unit}]" if unit else key
+        lines.append(f"{name:<22}{fmt.format(summary[key]):>12}{fmt.format(summary['std'][key]):>12}")
+    return "\n".join(lines)
+
+
+def _json_safe(obj: Any) -> Any:
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    return obj
+
+
+def write_json(path: Path, payload: dict[str, Any]) -> None:
+    """Write a result file (NaN as null, so any JSON reader takes it)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(_json_safe(payload), indent=2) + "\n", encoding="utf-8")
+
+
+def _cmd_batch(args: Any) -> int:
+    from fcs_companion.errors import MissionError
+    from sitl_harness.progress import progress_bar
+
+    try:
+        mission = load_mission(args.mission)
+        if args.n is not None:
+            mission = with_count(mission, args.n)
+    except MissionError as exc:
+        for line in exc.problems:
+            print(line, file=sys.stderr)
+        return 1
+    seed0 = mission.sim.seed if args.seed is None else args.seed
+    duration = mission.sim.duration_s if args.duration is None else args.duration
+    results = []
+    with progress_bar(total=args.reps * duration, unit="sim-s", desc=mission.name) as bar:
+        for rep in range(args.reps):
+            done = [0.0]
+
+            def tick(t: float, _done: list[float] = done) -> None:
+                bar.update(t - _done[0])
+                _done[0] = t
+
+            res = run_batch(mission, seed=seed0 + rep, duration_s=duration,
+                            record=args.out is not None and rep == 0, wire=args.wire, progress=tick)
+            bar.update(duration - done[0])
+            results.append(res)
+    summary = _summarise(results)
+    print(format_table(summary, args.reps))
+    settings = {**results[0].settings, "mission_file": str(args.mission), "seeds":
+                [seed0 + k for k in range(args.reps)], "reps": args.reps, "versions": versions()}
+    payload = {"settings": settings, "metrics": summary}
+    if args.json:
+        write_json(Path(args.json), payload)
+    if args.out:
+        from sitl_harness.plots import save_run
+
+        written = save_run(Path(args.out), results[0], mission, payload)
+        for p in written:
+            print(f"wrote {p}")
+    return 0
+
+
+def register(sub: Any) -> None:
+    """Add ``fcs-sitl batch``."""
+    p = sub.add_parser("batch", help="fly a mission in-process with the batch engine",
+                       description="Fly a mission with the batch engine and print the paper's metrics.")
+    p.add_argument("mission", help="mission YAML file")
+    p.add_argument("--n", type=int, help="vehicle count of a single-formation mission")
+    p.add_argument("--seed", type=int, help="seed of the first repetition (default: the mission's)")
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the mission's)")
+    p.add_argument("--reps", type=int, default=1, help="repetitions, seeds seed..seed+reps-1")
+    p.add_argument("--wire", action="store_true",
+                   help="wire-faithful observation: GLOBAL_POSITION_INT quantisation, float32 setpoints")
+    p.add_argument("--json", help="write settings and metrics (means and per repetition) here")
+    p.add_argument("--out", help="directory for the trajectory (npz) and plots of the first repetition")
+    p.set_defaults(func=_cmd_batch)
