@@ -1,27 +1,42 @@
 """Reading mission files: YAML in, a validated :class:`Mission` out, or a
-:class:`MissionError` listing every problem as ``file:line: field: message``.
+:class:`MissionError` listing every problem as ``file:line: field.path: message``.
+
+The YAML is composed into a node tree first so every problem can be traced to
+its line. The loader is stricter than plain ``yaml.safe_load``: a key given
+twice in one mapping is an error (YAML itself would silently keep the last),
+and so is a document that aliases expand beyond :data:`MAX_NODES` nodes.
 """
 
 from __future__ import annotations
 
+import types
+import typing
 from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
-from fcs_companion.errors import MissionError
-from fcs_companion.mission.model import Mission
+from fcs_companion.errors import MissionError, ParameterError
+from fcs_companion.geodesy import LocalFrame
+from fcs_companion.mission.model import FieldProblem, Mission
 
-__all__ = ["load_mission", "parse_mission"]
+__all__ = ["MAX_BYTES", "MAX_NODES", "load_mission", "parse_mission"]
+
+MAX_BYTES = 16 * 1024 * 1024
+"""Largest mission file read [bytes]."""
+MAX_NODES = 1_000_000
+"""Largest YAML node count after expanding aliases (guards against alias bombs)."""
+
+Loc = tuple[int | str, ...]
 
 
-def _line_of(node: yaml.Node | None, loc: tuple[int | str, ...]) -> int | None:
+def _line_of(node: yaml.Node | None, loc: Loc) -> int | None:
     """1-based line of the YAML node at a pydantic error location, or of its nearest parent."""
     line = node.start_mark.line + 1 if node is not None else None
     for key in loc:
         if isinstance(node, yaml.MappingNode):
-            nxt = next((v for k, v in node.value if getattr(k, "value", None) == key), None)
+            nxt = next((v for k, v in node.value if getattr(k, "value", None) == str(key)), None)
         elif isinstance(node, yaml.SequenceNode) and isinstance(key, int) and 0 <= key < len(node.value):
             nxt = node.value[key]
         else:
@@ -33,42 +48,230 @@ def _line_of(node: yaml.Node | None, loc: tuple[int | str, ...]) -> int | None:
     return line
 
 
-def _format(source: str, line: int | None, loc: tuple[int | str, ...], msg: str) -> str:
+def _format(source: str, line: int | None, loc: Loc, msg: str) -> str:
     path = ".".join(str(p) for p in loc) or "(top level)"
     return f"{source}:{line if line is not None else '?'}: {path}: {msg}"
 
 
+def _duplicate_keys(node: yaml.Node, source: str) -> list[str]:
+    """One problem per key repeated within a mapping (merge keys ``<<`` excepted)."""
+    problems: list[tuple[int, str]] = []
+    stack: list[tuple[yaml.Node, Loc]] = [(node, ())]
+    visited: set[int] = set()
+    while stack:
+        n, loc = stack.pop()
+        if id(n) in visited:
+            continue
+        visited.add(id(n))
+        if isinstance(n, yaml.MappingNode):
+            first: dict[str, int] = {}
+            for k, v in n.value:
+                if isinstance(k, yaml.ScalarNode) and k.tag != "tag:yaml.org,2002:merge":
+                    line = k.start_mark.line + 1
+                    if k.value in first:
+                        problems.append((line, _format(source, line, (*loc, k.value),
+                                                       f"duplicate key {k.value!r} (first given at line "
+                                                       f"{first[k.value]}); give each key once")))
+                    else:
+                        first[k.value] = line
+                stack.append((v, (*loc, getattr(k, "value", "?"))))
+        elif isinstance(n, yaml.SequenceNode):
+            stack.extend((v, (*loc, i)) for i, v in enumerate(n.value))
+    return [p for _, p in sorted(problems)]
+
+
+def _expanded_size(node: yaml.Node, memo: dict[int, int]) -> int:
+    """Node count with aliases expanded, computed without expanding them."""
+    if id(node) in memo:
+        return memo[id(node)]
+    memo[id(node)] = 1  # a cycle counts once; the constructor handles recursion
+    if isinstance(node, yaml.MappingNode):
+        size = 1 + sum(_expanded_size(k, memo) + _expanded_size(v, memo) for k, v in node.value)
+    elif isinstance(node, yaml.SequenceNode):
+        size = 1 + sum(_expanded_size(v, memo) for v in node.value)
+    else:
+        size = 1
+    memo[id(node)] = size
+    return size
+
+
+def _yaml_problem(exc: yaml.YAMLError, source: str) -> str:
+    mark = getattr(exc, "problem_mark", None)
+    if mark is not None:
+        problem = getattr(exc, "problem", None) or str(exc)
+        context = getattr(exc, "context", None)
+        where = f" ({context})" if context and "while" not in context else ""
+        return _format(source, mark.line + 1, (), f"not valid YAML: {problem}{where}")
+    if isinstance(exc, yaml.reader.ReaderError):
+        return _format(source, None, (), f"not a text file: unacceptable character #x{exc.character:04x} "
+                                         f"at byte {exc.position}; a mission file is UTF-8 YAML text")
+    return _format(source, None, (), f"not valid YAML: {exc}")
+
+
+def _compose(text: str, source: str) -> tuple[yaml.Node | None, Any]:
+    try:
+        loader = yaml.SafeLoader(text)
+    except yaml.YAMLError as exc:
+        raise MissionError([_yaml_problem(exc, source)]) from None
+    try:
+        root = loader.get_single_node()
+        if root is None:
+            return None, None
+        dup = _duplicate_keys(root, source)
+        if dup:
+            raise MissionError(dup)
+        if _expanded_size(root, {}) > MAX_NODES:
+            raise MissionError([_format(source, 1, (), f"the document expands to more than {MAX_NODES} "
+                                                       f"YAML nodes through aliases; write it out plainly")])
+        return root, loader.construct_document(root)
+    except yaml.YAMLError as exc:
+        raise MissionError([_yaml_problem(exc, source)]) from None
+    except RecursionError:
+        raise MissionError([_format(source, None, (), "nested too deeply to be a mission file")]) from None
+    finally:
+        loader.dispose()
+
+
+def _unwrap(tp: Any) -> list[Any]:
+    """The member types of an annotation (through Annotated, Optional and unions)."""
+    origin = typing.get_origin(tp)
+    if origin is typing.Annotated:
+        return _unwrap(typing.get_args(tp)[0])
+    if origin in (typing.Union, types.UnionType):
+        return [m for a in typing.get_args(tp) for m in _unwrap(a)]
+    return [tp]
+
+
+def _types_at(loc: Loc) -> list[Any]:
+    """The annotation(s) of the field at ``loc``, walking the model classes from Mission."""
+    current: list[Any] = [Mission]
+    for key in loc:
+        nxt: list[Any] = []
+        for tp in (m for c in current for m in _unwrap(c)):
+            if isinstance(tp, type) and issubclass(tp, BaseModel) and isinstance(key, str):
+                if key in tp.model_fields:
+                    nxt.append(tp.model_fields[key].annotation)
+            elif isinstance(key, int) and typing.get_origin(tp) is list:
+                nxt.append(typing.get_args(tp)[0])
+        current = nxt
+    return current
+
+
+def _allowed_keys(loc: Loc) -> list[str] | None:
+    """Field names of the model that holds the mapping at ``loc`` (None if not a model)."""
+    models = [m for c in _types_at(loc) for m in _unwrap(c)
+              if isinstance(m, type) and issubclass(m, BaseModel)]
+    return list(models[0].model_fields) if models else None
+
+
+def _description(loc: Loc) -> str | None:
+    """The model's description of the field at ``loc``."""
+    if not loc or not isinstance(loc[-1], str):
+        return None
+    models = [m for c in _types_at(loc[:-1]) for m in _unwrap(c)
+              if isinstance(m, type) and issubclass(m, BaseModel) and loc[-1] in m.model_fields]
+    return models[0].model_fields[str(loc[-1])].description if models else None
+
+
+def _message(err: Any, loc: Loc) -> str:
+    """A pydantic error phrased as what is wrong and what is allowed."""
+    kind = err["type"]
+    msg = str(err["msg"]).removeprefix("Value error, ")
+    value = err.get("input")
+    if kind == "extra_forbidden":
+        allowed = _allowed_keys(loc[:-1])
+        hint = f"allowed here: {', '.join(allowed)}" if allowed else "see docs/mission-format.md"
+        return f"unknown field {str(loc[-1])!r}; {hint}"
+    if kind == "invalid_key":
+        return f"keys must be strings (got {value!r}); quote it"
+    if kind == "missing":
+        if isinstance(loc[-1], int):
+            return f"too few items: item {loc[-1]} is missing; expected a pair such as [north_m, east_m]"
+        desc = _description(loc)
+        return f"required field is missing ({desc})" if desc else "required field is missing"
+    if kind == "finite_number":
+        return f"{msg} (got {value!r}); NaN and infinity are not allowed"
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 1e300:
+        return f"{msg} (got a number with {len(str(abs(value)))} digits, too large)"
+    if kind == "string_pattern_mismatch":
+        return f"names are 1-64 letters, digits, '_', '.' or '-' (got {value!r})"
+    if kind == "literal_error" and loc == ("version",):
+        return f"unsupported format version {value!r}; this program reads version 1"
+    if isinstance(value, (str, int, float, bool)) or value is None:
+        text = repr(value)
+        if len(text) > 40:
+            text = text[:37] + "..."
+        if "got" not in msg:
+            return f"{msg} (got {text})"
+    return msg
+
+
 def parse_mission(text: str, source: str = "<string>") -> Mission:
     """Validate mission YAML text; raise MissionError with one line per problem."""
-    try:
-        root = yaml.compose(text, Loader=yaml.SafeLoader)
-        data: Any = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = mark.line + 1 if mark is not None else None
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise MissionError([_format(source, line, (), f"not valid YAML: {problem}")]) from None
+    root, data = _compose(text, source)
+    if root is None:
+        raise MissionError([_format(source, 1, (), "the file is empty; a mission file is a YAML mapping "
+                                                   "with at least name, origin, guide_paths and formations")])
     if not isinstance(data, dict):
-        raise MissionError([_format(source, 1, (), "a mission file must be a YAML mapping "
-                                                   f"(got {type(data).__name__})")])
+        kinds: dict[type, str] = {list: "a list", str: "a single string"}
+        kind = kinds.get(type(data), f"a single {type(data).__name__}")
+        raise MissionError([_format(source, root.start_mark.line + 1, (),
+                                    f"a mission file must be a YAML mapping of fields (name, origin, "
+                                    f"guide_paths, formations, ...), got {kind}")])
     try:
-        return Mission.model_validate(data)
+        mission = Mission.model_validate(data, context={"defer_references": True})
     except ValidationError as exc:
         problems = []
         for err in exc.errors(include_url=False):
             loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
-            msg = err["msg"].removeprefix("Value error, ")
-            if err["type"] == "extra_forbidden":
-                msg = "unknown field (check spelling; see docs/mission-format.md)"
-            problems.append(_format(source, _line_of(root, loc), loc, msg))
+            problems.append(_format(source, _line_of(root, loc), loc, _message(err, loc)))
         raise MissionError(problems) from None
+    refs = mission.reference_problems() or _geometry_problems(mission)
+    if refs:
+        raise MissionError([_format(source, _line_of(root, loc), loc, msg) for loc, msg in refs])
+    return mission
+
+
+def _geometry_problems(mission: Mission) -> list[FieldProblem]:
+    """Problems only visible once the guide paths are built (trigger indices past the end)."""
+    from fcs_companion.mission.resolve import build_path  # resolve imports the model only
+
+    problems: list[FieldProblem] = []
+    o = mission.origin
+    frame = LocalFrame(o.lat_deg, o.lon_deg, o.alt_m)
+    counts: dict[str, int] = {}
+    for k, spec in enumerate(mission.guide_paths):
+        try:
+            counts[spec.name] = build_path(spec, frame).n_points
+        except ParameterError as exc:
+            field = "points_ne_m" if spec.points_ne_m is not None else "points_latlon_deg"
+            problems.append((("guide_paths", k, field), f"cannot build the path: {exc.allowed}"))
+    for k, e in enumerate(mission.events):
+        if e.when is not None and e.when.guide_path in counts:
+            n = counts[e.when.guide_path]
+            if e.when.trigger_index >= n:
+                problems.append((("events", k, "when", "trigger_index"),
+                                 f"guide path {e.when.guide_path!r} has {n} trigger points; "
+                                 f"allowed: 0..{n - 1}"))
+    return problems
 
 
 def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission file."""
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as exc:
-        raise MissionError([f"{p}: cannot read: {exc}"]) from None
-    return parse_mission(text, str(p))
+        if p.is_dir():
+            raise MissionError([f"{p}: cannot read: is a directory; give a mission file"])
+        with p.open("rb") as fh:
+            raw = fh.read(MAX_BYTES + 1)
+    except OSError as exc:
+        raise MissionError([f"{p}: cannot read: {exc.strerror or exc}"]) from None
+    if len(raw) > MAX_BYTES:
+        raise MissionError([f"{p}: larger than {MAX_BYTES} bytes; not a mission file"])
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        msg = f"not UTF-8 text: byte 0x{raw[exc.start]:02x} at offset {exc.start}; save the file as UTF-8"
+        raise MissionError([_format(str(p), line, (), msg)]) from None
+    return parse_mission(text.removeprefix("\ufeff"), str(p))

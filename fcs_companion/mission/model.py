@@ -10,17 +10,29 @@ simulated. ``docs/mission-format.md`` documents every field; the JSON Schema in
 from __future__ import annotations
 
 import math
-from typing import Annotated, Literal, Self
+from typing import Annotated, Any, Literal, Self
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    ValidatorFunctionWrapHandler,
+    WrapValidator,
+    field_validator,
+    model_validator,
+)
 
 from fcs_companion.core import FcsParams
+from fcs_companion.errors import ParameterError
 
 __all__ = [
     "EndAction",
     "EventSelect",
     "EventSet",
     "FcsSection",
+    "FieldProblem",
     "Formation",
     "GuidePathSpec",
     "Limit",
@@ -43,13 +55,66 @@ Sysid = Annotated[int, Field(ge=1, le=250)]
 PointNE = Annotated[tuple[Finite, Finite], Field(description="[north_m, east_m] about the origin")]
 PointLatLon = tuple[Annotated[float, Field(ge=-90, le=90, allow_inf_nan=False)],
                     Annotated[float, Field(ge=-180, le=180, allow_inf_nan=False)]]
+
+
+def _short(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _limit(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+    """One clear error for a limit instead of one per member of the union."""
+    try:
+        out = handler(value)
+    except ValidationError:
+        raise ValueError(f"expected a number > 0 or a [low, high] pair of numbers > 0 "
+                         f"(got {_short(value)})") from None
+    if isinstance(out, tuple) and out[0] > out[1]:
+        raise ValueError(f"range [{out[0]:g}, {out[1]:g}] has low > high; write [low, high] with low <= high")
+    return out
+
+
+def _range(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+    try:
+        out = handler(value)
+    except ValidationError:
+        raise ValueError(f"expected a [low, high] pair of numbers >= 0 (got {_short(value)})") from None
+    if out[0] > out[1]:
+        raise ValueError(f"range [{out[0]:g}, {out[1]:g}] has low > high; write [low, high] with low <= high")
+    return out
+
+
 # A limit is a fixed number or a [low, high] range drawn uniformly per vehicle.
-Limit = Positive | tuple[Positive, Positive]
+Limit = Annotated[Positive | tuple[Positive, Positive], WrapValidator(_limit)]
+Range = Annotated[tuple[NonNegative, NonNegative], WrapValidator(_range)]
+FieldProblem = tuple[tuple[int | str, ...], str]
+"""A problem at a field: its location (as pydantic writes it) and what is wrong."""
 
 
-def _check_range(value: Limit | tuple[float, float], what: str) -> None:
-    if isinstance(value, tuple) and value[0] > value[1]:
-        raise ValueError(f"{what} range [{value[0]}, {value[1]}] has low > high")
+def _check_points(points: list[tuple[float, float]] | None) -> list[tuple[float, float]] | None:
+    if points is None:
+        return None
+    if len(points) < 2:
+        raise ValueError(f"a guide path needs at least 2 points (got {len(points)})")
+    if all(p == points[0] for p in points):
+        raise ValueError("the path has zero length: give at least 2 distinct points")
+    return points
+
+
+def _id_ranges(ids: list[int]) -> str:
+    """``[1, 2, 3, 7]`` as ``1-3, 7``."""
+    if not ids:
+        return "none"
+    out: list[str] = []
+    start = prev = ids[0]
+    for s in [*ids[1:], None]:
+        if s is not None and s == prev + 1:
+            prev = s
+            continue
+        out.append(str(start) if start == prev else f"{start}-{prev}")
+        if s is not None:
+            start = prev = s
+    return ", ".join(out)
 
 
 class _Model(BaseModel):
@@ -61,7 +126,8 @@ class Origin(_Model):
 
     lat_deg: float = Field(ge=-90, le=90, allow_inf_nan=False, description="Latitude [deg, WGS-84]")
     lon_deg: float = Field(ge=-180, le=180, allow_inf_nan=False, description="Longitude [deg, WGS-84]")
-    alt_m: Finite = Field(0.0, description="Altitude of the origin [m AMSL]; formation altitudes are above it")
+    alt_m: Finite = Field(
+        0.0, description="Altitude of the origin [m AMSL]; formation altitudes are above it")
 
 
 class GuidePathSpec(_Model):
@@ -69,19 +135,21 @@ class GuidePathSpec(_Model):
 
     name: Name = Field(description="Unique name, referred to by formations and events")
     points_ne_m: list[PointNE] | None = Field(
-        None, description="Vertices [[north_m, east_m], ...] about the origin (give this or points_latlon_deg)")
+        None,
+        description="Vertices [[north_m, east_m], ...] about the origin (give this or points_latlon_deg)")
     points_latlon_deg: list[PointLatLon] | None = Field(
         None, description="Vertices [[lat_deg, lon_deg], ...] (give this or points_ne_m)")
     trigger_spacing_m: Positive = Field(10.0, description="Spacing of trigger points along the path [m]")
     loop: bool = Field(False, description="Closed track: flown lap after lap, restarting at the first point")
 
+    _points = field_validator("points_ne_m", "points_latlon_deg")(_check_points)
+
     @model_validator(mode="after")
     def _one_kind_of_points(self) -> Self:
         given = [p for p in (self.points_ne_m, self.points_latlon_deg) if p is not None]
         if len(given) != 1:
-            raise ValueError("give exactly one of points_ne_m or points_latlon_deg")
-        if len(given[0]) < 2:
-            raise ValueError("a guide path needs at least 2 points")
+            raise ValueError(f"give exactly one of points_ne_m or points_latlon_deg (got "
+                             f"{'both' if given else 'neither'})")
         return self
 
 
@@ -97,21 +165,29 @@ class VehicleOverride(_Model):
 class Vehicles(_Model):
     """The vehicles of a formation: explicit sysids or a count, and their limits."""
 
-    count: int | None = Field(None, ge=1, le=10000, description="Number of vehicles (sysids assigned in file order)")
+    count: int | None = Field(
+        None, ge=1, le=10000, description="Number of vehicles (sysids assigned in file order)")
     sysids: list[Sysid] | None = Field(None, min_length=1, description="Explicit MAVLink system ids")
-    vmax_mps: Limit = Field((7.0, 10.0), description="Max speed [m/s]: a number, or [low, high] drawn per vehicle")
+    vmax_mps: Limit = Field(
+        (7.0, 10.0), description="Max speed [m/s]: a number, or [low, high] drawn per vehicle")
     amax_mps2: Limit = Field((7.0, 10.0), description="Max acceleration [m/s^2]: a number or [low, high]")
     radius_m: Positive = Field(1.0, description="Vehicle disc radius R_i [m]")
     overrides: list[VehicleOverride] = Field(default_factory=list, description="Per-vehicle limits")
 
+    @field_validator("sysids")
+    @classmethod
+    def _unique(cls, v: list[int] | None) -> list[int] | None:
+        dup = sorted({s for s in v or [] if (v or []).count(s) > 1})
+        if dup:
+            raise ValueError(f"sysid(s) {', '.join(map(str, dup))} listed more than once; "
+                             f"each sysid once per formation")
+        return v
+
     @model_validator(mode="after")
     def _count_or_sysids(self) -> Self:
         if (self.count is None) == (self.sysids is None):
-            raise ValueError("give exactly one of count or sysids")
-        if self.sysids is not None and len(set(self.sysids)) != len(self.sysids):
-            raise ValueError("sysids must be unique within a formation")
-        _check_range(self.vmax_mps, "vmax_mps")
-        _check_range(self.amax_mps2, "amax_mps2")
+            raise ValueError(f"give exactly one of count or sysids (got "
+                             f"{'neither' if self.count is None else 'both'})")
         return self
 
     @property
@@ -127,16 +203,11 @@ class Spawn(_Model):
     radius_m: NonNegative = Field(40.0, description="Radius of the spawn disc [m]; positions uniform in it")
     min_spacing_m: NonNegative = Field(
         3.0, description="Smallest distance between spawned vehicles [m] (redrawn until met)")
-    speed_mps: tuple[NonNegative, NonNegative] = Field(
+    speed_mps: Range = Field(
         (0.0, 3.0), description="Initial speed range [m/s]; heading uniform")
     start_s: NonNegative = Field(0.0, description="Time the first vehicle appears [s]")
     join_interval_s: NonNegative = Field(
         0.0, description="Later vehicles appear this many seconds apart (0: all at start_s)")
-
-    @model_validator(mode="after")
-    def _ranges(self) -> Self:
-        _check_range(self.speed_mps, "speed_mps")
-        return self
 
 
 EndAction = Literal["hold", "land", "rtl", "mission"]
@@ -220,10 +291,6 @@ class EventSet(_Model):
                                    self.params)):
             raise ValueError("an event must set at least one of formation, guide_path, vmax_mps, "
                              "amax_mps2, params")
-        for name in ("vmax_mps", "amax_mps2"):
-            v = getattr(self, name)
-            if v is not None:
-                _check_range(v, name)
         return self
 
 
@@ -239,7 +306,8 @@ class MissionEvent(_Model):
     @model_validator(mode="after")
     def _timed_or_triggered(self) -> Self:
         if (self.at_s is None) == (self.when is None):
-            raise ValueError("give exactly one of at_s or when")
+            raise ValueError(f"give exactly one of at_s or when (got "
+                             f"{'neither' if self.at_s is None else 'both'})")
         return self
 
 
@@ -281,46 +349,67 @@ class Mission(_Model):
         return v
 
     @model_validator(mode="after")
-    def _cross_references(self) -> Self:
-        problems: list[str] = []
+    def _cross_references(self, info: ValidationInfo) -> Self:
+        # The loader defers these checks and reports each at its own field and line.
+        if isinstance(info.context, dict) and info.context.get("defer_references"):
+            return self
+        problems = self.reference_problems()
+        if problems:
+            raise ValueError("; ".join(f"{'.'.join(map(str, loc))}: {msg}" for loc, msg in problems))
+        return self
+
+    def reference_problems(self) -> list[FieldProblem]:
+        """Problems between sections: names, sysids, references and FCM parameter consistency."""
+        problems: list[FieldProblem] = []
         paths = [p.name for p in self.guide_paths]
         forms = [f.name for f in self.formations]
-        for kind, names in (("guide path", paths), ("formation", forms)):
-            dup = sorted({n for n in names if names.count(n) > 1})
-            if dup:
-                problems.append(f"duplicate {kind} name(s): {', '.join(dup)}")
-        for f in self.formations:
+        for section, kind, names in (("guide_paths", "guide path", paths),
+                                     ("formations", "formation", forms)):
+            for k, n in enumerate(names):
+                if n in names[:k]:
+                    problems.append(((section, k, "name"), f"duplicate {kind} name {n!r} (also "
+                                     f"{section}.{names.index(n)}); names must be unique"))
+        for fi, f in enumerate(self.formations):
             if f.guide_path not in paths:
-                problems.append(f"formation {f.name!r} names unknown guide path {f.guide_path!r} "
-                                f"(known: {', '.join(paths)})")
+                problems.append((("formations", fi, "guide_path"), f"unknown guide path {f.guide_path!r}; "
+                                 f"known: {', '.join(paths)}"))
         seen: dict[int, str] = {}
-        for f, ids in zip(self.formations, self.sysids_by_formation(), strict=True):
-            for s in ids:
+        for fi, (f, ids) in enumerate(zip(self.formations, self.sysids_by_formation(), strict=True)):
+            for k, s in enumerate(ids):
                 if s in seen:
-                    problems.append(f"sysid {s} is in formation {seen[s]!r} and {f.name!r}")
-                seen[s] = f.name
-            for o in f.vehicles.overrides:
+                    loc: tuple[int | str, ...] = (("formations", fi, "vehicles", "sysids", k)
+                                                  if f.vehicles.sysids is not None
+                                                  else ("formations", fi, "vehicles", "count"))
+                    problems.append((loc, f"sysid {s} is already in formation {seen[s]!r}; "
+                                     f"a sysid belongs to one formation only"))
+                seen.setdefault(s, f.name)
+            for k, o in enumerate(f.vehicles.overrides):
                 if o.sysid not in ids:
-                    problems.append(f"override for sysid {o.sysid} in formation {f.name!r}, "
-                                    f"which has no such vehicle")
+                    problems.append((("formations", fi, "vehicles", "overrides", k, "sysid"),
+                                     f"sysid {o.sysid} is not a vehicle of formation {f.name!r} "
+                                     f"(its sysids: {_id_ranges(ids)})"))
         for k, e in enumerate(self.events):
-            refs = [("formation", e.select.formation, forms), ("formation", e.set.formation, forms),
-                    ("guide path", e.set.guide_path, paths)]
+            refs: list[tuple[tuple[int | str, ...], str, str | None, list[str]]] = [
+                (("select", "formation"), "formation", e.select.formation, forms),
+                (("set", "formation"), "formation", e.set.formation, forms),
+                (("set", "guide_path"), "guide path", e.set.guide_path, paths)]
             if e.when is not None:
-                refs.append(("guide path", e.when.guide_path, paths))
-            for kind, ref, known in refs:
+                refs.append((("when", "guide_path"), "guide path", e.when.guide_path, paths))
+            for where, kind, ref, known in refs:
                 if ref is not None and ref not in known:
-                    problems.append(f"event {k} names unknown {kind} {ref!r} (known: {', '.join(known)})")
-            for s in e.select.sysids or []:
+                    problems.append((("events", k, *where),
+                                     f"unknown {kind} {ref!r}; known: {', '.join(known)}"))
+            for j, s in enumerate(e.select.sysids or []):
                 if s not in seen:
-                    problems.append(f"event {k} selects sysid {s}, which is in no formation")
+                    problems.append((("events", k, "select", "sysids", j),
+                                     f"sysid {s} is in no formation "
+                                     f"(mission sysids: {_id_ranges(sorted(seen))})"))
         try:
             self.fcs.to_params(self.rate_hz)
-        except ValueError as exc:
-            problems.append(f"fcs: {exc}")
-        if problems:
-            raise ValueError("; ".join(problems))
-        return self
+        except ParameterError as exc:
+            name = exc.name if exc.name in FcsSection.model_fields else None
+            problems.append((("fcs", name) if name else ("fcs",), str(exc)))
+        return problems
 
     def sysids_by_formation(self) -> list[list[int]]:
         """Each formation's sysids; counted formations take the next free ids in file order."""
@@ -331,7 +420,7 @@ class Mission(_Model):
             if f.vehicles.sysids is not None:
                 out.append(list(f.vehicles.sysids))
                 continue
-            ids = []
+            ids: list[int] = []
             while len(ids) < (f.vehicles.count or 0):
                 if nxt not in explicit:
                     ids.append(nxt)
