@@ -95,7 +95,7 @@ def _expanded_size(node: yaml.Node, memo: dict[int, int]) -> int:
     return size
 
 
-def _yaml_problem(exc: yaml.YAMLError, source: str) -> str:
+def _yaml_problem(exc: yaml.YAMLError, source: str, text: str) -> str:
     mark = getattr(exc, "problem_mark", None)
     if mark is not None:
         problem = getattr(exc, "problem", None) or str(exc)
@@ -103,8 +103,9 @@ def _yaml_problem(exc: yaml.YAMLError, source: str) -> str:
         where = f" ({context})" if context and "while" not in context else ""
         return _format(source, mark.line + 1, (), f"not valid YAML: {problem}{where}")
     if isinstance(exc, yaml.reader.ReaderError):
-        return _format(source, None, (), f"not a text file: unacceptable character #x{exc.character:04x} "
-                                         f"at byte {exc.position}; a mission file is UTF-8 YAML text")
+        line = text[: exc.position].count("\n") + 1
+        return _format(source, line, (), f"not a text file: unacceptable character #x{exc.character:04x} "
+                                         f"at offset {exc.position}; a mission file is UTF-8 YAML text")
     return _format(source, None, (), f"not valid YAML: {exc}")
 
 
@@ -112,7 +113,7 @@ def _compose(text: str, source: str) -> tuple[yaml.Node | None, Any]:
     try:
         loader = yaml.SafeLoader(text)
     except yaml.YAMLError as exc:
-        raise MissionError([_yaml_problem(exc, source)]) from None
+        raise MissionError([_yaml_problem(exc, source, text)]) from None
     try:
         root = loader.get_single_node()
         if root is None:
@@ -125,9 +126,9 @@ def _compose(text: str, source: str) -> tuple[yaml.Node | None, Any]:
                                                        f"YAML nodes through aliases; write it out plainly")])
         return root, loader.construct_document(root)
     except yaml.YAMLError as exc:
-        raise MissionError([_yaml_problem(exc, source)]) from None
+        raise MissionError([_yaml_problem(exc, source, text)]) from None
     except RecursionError:
-        raise MissionError([_format(source, None, (), "nested too deeply to be a mission file")]) from None
+        raise MissionError([_format(source, 1, (), "nested too deeply to be a mission file")]) from None
     finally:
         loader.dispose()
 
@@ -213,7 +214,8 @@ def parse_mission(text: str, source: str = "<string>") -> Mission:
         raise MissionError([_format(source, 1, (), "the file is empty; a mission file is a YAML mapping "
                                                    "with at least name, origin, guide_paths and formations")])
     if not isinstance(data, dict):
-        kinds: dict[type, str] = {list: "a list", str: "a single string"}
+        kinds: dict[type, str] = {list: "a list", str: "a single string", int: "a single number",
+                                  float: "a single number", bool: "a single true/false"}
         kind = kinds.get(type(data), f"a single {type(data).__name__}")
         raise MissionError([_format(source, root.start_mark.line + 1, (),
                                     f"a mission file must be a YAML mapping of fields (name, origin, "

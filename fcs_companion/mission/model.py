@@ -227,19 +227,20 @@ class Formation(_Model):
 class FcsSection(_Model):
     """FCM parameters (Table 1 defaults); dt is 1 / rate_hz."""
 
-    separation_radius_m: Positive = 50.0
-    alignment_radius_m: Positive = 75.0
-    cohesion_radius_m: Positive = 90.0
-    trigger_radius_m: Positive = 50.0
-    escape_radius_m: Positive = 3.0
-    w_separation: NonNegative = 1.2
-    w_guidance: NonNegative = 1.0
-    w_alignment: NonNegative = 0.1
-    w_cohesion: NonNegative = 0.1
-    escape_headings: int = Field(72, ge=4, le=3600)
-    linear_separation: bool = True
-    escape: bool = True
-    local_interaction: bool = True
+    separation_radius_m: Positive = Field(50.0, description="Rs: separation radius [m] (Eq. 5, 14)")
+    alignment_radius_m: Positive = Field(
+        75.0, description="Ra: outer edge of the alignment ring Rs < d <= Ra [m] (Eq. 10); >= Rs")
+    cohesion_radius_m: Positive = Field(90.0, description="Rc: cohesion radius [m] (Eq. 12)")
+    trigger_radius_m: Positive = Field(50.0, description="Rtp: trigger point radius [m] (Eq. 6-7)")
+    escape_radius_m: Positive = Field(3.0, description="Re: escape system fires below this gap [m] (Eq. 15)")
+    w_separation: NonNegative = Field(1.2, description="ws: separation weight (Eq. 13)")
+    w_guidance: NonNegative = Field(1.0, description="wg: guidance weight (Eq. 13)")
+    w_alignment: NonNegative = Field(0.1, description="wa: alignment weight (Eq. 13)")
+    w_cohesion: NonNegative = Field(0.1, description="wc: cohesion weight (Eq. 13); the four sum to > 0")
+    escape_headings: int = Field(72, ge=4, le=3600, description="K: candidate headings of the escape search")
+    linear_separation: bool = Field(True, description="false: ablation without linear separation (a_i = 1)")
+    escape: bool = Field(True, description="false: ablation without the escape system")
+    local_interaction: bool = Field(True, description="false: ablation without alignment and cohesion")
 
     def to_params(self, rate_hz: float) -> FcsParams:
         """The core's parameter object (raises ParameterError on inconsistent values)."""
@@ -249,15 +250,15 @@ class FcsSection(_Model):
 class ParamsPatch(_Model):
     """A partial FCM parameter change (only the named fields change)."""
 
-    separation_radius_m: Positive | None = None
-    alignment_radius_m: Positive | None = None
-    cohesion_radius_m: Positive | None = None
-    trigger_radius_m: Positive | None = None
-    escape_radius_m: Positive | None = None
-    w_separation: NonNegative | None = None
-    w_guidance: NonNegative | None = None
-    w_alignment: NonNegative | None = None
-    w_cohesion: NonNegative | None = None
+    separation_radius_m: Positive | None = Field(None, description="New value [m]; see fcs")
+    alignment_radius_m: Positive | None = Field(None, description="New value [m]; see fcs")
+    cohesion_radius_m: Positive | None = Field(None, description="New value [m]; see fcs")
+    trigger_radius_m: Positive | None = Field(None, description="New value [m]; see fcs")
+    escape_radius_m: Positive | None = Field(None, description="New value [m]; see fcs")
+    w_separation: NonNegative | None = Field(None, description="New weight; see fcs")
+    w_guidance: NonNegative | None = Field(None, description="New weight; see fcs")
+    w_alignment: NonNegative | None = Field(None, description="New weight; see fcs")
+    w_cohesion: NonNegative | None = Field(None, description="New weight; see fcs")
 
 
 class EventSelect(_Model):
