@@ -153,6 +153,7 @@ def plot_map(mission: Mission, out: str | Path, seed: int | None = None) -> None
     fig = Figure(figsize=(9, 9), dpi=110, layout="constrained")
     ax = fig.add_subplot()
     colours = [f"C{k % 10}" for k in range(len(mission.formations))]
+    ends = 0
     for k, (spec, path) in enumerate(zip(mission.guide_paths, rm.paths, strict=True)):
         wp = path.waypoints_ne_m
         loop = wp[[*range(len(wp)), 0]] if path.loop else wp
@@ -161,10 +162,12 @@ def plot_map(mission: Mission, out: str | Path, seed: int | None = None) -> None
         tp = path.trigger_points_ne_m
         ax.plot(tp[:, 1], tp[:, 0], ".", color="tab:purple", ms=3, label="trigger points" if k == 0 else None)
         ax.plot(wp[0, 1], wp[0, 0], "^", color="green", ms=10, label="path start" if k == 0 else None)
-        ax.plot(wp[-1, 1], wp[-1, 0], "s", color="red", ms=9, label="path end" if k == 0 else None)
+        if not path.loop:  # a closed track has no end
+            ax.plot(wp[-1, 1], wp[-1, 0], "s", color="red", ms=9, label="path end" if not ends else None)
+            ends += 1
         mid = tp[len(tp) // 2]
-        ax.annotate(spec.name, (mid[1], mid[0]), xytext=(6, 6), textcoords="offset points",
-                    color="0.3", fontsize=9, style="italic")
+        ax.annotate(spec.name + (" (loop)" if path.loop else ""), (mid[1], mid[0]), xytext=(6, 6),
+                    textcoords="offset points", color="0.3", fontsize=9, style="italic")
     arr = rm.arrays()
     for fi, f in enumerate(mission.formations):
         c = colours[fi]
