@@ -1,0 +1,198 @@
+"""Property tests of the FCM core: invariants that hold for every input.
+
+- |A_i| <= Amax_i for every row (Eq. 13 is a convex combination of unit vectors
+  scaled by Amax; Eq. 17's candidates have norm Amax).
+- Trigger state (laps, next index) only moves forward, lexicographically.
+- Any subset of rows, in any order, is bit-identical to the all-rows result
+  (the daemon's single row against the batch engine's all rows).
+- Permuting the vehicles permutes the results.
+- The three ablation switches do what ALGORITHM.md section 6-7 says.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fcs_companion.core import FcsParams, GuidePath, compute_accelerations
+
+SETTINGS = settings(max_examples=100, deadline=None)
+
+
+@dataclass
+class Swarm:
+    pos: np.ndarray
+    vel: np.ndarray
+    formation: np.ndarray
+    vmax: np.ndarray
+    amax: np.ndarray
+    target: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.pos)
+
+    def args(self) -> tuple[np.ndarray, ...]:
+        return self.pos, self.vel, self.formation, self.vmax, self.amax, self.target
+
+    def permuted(self, perm: np.ndarray) -> Swarm:
+        return Swarm(*(a[perm] for a in self.args()))
+
+
+def _floats(lo: float, hi: float) -> st.SearchStrategy[float]:
+    return st.floats(lo, hi, allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def swarms(draw: st.DrawFn, max_n: int = 14) -> Swarm:
+    n = draw(st.integers(1, max_n))
+    # A small box makes close encounters (and escapes) common, a large one sparse swarms.
+    half = draw(st.sampled_from([4.0, 15.0, 60.0, 150.0]))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    pos = rng.uniform(-half, half, (n, 2))
+    if n > 1 and draw(st.booleans()):
+        pos[1] = pos[0]  # a coincident pair (d = 0)
+    vel = rng.uniform(-10.0, 10.0, (n, 2))
+    formation = rng.integers(0, draw(st.integers(1, 3)), n)
+    vmax = rng.uniform(7.0, 10.0, n)
+    amax = rng.uniform(7.0, 10.0, n)
+    target = rng.uniform(-200.0, 200.0, (n, 2))
+    target[rng.random(n) < 0.2] = np.nan  # some vehicles have finished their path
+    return Swarm(pos, vel, formation, vmax, amax, target)
+
+
+@st.composite
+def fcs_params(draw: st.DrawFn) -> FcsParams:
+    rs = draw(_floats(5.0, 80.0))
+    weights = [draw(_floats(0.0, 2.0)) for _ in range(4)]
+    if weights[0] + weights[1] <= 0.0:
+        weights[1] = 1.0
+    return FcsParams(
+        separation_radius_m=rs,
+        alignment_radius_m=rs + draw(_floats(0.0, 60.0)),
+        cohesion_radius_m=draw(_floats(1.0, 120.0)),
+        escape_radius_m=draw(_floats(0.5, 6.0)),
+        w_separation=weights[0], w_guidance=weights[1], w_alignment=weights[2], w_cohesion=weights[3],
+        dt_s=draw(st.sampled_from([0.05, 0.1, 0.2])),
+        escape_headings=draw(st.sampled_from([8, 36, 72])),
+        linear_separation=draw(st.booleans()),
+        escape=draw(st.booleans()),
+        local_interaction=draw(st.booleans()),
+    )
+
+
+def accel(swarm: Swarm, params: FcsParams, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    return compute_accelerations(swarm.pos, swarm.vel, swarm.formation, swarm.vmax, swarm.amax,
+                                 swarm.target, params, rows)
+
+
+@SETTINGS
+@given(swarm=swarms(), params=fcs_params())
+def test_acceleration_never_exceeds_amax(swarm: Swarm, params: FcsParams) -> None:
+    a, escaped = accel(swarm, params)
+    assert a.shape == (swarm.n, 2) and escaped.shape == (swarm.n,)
+    assert np.all(np.isfinite(a))
+    assert np.all(np.hypot(a[:, 0], a[:, 1]) <= swarm.amax + 1e-9)
+
+
+@SETTINGS
+@given(swarm=swarms(), params=fcs_params(), data=st.data())
+def test_rows_subset_is_bit_identical_to_all_rows(
+    swarm: Swarm, params: FcsParams, data: st.DataObject
+) -> None:
+    full_a, full_e = accel(swarm, params)
+    rows = np.array(data.draw(st.permutations(range(swarm.n))), dtype=np.int64)
+    rows = rows[: data.draw(st.integers(1, swarm.n))]
+    sub_a, sub_e = accel(swarm, params, rows)
+    assert np.array_equal(sub_a, full_a[rows])
+    assert np.array_equal(sub_e, full_e[rows])
+    for r in rows[:3]:  # the daemon's case: one row on its own
+        one_a, one_e = accel(swarm, params, np.array([r]))
+        assert np.array_equal(one_a[0], full_a[r]) and one_e[0] == full_e[r]
+
+
+@SETTINGS
+@given(swarm=swarms(), params=fcs_params(), data=st.data())
+def test_permuting_vehicles_permutes_results(swarm: Swarm, params: FcsParams, data: st.DataObject) -> None:
+    perm = np.array(data.draw(st.permutations(range(swarm.n))), dtype=np.int64)
+    a, e = accel(swarm, params)
+    pa, pe = accel(swarm.permuted(perm), params)
+    np.testing.assert_allclose(pa, a[perm], rtol=0.0, atol=1e-9)
+    assert np.array_equal(pe, e[perm])
+
+
+@SETTINGS
+@given(swarm=swarms(), params=fcs_params())
+def test_without_escape_nothing_is_reported_escaped(swarm: Swarm, params: FcsParams) -> None:
+    _, escaped = accel(swarm, replace(params, escape=False))
+    assert not escaped.any()
+
+
+@SETTINGS
+@given(swarm=swarms(), params=fcs_params())
+def test_without_linear_separation_a_is_one(swarm: Swarm, params: FcsParams) -> None:
+    p = replace(params, escape=False)
+    with_ls, _ = accel(swarm, replace(p, linear_separation=True))
+    without, _ = accel(swarm, replace(p, linear_separation=False))
+    # hat(Fs) on its own: only the separation weight, a_i = 1, times Amax.
+    sep_only = replace(p, w_separation=1.0, w_guidance=0.0, w_alignment=0.0, w_cohesion=0.0,
+                       linear_separation=False)
+    s_hat = accel(swarm, sep_only)[0] / swarm.amax[:, None]
+    # a_i by hand (Eq. 14): nearest vehicle of any formation, brute force.
+    d = np.hypot(*(swarm.pos[:, None, :] - swarm.pos[None, :, :]).transpose(2, 0, 1))
+    np.fill_diagonal(d, np.inf)
+    a_i = np.clip(1.0 - d.min(axis=1) / p.separation_radius_m, 0.0, 1.0)
+    # Eq. 13: the two differ only in the separation term, by ws*(1 - a_i)*hat(Fs).
+    expected = swarm.amax[:, None] * p.w_separation * (1.0 - a_i)[:, None] * s_hat / p.weight_sum
+    np.testing.assert_allclose(without - with_ls, expected, rtol=0.0, atol=1e-9)
+
+
+@SETTINGS
+@given(swarm=swarms(), params=fcs_params())
+def test_without_local_interaction_keeps_the_denominator(swarm: Swarm, params: FcsParams) -> None:
+    p = replace(params, escape=False)
+    no_li, _ = accel(swarm, replace(p, local_interaction=False))
+    # The same command with wa = wc = 0 is normalised by ws + wg; the ablation keeps
+    # ws + wg + wa + wc, so it is that command scaled by (ws + wg) / (ws + wg + wa + wc).
+    zero_w = replace(p, w_alignment=0.0, w_cohesion=0.0)
+    ref, _ = accel(swarm, zero_w)
+    scale = (p.w_separation + p.w_guidance) / p.weight_sum
+    np.testing.assert_allclose(no_li, ref * scale, rtol=0.0, atol=1e-9)
+
+
+# --------------------------------------------------------------------------- trigger state
+
+
+@st.composite
+def paths(draw: st.DrawFn) -> GuidePath:
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    wp = rng.uniform(-300.0, 300.0, (draw(st.integers(2, 6)), 2))
+    return GuidePath(wp, spacing_m=draw(_floats(3.0, 60.0)), loop=draw(st.booleans()))
+
+
+@settings(max_examples=50, deadline=None)
+@given(path=paths(), seed=st.integers(0, 2**32 - 1), rtp=_floats(5.0, 80.0), follow=st.booleans())
+def test_trigger_state_only_moves_forward(path: GuidePath, seed: int, rtp: float, follow: bool) -> None:
+    rng = np.random.default_rng(seed)
+    m = 5
+    pos = rng.uniform(-300.0, 300.0, (m, 2))
+    k = rng.integers(0, path.n_points if path.loop else path.n_points + 1, m)
+    laps = np.zeros(m, dtype=np.int64)
+    for _ in range(150):
+        k_new, laps_new = path.advance(pos, k, laps, rtp)
+        assert np.all((laps_new > laps) | ((laps_new == laps) & (k_new >= k)))
+        assert np.all(laps_new - laps <= 1)
+        assert np.all(k_new >= 0)
+        assert np.all(k_new < path.n_points if path.loop else k_new <= path.n_points)
+        if not path.loop:
+            assert np.all(laps_new == 0)
+        k, laps = k_new, laps_new
+        step = rng.normal(0.0, 8.0, (m, 2))
+        if follow:  # fly towards the target (finished vehicles drift at random)
+            tgt = path.target(pos, k)
+            to = np.where(np.isnan(tgt), 0.0, tgt - pos)
+            step += to * np.minimum(1.0, 10.0 / np.maximum(np.hypot(to[:, 0], to[:, 1]), 1e-9))[:, None]
+        pos = pos + step
