@@ -6,6 +6,10 @@ requested rows. The daemon asks for its own row (its peer table holds the
 others); the batch engine asks for all rows. Both get the same numbers because
 every per-row reduction runs over neighbours in the same canonical order
 (:mod:`fcs_companion.core.neighbours`).
+
+The pair arithmetic works on separate north and east 1-D arrays and on squared
+distances: gathers from 1-D arrays are several times faster than from (N, 2)
+arrays, and no per-pair square root is needed (Eq. 14 only takes the minimum).
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ __all__ = ["compute_accelerations", "unit"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
+BoolArray = NDArray[np.bool_]
 
 _TINY = 1e-9  # below this a force has no direction: hat(F) = 0 (ALGORITHM.md section 4)
 
@@ -35,32 +40,54 @@ def unit(vec: FloatArray) -> FloatArray:
     return out
 
 
-def _row_mean(pairs_row: IntArray, values: FloatArray, n_rows: int) -> tuple[FloatArray, FloatArray]:
-    """Per-row sum of 2-vectors (in pair order) and per-row count."""
-    count = np.bincount(pairs_row, minlength=n_rows).astype(np.float64)
-    total = np.stack([np.bincount(pairs_row, weights=values[:, 0], minlength=n_rows),
-                      np.bincount(pairs_row, weights=values[:, 1], minlength=n_rows)], axis=1)
-    mean = np.divide(total, count[:, None], out=np.zeros_like(total), where=count[:, None] > 0)
-    return mean, count
+class _Segments:
+    """Per-row reductions over canonically sorted pairs (contiguous runs per row).
+
+    ``np.add.reduceat`` over the runs is several times faster than a scatter
+    (``np.bincount``) and, like it, adds each row's terms in pair order.
+    Masked-out pairs contribute an exact 0.0, which leaves a sum unchanged.
+    """
+
+    def __init__(self, pairs: NeighbourPairs) -> None:
+        self.n_rows = pairs.n_rows
+        self.present, self.starts = pairs.segments()
+
+    def sum(self, values: FloatArray) -> FloatArray:
+        out = np.zeros(self.n_rows)
+        if len(self.present):
+            out[self.present] = np.add.reduceat(values, self.starts)
+        return out
+
+    def min(self, values: FloatArray) -> FloatArray:
+        out = np.full(self.n_rows, np.inf)
+        if len(self.present):
+            out[self.present] = np.minimum.reduceat(values, self.starts)
+        return out
+
+    def mean(self, mask: BoolArray, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Mean of (x, y) over the pairs where ``mask`` holds; zero vector and count 0 for none."""
+        count = self.sum(mask.astype(np.float64))
+        total = np.stack([self.sum(x * mask), self.sum(y * mask)], axis=1)
+        mean = np.divide(total, count[:, None], out=np.zeros_like(total), where=count[:, None] > 0)
+        return mean, count
 
 
 def _row_min(pairs: NeighbourPairs, values: FloatArray) -> FloatArray:
     """Per-row minimum over the pair axis (axis 0), +inf for rows without pairs."""
-    out = np.full((pairs.n_rows,) + values.shape[1:], np.inf)
+    out = np.full((pairs.n_rows, *values.shape[1:]), np.inf)
     present, starts = pairs.segments()
     if len(present):
         out[present] = np.minimum.reduceat(values, starts, axis=0)
     return out
 
 
-def _check_inputs(pos: FloatArray, vel: FloatArray, formation: IntArray, vmax: FloatArray,
-                  amax: FloatArray, target: FloatArray, rows: IntArray) -> None:
-    n = len(pos)
-    for name, arr, shape in (("pos_ne_m", pos, (n, 2)), ("vel_ne_mps", vel, (n, 2)),
-                             ("formation", formation, (n,)), ("vmax_mps", vmax, (n,)),
-                             ("amax_mps2", amax, (n,)), ("target_ne_m", target, (n, 2))):
+def _check_inputs(arrays: dict[str, NDArray[np.generic]], n: int, rows: IntArray) -> None:
+    for name, arr in arrays.items():
+        shape = (n, 2) if name in ("pos_ne_m", "vel_ne_mps", "target_ne_m") else (n,)
         if arr.shape != shape:
             raise ParameterError(name, arr.shape, f"shape {shape}")
+        if not np.all(np.isfinite(arr)) and name != "target_ne_m":
+            raise ParameterError(name, "non-finite values", "finite numbers (filter peers before the FCM)")
     if len(rows) and (rows.min() < 0 or rows.max() >= n):
         raise ParameterError("rows", rows, f"indices in 0..{n - 1}")
 
@@ -74,7 +101,7 @@ def compute_accelerations(
     target_ne_m: ArrayLike,
     params: FcsParams,
     rows: ArrayLike | None = None,
-) -> tuple[FloatArray, NDArray[np.bool_]]:
+) -> tuple[FloatArray, BoolArray]:
     """Commanded accelerations of the FCM (Eq. 4-17) for the requested rows.
 
     Args:
@@ -102,72 +129,77 @@ def compute_accelerations(
     amax = np.asarray(amax_mps2, dtype=np.float64)
     target = np.asarray(target_ne_m, dtype=np.float64)
     n = len(pos)
+    full = rows is None
     idx = np.arange(n, dtype=np.int64) if rows is None else np.asarray(rows, dtype=np.int64).reshape(-1)
-    _check_inputs(pos, vel, form, vmax, amax, target, idx)
+    _check_inputs({"pos_ne_m": pos, "vel_ne_mps": vel, "formation": form, "vmax_mps": vmax,
+                   "amax_mps2": amax, "target_ne_m": target}, n, idx)
     m = len(idx)
     if m == 0:
         return np.zeros((0, 2)), np.zeros(0, dtype=bool)
 
     p = params
     speed_max = float(np.max(np.hypot(vel[:, 0], vel[:, 1]), initial=0.0))
-    escape_reach = p.escape_radius_m + p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
+    reach = p.escape_radius_m + p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
     pairs = neighbour_pairs(pos, idx, max(p.separation_radius_m, p.alignment_radius_m,
-                                          p.cohesion_radius_m, escape_reach))
+                                          p.cohesion_radius_m, reach), full=full)
     r, j = pairs.row, pairs.other
-    i = idx[r]
-    rel = pos[i] - pos[j]  # P_i - P_j
-    d = np.hypot(rel[:, 0], rel[:, 1])
-    same = form[i] == form[j]
+    i = r if full else idx[r]
+    seg = _Segments(pairs)
+    pn, pe = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
+    dn, de = pn[i] - pn[j], pe[i] - pe[j]  # P_i - P_j
+    d2 = dn * dn + de * de
+    apart = d2 > 0.0
+    in_rs = d2 <= p.separation_radius_m**2
 
-    # Eq. 4-5: separation from every vehicle within Rs, any formation.
-    sep = (d > 0.0) & (d <= p.separation_radius_m)
-    f_sep, _ = _row_mean(r[sep], rel[sep] / (d[sep] ** 2)[:, None], m)
+    # Eq. 4-5: separation from every vehicle within Rs, any formation. The clamp only
+    # keeps 1/d^2 finite for coincident vehicles, which the mask then leaves out.
+    inv = 1.0 / np.maximum(d2, 1e-300)
+    f_sep, _ = seg.mean(in_rs & apart, dn * inv, de * inv)
+    # Eq. 14: a_i from the nearest known vehicle; pairs beyond Rs give a_i <= 0, clipped to 0.
+    if p.linear_separation:
+        a_lin = np.clip(1.0 - np.sqrt(seg.min(d2)) / p.separation_radius_m, 0.0, 1.0)
+    else:
+        a_lin = np.ones(m)
     # Eq. 8: guidance towards the current trigger point.
     f_gui = target[idx] - pos[idx]
-    terms = p.w_separation * _linear_separation_factor(pairs, d, p)[:, None] * unit(f_sep) \
-        + p.w_guidance * unit(f_gui)
+    terms = p.w_separation * a_lin[:, None] * unit(f_sep) + p.w_guidance * unit(f_gui)
     if p.local_interaction:
+        same = form[i] == form[j]
+        own_v = vel[idx]
         # Eq. 9-10: alignment with same-formation vehicles in the ring Rs < d <= Ra.
-        ali = same & (d > p.separation_radius_m) & (d <= p.alignment_radius_m)
-        mean_v, n_ali = _row_mean(r[ali], vel[j[ali]], m)
-        f_ali = np.where(n_ali[:, None] > 0, mean_v - vel[idx], 0.0)
+        ali = same & ~in_rs & (d2 <= p.alignment_radius_m**2)
+        vn, ve = np.ascontiguousarray(vel[:, 0]), np.ascontiguousarray(vel[:, 1])
+        mean_v, n_ali = seg.mean(ali, vn[j], ve[j])
+        f_ali = np.where(n_ali[:, None] > 0, mean_v - own_v, 0.0)
         # Eq. 11-12: cohesion towards same-formation vehicles within Rc (own velocity subtracted).
-        coh = same & (d > 0.0) & (d <= p.cohesion_radius_m)
-        mean_off, n_coh = _row_mean(r[coh], -rel[coh], m)
-        f_coh = np.where(n_coh[:, None] > 0, mean_off - vel[idx], 0.0)
+        coh = same & apart & (d2 <= p.cohesion_radius_m**2)
+        mean_off, n_coh = seg.mean(coh, -dn, -de)
+        f_coh = np.where(n_coh[:, None] > 0, mean_off - own_v, 0.0)
         terms = terms + p.w_alignment * unit(f_ali) + p.w_cohesion * unit(f_coh)
     # Eq. 13: weighted, normalised, scaled to the vehicle's own Amax.
     accel = amax[idx, None] * terms / p.weight_sum
     escaped = np.zeros(m, dtype=bool)
     if p.escape:
-        accel, escaped = _escape(pos, vel, vmax, amax, idx, pairs, d, accel, escape_reach, p)
+        close = pairs.select(d2 <= reach * reach)
+        accel, escaped = _escape(pos, vel, vmax, amax, idx, close, accel, p)
     return accel, escaped
 
 
-def _linear_separation_factor(pairs: NeighbourPairs, d: FloatArray, p: FcsParams) -> FloatArray:
-    """a_i = clip(1 - min_j d_ij / Rs, 0, 1) over every known vehicle (Eq. 14); 1 in the ablation."""
-    if not p.linear_separation:
-        return np.ones(pairs.n_rows)
-    return np.clip(1.0 - _row_min(pairs, d) / p.separation_radius_m, 0.0, 1.0)
-
-
 def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray, idx: IntArray,
-            pairs: NeighbourPairs, d: FloatArray, accel: FloatArray, reach_m: float,
-            p: FcsParams) -> tuple[FloatArray, NDArray[np.bool_]]:
+            close: NeighbourPairs, accel: FloatArray, p: FcsParams) -> tuple[FloatArray, BoolArray]:
     """The escape system (Eq. 15-17): replace commands that lead into a near miss.
 
     Own next position by the plant model, the others' by constant velocity
-    (ALGORITHM.md section 7). Only pairs within ``reach_m`` can come closer
-    than Re in one tick, so only they are predicted.
+    (ALGORITHM.md section 7). ``close`` holds the pairs within one tick's
+    reach of Re: no farther vehicle can become the nearest predicted one.
     """
-    near = d <= reach_m
-    sub = NeighbourPairs(pairs.row[near], pairs.other[near], pairs.n_rows)
-    if len(sub.row) == 0:
-        return accel, np.zeros(len(idx), dtype=bool)
+    escaped = np.zeros(len(idx), dtype=bool)
+    if len(close.row) == 0:
+        return accel, escaped
     own_next, _ = plant_step(pos[idx], vel[idx], accel, vmax[idx], p.dt_s)
-    others_next = pos[sub.other] + vel[sub.other] * p.dt_s
-    gap = own_next[sub.row] - others_next
-    escaped = _row_min(sub, np.hypot(gap[:, 0], gap[:, 1])) < p.escape_radius_m
+    others_next = pos[close.other] + vel[close.other] * p.dt_s
+    gap = own_next[close.row] - others_next
+    escaped = _row_min(close, np.hypot(gap[:, 0], gap[:, 1])) < p.escape_radius_m
     if not escaped.any():
         return accel, escaped
     # Eq. 17: K headings at full Amax; keep the one whose predicted nearest gap is largest.
@@ -181,10 +213,10 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
                            cand_a.reshape(-1, 2), np.repeat(vmax[ve], k_n), p.dt_s)
     cand_p = cand_p.reshape(e_n, k_n, 2)
     # Pairs of the escaping rows, renumbered 0..E-1 so _row_min can reduce them.
-    slot = np.full(pairs.n_rows, -1, dtype=np.int64)
+    slot = np.full(close.n_rows, -1, dtype=np.int64)
     slot[rows_e] = np.arange(e_n)
-    sel = slot[sub.row] >= 0
-    esc_pairs = NeighbourPairs(slot[sub.row[sel]], sub.other[sel], e_n)
+    sel = slot[close.row] >= 0
+    esc_pairs = NeighbourPairs(slot[close.row[sel]], close.other[sel], e_n)
     diff = cand_p[esc_pairs.row] - others_next[sel][:, None, :]  # (Pe, K, 2)
     worst_gap = _row_min(esc_pairs, np.hypot(diff[..., 0], diff[..., 1]))  # (E, K)
     best = np.argmax(worst_gap, axis=1)  # first maximum: ties go to the smallest theta

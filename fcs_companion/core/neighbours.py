@@ -36,19 +36,38 @@ class NeighbourPairs:
     other: IntArray
     n_rows: int
 
+    def select(self, mask: NDArray[np.bool_]) -> NeighbourPairs:
+        """The pairs where ``mask`` holds (order kept, so still canonical)."""
+        return NeighbourPairs(self.row[mask], self.other[mask], self.n_rows)
+
     def segments(self) -> tuple[IntArray, IntArray]:
         """(rows that have at least one pair, index of each such row's first pair)."""
-        starts = np.flatnonzero(np.r_[True, self.row[1:] != self.row[:-1]]) if len(self.row) else \
-            np.zeros(0, dtype=np.int64)
+        if len(self.row) == 0:
+            return self.row, np.zeros(0, dtype=np.int64)
+        starts = np.flatnonzero(np.r_[True, self.row[1:] != self.row[:-1]])
         return self.row[starts], starts
 
 
-def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: float) -> NeighbourPairs:
+def _canonical(r: NDArray[np.integer], j: NDArray[np.integer], n: int, m: int) -> NeighbourPairs:
+    """Sort pairs by (row, other) through one key sort (32-bit keys when they fit: faster).
+
+    The row of each sorted key comes from the per-row counts (a repeat), which
+    is much cheaper than dividing every key by ``n``.
+    """
+    dtype = np.int32 if m * n < 2**31 else np.int64
+    key = np.sort(np.add(np.multiply(r, n, dtype=dtype), j, dtype=dtype))
+    row = np.repeat(np.arange(m, dtype=np.int64), np.bincount(r, minlength=m))
+    return NeighbourPairs(row, key.astype(np.int64) - row * n, m)
+
+
+def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: float,
+                    full: bool = False) -> NeighbourPairs:
     """All pairs (r, j), j != rows[r], with |P_rows[r] - P_j| <= radius_m (or a hair more).
 
-    The tree search is padded by a relative 1e-9 so that no pair the caller's
-    own distance test would accept is lost to rounding inside the tree; the
-    caller's masks decide membership.
+    ``full`` says that ``rows`` is ``arange(N)``, which allows the faster
+    symmetric search. The tree search is padded by a relative 1e-9 so that no
+    pair the caller's own distance test would accept is lost to rounding
+    inside the tree; the caller's masks decide membership.
     """
     n = len(pos_ne_m)
     m = len(rows)
@@ -57,16 +76,11 @@ def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: flo
         empty = np.zeros(0, dtype=np.int64)
         return NeighbourPairs(empty, empty, m)
     tree = cKDTree(pos_ne_m)
-    if m == n and np.array_equal(rows, np.arange(n)):
-        half = tree.query_pairs(search_r, output_type="ndarray").astype(np.int64)
-        r = np.concatenate([half[:, 0], half[:, 1]])
-        j = np.concatenate([half[:, 1], half[:, 0]])
-    else:
-        rec = cKDTree(pos_ne_m[rows]).sparse_distance_matrix(tree, search_r, output_type="ndarray")
-        r = rec["i"].astype(np.int64)
-        j = rec["j"].astype(np.int64)
-        keep = rows[r] != j
-        r, j = r[keep], j[keep]
-    key = np.sort(r * n + j)
-    r = key // n
-    return NeighbourPairs(r, key - r * n, m)
+    if full:
+        half = tree.query_pairs(search_r, output_type="ndarray")
+        return _canonical(np.concatenate([half[:, 0], half[:, 1]]),
+                          np.concatenate([half[:, 1], half[:, 0]]), n, m)
+    rec = cKDTree(pos_ne_m[rows]).sparse_distance_matrix(tree, search_r, output_type="ndarray")
+    r, j = rec["i"], rec["j"]
+    keep = rows[r] != j
+    return _canonical(r[keep], j[keep], n, m)

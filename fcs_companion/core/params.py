@@ -8,6 +8,7 @@ batch engine and the task controller (which builds a new one with
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, fields
 
 from fcs_companion.errors import ParameterError
@@ -59,7 +60,7 @@ class FcsParams:
                 if not isinstance(value, bool):
                     raise ParameterError(f.name, value, "true or false")
                 continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise ParameterError(f.name, value, "a number")
             if not math.isfinite(value):
                 raise ParameterError(f.name, value, "a finite number")
@@ -75,7 +76,7 @@ class FcsParams:
         if self.alignment_radius_m < self.separation_radius_m:
             raise ParameterError("alignment_radius_m", self.alignment_radius_m,
                                  f">= separation_radius_m ({self.separation_radius_m})")
-        if not isinstance(self.escape_headings, int) or not 4 <= self.escape_headings <= 3600:
+        if not isinstance(self.escape_headings, numbers.Integral) or not 4 <= self.escape_headings <= 3600:
             raise ParameterError("escape_headings", self.escape_headings, "an integer in 4..3600")
         if self.dt_s > 1.0:
             raise ParameterError("dt_s", self.dt_s, "a control period <= 1 s")

@@ -1,0 +1,155 @@
+"""``fcs-sitl bench``: speed and memory of the batch engine, printed as figures.
+
+Cases (issue #2): N = 100 (one formation), 1,000 (10 formations of 100 on
+parallel lanes 500 m apart) and 10,000 (100 such formations). Each case runs
+in a fresh process so its peak memory is its own. The same run is repeated
+with a plain per-vehicle loop over the same core function (one
+``compute_accelerations(rows=[i])`` call per vehicle), for a few ticks, so the
+speed-up is a ratio measured on the same machine in the same run.
+
+Figures: vehicle-steps per second, real-time factor (simulated seconds per
+wall second at the mission rate) and peak resident memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from fcs_companion.core import compute_accelerations
+from fcs_companion.mission import resolve
+from fcs_companion.mission.model import Mission
+from sitl_harness.batch import BatchEngine, versions
+
+__all__ = ["lanes_mission", "register", "run_case"]
+
+LANE_SPACING_M = 500.0
+
+
+def lanes_mission(formations: int, per_formation: int = 100, length_m: float = 1000.0) -> Mission:
+    """``formations`` formations of ``per_formation`` vehicles on parallel lanes 500 m apart."""
+    return Mission.model_validate({
+        "name": f"lanes-{formations}x{per_formation}",
+        "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
+        "guide_paths": [{"name": f"lane{k}", "points_ne_m": [[0, LANE_SPACING_M * k],
+                                                            [length_m, LANE_SPACING_M * k]]}
+                        for k in range(formations)],
+        "formations": [{"name": f"f{k}", "guide_path": f"lane{k}", "vehicles": {"count": per_formation},
+                        "spawn": {"center_ne_m": [0, LANE_SPACING_M * k], "radius_m": 40}}
+                       for k in range(formations)],
+        "sim": {"duration_s": 3600, "warmup_s": 0, "seed": 1, "window": "all"},
+    })
+
+
+class _PerVehicleLoop(BatchEngine):
+    """The baseline: the same engine, but the FCM called once per vehicle."""
+
+    def _accelerations(self, obs_pos: Any, obs_vel: Any, target: Any) -> Any:
+        act = np.flatnonzero(self.active)
+        accel = np.zeros((self.n, 2))
+        escaped = np.zeros(self.n, dtype=bool)
+        sub = (obs_pos[act], obs_vel[act], self.formation[act], self.vmax[act], self.amax[act], target[act])
+        for k in range(len(act)):
+            a, e = compute_accelerations(*sub, self.param_sets[self.param_group[act[k]]], rows=[k])
+            accel[act[k]], escaped[act[k]] = a[0], e[0]
+        return accel, escaped
+
+
+def _time_ticks(engine: BatchEngine, ticks: int) -> float:
+    t0 = time.perf_counter()
+    for _ in range(ticks):
+        engine.step()
+    return time.perf_counter() - t0
+
+
+def run_case(n: int, sim_s: float, loop_ticks: int, metrics: bool) -> dict[str, Any]:
+    """Measure one size in this process (call it in a fresh process for peak memory)."""
+    formations = max(1, n // 100)
+    mission = lanes_mission(formations, n // formations)
+    resolved = resolve(mission)
+    engine = BatchEngine(resolved, metrics=metrics)
+    dt = engine.dt
+    engine.step()  # warm caches and imports outside the timing
+    ticks = max(1, round(sim_s / dt))
+    wall = _time_ticks(engine, ticks)
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    out: dict[str, Any] = {
+        "n": n, "formations": formations, "ticks": ticks, "sim_s": ticks * dt, "wall_s": wall,
+        "vehicle_steps_per_s": n * ticks / wall, "real_time_factor": ticks * dt / wall,
+        "peak_rss_mb": peak_mb, "metrics": metrics,
+    }
+    if loop_ticks > 0:
+        base = _PerVehicleLoop(resolved, metrics=metrics)
+        base.step()
+        lwall = _time_ticks(base, loop_ticks)
+        out.update({"loop_ticks": loop_ticks, "loop_wall_s": lwall,
+                    "loop_vehicle_steps_per_s": n * loop_ticks / lwall,
+                    "loop_real_time_factor": loop_ticks * dt / lwall,
+                    "speedup": (n * ticks / wall) / (n * loop_ticks / lwall)})
+    return out
+
+
+def _print_table(rows: list[dict[str, Any]]) -> None:
+    print(f"{'N':>7} {'ticks':>6} {'veh-steps/s':>12} {'RTF':>8} {'peak MB':>8} "
+          f"{'loop veh-steps/s':>17} {'loop RTF':>9} {'speed-up':>9}")
+    for r in rows:
+        loop = (f"{r['loop_vehicle_steps_per_s']:>17.0f} {r['loop_real_time_factor']:>9.3f} "
+                f"{r['speedup']:>8.1f}x") if "speedup" in r else f"{'-':>17} {'-':>9} {'-':>9}"
+        print(f"{r['n']:>7} {r['ticks']:>6} {r['vehicle_steps_per_s']:>12.0f} {r['real_time_factor']:>8.2f} "
+              f"{r['peak_rss_mb']:>8.0f} {loop}")
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    sizes = [int(s) for s in args.sizes.split(",")]
+    rows = []
+    for n in sizes:
+        loop_ticks = args.loop_ticks if n <= args.loop_max_n else 0
+        sim_s = args.duration if n < 10000 else min(args.duration, 10.0)
+        print(f"running N={n}: {sim_s:.0f} simulated s, per-vehicle loop {loop_ticks} ticks ...",
+              file=sys.stderr, flush=True)
+        cmd = [sys.executable, "-m", "sitl_harness.bench", "--case", str(n), "--duration", str(sim_s),
+               "--loop-ticks", str(loop_ticks)] + (["--no-metrics"] if args.no_metrics else [])
+        proc = subprocess.run(cmd, check=True, capture_output=True, text=True)
+        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    _print_table(rows)
+    if args.json:
+        from pathlib import Path
+
+        from sitl_harness.batch import write_json
+
+        write_json(Path(args.json), {"settings": vars(args) | {"func": None, "versions": versions()},
+                                     "results": rows})
+    return 0
+
+
+def _add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--sizes", default="100,1000,10000", help="comma-separated vehicle counts")
+    p.add_argument("--duration", type=float, default=30.0,
+                   help="simulated seconds per case (10,000 vehicles: at most 10)")
+    p.add_argument("--loop-ticks", type=int, default=20, help="ticks of the per-vehicle-loop baseline")
+    p.add_argument("--loop-max-n", type=int, default=1000, help="largest N that also runs the baseline")
+    p.add_argument("--no-metrics", action="store_true", help="time the engine without the metrics")
+    p.add_argument("--json", help="write the figures here")
+
+
+def register(sub: Any) -> None:
+    """Add ``fcs-sitl bench``."""
+    p = sub.add_parser("bench", help="batch-engine speed and memory for N = 100, 1,000, 10,000",
+                       description=__doc__.splitlines()[0])
+    _add_arguments(p)
+    p.set_defaults(func=_cmd_bench)
+
+
+if __name__ == "__main__":  # one case in a fresh process (used by `fcs-sitl bench`)
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--case", type=int, required=True)
+    _add_arguments(parser)
+    a = parser.parse_args()
+    print(json.dumps(run_case(a.case, a.duration, a.loop_ticks, not a.no_metrics)))
