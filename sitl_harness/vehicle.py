@@ -560,6 +560,7 @@ class EmulatedVehicle:
             self._landed_since_s = None
             self._alt_target_m = self.alt_m
             self._statustext(MAV_SEVERITY_INFO, "Armed")
+            self._emit(MSG_HEARTBEAT)  # armed state is read from the heartbeat: tell at once
             return MAV_RESULT_ACCEPTED
         if not self.armed:
             return MAV_RESULT_ACCEPTED
@@ -681,6 +682,7 @@ class EmulatedVehicle:
         self.vel_ne_mps = np.zeros(2)
         self._landed_since_s = None
         self._statustext(MAV_SEVERITY_INFO, reason)
+        self._emit(MSG_HEARTBEAT)
 
     # ------------------------------------------------------------------ time
     def step(self, dt_s: float) -> None:
