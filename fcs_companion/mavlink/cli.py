@@ -1,0 +1,221 @@
+"""``fcs-companion``: the companion daemon's command line (thin: parse, set up logging, run).
+
+Usage::
+
+    fcs-companion --mission FILE --sysid S --autopilot CONN --swarm CONN
+                  [--signing-key FILE] [--log-format plain|json] [--seed S] [--lockstep]
+
+Exit codes: 0 clean stop (SIGTERM/SIGINT), 1 unusable mission or link, 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import signal
+import socket
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any, NoReturn
+
+from fcs_companion import __version__
+from fcs_companion.errors import FcsError, LinkError, MissionError
+
+__all__ = ["build_parser", "main", "run", "setup_logging"]
+
+_PROG = "fcs-companion"
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse that reports a bad argument as one line (plus exit 2), without the usage block."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``fcs-companion`` argument parser."""
+    p = _Parser(prog=_PROG, description="MAVLink companion daemon running the formation control module "
+                                        "for one vehicle of a swarm (docs/mavlink.md).")
+    p.add_argument("--version", action="version", version=f"{_PROG} {__version__}")
+    p.add_argument("--mission", required=True, metavar="FILE", help="mission YAML file")
+    p.add_argument("--sysid", required=True, type=_sysid, metavar="S",
+                   help="the vehicle's MAVLink system id (1..250, as in the mission)")
+    p.add_argument("--autopilot", required=True, metavar="CONN",
+                   help="autopilot link: serial:/dev/ttyAMA0:921600, udpin:0.0.0.0:14540, tcp:HOST:PORT, ...")
+    p.add_argument("--swarm", required=True, metavar="CONN",
+                   help="swarm link: mcast:239.255.145.50:14550, udpbcast:192.168.1.255:14560, udpout:...")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="32-byte MAVLink 2 signing key (raw or 64 hex digits); the swarm link then signs "
+                        "everything and rejects unsigned or wrongly signed traffic")
+    p.add_argument("--log-format", choices=("plain", "json"), default="plain", help="log record format")
+    p.add_argument("--seed", type=_nonneg_int, default=None,
+                   help="seed for the per-vehicle draws (default: the mission's sim.seed)")
+    p.add_argument("--lockstep", action="store_true",
+                   help="simulated time from SYSTEM_TIME on the autopilot link (SITL harness)")
+    p.add_argument("--no-engage", action="store_true",
+                   help="never request OFFBOARD/GUIDED; wait for the operator to switch (FCS_ENGAGE=0)")
+    p.add_argument("--ardupilot-setpoint", choices=("accel", "velocity-accel"), default="accel",
+                   help="ArduPilot setpoint layout: accel-only 0x0C3F (4.2+) or velocity+accel 0x0C07")
+    p.add_argument("--position-timeout", type=_positive, default=1.0, metavar="S",
+                   help="own/peer positions older than this are stale [s] (default 1)")
+    p.add_argument("--heartbeat-timeout", type=_positive, default=3.0, metavar="S",
+                   help="autopilot heartbeat older than this: stop commanding [s] (default 3)")
+    p.add_argument("--prestream", type=_positive, default=1.5, metavar="S",
+                   help="setpoints streamed this long before the mode is requested [s] (default 1.5)")
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def _sysid(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not 1 <= v <= 250:
+        raise argparse.ArgumentTypeError(f"{v} is not in 1..250")
+    return v
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{v} < 0")
+    return v
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not v > 0 or v != v or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"{text} is not a positive number")
+    return v
+
+
+class _SysidFilter(logging.Filter):
+    def __init__(self, sysid: int) -> None:
+        super().__init__()
+        self.sysid = sysid
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        record.sysid = self.sysid
+        return True
+
+
+class _JsonFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        out: dict[str, Any] = {
+            "time": round(record.created, 3),
+            "level": record.levelname,
+            "sysid": getattr(record, "sysid", None),
+            "logger": record.name,
+            "msg": record.getMessage(),
+        }
+        if record.exc_info:
+            out["exc"] = self.formatException(record.exc_info)
+        return json.dumps(out)
+
+
+def setup_logging(sysid: int, fmt: str = "plain", verbose: bool = False) -> None:
+    """Root logging to stderr, the vehicle's sysid in every record."""
+    handler = logging.StreamHandler(sys.stderr)
+    handler.addFilter(_SysidFilter(sysid))
+    if fmt == "json":
+        handler.setFormatter(_JsonFormatter())
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s S%(sysid)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    for h in list(root.handlers):
+        root.removeHandler(h)
+    root.addHandler(handler)
+    root.setLevel(logging.DEBUG if verbose else logging.INFO)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Build the daemon from parsed arguments and serve until SIGTERM/SIGINT; returns the exit code."""
+    from fcs_companion.mavlink.daemon import Daemon, DaemonConfig, SimClock, WallClock, serve
+    from fcs_companion.mavlink.link import Channel, load_signing_key, open_link
+    from fcs_companion.mavlink.packets import AUTOPILOT_COMPID, COMPANION_COMPID
+    from fcs_companion.mission import load_mission, resolve
+
+    log = logging.getLogger("fcs_companion.mavlink.cli")
+    mission = load_mission(args.mission)
+    resolved = resolve(mission, args.seed)
+    try:
+        resolved.vehicle(args.sysid)
+    except KeyError:
+        raise MissionError([f"{args.mission}: sysid {args.sysid} is not a vehicle of mission "
+                            f"{mission.name!r}"]) from None
+    key = load_signing_key(args.signing_key) if args.signing_key else None
+    config = DaemonConfig(sysid=args.sysid, lockstep=args.lockstep, engage=not args.no_engage,
+                          position_timeout_s=args.position_timeout,
+                          heartbeat_timeout_s=args.heartbeat_timeout,
+                          prestream_s=args.prestream, ardupilot_layout=args.ardupilot_setpoint)
+    autopilot_link = open_link(args.autopilot)
+    try:
+        swarm_link = open_link(args.swarm)
+    except LinkError:
+        autopilot_link.close()
+        raise
+    autopilot = Channel(autopilot_link, args.sysid, COMPANION_COMPID)
+    swarm = Channel(swarm_link, args.sysid, AUTOPILOT_COMPID, signing_key=key, link_id=1)
+    clock = SimClock() if args.lockstep else WallClock()
+    daemon = Daemon(resolved, config, autopilot, swarm, clock)
+
+    stop: dict[str, Any] = {"flag": False, "signal": ""}
+    wake_r, wake_w = socket.socketpair()
+    wake_r.setblocking(False)
+    wake_w.setblocking(False)
+
+    def _on_signal(signum: int, _frame: object) -> None:
+        stop["flag"] = True
+        stop["signal"] = signal.Signals(signum).name
+        with contextlib.suppress(OSError):
+            wake_w.send(b"x")
+
+    signal.signal(signal.SIGTERM, _on_signal)
+    signal.signal(signal.SIGINT, _on_signal)
+    log.info("%s %s: mission %s (seed %d), autopilot %s, swarm %s%s", _PROG, __version__, mission.name,
+             resolved.seed, args.autopilot, args.swarm, ", signed" if key else "")
+    t0 = time.monotonic()
+    try:
+        serve(daemon, lambda: bool(stop["flag"]), wake_r.fileno())
+    finally:
+        autopilot.close()
+        swarm.close()
+        wake_r.close()
+        wake_w.close()
+    log.info("stopped (%s) after %.1f s", stop["signal"] or "end", time.monotonic() - t0)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``fcs-companion``; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    setup_logging(args.sysid, args.log_format, args.verbose)
+    try:
+        return run(args)
+    except MissionError as exc:
+        for line in exc.problems or [str(exc)]:
+            print(f"{_PROG}: {line}", file=sys.stderr)
+        return 1
+    except LinkError as exc:
+        print(f"{_PROG}: link {exc.connection}: {exc.reason}", file=sys.stderr)
+        return 1
+    except FcsError as exc:
+        print(f"{_PROG}: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

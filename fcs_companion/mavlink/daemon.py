@@ -1,0 +1,772 @@
+"""The companion daemon: one vehicle's FCM row between its autopilot and the swarm.
+
+The :class:`Daemon` is the per-vehicle state machine (phases, failsafes, the
+control tick); it reads and writes two :class:`~fcs_companion.mavlink.link.Channel`
+objects and reads time from an injected :class:`Clock`, so tests drive it with
+in-memory links and a manual clock. :func:`serve` is the event loop around it:
+one ``selectors`` loop over the links' descriptors, sleeping until data or the
+next timer, never busy-waiting.
+
+Phases (docs/mavlink.md)::
+
+    WAIT_AUTOPILOT -> PRESTREAM -> ENGAGE -> NAVIGATE -> FINISHED
+         ^   |            (any of these, heartbeat lost > 3 s) -> LOST -> WAIT_AUTOPILOT
+         |   '-- (NAVIGATE / FINISHED(hold), mode changed by someone else) -> OVERRIDDEN
+
+Lock-step (``lockstep=True``): the clock is a :class:`SimClock` advanced only
+by SYSTEM_TIME on the autopilot link; on each one the daemon drains both links,
+sets the clock to its ``time_boot_ms`` and runs the control tick, whose setpoint
+carries that same ``time_boot_ms``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import logging
+import math
+import os
+import selectors
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import numpy as np
+
+from fcs_companion.core import compute_accelerations, hold_accelerations, plant_step
+from fcs_companion.errors import MissionError
+from fcs_companion.mavlink.autopilots import AutopilotStrategy, detect
+from fcs_companion.mavlink.link import Channel, mavlink
+from fcs_companion.mavlink.packets import (
+    AUTOPILOT_COMPID,
+    COMPANION_COMPID,
+    PacketError,
+    Setpoint,
+    VehicleState,
+    companion_heartbeat,
+    decode_formation,
+    decode_global_position,
+    formation_message,
+    relay_global_position,
+    set_message_interval,
+    setpoint_message,
+    statustext,
+)
+from fcs_companion.mavlink.params import TaskController, TaskState
+from fcs_companion.mavlink.peers import PeerTable
+from fcs_companion.mission import ResolvedMission
+
+__all__ = ["Clock", "Daemon", "DaemonConfig", "ManualClock", "Phase", "SimClock", "WallClock", "serve"]
+
+log = logging.getLogger(__name__)
+
+
+class Clock(Protocol):
+    """A monotonic time source [s]."""
+
+    def monotonic(self) -> float:
+        """Seconds on a clock that never goes back."""
+        ...
+
+
+class WallClock:
+    """The machine's monotonic clock."""
+
+    def monotonic(self) -> float:
+        return time.monotonic()
+
+
+class ManualClock:
+    """A clock that moves only when told to (tests)."""
+
+    def __init__(self, start_s: float = 0.0) -> None:
+        self._t = float(start_s)
+
+    def monotonic(self) -> float:
+        return self._t
+
+    def advance(self, dt_s: float) -> None:
+        if dt_s < 0:
+            raise ValueError("a monotonic clock cannot go back")
+        self._t += dt_s
+
+    def set(self, t_s: float) -> None:
+        if t_s < self._t:
+            raise ValueError("a monotonic clock cannot go back")
+        self._t = float(t_s)
+
+
+class SimClock:
+    """Lock-step simulated time: the last SYSTEM_TIME.time_boot_ms, starting at 0."""
+
+    def __init__(self) -> None:
+        self.ms = 0
+
+    def monotonic(self) -> float:
+        return self.ms / 1000.0
+
+    def set_ms(self, ms: int) -> None:
+        if ms < self.ms:
+            raise ValueError("simulated time cannot go back")
+        self.ms = int(ms)
+
+
+class Phase(enum.IntEnum):
+    """The daemon's phases; the value is sent as the companion HEARTBEAT's custom_mode."""
+
+    WAIT_AUTOPILOT = 0
+    PRESTREAM = 1
+    ENGAGE = 2
+    NAVIGATE = 3
+    FINISHED = 4
+    LOST = 5
+    OVERRIDDEN = 6
+
+
+_SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
+
+
+@dataclass(frozen=True, slots=True)
+class DaemonConfig:
+    """How one daemon runs (the mission gives everything else)."""
+
+    sysid: int
+    """The vehicle's sysid (autopilot and companion share it)."""
+    lockstep: bool = False
+    """Simulated time from SYSTEM_TIME (SITL harness) instead of the wall clock."""
+    engage: bool = True
+    """Initial FCS_ENGAGE: the companion may request OFFBOARD/GUIDED itself."""
+    position_timeout_s: float = 1.0
+    """Own and peer positions older than this are stale [s]."""
+    heartbeat_timeout_s: float = 3.0
+    """Autopilot heartbeat older than this: LOST [s]."""
+    prestream_s: float = 1.5
+    """Setpoints streamed this long before the mode may be requested (PX4 wants > 1 s) [s]."""
+    retry_s: float = 1.0
+    """Period of re-sent requests (mode, message interval, end action) [s]."""
+    end_action_retries: int = 5
+    """End-action commands sent before giving up and holding."""
+    ardupilot_layout: Literal["accel", "velocity-accel"] = "accel"
+    """ArduPilot setpoint layout (0x0C3F or 0x0C07)."""
+    max_speed_mps: float | None = None
+    """Physical maximum speed for plausibility checks; default 1.5 x the mission's largest Vmax + 5."""
+    stats_period_s: float = 10.0
+    """Period of the counters' log line [s]."""
+
+
+def _max_vmax(resolved: ResolvedMission) -> float:
+    vm = [v.vmax_mps for v in resolved.vehicles]
+    for f in resolved.mission.formations:
+        lim = f.vehicles.vmax_mps
+        vm.append(max(lim) if isinstance(lim, tuple) else float(lim))
+    return max(vm, default=10.0)
+
+
+class Daemon:
+    """One vehicle's companion: phases, failsafes, the FCM row and the task controller.
+
+    Args:
+        resolved: the mission resolved for the run's seed.
+        config: daemon settings.
+        autopilot: channel to the own autopilot.
+        swarm: channel to the shared swarm link.
+        clock: time source (a :class:`SimClock` when ``config.lockstep``).
+        wall_clock: real time, only used in lock-step to announce the
+            companion (HEARTBEAT) before simulated time starts.
+
+    Raises:
+        MissionError: the sysid is not in the mission.
+    """
+
+    def __init__(self, resolved: ResolvedMission, config: DaemonConfig, autopilot: Channel, swarm: Channel,
+                 clock: Clock, wall_clock: Clock | None = None) -> None:
+        self.resolved = resolved
+        self.config = config
+        self.autopilot = autopilot
+        self.swarm = swarm
+        self.clock = clock
+        self.wall_clock = wall_clock or WallClock()
+        self.sysid = config.sysid
+        mission = resolved.mission
+        try:
+            self.spec = resolved.vehicle(config.sysid)
+        except KeyError:
+            known = _sysid_ranges(v.sysid for v in resolved.vehicles)
+            raise MissionError([f"sysid {config.sysid} is not a vehicle of mission {mission.name!r} "
+                                f"(its sysids: {known})"]) from None
+        if config.lockstep and not isinstance(clock, SimClock):
+            raise ValueError("lock-step needs a SimClock")
+        self.dt_s = resolved.params.dt_s
+        self.max_speed_mps = config.max_speed_mps or 1.5 * _max_vmax(resolved) + 5.0
+        self.tc = TaskController(
+            config.sysid,
+            TaskState(params=resolved.params, vmax_mps=self.spec.vmax_mps, amax_mps2=self.spec.amax_mps2,
+                      formation=self.spec.formation, guide_path=self.spec.guide_path, engage=config.engage),
+            n_formations=len(mission.formations), n_paths=len(resolved.paths), on_change=self._on_task_change)
+        known_formations = {v.sysid: v.formation for v in resolved.vehicles}
+        self.peers = PeerTable(resolved.frame, config.sysid, known_formations,
+                               closed=mission.closed_swarm, n_formations=len(mission.formations),
+                               max_speed_mps=self.max_speed_mps, timeout_s=config.position_timeout_s)
+        self._peer_limits = {v.sysid: (v.vmax_mps, v.amax_mps2) for v in resolved.vehicles}
+        self.strategy: AutopilotStrategy | None = None
+        self.phase = Phase.WAIT_AUTOPILOT
+        self.phase_since_s = clock.monotonic()
+        self._t0 = 0.0 if config.lockstep else clock.monotonic()
+        # autopilot
+        self.hb_rx_s: float | None = None
+        self.hb_mode: tuple[int, int] = (0, 0)
+        self.in_mode = False
+        self.own: VehicleState | None = None
+        self.own_rx_s: float | None = None
+        self._last_relay_s = -math.inf
+        # navigation
+        self.trigger_index = 0
+        self.laps = 0
+        self._v_est = np.zeros(2)
+        self.engaged_once = False
+        self._stale = False
+        self._mode_next_s = -math.inf
+        self._interval_next_s = -math.inf
+        self.end_action = self._formation_end_action()
+        self._handed_off = False
+        self._end_tries = 0
+        self._end_next_s = -math.inf
+        self._end_command: int | None = None
+        # timers
+        self._lockstep_started = False
+        self._next_tick_s = clock.monotonic()
+        self._next_second_s = clock.monotonic()
+        self._next_stats_s = clock.monotonic() + config.stats_period_s
+        self._next_wall_hb_s = -math.inf
+        self.counters: dict[str, int] = {
+            "ticks": 0, "setpoints": 0, "escapes": 0, "relays": 0, "mode_requests": 0,
+            "autopilot_rejected": 0, "autopilot_foreign": 0, "unknown_autopilot": 0, "tick_errors": 0,
+            "handler_errors": 0, "lockstep_time_backwards": 0, "param_replies": 0,
+        }
+        self.statustexts: list[str] = []
+        """Every phase/status text sent (for tests and the final log line)."""
+
+    # ------------------------------------------------------------------ time
+
+    def now(self) -> float:
+        return self.clock.monotonic()
+
+    def boot_ms(self) -> int:
+        """time_boot_ms of what we send (lock-step: exactly the simulated clock)."""
+        if isinstance(self.clock, SimClock):
+            return self.clock.ms
+        return max(0, round((self.clock.monotonic() - self._t0) * 1000.0))
+
+    # ------------------------------------------------------------------ helpers
+
+    def _formation_end_action(self) -> Literal["hold", "land", "rtl", "mission"]:
+        return self.resolved.mission.formations[self.tc.state.formation].end_action
+
+    @property
+    def altitude_target_m(self) -> float:
+        """The own formation's altitude above the mission origin [m]."""
+        return float(self.resolved.mission.formations[self.tc.state.formation].altitude_m)
+
+    def _position_fresh(self, now: float) -> bool:
+        return self.own_rx_s is not None and now - self.own_rx_s <= self.config.position_timeout_s
+
+    def _heartbeat_fresh(self, now: float) -> bool:
+        return self.hb_rx_s is not None and now - self.hb_rx_s <= self.config.heartbeat_timeout_s
+
+    def _status(self, text: str, severity: int = mavlink.MAV_SEVERITY_NOTICE) -> None:
+        msg = statustext(text, severity)
+        self.autopilot.send(msg, COMPANION_COMPID)
+        self.swarm.send(msg, COMPANION_COMPID)
+        self.statustexts.append(text)
+
+    def _set_phase(self, phase: Phase, reason: str) -> None:
+        if phase == self.phase:
+            return
+        old = self.phase
+        self.phase = phase
+        self.phase_since_s = self.now()
+        log.log(logging.WARNING if phase in _SEVERITY else logging.INFO,
+                "phase %s -> %s: %s", old.name, phase.name, reason)
+        self._status(f"FCS {phase.name}: {reason}", _SEVERITY.get(phase, mavlink.MAV_SEVERITY_NOTICE))
+        self._send_heartbeat()
+
+    def _send_heartbeat(self) -> None:
+        hb = companion_heartbeat(int(self.phase))
+        self.autopilot.send(hb, COMPANION_COMPID)
+        self.swarm.send(hb, COMPANION_COMPID)
+
+    def _send_formation(self) -> None:
+        self.swarm.send(formation_message(self.boot_ms(), self.tc.state.formation), COMPANION_COMPID)
+
+    def _send_setpoint(self, sp: Setpoint) -> None:
+        self.autopilot.send(setpoint_message(self.sysid, self.boot_ms(), sp), COMPANION_COMPID)
+        self.counters["setpoints"] += 1
+
+    # ------------------------------------------------------------------ the loop's entry points
+
+    def start(self) -> None:
+        """Announce the companion (first HEARTBEAT, FCS_FORM)."""
+        log.info("companion sysid %d: formation %d (%s), guide path %d, Vmax %.2f m/s, Amax %.2f m/s^2, "
+                 "altitude %.1f m, %s", self.sysid, self.tc.state.formation,
+                 self.resolved.mission.formations[self.tc.state.formation].name, self.tc.state.guide_path,
+                 self.tc.state.vmax_mps, self.tc.state.amax_mps2, self.altitude_target_m,
+                 "lock-step" if self.config.lockstep else f"{1 / self.dt_s:g} Hz wall clock")
+        self._status(f"FCS {self.phase.name}: companion up")
+        self._send_heartbeat()
+        self._send_formation()
+        self._next_wall_hb_s = self.wall_clock.monotonic() + 1.0
+
+    def service(self) -> float | None:
+        """Handle everything waiting on both links and every due timer.
+
+        Returns:
+            seconds until the next timer is due (None: nothing is timed, wait for data).
+        """
+        self._drain_autopilot()
+        self._drain_swarm()
+        if self.config.lockstep:
+            if not self._lockstep_started:  # announce ourselves until simulated time starts
+                wall = self.wall_clock.monotonic()
+                if wall >= self._next_wall_hb_s:
+                    self._send_heartbeat()
+                    self._next_wall_hb_s = wall + 1.0
+                return max(0.0, self._next_wall_hb_s - wall)
+            return None
+        self._run_timers(tick=None)
+        return max(0.0, min(self._next_tick_s, self._next_second_s) - self.now())
+
+    def shutdown(self, reason: str = "shutdown") -> None:
+        """Tell the autopilot side we stop (STATUSTEXT) and log the counters."""
+        try:
+            self._status(f"FCS stopping: {reason}", mavlink.MAV_SEVERITY_WARNING)
+        except Exception as exc:  # shutting down over a broken link is fine
+            log.debug("final STATUSTEXT failed: %s", exc)
+        self._log_stats("final")
+
+    # ------------------------------------------------------------------ links
+
+    def _drain_autopilot(self) -> None:
+        for msg in self.autopilot.receive():
+            try:
+                self._on_autopilot(msg)
+            except Exception:
+                self.counters["handler_errors"] += 1
+                log.exception("error handling %s from the autopilot link", msg.get_type())
+
+    def _drain_swarm(self) -> None:
+        for msg in self.swarm.receive():
+            try:
+                self._on_swarm(msg)
+            except Exception:
+                self.counters["handler_errors"] += 1
+                log.exception("error handling %s from the swarm link", msg.get_type())
+
+    def _on_autopilot(self, msg: Any) -> None:
+        mtype = msg.get_type()
+        src, comp = msg.get_srcSystem(), msg.get_srcComponent()
+        if mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            self._on_param(msg, self.autopilot)
+            return
+        if src != self.sysid or comp != AUTOPILOT_COMPID:
+            self.counters["autopilot_foreign"] += 1
+            return
+        if mtype == "HEARTBEAT":
+            self._on_heartbeat(msg)
+        elif mtype == "GLOBAL_POSITION_INT":
+            self._on_own_position(msg)
+        elif mtype == "SYSTEM_TIME" and self.config.lockstep:
+            self._on_system_time(msg)
+        elif mtype == "COMMAND_ACK":
+            self._on_command_ack(msg)
+        elif mtype == "STATUSTEXT":
+            log.debug("autopilot: %s", getattr(msg, "text", ""))
+
+    def _on_swarm(self, msg: Any) -> None:
+        mtype = msg.get_type()
+        now = self.now()
+        if mtype == "GLOBAL_POSITION_INT":
+            self.peers.on_global_position(msg, now)
+        elif mtype == "NAMED_VALUE_INT":
+            try:
+                form = decode_formation(msg)
+            except PacketError:
+                self.peers.rejected["bad_formation"] += 1
+                return
+            if form is not None:
+                self.peers.on_formation(int(msg.get_srcSystem()), form, now)
+        elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            self._on_param(msg, self.swarm)
+
+    def _on_param(self, msg: Any, channel: Channel) -> None:
+        for reply in self.tc.handle(msg):
+            channel.send(reply, COMPANION_COMPID)
+            self.counters["param_replies"] += 1
+
+    def _on_heartbeat(self, msg: Any) -> None:
+        if msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID or msg.type == mavlink.MAV_TYPE_GCS:
+            self.counters["autopilot_foreign"] += 1
+            return
+        if self.strategy is None:
+            self.strategy = detect(int(msg.autopilot), self.config.ardupilot_layout)
+            if self.strategy is None:
+                self.counters["unknown_autopilot"] += 1
+                if self.counters["unknown_autopilot"] == 1:
+                    log.error("autopilot type %d is neither PX4 (12) nor ArduPilot (3); not commanding",
+                              msg.autopilot)
+                return
+            log.info("autopilot detected: %s (controlled mode %s)", self.strategy.name,
+                     self.strategy.mode_name)
+        elif int(msg.autopilot) != self.strategy.autopilot_id:
+            self.counters["autopilot_rejected"] += 1
+            return
+        now = self.now()
+        self.hb_rx_s = now
+        base, custom = int(msg.base_mode), int(msg.custom_mode)
+        changed = (base, custom) != self.hb_mode
+        self.hb_mode = (base, custom)
+        self.in_mode = self.strategy.is_controlled_mode(base, custom)
+        if changed:
+            log.info("autopilot mode: %s", self.strategy.describe_mode(base, custom))
+        if self.phase == Phase.LOST:
+            self._set_phase(Phase.WAIT_AUTOPILOT, "autopilot heartbeat back")
+        controlling = self.phase == Phase.NAVIGATE or (self.phase == Phase.FINISHED and not self._handed_off)
+        if controlling and not self.in_mode:
+            if self.phase == Phase.FINISHED and self.end_action != "hold":
+                # The mode change the end action asked for (or one that ends our command anyway).
+                self._handed_off = True
+                self._status(f"FCS end action {self.end_action}: autopilot took over")
+            else:
+                # Someone else (pilot, ground station, failsafe) took the vehicle: stop at once.
+                self._set_phase(Phase.OVERRIDDEN,
+                                f"mode changed to {self.strategy.describe_mode(base, custom)} by another")
+        self._update_phase(now)
+
+    def _on_own_position(self, msg: Any) -> None:
+        now = self.now()
+        try:
+            state = decode_global_position(self.resolved.frame, msg, self.max_speed_mps)
+        except PacketError as exc:
+            self.counters["autopilot_rejected"] += 1
+            log.debug("own position rejected: %s", exc)
+            return
+        if (self.own is not None and self._position_fresh(now)
+                and state.time_boot_ms <= self.own.time_boot_ms):
+            self.counters["autopilot_rejected"] += 1
+            return
+        self.own = state
+        self.own_rx_s = now
+        # Relay at once (lock-step relies on it: the harness forwards before SYSTEM_TIME).
+        if self.config.lockstep or now - self._last_relay_s >= 0.5 * self.dt_s:
+            self.swarm.send(relay_global_position(msg), AUTOPILOT_COMPID)
+            self._last_relay_s = now
+            self.counters["relays"] += 1
+        self._update_phase(now)
+
+    def _on_system_time(self, msg: Any) -> None:
+        ms = int(msg.time_boot_ms)
+        if self._lockstep_started and ms <= self.clock.ms:  # type: ignore[attr-defined]
+            self.counters["lockstep_time_backwards"] += 1
+            return
+        self._drain_swarm()  # the tick's peer relays were delivered before this SYSTEM_TIME
+        self.clock.set_ms(ms)  # type: ignore[attr-defined]
+        if not self._lockstep_started:
+            self._lockstep_started = True
+            self._next_second_s = self.now()
+            self._next_stats_s = self.now() + self.config.stats_period_s
+        self._run_timers(tick=True)
+
+    def _on_command_ack(self, msg: Any) -> None:
+        cmd, result = int(msg.command), int(msg.result)
+        ok = result == mavlink.MAV_RESULT_ACCEPTED
+        log.log(logging.INFO if ok else logging.WARNING, "COMMAND_ACK command %d result %d", cmd, result)
+        if (self.phase == Phase.FINISHED and self._end_command == cmd and not self._handed_off and ok):
+            self._handed_off = True
+            self._status(f"FCS end action {self.end_action}: accepted")
+
+    # ------------------------------------------------------------------ task controller
+
+    def _on_task_change(self, old: TaskState, new: TaskState,
+                        changes: list[tuple[str, float, float]]) -> None:
+        for name, a, b in changes:
+            self._status(f"FCS param {name} {a:g} -> {b:g}")
+        if new.formation != old.formation:
+            self._send_formation()
+        if new.guide_path != old.guide_path:
+            self.trigger_index, self.laps = 0, 0
+            log.info("guide path %d -> %d: trigger state reset", old.guide_path, new.guide_path)
+        if any(name == "FCS_ENGAGE" for name, _, _ in changes) and self.phase == Phase.OVERRIDDEN:
+            self.engaged_once = False
+            self._set_phase(Phase.PRESTREAM if self._heartbeat_fresh(self.now()) else Phase.WAIT_AUTOPILOT,
+                            "re-armed by FCS_ENGAGE")
+        if (self.phase == Phase.FINISHED and not self._handed_off and self.end_action == "hold"
+                and (new.guide_path != old.guide_path or new.formation != old.formation)
+                and not self._path().finished([self.trigger_index])[0]):
+            self._set_phase(Phase.NAVIGATE, "new task")
+
+    def _path(self) -> Any:
+        return self.resolved.paths[self.tc.state.guide_path]
+
+    # ------------------------------------------------------------------ timers and phases
+
+    def _run_timers(self, tick: bool | None) -> None:
+        now = self.now()
+        if now >= self._next_second_s:
+            self._second(now)
+            self._next_second_s = max(self._next_second_s + 1.0, now + 0.5)
+        self._update_phase(now)
+        if tick is None:
+            tick = now >= self._next_tick_s
+            if tick:
+                self._next_tick_s += self.dt_s
+                if self._next_tick_s <= now:  # fell behind: skip, do not burst
+                    self._next_tick_s = now + self.dt_s
+        if tick:
+            self.counters["ticks"] += 1
+            try:
+                self._control_tick(now)
+            except Exception:
+                self.counters["tick_errors"] += 1
+                log.exception("control tick failed")
+        if now >= self._next_stats_s:
+            self._next_stats_s = now + self.config.stats_period_s
+            self._log_stats("stats")
+
+    def _second(self, now: float) -> None:
+        self._send_heartbeat()
+        self._send_formation()
+        if not self._position_fresh(now) and now >= self._interval_next_s:
+            self.autopilot.send(set_message_interval(self.sysid, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                                                     1.0 / self.dt_s), COMPANION_COMPID)
+            self._interval_next_s = now + self.config.retry_s
+        self.peers.prune(now)
+
+    def _update_phase(self, now: float) -> None:
+        cfg = self.config
+        hb_fresh = self._heartbeat_fresh(now)
+        phase = self.phase
+        silent = phase in (Phase.WAIT_AUTOPILOT, Phase.LOST, Phase.OVERRIDDEN) or (
+            phase == Phase.FINISHED and self._handed_off)
+        if not silent and not hb_fresh:
+            self._set_phase(Phase.LOST, f"autopilot heartbeat lost > {cfg.heartbeat_timeout_s:g} s")
+            return
+        if phase == Phase.WAIT_AUTOPILOT:
+            if hb_fresh and self._position_fresh(now) and self.strategy is not None:
+                self._set_phase(Phase.PRESTREAM, "autopilot and position ok, streaming hold setpoints")
+            return
+        if phase == Phase.PRESTREAM:
+            if now - self.phase_since_s >= cfg.prestream_s:
+                self._set_phase(Phase.ENGAGE, f"waiting for {self._mode_name()}")
+            return
+        if phase == Phase.ENGAGE:
+            if self.in_mode:
+                self.engaged_once = True
+                self._stale = False
+                self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
+            elif (self.tc.state.engage and not self.engaged_once and self.strategy is not None
+                  and now >= self._mode_next_s):
+                self.autopilot.send(self.strategy.mode_request(self.sysid), COMPANION_COMPID)
+                self.counters["mode_requests"] += 1
+                self._mode_next_s = now + cfg.retry_s
+                log.info("requesting %s", self._mode_name())
+            return
+        if phase == Phase.NAVIGATE:
+            fresh = self._position_fresh(now)
+            if not fresh and not self._stale:
+                self._stale = True
+                log.warning("own position stale: braking to hover")
+                self._status("FCS own position stale: braking", mavlink.MAV_SEVERITY_WARNING)
+            elif fresh and self._stale:
+                self._stale = False
+                self._status("FCS own position back: navigating")
+            return
+        if phase == Phase.FINISHED:
+            self._advance_end_action(now)
+
+    def _mode_name(self) -> str:
+        return self.strategy.mode_name if self.strategy is not None else "mode"
+
+    def _finish(self, now: float) -> None:
+        self.end_action = self._formation_end_action()
+        self._handed_off = False
+        self._end_tries = 0
+        self._end_next_s = -math.inf
+        self._set_phase(Phase.FINISHED, f"guide path done, end action {self.end_action}")
+        self._advance_end_action(now)
+
+    def _advance_end_action(self, now: float) -> None:
+        if self.end_action == "hold" or self._handed_off or self.strategy is None:
+            return
+        if now < self._end_next_s:
+            return
+        if self._end_tries >= self.config.end_action_retries:
+            self._status(f"FCS end action {self.end_action} not taken: holding", mavlink.MAV_SEVERITY_WARNING)
+            self.end_action = "hold"
+            return
+        cmd = self.strategy.end_action_command(self.end_action, self.sysid)
+        if cmd is None:
+            self.end_action = "hold"
+            return
+        self._end_command = int(cmd.command)
+        self.autopilot.send(cmd, COMPANION_COMPID)
+        self._end_tries += 1
+        self._end_next_s = now + self.config.retry_s
+
+    # ------------------------------------------------------------------ the control tick
+
+    def _control_tick(self, now: float) -> None:
+        phase = self.phase
+        if self.strategy is None:
+            return
+        if phase in (Phase.PRESTREAM, Phase.ENGAGE):
+            self._send_setpoint(self._hold_setpoint(now))
+        elif phase == Phase.NAVIGATE:
+            if self._position_fresh(now):
+                sp = self._fcm_setpoint(now)
+                if sp is None:  # the path was finished this tick
+                    self._finish(now)
+                    if self.phase == Phase.FINISHED and not self._handed_off:
+                        self._send_setpoint(self._hold_setpoint(now))
+                    return
+                self._send_setpoint(sp)
+            else:
+                self._send_setpoint(self._hold_setpoint(now))
+        elif phase == Phase.FINISHED and not self._handed_off:
+            # hold, or keep the vehicle steady until the autopilot takes the end action
+            self._send_setpoint(self._hold_setpoint(now))
+
+    def _hold_setpoint(self, now: float) -> Setpoint:
+        """Brake towards hover as fast as Amax allows; velocity = the plant model's next one."""
+        assert self.strategy is not None
+        st = self.tc.state
+        fresh = self._position_fresh(now) and self.own is not None
+        vel = np.asarray(self.own.vel_ne_mps if fresh and self.own else self._v_est, dtype=np.float64)
+        accel = hold_accelerations(vel[None, :], st.amax_mps2, self.dt_s)
+        _, vel_next = plant_step(np.zeros((1, 2)), vel[None, :], accel, st.vmax_mps, self.dt_s)
+        self._v_est = vel_next[0]
+        return self.strategy.setpoint(alt_target_m=self.altitude_target_m,
+                                      alt_m=self.own.alt_m if fresh and self.own else None,
+                                      vel_next_ne_mps=(float(vel_next[0, 0]), float(vel_next[0, 1])),
+                                      accel_ne_mps2=(float(accel[0, 0]), float(accel[0, 1])))
+
+    def _fcm_setpoint(self, now: float) -> Setpoint | None:
+        """The FCM row of this vehicle (Eq. 4-17) from its own state and the fresh peers."""
+        assert self.strategy is not None and self.own is not None
+        st = self.tc.state
+        path = self._path()
+        pos = np.array([self.own.pos_ne_m], dtype=np.float64)
+        vel = np.array([self.own.vel_ne_mps], dtype=np.float64)
+        k, laps = path.advance(pos, [self.trigger_index], [self.laps], st.params.trigger_radius_m)
+        if int(k[0]) != self.trigger_index:
+            log.debug("trigger points consumed: next %d of %d", int(k[0]), path.n_points)
+        self.trigger_index, self.laps = int(k[0]), int(laps[0])
+        if path.finished(k)[0]:
+            return None
+        target = path.target(pos, k)
+        peers = self.peers.fresh(now)
+        n = len(peers)
+        limits = [self._peer_limits.get(int(s), (st.vmax_mps, st.amax_mps2)) for s in peers.sysid]
+        all_pos = np.vstack([pos, peers.pos_ne_m])
+        all_vel = np.vstack([vel, peers.vel_ne_mps])
+        formation = np.concatenate([[st.formation], peers.formation]).astype(np.int64)
+        vmax = np.array([st.vmax_mps] + [lim[0] for lim in limits], dtype=np.float64)
+        amax = np.array([st.amax_mps2] + [lim[1] for lim in limits], dtype=np.float64)
+        targets = np.vstack([target, np.full((n, 2), np.nan)])
+        accel, escaped = compute_accelerations(all_pos, all_vel, formation, vmax, amax, targets, st.params,
+                                               rows=[0])
+        if bool(escaped[0]):
+            self.counters["escapes"] += 1
+        _, vel_next = plant_step(pos, vel, accel, st.vmax_mps, self.dt_s)
+        self._v_est = vel_next[0]
+        return self.strategy.setpoint(alt_target_m=self.altitude_target_m, alt_m=self.own.alt_m,
+                                      vel_next_ne_mps=(float(vel_next[0, 0]), float(vel_next[0, 1])),
+                                      accel_ne_mps2=(float(accel[0, 0]), float(accel[0, 1])))
+
+    # ------------------------------------------------------------------ stats
+
+    def stats(self) -> dict[str, int]:
+        """Every counter: daemon, peer table, both channels."""
+        out = dict(self.counters)
+        out.update(self.peers.counters())
+        for tag, ch in (("autopilot", self.autopilot), ("swarm", self.swarm)):
+            s = ch.stats
+            out.update({f"{tag}_rx": s.rx_packets, f"{tag}_tx": s.tx_packets,
+                        f"{tag}_bad_data": s.bad_data, f"{tag}_unsigned_rejected": s.unsigned_rejected,
+                        f"{tag}_bad_signature": s.bad_signature})
+        out["tc_refused"] = self.tc.refused
+        out["tc_accepted"] = self.tc.accepted
+        return out
+
+    def _log_stats(self, what: str) -> None:
+        s = self.stats()
+        nonzero = " ".join(f"{k}={v}" for k, v in s.items() if v)
+        log.info("%s: phase %s, trigger %d/%d, %s", what, self.phase.name, self.trigger_index,
+                 self._path().n_points, nonzero)
+
+
+def _sysid_ranges(ids: Any) -> str:
+    s = sorted(set(ids))
+    parts: list[str] = []
+    i = 0
+    while i < len(s):
+        j = i
+        while j + 1 < len(s) and s[j + 1] == s[j] + 1:
+            j += 1
+        parts.append(str(s[i]) if i == j else f"{s[i]}-{s[j]}")
+        i = j + 1
+    return ", ".join(parts)
+
+
+def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None = None) -> None:
+    """Run the daemon until ``should_stop()``: one selector over both links, no busy waiting.
+
+    Args:
+        daemon: the daemon (its channels' links provide the descriptors).
+        should_stop: checked after every wake-up.
+        wake_fd: a readable descriptor that wakes the loop (a signal handler's self-pipe).
+    """
+    sel = selectors.DefaultSelector()
+    registered: dict[str, int] = {}
+    if wake_fd is not None:
+        sel.register(wake_fd, selectors.EVENT_READ, "wake")
+    links = {"autopilot": daemon.autopilot.link, "swarm": daemon.swarm.link}
+
+    def _register() -> bool:
+        polling = False
+        for key, link in links.items():
+            fd = link.fileno()
+            old = registered.get(key)
+            if fd == old:
+                continue
+            if old is not None:
+                with contextlib.suppress(KeyError, ValueError):
+                    sel.unregister(old)
+                del registered[key]
+            if fd is None:
+                polling = True
+            else:
+                sel.register(fd, selectors.EVENT_READ, key)
+                registered[key] = fd
+        return polling or any(v is None for v in (links["autopilot"].fileno(), links["swarm"].fileno()))
+
+    daemon.start()
+    try:
+        while not should_stop():
+            polling = _register()
+            timeout = daemon.service()
+            mono = time.monotonic()
+            for link in links.values():
+                due = link.wakeup_at()
+                if due is not None:
+                    timeout = max(0.0, due - mono) if timeout is None else min(timeout, max(0.0, due - mono))
+            if polling:
+                timeout = 0.01 if timeout is None else min(timeout, 0.01)
+            if should_stop():
+                break
+            for key, _ in sel.select(timeout):
+                if key.data == "wake":
+                    with contextlib.suppress(OSError):
+                        os.read(key.fd, 512)
+    finally:
+        sel.close()
+        daemon.shutdown()

@@ -1,0 +1,625 @@
+"""The link seam: byte transports built from connection strings, and the MAVLink channel on top.
+
+A :class:`Link` moves opaque chunks of bytes (one UDP datagram, or whatever a
+serial read returned) without blocking and exposes a file descriptor for the
+event loop. Implementations:
+
+- :class:`PymavlinkLink` - a pymavlink connection (``udpin:``, ``udpout:``,
+  ``udp:``, ``mcast:``, ``tcp:``, ``serial:/dev/..:baud``); pymavlink only
+  moves the bytes, parsing is ours (:class:`Channel`).
+- :class:`BroadcastLink` - ``udpbcast:ADDR:PORT`` for a swarm: every member
+  binds the port and broadcasts to it (pymavlink's own ``udpbcast:`` locks on
+  to the first address that answers, which suits a ground station finding one
+  vehicle but not a swarm).
+- :func:`memory_pair` - two connected in-memory ends (a datagram socketpair, so
+  they have real descriptors and the daemon's loop needs no special case).
+- :class:`FaultyLink` - wraps any link and applies seeded loss, duplication,
+  corruption and delay (which reorders when jittered), on sending and/or
+  receiving; shared by tests and the SITL harness.
+
+:class:`Channel` joins a link to one MAVLink 2 codec of the ``common`` dialect:
+packing with a chosen source component, robust parsing that turns garbage into
+counters, and optional MAVLink 2 signing that rejects unsigned or wrongly
+signed traffic.
+"""
+
+from __future__ import annotations
+
+import errno
+import heapq
+import logging
+import os
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported (MAVLINK.md)
+
+import contextlib
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from fcs_companion.errors import LinkError
+
+__all__ = [
+    "BroadcastLink",
+    "Channel",
+    "FaultSpec",
+    "FaultyLink",
+    "Link",
+    "MemoryLink",
+    "PymavlinkLink",
+    "load_signing_key",
+    "mavlink",
+    "memory_pair",
+    "open_link",
+]
+
+log = logging.getLogger(__name__)
+
+_UDP_MAX = 65535
+_MAX_CHUNKS_PER_READ = 4096  # bound one drain so a flood cannot starve the other link
+# MAVLink 2 signing timestamps count 10 us units since 2015-01-01 (MAVLink spec).
+_SIGNING_EPOCH_S = 1420070400
+
+
+@runtime_checkable
+class Link(Protocol):
+    """A non-blocking byte transport.
+
+    ``read`` returns every chunk waiting now (possibly none) and never blocks;
+    ``write`` sends one chunk or drops it silently (a radio link loses packets;
+    the protocol above copes), never blocks and never raises for transient
+    network errors.
+    """
+
+    name: str
+
+    def fileno(self) -> int | None:
+        """Descriptor that becomes readable when data arrives (None: poll)."""
+        ...
+
+    def read(self) -> list[bytes]:
+        """Every chunk waiting, in arrival order."""
+        ...
+
+    def write(self, data: bytes) -> None:
+        """Send one chunk (one MAVLink packet)."""
+        ...
+
+    def wakeup_at(self) -> float | None:
+        """Monotonic time at which held-back data becomes due (fault delay), else None."""
+        ...
+
+    def close(self) -> None:
+        """Release the transport."""
+        ...
+
+
+def _host_port(conn: str, rest: str) -> tuple[str, int]:
+    host, sep, port_s = rest.rpartition(":")
+    if not sep or not host:
+        raise LinkError(conn, "expected HOST:PORT")
+    try:
+        port = int(port_s)
+    except ValueError:
+        raise LinkError(conn, f"port {port_s!r} is not a number") from None
+    if not 0 < port < 65536:
+        raise LinkError(conn, f"port {port} is not in 1..65535")
+    return host, port
+
+
+class PymavlinkLink:
+    """A pymavlink ``mavfile`` used as a byte transport (its own parser is not used).
+
+    Args:
+        conn: connection string, see :func:`open_link`.
+    """
+
+    def __init__(self, conn: str) -> None:
+        from pymavlink import mavutil  # after MAVLINK20 is set
+
+        self.name = conn
+        kind, _, rest = conn.partition(":")
+        try:
+            if kind == "serial":
+                device, sep, baud_s = rest.rpartition(":")
+                if not sep:
+                    device, baud_s = rest, "57600"
+                if not device.startswith("/") and not device.upper().startswith("COM"):
+                    raise LinkError(conn, "expected serial:/dev/DEVICE:BAUD")
+                try:
+                    baud = int(baud_s)
+                except ValueError:
+                    raise LinkError(conn, f"baud rate {baud_s!r} is not a number") from None
+                self._file: Any = mavutil.mavlink_connection(device, baud=baud, autoreconnect=True)
+            elif kind in ("udpin", "udpout", "udp", "tcp"):
+                _host_port(conn, rest)
+                self._file = mavutil.mavlink_connection(conn, autoreconnect=kind == "tcp", retries=1,
+                                                        reconnect_delay=0.5)
+            elif kind == "mcast":
+                if rest:
+                    if ":" in rest:
+                        _host_port(conn, rest)
+                    elif not rest.isdigit():
+                        raise LinkError(conn, "expected mcast:[GROUP:]PORT")
+                self._file = mavutil.mavlink_connection(conn)
+            else:
+                raise LinkError(conn, f"unknown connection type {kind!r}")
+        except LinkError:
+            raise
+        except ImportError as exc:
+            raise LinkError(conn, f"missing support module: {exc.name} (pip install pyserial?)") from None
+        except (OSError, ValueError) as exc:
+            raise LinkError(conn, str(exc) or type(exc).__name__) from None
+        except Exception as exc:  # pyserial's SerialException and friends
+            raise LinkError(conn, f"{type(exc).__name__}: {exc}") from None
+        self._serial = kind == "serial"
+
+    def fileno(self) -> int | None:
+        fd = getattr(self._file, "fd", None)
+        return fd if isinstance(fd, int) and fd >= 0 else None
+
+    def read(self) -> list[bytes]:
+        out: list[bytes] = []
+        for _ in range(_MAX_CHUNKS_PER_READ):
+            try:
+                data = self._file.recv(_UDP_MAX if not self._serial else 4096)
+            except OSError as exc:
+                if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
+                    log.warning("%s: read failed: %s", self.name, exc)
+                break
+            except Exception as exc:  # pyserial errors, pymavlink reconnect errors
+                log.warning("%s: read failed: %s", self.name, exc)
+                break
+            if not data:
+                break
+            out.append(bytes(data))
+        return out
+
+    def write(self, data: bytes) -> None:
+        try:
+            self._file.write(data)
+        except Exception as exc:  # a dead link must not stop the daemon
+            log.debug("%s: write failed: %s", self.name, exc)
+
+    def wakeup_at(self) -> float | None:
+        return None
+
+    def close(self) -> None:
+        try:
+            self._file.close()
+        except Exception as exc:
+            log.debug("%s: close failed: %s", self.name, exc)
+
+
+def _local_addresses(towards: str) -> set[str]:
+    addrs = {"127.0.0.1", "0.0.0.0"}
+    with contextlib.suppress(OSError):
+        addrs.update(socket.gethostbyname_ex(socket.gethostname())[2])
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            s.connect((towards, 9))
+            addrs.add(s.getsockname()[0])
+    except OSError:
+        pass
+    return addrs
+
+
+class BroadcastLink:
+    """A shared UDP broadcast segment (``udpbcast:ADDR:PORT``) for the swarm link.
+
+    Every member listens on PORT and sends to ADDR:PORT from a second socket;
+    its own packets coming back are recognised by that socket's address and
+    dropped (as pymavlink's ``mcast:`` does).
+    """
+
+    def __init__(self, conn: str) -> None:
+        self.name = conn
+        host, port = _host_port(conn, conn.partition(":")[2])
+        try:
+            self._rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            if hasattr(socket, "SO_REUSEPORT"):
+                self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            self._rx.bind(("", port))
+            self._rx.setblocking(False)
+            self._tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            self._tx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            self._tx.bind(("", 0))
+            self._tx.setblocking(False)
+        except OSError as exc:
+            raise LinkError(conn, str(exc)) from None
+        self._dest = (host, port)
+        self._own_port = self._tx.getsockname()[1]
+        self._own_addrs = _local_addresses(host)
+
+    def fileno(self) -> int | None:
+        return self._rx.fileno()
+
+    def read(self) -> list[bytes]:
+        out: list[bytes] = []
+        for _ in range(_MAX_CHUNKS_PER_READ):
+            try:
+                data, addr = self._rx.recvfrom(_UDP_MAX)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                log.debug("%s: read failed: %s", self.name, exc)
+                break
+            if addr[1] == self._own_port and addr[0] in self._own_addrs:
+                continue
+            out.append(data)
+        return out
+
+    def write(self, data: bytes) -> None:
+        try:
+            self._tx.sendto(data, self._dest)
+        except OSError as exc:
+            log.debug("%s: write failed: %s", self.name, exc)
+
+    def wakeup_at(self) -> float | None:
+        return None
+
+    def close(self) -> None:
+        self._rx.close()
+        self._tx.close()
+
+
+class MemoryLink:
+    """One end of an in-memory link pair (see :func:`memory_pair`)."""
+
+    def __init__(self, sock: socket.socket, name: str) -> None:
+        self.name = name
+        self._sock = sock
+        self._sock.setblocking(False)
+        self.dropped = 0
+        """Chunks dropped because the other end's buffer was full."""
+
+    def fileno(self) -> int | None:
+        return self._sock.fileno()
+
+    def read(self) -> list[bytes]:
+        out: list[bytes] = []
+        for _ in range(_MAX_CHUNKS_PER_READ):
+            try:
+                out.append(self._sock.recv(_UDP_MAX))
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+        return out
+
+    def write(self, data: bytes) -> None:
+        try:
+            self._sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            self.dropped += 1
+        except OSError:
+            self.dropped += 1
+
+    def wakeup_at(self) -> float | None:
+        return None
+
+    def close(self) -> None:
+        self._sock.close()
+
+
+def memory_pair(name_a: str = "mem-a", name_b: str = "mem-b") -> tuple[MemoryLink, MemoryLink]:
+    """Two connected in-memory links: what one writes, the other reads (datagram boundaries kept)."""
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    for s in (a, b):
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 20)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    return MemoryLink(a, name_a), MemoryLink(b, name_b)
+
+
+def open_link(conn: str) -> Link:
+    """A link from a pymavlink-style connection string.
+
+    Accepted: ``udpin:HOST:PORT`` (listen; replies go to whoever sent last),
+    ``udpout:HOST:PORT``, ``udp:HOST:PORT`` (= udpin), ``mcast:[GROUP:]PORT``,
+    ``udpbcast:ADDR:PORT``, ``tcp:HOST:PORT``, ``serial:/dev/DEVICE:BAUD``.
+
+    Raises:
+        LinkError: malformed string or the transport cannot be opened.
+    """
+    if not isinstance(conn, str) or not conn:
+        raise LinkError(str(conn), "empty connection string")
+    if conn.startswith("udpbcast:"):
+        return BroadcastLink(conn)
+    return PymavlinkLink(conn)
+
+
+# --------------------------------------------------------------------------- faults
+
+
+@dataclass(frozen=True, slots=True)
+class FaultSpec:
+    """Faults applied to each chunk in one direction (probabilities per chunk)."""
+
+    loss: float = 0.0
+    """Probability a chunk is dropped."""
+    duplicate: float = 0.0
+    """Probability a chunk is delivered twice."""
+    corrupt: float = 0.0
+    """Probability one random byte of a chunk is flipped."""
+    delay_s: float = 0.0
+    """Fixed delay added to every chunk [s]."""
+    jitter_s: float = 0.0
+    """Uniform extra delay in [0, jitter_s] [s]; reorders chunks."""
+
+    def __post_init__(self) -> None:
+        for name in ("loss", "duplicate", "corrupt"):
+            v = getattr(self, name)
+            if not 0.0 <= v <= 1.0:
+                raise ValueError(f"{name}={v} must be in 0..1")
+        for name in ("delay_s", "jitter_s"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be >= 0")
+
+    @property
+    def active(self) -> bool:
+        return any((self.loss, self.duplicate, self.corrupt, self.delay_s, self.jitter_s))
+
+
+@dataclass
+class FaultCounters:
+    """What a :class:`FaultyLink` did, per direction."""
+
+    dropped: int = 0
+    duplicated: int = 0
+    corrupted: int = 0
+    delayed: int = 0
+
+
+class FaultyLink:
+    """A link wrapper that loses, duplicates, corrupts and delays chunks, reproducibly.
+
+    Args:
+        inner: the link to wrap.
+        rng: the random generator (seed it; every decision is drawn from it).
+        now: monotonic time source [s] for delays (a clock's ``monotonic``).
+        tx: faults on :meth:`write`.
+        rx: faults on :meth:`read`.
+    """
+
+    def __init__(self, inner: Link, rng: np.random.Generator, now: Callable[[], float] = time.monotonic,
+                 tx: FaultSpec | None = None, rx: FaultSpec | None = None) -> None:
+        self.inner = inner
+        self.name = f"faulty({inner.name})"
+        self._rng = rng
+        self._now = now
+        self.tx = tx or FaultSpec()
+        self.rx = rx or FaultSpec()
+        self.tx_counters = FaultCounters()
+        self.rx_counters = FaultCounters()
+        self._seq = 0
+        self._tx_held: list[tuple[float, int, bytes]] = []
+        self._rx_held: list[tuple[float, int, bytes]] = []
+
+    def _apply(self, data: bytes, spec: FaultSpec, counters: FaultCounters) -> list[tuple[float, bytes]]:
+        """(due time, chunk) pairs for one incoming chunk."""
+        if not spec.active:
+            return [(0.0, data)]
+        rng = self._rng
+        if rng.random() < spec.loss:
+            counters.dropped += 1
+            return []
+        copies = 2 if rng.random() < spec.duplicate else 1
+        if copies == 2:
+            counters.duplicated += 1
+        out = []
+        now = self._now()
+        for _ in range(copies):
+            chunk = data
+            if chunk and rng.random() < spec.corrupt:
+                b = bytearray(chunk)
+                b[int(rng.integers(len(b)))] ^= int(rng.integers(1, 256))
+                chunk = bytes(b)
+                counters.corrupted += 1
+            delay = spec.delay_s + (float(rng.uniform(0.0, spec.jitter_s)) if spec.jitter_s > 0 else 0.0)
+            if delay > 0:
+                counters.delayed += 1
+            out.append((now + delay if delay > 0 else 0.0, chunk))
+        return out
+
+    def _push(self, heap: list[tuple[float, int, bytes]], due: float, chunk: bytes) -> None:
+        self._seq += 1
+        heapq.heappush(heap, (due, self._seq, chunk))
+
+    def _due(self, heap: list[tuple[float, int, bytes]]) -> list[bytes]:
+        now = self._now()
+        out = []
+        while heap and heap[0][0] <= now:
+            out.append(heapq.heappop(heap)[2])
+        return out
+
+    def flush(self) -> None:
+        """Send held-back outgoing chunks that are due."""
+        for chunk in self._due(self._tx_held):
+            self.inner.write(chunk)
+
+    def fileno(self) -> int | None:
+        return self.inner.fileno()
+
+    def read(self) -> list[bytes]:
+        self.flush()
+        immediate: list[bytes] = []
+        for data in self.inner.read():
+            for due, chunk in self._apply(data, self.rx, self.rx_counters):
+                if due == 0.0 and not self._rx_held:
+                    immediate.append(chunk)
+                else:
+                    self._push(self._rx_held, due, chunk)
+        return immediate + self._due(self._rx_held)
+
+    def write(self, data: bytes) -> None:
+        for due, chunk in self._apply(data, self.tx, self.tx_counters):
+            if due == 0.0:
+                self.inner.write(chunk)
+            else:
+                self._push(self._tx_held, due, chunk)
+        self.flush()
+
+    def wakeup_at(self) -> float | None:
+        times = [h[0][0] for h in (self._tx_held, self._rx_held) if h]
+        inner = self.inner.wakeup_at()
+        if inner is not None:
+            times.append(inner)
+        return min(times) if times else None
+
+    def close(self) -> None:
+        self.inner.close()
+
+
+# --------------------------------------------------------------------------- channel
+
+
+def load_signing_key(path: str | Path) -> bytes:
+    """A MAVLink 2 signing key: a file of exactly 32 raw bytes, or 64 hex digits (whitespace ignored).
+
+    Raises:
+        LinkError: unreadable file or wrong size/format.
+    """
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as exc:
+        raise LinkError(str(p), f"cannot read signing key: {exc.strerror or exc}") from None
+    if len(raw) == 32:
+        return raw
+    text = raw.decode("ascii", errors="replace").strip()
+    if len(text) == 64:
+        try:
+            return bytes.fromhex(text)
+        except ValueError:
+            pass
+    raise LinkError(str(p), f"a signing key must be 32 raw bytes or 64 hex digits (got {len(raw)} bytes)")
+
+
+def _reject_unsigned(_mav: object, _msg_id: int) -> bool:
+    return False
+
+
+@dataclass
+class ChannelStats:
+    """Counters of one channel."""
+
+    rx_packets: int = 0
+    tx_packets: int = 0
+    bad_data: int = 0
+    """Bytes that did not form a valid packet (garbage, CRC errors), counted per parser event."""
+    unsigned_rejected: int = 0
+    bad_signature: int = 0
+    unknown_message: int = 0
+    by_type: dict[str, int] = field(default_factory=dict)
+
+
+class Channel:
+    """A MAVLink 2 codec (``common`` dialect) joined to a link.
+
+    Args:
+        link: the transport.
+        src_system: our system id (the vehicle's sysid).
+        src_component: default source component of what we send.
+        signing_key: 32-byte MAVLink 2 key; when given, everything sent is
+            signed and every unsigned or wrongly signed packet received is
+            rejected (counted, never returned).
+        link_id: MAVLink 2 signing link id.
+        signing_timestamp: initial signing timestamp [10 us since 2015-01-01];
+            default from the wall clock (peers reject streams more than a
+            minute older than theirs).
+    """
+
+    def __init__(self, link: Link, src_system: int, src_component: int,
+                 signing_key: bytes | None = None, link_id: int = 0,
+                 signing_timestamp: int | None = None) -> None:
+        self.link = link
+        self.mav = mavlink.MAVLink(None, src_system, src_component)
+        self.mav.robust_parsing = True
+        self.stats = ChannelStats()
+        self.signed = signing_key is not None
+        if signing_key is not None:
+            if len(signing_key) != 32:
+                raise LinkError(link.name, "signing key must be 32 bytes")
+            s = self.mav.signing
+            s.secret_key = bytes(signing_key)
+            s.sign_outgoing = True
+            s.allow_unsigned_callback = _reject_unsigned
+            s.link_id = link_id
+            if signing_timestamp is None:
+                signing_timestamp = int(max(time.time() - _SIGNING_EPOCH_S, 0.0) * 100_000)
+            s.timestamp = signing_timestamp
+
+    @property
+    def name(self) -> str:
+        return self.link.name
+
+    def pack(self, msg: Any, src_component: int | None = None) -> bytes:
+        """Encode (and sign) one message with our sysid and the given component."""
+        mav = self.mav
+        saved = mav.srcComponent
+        if src_component is not None:
+            mav.srcComponent = src_component
+        try:
+            buf = bytes(msg.pack(mav))
+        finally:
+            mav.srcComponent = saved
+        mav.seq = (mav.seq + 1) % 256
+        return buf
+
+    def send(self, msg: Any, src_component: int | None = None) -> None:
+        """Encode and write one message."""
+        self.link.write(self.pack(msg, src_component))
+        self.stats.tx_packets += 1
+
+    def parse(self, data: bytes) -> list[Any]:
+        """Decode bytes into messages; garbage and rejected signatures only bump counters."""
+        sig = self.mav.signing
+        bad_before, rej_before = sig.badsig_count, sig.reject_count
+        try:
+            msgs = self.mav.parse_buffer(data) or []
+        except Exception as exc:  # a decoder bug must not take the daemon down
+            log.debug("%s: parser error %s; buffer reset", self.name, exc)
+            self.mav.buf = bytearray()
+            self.mav.buf_index = 0
+            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            self.stats.bad_data += 1
+            return []
+        bad_sig = sig.badsig_count - bad_before
+        unsigned = (sig.reject_count - rej_before) - bad_sig
+        self.stats.bad_signature += bad_sig
+        self.stats.unsigned_rejected += max(unsigned, 0)
+        out = []
+        for m in msgs:
+            mtype = m.get_type()
+            if mtype == "BAD_DATA":
+                reason = str(getattr(m, "reason", ""))
+                if "signature" not in reason:
+                    self.stats.bad_data += 1
+                continue
+            if mtype == "UNKNOWN" or mtype.startswith("UNKNOWN_"):
+                self.stats.unknown_message += 1
+                continue
+            self.stats.rx_packets += 1
+            self.stats.by_type[mtype] = self.stats.by_type.get(mtype, 0) + 1
+            out.append(m)
+        return out
+
+    def receive(self) -> list[Any]:
+        """Every message waiting on the link now (non-blocking)."""
+        out: list[Any] = []
+        for chunk in self.link.read():
+            out.extend(self.parse(chunk))
+        return out
+
+    def close(self) -> None:
+        self.link.close()

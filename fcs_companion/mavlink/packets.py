@@ -1,0 +1,251 @@
+"""Pure encode/decode of every message the companion sends or reads (no I/O, no state).
+
+GLOBAL_POSITION_INT is turned into a local state about the mission origin with
+the same geodesy as the batch engine (:mod:`fcs_companion.geodesy`), so its
+wire quantisation (1e-7 deg, 1 mm, 1 cm/s) is exactly what the FCM sees.
+Everything here is MAVLink 2 ``common``; MAVLINK.md lists the messages.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fcs_companion.errors import FcsError
+from fcs_companion.geodesy import GpiFields, LocalFrame, decode_gpi, encode_gpi
+from fcs_companion.mavlink.link import mavlink
+
+__all__ = [
+    "AUTOPILOT_COMPID",
+    "COMPANION_COMPID",
+    "FORMATION_NAME",
+    "PacketError",
+    "Setpoint",
+    "VehicleState",
+    "command_long",
+    "companion_heartbeat",
+    "decode_formation",
+    "decode_global_position",
+    "encode_global_position",
+    "formation_message",
+    "param_value",
+    "relay_global_position",
+    "set_message_interval",
+    "setpoint_message",
+    "statustext",
+    "text_of",
+]
+
+AUTOPILOT_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
+COMPANION_COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
+FORMATION_NAME = "FCS_FORM"
+"""NAMED_VALUE_INT name carrying a vehicle's formation index (into the mission's formations)."""
+
+_INT32_MAX = 2**31 - 1
+_UINT16_MAX = 65535
+_FLOAT32_MAX = float(np.finfo(np.float32).max)
+_MAX_ALT_MM = 20_000_000  # 20 km AMSL: above this a GLOBAL_POSITION_INT is nonsense for a multirotor
+_MIN_ALT_MM = -1_000_000
+_MAX_RANGE_M = 1_000_000.0  # a swarm more than 1000 km from its origin is a corrupted position
+
+
+class PacketError(FcsError, ValueError):
+    """A received message whose content cannot be used.
+
+    Attributes:
+        reason: short counter key, e.g. ``bad_field``.
+        detail: what was wrong, for the log.
+    """
+
+    def __init__(self, reason: str, detail: str) -> None:
+        self.reason = reason
+        self.detail = detail
+        super().__init__(f"{reason}: {detail}")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """A vehicle's state as a GLOBAL_POSITION_INT carried it, in the mission's local frame."""
+
+    sysid: int
+    time_boot_ms: int
+    """The sender's time since boot [ms]."""
+    pos_ne_m: tuple[float, float]
+    """[m; north-east about the mission origin]."""
+    alt_m: float
+    """Altitude above the mission origin [m] (= -down)."""
+    vel_ne_mps: tuple[float, float]
+    """[m/s; north-east]."""
+    vz_mps: float
+    """Vertical speed [m/s; down positive]."""
+
+
+def decode_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | None = None) -> VehicleState:
+    """GLOBAL_POSITION_INT to a local state.
+
+    Args:
+        frame: the mission's local frame.
+        msg: a GLOBAL_POSITION_INT (anything with its fields).
+        max_speed_mps: reject velocity components above this [m/s].
+
+    Raises:
+        PacketError: ``bad_field`` for missing, non-integer, out-of-range
+            or non-finite fields (including lat = lon = 0, "no fix").
+    """
+    try:
+        lat, lon, alt = int(msg.lat), int(msg.lon), int(msg.alt)
+        vx, vy, vz = int(msg.vx), int(msg.vy), int(msg.vz)
+        tb = int(msg.time_boot_ms)
+        rel = int(msg.relative_alt)
+        sysid = int(msg.get_srcSystem()) if hasattr(msg, "get_srcSystem") else 0
+    except (AttributeError, TypeError, ValueError, OverflowError) as exc:
+        raise PacketError("bad_field", f"unreadable field: {exc}") from None
+    if not -900_000_000 <= lat <= 900_000_000:
+        raise PacketError("bad_field", f"lat {lat} out of range")
+    if not -1_800_000_000 <= lon <= 1_800_000_000:
+        raise PacketError("bad_field", f"lon {lon} out of range")
+    if lat == 0 and lon == 0:
+        raise PacketError("bad_field", "lat = lon = 0 (no position fix)")
+    if not _MIN_ALT_MM <= alt <= _MAX_ALT_MM:
+        raise PacketError("bad_field", f"alt {alt} mm out of range")
+    if not -_INT32_MAX <= rel <= _INT32_MAX or tb < 0:
+        raise PacketError("bad_field", "relative_alt/time_boot_ms out of range")
+    if max_speed_mps is not None:
+        lim = max_speed_mps * 100.0
+        if abs(vx) > lim or abs(vy) > lim or abs(vz) > lim:
+            raise PacketError("bad_field", f"velocity ({vx}, {vy}, {vz}) cm/s above {max_speed_mps} m/s")
+    fields = GpiFields(*(np.asarray(v, dtype=np.int64) for v in (lat, lon, alt, rel, vx, vy, vz)))
+    pos, vel = decode_gpi(frame, fields)
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+        raise PacketError("bad_field", "position does not convert to a finite local position")
+    n, e, d = (float(x) for x in pos)
+    if math.hypot(n, e) > _MAX_RANGE_M:
+        raise PacketError("bad_field", f"position {math.hypot(n, e) / 1000:.0f} km from the origin")
+    return VehicleState(sysid=sysid, time_boot_ms=tb, pos_ne_m=(n, e), alt_m=-d,
+                        vel_ne_mps=(float(vel[0]), float(vel[1])), vz_mps=float(vel[2]))
+
+
+def encode_global_position(frame: LocalFrame, time_boot_ms: int, pos_ne_m: tuple[float, float], alt_m: float,
+                           vel_ne_mps: tuple[float, float], vz_mps: float = 0.0,
+                           hdg_cdeg: int = _UINT16_MAX) -> Any:
+    """A GLOBAL_POSITION_INT for a local state (rounded to the wire's resolution)."""
+    f = encode_gpi(frame, np.array([pos_ne_m[0], pos_ne_m[1], -alt_m]),
+                   np.array([vel_ne_mps[0], vel_ne_mps[1], vz_mps]))
+    return mavlink.MAVLink_global_position_int_message(
+        int(time_boot_ms) & 0xFFFFFFFF, int(f.lat), int(f.lon), int(f.alt), int(f.relative_alt),
+        int(f.vx), int(f.vy), int(f.vz), int(hdg_cdeg))
+
+
+def relay_global_position(msg: Any) -> Any:
+    """A copy of a received GLOBAL_POSITION_INT, to be re-sent (and re-signed) on the swarm link."""
+    return mavlink.MAVLink_global_position_int_message(
+        msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz, msg.hdg)
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoint:
+    """The fields of a SET_POSITION_TARGET_LOCAL_NED (MAV_FRAME_LOCAL_NED).
+
+    ``type_mask`` bits mean *ignore* (bit 0 x ... bit 8 afz, bit 10 yaw, bit 11
+    yaw rate). Positions [m], velocities [m/s], accelerations [m/s^2], NED.
+    """
+
+    type_mask: int
+    x: float = 0.0
+    y: float = 0.0
+    z: float = 0.0
+    vx: float = 0.0
+    vy: float = 0.0
+    vz: float = 0.0
+    afx: float = 0.0
+    afy: float = 0.0
+    afz: float = 0.0
+    yaw: float = 0.0
+    yaw_rate: float = 0.0
+
+
+def _f32(v: float) -> float:
+    """Nearest float32, finite values clamped to the float32 range (struct would overflow)."""
+    if math.isnan(v):
+        return float("nan")
+    return float(np.float32(min(max(v, -_FLOAT32_MAX), _FLOAT32_MAX)))
+
+
+def setpoint_message(target_system: int, time_boot_ms: int, sp: Setpoint,
+                     target_component: int = AUTOPILOT_COMPID) -> Any:
+    """SET_POSITION_TARGET_LOCAL_NED to (target_system, target_component), frame MAV_FRAME_LOCAL_NED."""
+    return mavlink.MAVLink_set_position_target_local_ned_message(
+        int(time_boot_ms) & 0xFFFFFFFF, target_system, target_component, mavlink.MAV_FRAME_LOCAL_NED,
+        sp.type_mask & 0xFFFF, _f32(sp.x), _f32(sp.y), _f32(sp.z), _f32(sp.vx), _f32(sp.vy), _f32(sp.vz),
+        _f32(sp.afx), _f32(sp.afy), _f32(sp.afz), _f32(sp.yaw), _f32(sp.yaw_rate))
+
+
+def formation_message(time_boot_ms: int, formation: int) -> Any:
+    """NAMED_VALUE_INT ``FCS_FORM`` = the vehicle's formation index."""
+    return mavlink.MAVLink_named_value_int_message(int(time_boot_ms) & 0xFFFFFFFF,
+                                                   FORMATION_NAME.encode("ascii"), int(formation))
+
+
+def text_of(value: Any) -> str:
+    """A char[] field as text (pymavlink gives str when decoding, bytes when built)."""
+    if isinstance(value, bytes | bytearray):
+        value = bytes(value).split(b"\x00", 1)[0].decode("ascii", errors="replace")
+    return str(value).split("\x00", 1)[0]
+
+
+def decode_formation(msg: Any) -> int | None:
+    """The formation index of an ``FCS_FORM`` NAMED_VALUE_INT, None for any other name.
+
+    Raises:
+        PacketError: ``bad_field`` for a negative or unreadable value.
+    """
+    if text_of(getattr(msg, "name", "")) != FORMATION_NAME:
+        return None
+    try:
+        value = int(msg.value)
+    except (TypeError, ValueError, AttributeError):
+        raise PacketError("bad_field", "FCS_FORM value unreadable") from None
+    if value < 0:
+        raise PacketError("bad_field", f"FCS_FORM value {value} < 0")
+    return value
+
+
+def statustext(text: str, severity: int = mavlink.MAV_SEVERITY_NOTICE) -> Any:
+    """STATUSTEXT with ``text`` cut to the field's 50 characters (ASCII)."""
+    raw = text.encode("ascii", errors="replace")[:50]
+    return mavlink.MAVLink_statustext_message(severity, raw)
+
+
+def companion_heartbeat(phase: int, active: bool = True) -> Any:
+    """The companion's HEARTBEAT: MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID.
+
+    ``custom_mode`` carries the daemon's phase number (docs/mavlink.md) so a
+    ground station or the harness can see it without parsing STATUSTEXT.
+    """
+    return mavlink.MAVLink_heartbeat_message(
+        mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, int(phase),
+        mavlink.MAV_STATE_ACTIVE if active else mavlink.MAV_STATE_STANDBY, 3)
+
+
+def command_long(target_system: int, command: int, params: tuple[float, ...] = (),
+                 target_component: int = AUTOPILOT_COMPID, confirmation: int = 0) -> Any:
+    """COMMAND_LONG with up to seven parameters (missing ones 0)."""
+    p = [float(x) for x in params] + [0.0] * (7 - len(params))
+    return mavlink.MAVLink_command_long_message(target_system, target_component, command,
+                                                confirmation & 0xFF, *p[:7])
+
+
+def set_message_interval(target_system: int, message_id: int, rate_hz: float) -> Any:
+    """MAV_CMD_SET_MESSAGE_INTERVAL (511): ``message_id`` every 1/rate_hz (interval in us)."""
+    return command_long(target_system, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                        (float(message_id), float(round(1e6 / rate_hz))))
+
+
+def param_value(name: str, value: float, count: int, index: int,
+                param_type: int = mavlink.MAV_PARAM_TYPE_REAL32) -> Any:
+    """PARAM_VALUE for one parameter (value sent as float32)."""
+    return mavlink.MAVLink_param_value_message(name.encode("ascii")[:16], _f32(value), param_type,
+                                               count, index)
