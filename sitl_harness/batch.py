@@ -194,33 +194,41 @@ class BatchEngine:
 
     def _advance_triggers(self, obs_pos: FloatArray) -> FloatArray:
         """Eq. 6-7 for every guide path; fires trigger-driven events; returns Ptp per vehicle."""
-        live = self.active & ~self.finished
+        target = np.full((self.n, 2), np.nan)
+        live = np.flatnonzero(self.active & ~self.finished)
+        by_path = live[np.argsort(self.path[live], kind="stable")]
+        bounds = np.searchsorted(self.path[by_path], np.arange(len(self.r.paths) + 1))
+        rerouted = np.zeros(self.n, dtype=bool)
         for p_idx, path in enumerate(self.r.paths):
-            rows = np.flatnonzero(live & (self.path == p_idx))
+            rows = by_path[bounds[p_idx]:bounds[p_idx + 1]]
             if len(rows) == 0:
                 continue
             old_k, old_lap = self.next_index[rows], self.laps[rows]
-            new_k, new_lap = path.advance(obs_pos[rows], old_k, old_lap, self.params.trigger_radius_m)
+            new_k, new_lap, target[rows] = path.update(obs_pos[rows], old_k, old_lap,
+                                                       self.params.trigger_radius_m)
             self.next_index[rows], self.laps[rows] = new_k, new_lap
-            for k, ev in enumerate(self.mission.events):
-                if ev.when is None or self.mission.path_index(ev.when.guide_path) != p_idx:
-                    continue
-                ti = ev.when.trigger_index
-                crossed = np.where(new_lap > old_lap, (ti >= old_k) | (ti < new_k),
-                                   (old_k <= ti) & (ti < new_k))
-                if crossed.any():
-                    cand = np.zeros(self.n, dtype=bool)
-                    cand[rows[crossed]] = True
-                    self._apply(k, ev, self._select(k, ev, cand))
-        target = np.full((self.n, 2), np.nan)
-        for p_idx, path in enumerate(self.r.paths):
-            rows = np.flatnonzero(self.active & (self.path == p_idx))
-            if len(rows):
-                target[rows] = path.target(obs_pos[rows], self.next_index[rows])
-                done = path.finished(self.next_index[rows]) & ~self.finished[rows]
-                self.finished[rows[done]] = True
-                self.finish_t[rows[done]] = self.t
+            done = path.finished(new_k)
+            self.finished[rows[done]] = True
+            self.finish_t[rows[done]] = self.t
+            before = self.path.copy()
+            self._trigger_events(p_idx, rows, old_k, old_lap, new_k, new_lap)
+            rerouted |= self.path != before
+        for i in np.flatnonzero(rerouted):  # rare: a split or merge moved a vehicle to another path
+            target[i] = self.r.paths[int(self.path[i])].target(obs_pos[i:i + 1], self.next_index[i:i + 1])[0]
         return target
+
+    def _trigger_events(self, p_idx: int, rows: IntArray, old_k: IntArray, old_lap: IntArray,
+                        new_k: IntArray, new_lap: IntArray) -> None:
+        """Fire the events whose trigger point these vehicles consumed this tick."""
+        for k, ev in enumerate(self.mission.events):
+            if ev.when is None or self.mission.path_index(ev.when.guide_path) != p_idx:
+                continue
+            ti = ev.when.trigger_index
+            crossed = np.where(new_lap > old_lap, (ti >= old_k) | (ti < new_k), (old_k <= ti) & (ti < new_k))
+            if crossed.any():
+                cand = np.zeros(self.n, dtype=bool)
+                cand[rows[crossed]] = True
+                self._apply(k, ev, self._select(k, ev, cand))
 
     def _accelerations(self, obs_pos: FloatArray, obs_vel: FloatArray,
                        target: FloatArray) -> tuple[FloatArray, BoolArray]:

@@ -64,10 +64,18 @@ class _Segments:
             out[self.present] = np.minimum.reduceat(values, self.starts)
         return out
 
-    def mean(self, mask: BoolArray, x: FloatArray, y: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Mean of (x, y) over the pairs where ``mask`` holds; zero vector and count 0 for none."""
-        count = self.sum(mask.astype(np.float64))
-        total = np.stack([self.sum(x * mask), self.sum(y * mask)], axis=1)
+    def mean(self, mask: BoolArray, x: FloatArray, y: FloatArray,
+             premasked: bool = False) -> tuple[FloatArray, FloatArray]:
+        """Mean of (x, y) over the pairs where ``mask`` holds; zero vector and count 0 for none.
+
+        ``premasked``: x and y are already zero outside the mask (saves two passes).
+        """
+        count = np.zeros(self.n_rows)
+        if len(self.present):
+            count[self.present] = np.add.reduceat(mask, self.starts, dtype=np.float64)
+        if not premasked:
+            x, y = x * mask, y * mask
+        total = np.stack([self.sum(x), self.sum(y)], axis=1)
         mean = np.divide(total, count[:, None], out=np.zeros_like(total), where=count[:, None] > 0)
         return mean, count
 
@@ -153,8 +161,9 @@ def compute_accelerations(
 
     # Eq. 4-5: separation from every vehicle within Rs, any formation. The clamp only
     # keeps 1/d^2 finite for coincident vehicles, which the mask then leaves out.
-    inv = 1.0 / np.maximum(d2, 1e-300)
-    f_sep, _ = seg.mean(in_rs & apart, dn * inv, de * inv)
+    sep = in_rs & apart
+    w_sep = sep / np.maximum(d2, 1e-300)
+    f_sep, _ = seg.mean(sep, dn * w_sep, de * w_sep, premasked=True)
     # Eq. 14: a_i from the nearest known vehicle; pairs beyond Rs give a_i <= 0, clipped to 0.
     if p.linear_separation:
         a_lin = np.clip(1.0 - np.sqrt(seg.min(d2)) / p.separation_radius_m, 0.0, 1.0)
@@ -173,8 +182,8 @@ def compute_accelerations(
         f_ali = np.where(n_ali[:, None] > 0, mean_v - own_v, 0.0)
         # Eq. 11-12: cohesion towards same-formation vehicles within Rc (own velocity subtracted).
         coh = same & apart & (d2 <= p.cohesion_radius_m**2)
-        mean_off, n_coh = seg.mean(coh, -dn, -de)
-        f_coh = np.where(n_coh[:, None] > 0, mean_off - own_v, 0.0)
+        mean_rel, n_coh = seg.mean(coh, dn, de)  # mean of P_i - P_j: negate for P_j - P_i
+        f_coh = np.where(n_coh[:, None] > 0, -mean_rel - own_v, 0.0)
         terms = terms + p.w_alignment * unit(f_ali) + p.w_cohesion * unit(f_coh)
     # Eq. 13: weighted, normalised, scaled to the vehicle's own Amax.
     accel = amax[idx, None] * terms / p.weight_sum

@@ -4,7 +4,7 @@ A guide path is a polyline from any global planner. It is cut into trigger
 points spaced evenly along its length; every vehicle keeps its own index of
 the first untriggered point. The path itself is immutable and shared; the
 per-vehicle trigger state is a pair of integer arrays (next index, laps) that
-:meth:`GuidePath.advance` moves forward for many vehicles at once.
+:meth:`GuidePath.update` moves forward for many vehicles at once.
 """
 
 from __future__ import annotations
@@ -77,24 +77,33 @@ class GuidePath:
         """Number of trigger points Nt."""
         return len(self.trigger_points_ne_m)
 
-    def _ahead(self, k: IntArray) -> NDArray[np.bool_]:
-        """(M, Nt) mask of the untriggered points each vehicle may trigger or steer to.
+    def _window(self, k: IntArray) -> tuple[int, int]:
+        """Columns [lo, hi) that hold every point any of these vehicles may still use.
 
         On an open path that is every index >= k. On a loop the closing points of
         the lap lie next to its start, so a vehicle starting a lap is within Rtp of
         them: consuming them would end the lap at once, on every tick. A loop
         therefore only looks half a lap ahead, ``k <= index < k + Nt // 2``.
         """
-        idx = np.arange(self.n_points)
+        lo = int(k.min(initial=self.n_points))
+        hi = min(self.n_points, int(k.max(initial=0)) + max(1, self.n_points // 2)) if self.loop \
+            else self.n_points
+        return lo, max(lo, hi)
+
+    def _ahead_d2(self, pos_ne_m: ArrayLike, k: IntArray) -> tuple[FloatArray, IntArray]:
+        """Squared distances to the points each vehicle may still use (+inf elsewhere),
+        over the window's columns only, and the window's point indices."""
+        p = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
+        lo, hi = self._window(k)
+        idx = np.arange(lo, hi)
+        tp = self.trigger_points_ne_m[lo:hi]
+        dn = p[:, None, 0] - tp[None, :, 0]
+        de = p[:, None, 1] - tp[None, :, 1]
+        d2 = dn * dn + de * de
         ok = idx[None, :] >= k[:, None]
         if self.loop:
             ok &= idx[None, :] < k[:, None] + max(1, self.n_points // 2)
-        return ok
-
-    def _distances(self, pos_ne_m: ArrayLike) -> FloatArray:
-        p = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
-        tp = self.trigger_points_ne_m
-        return np.hypot(p[:, None, 0] - tp[None, :, 0], p[:, None, 1] - tp[None, :, 1])
+        return np.where(ok, d2, np.inf), idx
 
     def advance(
         self, pos_ne_m: ArrayLike, next_index: ArrayLike, laps: ArrayLike, trigger_radius_m: float
@@ -109,17 +118,44 @@ class GuidePath:
         Returns:
             new ``(next_index, laps)`` arrays, shape (M,).
         """
+        k_new, lap, _ = self.update(pos_ne_m, next_index, laps, trigger_radius_m, with_target=False)
+        return k_new, lap
+
+    def update(
+        self, pos_ne_m: ArrayLike, next_index: ArrayLike, laps: ArrayLike, trigger_radius_m: float,
+        with_target: bool = True,
+    ) -> tuple[IntArray, IntArray, FloatArray]:
+        """:meth:`advance`, then :meth:`target` at the same positions, sharing one distance matrix.
+
+        Returns:
+            new ``(next_index, laps, target)``; target is (M, 2), NaN where finished
+            (empty (0, 2) when ``with_target`` is False).
+        """
         k = np.asarray(next_index, dtype=np.int64).reshape(-1)
         lap = np.asarray(laps, dtype=np.int64).reshape(-1)
-        idx = np.arange(self.n_points)
-        hit = (self._distances(pos_ne_m) <= trigger_radius_m) & self._ahead(k)
+        d2, idx = self._ahead_d2(pos_ne_m, k)
+        hit = d2 <= trigger_radius_m * trigger_radius_m
         furthest = np.where(hit, idx[None, :], -1).max(axis=1, initial=-1)
         k_new = np.where(furthest >= 0, furthest + 1, k)
         if self.loop:
             wrapped = k_new >= self.n_points
             k_new = np.where(wrapped, 0, k_new)
             lap = lap + wrapped
-        return k_new, lap
+        if not with_target:
+            return k_new, lap, np.zeros((0, 2))
+        if self.loop and np.any(k_new != k):
+            # A lap restart moves the window: recompute; otherwise drop the consumed columns.
+            return k_new, lap, self.target(pos_ne_m, k_new)
+        consumed = idx[None, :] < k_new[:, None]
+        return k_new, lap, self._nearest(np.where(consumed, np.inf, d2), idx, k_new)
+
+    def _nearest(self, d2: FloatArray, idx: IntArray, k: IntArray) -> FloatArray:
+        if d2.shape[1] == 0:
+            return np.full((len(k), 2), np.nan)
+        best = idx[np.argmin(d2, axis=1)]
+        out = self.trigger_points_ne_m[best].copy()
+        out[k >= self.n_points] = np.nan
+        return out
 
     def target(self, pos_ne_m: ArrayLike, next_index: ArrayLike) -> FloatArray:
         """Ptp: the closest untriggered point (index >= k) to each vehicle (Eq. 8).
@@ -128,11 +164,8 @@ class GuidePath:
         has finished its navigation phase and has no guidance target.
         """
         k = np.asarray(next_index, dtype=np.int64).reshape(-1)
-        d = np.where(self._ahead(k), self._distances(pos_ne_m), np.inf)
-        best = np.argmin(d, axis=1)
-        out = self.trigger_points_ne_m[best].copy()
-        out[k >= self.n_points] = np.nan
-        return out
+        d2, idx = self._ahead_d2(pos_ne_m, k)
+        return self._nearest(d2, idx, k)
 
     def finished(self, next_index: ArrayLike) -> NDArray[np.bool_]:
         """True where a vehicle has triggered every point of an open path."""
