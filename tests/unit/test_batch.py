@@ -1,0 +1,190 @@
+"""The batch engine: whole runs, events, disturbance, parameter updates, wire mode, CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fcs_companion.mission import Mission, load_mission, resolve, with_count
+from sitl_harness.batch import BatchEngine, run_batch
+from sitl_harness.cli import main as sitl_main
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "mission_files" / "example.yaml"
+
+
+def mission(**overrides: Any) -> Mission:
+    """A small two-formation mission on a 400 m path; fields overridable."""
+    data: dict[str, Any] = {
+        "name": "t",
+        "origin": {"lat_deg": 47.0, "lon_deg": 8.0, "alt_m": 400.0},
+        "guide_paths": [{"name": "p", "points_ne_m": [[0, 0], [400, 0]]},
+                        {"name": "q", "points_ne_m": [[0, 300], [400, 300]]}],
+        "formations": [
+            {"name": "A", "guide_path": "p", "vehicles": {"count": 6}, "spawn": {"radius_m": 25}},
+            {"name": "B", "guide_path": "q", "vehicles": {"count": 4},
+             "spawn": {"center_ne_m": [0, 300], "radius_m": 20}},
+        ],
+        "sim": {"duration_s": 120, "warmup_s": 5, "seed": 3},
+    }
+    data.update(overrides)
+    return Mission.model_validate(data)
+
+
+def test_a_run_finishes_and_reports_every_metric() -> None:
+    res = run_batch(mission())
+    m = res.metrics.as_dict()
+    for key in ("AMD", "AVIR", "AVCR", "AWR", "ACR", "AESR", "ART_s_per_km", "collisions", "escapes",
+                "max_path_deviation_m"):
+        assert key in m
+    assert 0 < m["AMD"] < 100
+    assert 0 <= m["AVIR"] <= 1
+    assert m["collisions"] == 0
+    # Everyone finished a 400 m path well before the 120 s limit, and the run stopped there.
+    assert all(np.isfinite(t) and t < 100 for t in res.finish_time_s.values())
+    assert res.ticks < 1200
+    assert 100 < m["ART_s_per_km"] < 200  # 7..10 m/s vehicles: about 100..145 s per km
+
+
+def test_runs_are_reproducible_from_the_seed() -> None:
+    a = run_batch(mission()).metrics.as_dict()
+    b = run_batch(mission()).metrics.as_dict()
+    c = run_batch(mission(), seed=4).metrics.as_dict()
+    assert a == b
+    assert a["AMD"] != c["AMD"]
+
+
+def test_vehicles_are_ordered_by_sysid_and_never_exceed_vmax_without_disturbance() -> None:
+    eng = BatchEngine(resolve(mission()))
+    assert np.all(np.diff(eng.sysid) > 0)
+    for _ in range(200):
+        eng.step()
+        speed = np.hypot(eng.vel[:, 0], eng.vel[:, 1])
+        assert np.all(speed <= eng.vmax + 1e-9)
+
+
+def test_disturbance_perturbs_the_flown_velocity_up_to_its_fraction_of_vmax() -> None:
+    m = mission(sim={"duration_s": 60, "warmup_s": 0, "seed": 3, "disturbance": 0.15})
+    eng = BatchEngine(resolve(m))
+    over = 0
+    for _ in range(300):
+        eng.step()
+        speed = np.hypot(eng.vel[:, 0], eng.vel[:, 1])
+        assert np.all(speed[eng.active] <= 1.15 * eng.vmax[eng.active] + 1e-9)
+        over += int(np.sum(speed[eng.active] > eng.vmax[eng.active] + 1e-6))
+    assert over > 0  # the noise does push vehicles past their limit sometimes
+
+
+def test_a_timed_event_changes_formation_and_path_of_the_selected_vehicles() -> None:
+    ev = {"at_s": 10, "select": {"sysids": [1, 2]}, "set": {"formation": "B", "guide_path": "q"}}
+    eng = BatchEngine(resolve(mission(events=[ev])))
+    while eng.t < 9.95:
+        eng.step()
+    assert set(eng.formation[:2]) == {0}
+    eng.step()
+    assert list(eng.formation[:2]) == [1, 1] and list(eng.path[:2]) == [1, 1]
+    assert list(eng.formation[2:6]) == [0] * 4
+
+
+def test_trigger_events_fire_per_vehicle_with_seeded_probability() -> None:
+    ev = {"when": {"guide_path": "p", "trigger_index": 10}, "select": {"formation": "A", "probability": 0.5},
+          "set": {"formation": "B"}}
+    moved = []
+    for seed in range(6):
+        eng = BatchEngine(resolve(mission(events=[ev]), seed))
+        eng.run()
+        moved.append(int(np.sum(eng.formation[:6] == 1)))
+    assert 0 < sum(moved) < 36  # some, not all, of 6 x 6 draws
+    # Same seed, same choice.
+    eng = BatchEngine(resolve(mission(events=[ev]), 0))
+    eng.run()
+    assert int(np.sum(eng.formation[:6] == 1)) == moved[0]
+
+
+def test_a_parameter_event_gives_the_selected_vehicles_their_own_parameter_set() -> None:
+    ev = {"at_s": 1, "select": {"formation": "B"}, "set": {"params": {"w_separation": 2.0}}}
+    eng = BatchEngine(resolve(mission(events=[ev])))
+    for _ in range(15):
+        eng.step()
+    assert len(eng.param_sets) == 2
+    assert eng.param_sets[1].w_separation == 2.0
+    assert list(eng.param_group) == [0] * 6 + [1] * 4
+
+
+def test_parameter_updates_redraw_limits_within_their_range() -> None:
+    m = mission(sim={"duration_s": 30, "warmup_s": 0, "seed": 3, "param_update_period_s": 5})
+    eng = BatchEngine(resolve(m))
+    first = eng.vmax.copy()
+    for _ in range(60):
+        eng.step()
+    assert not np.array_equal(first, eng.vmax)
+    assert np.all((eng.vmax >= 7) & (eng.vmax <= 10)) and np.all((eng.amax >= 7) & (eng.amax <= 10))
+
+
+def test_vehicles_join_over_time() -> None:
+    forms = [{"name": "A", "guide_path": "p", "vehicles": {"count": 5},
+              "spawn": {"radius_m": 20, "join_interval_s": 2.0}}]
+    eng = BatchEngine(resolve(mission(formations=forms)))
+    eng.step()
+    assert eng.active.sum() == 1
+    while eng.t < 8.05:
+        eng.step()
+    assert eng.active.sum() == 5
+
+
+def test_wire_mode_stays_close_to_exact_observation() -> None:
+    exact = run_batch(mission(), duration_s=40).metrics
+    wire = run_batch(mission(), duration_s=40, wire=True).metrics
+    assert wire.AMD == pytest.approx(exact.AMD, rel=0.02)
+    assert wire.AMD != exact.AMD  # the quantisation is really applied
+
+
+def test_n_override_resizes_a_single_formation_mission() -> None:
+    m = with_count(load_mission(EXAMPLE), 7)
+    assert len(resolve(m).vehicles) == 7
+
+
+def test_cli_writes_json_with_settings_metrics_and_per_rep_values(tmp_path: Path,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    js = tmp_path / "r.json"
+    rc = sitl_main(["batch", str(EXAMPLE), "--n", "6", "--duration", "30", "--reps", "2", "--seed", "5",
+                    "--json", str(js), "--out", str(out)])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "AMD" in printed and "(over 2 reps)" in printed
+    data = json.loads(js.read_text())
+    assert data["settings"]["seeds"] == [5, 6] and data["settings"]["n_vehicles"] == 6
+    assert "fcs_companion" in data["settings"]["versions"]
+    metrics = data["metrics"]
+    for key in ("AMD", "AVIR", "AVCR", "AWR", "ACR", "AESR", "ART_s_per_km", "collisions", "escapes",
+                "max_path_deviation_m"):
+        assert key in metrics
+    assert len(metrics["per_rep"]) == 2
+    assert metrics["AMD"] == pytest.approx(np.mean([r["AMD"] for r in metrics["per_rep"]]))
+    png = out / "trajectories.png"
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+    traj = np.load(out / "trajectory.npz")
+    assert traj["pos_ne_m"].shape[1:] == (6, 2)
+
+
+def test_cli_reports_a_bad_mission_in_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\norigin: {lat_deg: 95, lon_deg: 8}\n")
+    assert sitl_main(["batch", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert "bad.yaml:2: origin.lat_deg" in err and "Traceback" not in err
+
+
+def test_cli_refuses_n_for_a_multi_formation_mission(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    path = tmp_path / "two.yaml"
+    import yaml
+
+    path.write_text(yaml.safe_dump(mission().model_dump(mode="json")))
+    assert sitl_main(["batch", str(path), "--n", "5"]) == 1
+    assert "exactly one formation" in capsys.readouterr().err
