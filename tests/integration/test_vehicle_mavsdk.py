@@ -13,7 +13,7 @@ import math
 import subprocess
 import sys
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Iterator
+from collections.abc import AsyncGenerator, Awaitable, Callable, Iterator
 from typing import Any, TypeVar
 
 import pytest
@@ -49,7 +49,7 @@ def vehicles() -> Iterator[subprocess.Popen[str]]:
             proc.communicate(timeout=10)
 
 
-async def _first(gen: AsyncIterator[T], predicate: Callable[[T], bool], timeout_s: float) -> T:
+async def _first(gen: AsyncGenerator[T, None], predicate: Callable[[T], bool], timeout_s: float) -> T:
     """The first item of a telemetry stream that satisfies ``predicate``, within ``timeout_s``."""
 
     async def _scan() -> T:
