@@ -478,3 +478,38 @@ def test_cli_registers_vehicles_subcommand() -> None:
     assert args.count == 3 and args.home == LocalFrame(47.0, 8.0, 400.0) and callable(args.func)
     with pytest.raises(SystemExit):
         build_parser().parse_args(["vehicles", "--home", "nonsense"])
+
+
+def test_host_runs_on_the_wall_clock_and_stops() -> None:
+    """run() and run_async() tick at rate_hz without busy waiting and end when told to."""
+    import asyncio
+    import threading
+    import time
+
+    base = 25750
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as listener:
+        listener.bind(("127.0.0.1", base))
+        listener.settimeout(0.0)
+        with VehicleHost.create(1, "px4", frame=FRAME, base_port=base, gcs_port=None,
+                                config=VehicleConfig(rate_hz=20.0)) as host:
+            t0 = time.process_time()
+            start = time.monotonic()
+            host.run(threading.Event(), duration_s=0.5)
+            assert 0.45 < time.monotonic() - start < 1.5
+            assert time.process_time() - t0 < 0.4  # asleep most of the time
+
+            async def _async_run() -> None:
+                stop = asyncio.Event()
+                asyncio.get_running_loop().call_later(0.3, stop.set)
+                await asyncio.wait_for(host.run_async(stop), 5.0)
+
+            asyncio.run(_async_run())
+        parser = mavlink2.MAVLink(None)
+        gpi = 0
+        while True:
+            try:
+                data = listener.recv(65535)
+            except BlockingIOError:
+                break
+            gpi += sum(m.get_type() == "GLOBAL_POSITION_INT" for m in parser.parse_buffer(data) or [])
+        assert 10 <= gpi <= 20  # 20 Hz for 0.5 s + 0.3 s, give or take a tick
