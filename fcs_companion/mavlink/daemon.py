@@ -228,6 +228,8 @@ class Daemon:
         self._stale = False
         self._mode_next_s = -math.inf
         self._interval_next_s = -math.inf
+        self._interval_acked = False
+        self._interval_tries = 0
         self.end_action = self._formation_end_action()
         self._handed_off = False
         self._end_tries = 0
@@ -417,6 +419,7 @@ class Daemon:
                 return
             log.info("autopilot detected: %s (controlled mode %s)", self.strategy.name,
                      self.strategy.mode_name)
+            self._request_interval(self.now())
         elif int(msg.autopilot) != self.strategy.autopilot_id:
             self.counters["autopilot_rejected"] += 1
             return
@@ -480,6 +483,8 @@ class Daemon:
         cmd, result = int(msg.command), int(msg.result)
         ok = result == mavlink.MAV_RESULT_ACCEPTED
         log.log(logging.INFO if ok else logging.WARNING, "COMMAND_ACK command %d result %d", cmd, result)
+        if cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL and ok:
+            self._interval_acked = True
         if (self.phase == Phase.FINISHED and self._end_command == cmd and not self._handed_off and ok):
             self._handed_off = True
             self._status(f"FCS end action {self.end_action}: accepted")
@@ -535,11 +540,17 @@ class Daemon:
     def _second(self, now: float) -> None:
         self._send_heartbeat()
         self._send_formation()
-        if not self._position_fresh(now) and now >= self._interval_next_s:
+        self._request_interval(now)
+        self.peers.prune(now)
+
+    def _request_interval(self, now: float) -> None:
+        """Ask for GLOBAL_POSITION_INT at the control rate until acknowledged, and whenever it is stale."""
+        unacked = not self._interval_acked and self._interval_tries < 10
+        if (unacked or not self._position_fresh(now)) and now >= self._interval_next_s:
             self.autopilot.send(set_message_interval(self.sysid, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                                                      1.0 / self.dt_s), COMPANION_COMPID)
             self._interval_next_s = now + self.config.retry_s
-        self.peers.prune(now)
+            self._interval_tries += 1
 
     def _update_phase(self, now: float) -> None:
         cfg = self.config

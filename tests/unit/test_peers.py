@@ -1,0 +1,157 @@
+"""The peer table: staleness, dropping, every plausibility reason counted, and no input that raises."""
+
+from __future__ import annotations
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fcs_companion.geodesy import LocalFrame
+from fcs_companion.mavlink.link import Channel, mavlink
+from fcs_companion.mavlink.packets import encode_global_position, formation_message
+from fcs_companion.mavlink.peers import REJECT_REASONS, UNKNOWN_FORMATION, PeerTable
+
+FRAME = LocalFrame(47.397742, 8.545594, 488.0)
+OWN = 1
+
+
+def _table(closed=True, timeout=1.0):
+    return PeerTable(FRAME, OWN, {1: 0, 2: 0, 3: 1, 4: 1}, closed=closed, n_formations=2,
+                     max_speed_mps=20.0, timeout_s=timeout)
+
+
+def _gpi(sysid, tb_ms, pos=(0.0, 0.0), vel=(0.0, 0.0), alt=20.0, compid=1):
+    """A GLOBAL_POSITION_INT as received from ``sysid``."""
+    msg = encode_global_position(FRAME, tb_ms, pos, alt, vel)
+    rx = mavlink.MAVLink(None, 99, 99)
+    return rx.parse_buffer(msg.pack(mavlink.MAVLink(None, sysid, compid)))[0]
+
+
+def test_fresh_then_stale_then_dropped():
+    t = _table()
+    assert t.on_global_position(_gpi(2, 1000, (10.0, 5.0), (1.0, 0.0)), now_s=0.0)
+    fresh = t.fresh(0.5)
+    assert list(fresh.sysid) == [2] and fresh.formation[0] == 0
+    assert abs(fresh.pos_ne_m[0, 0] - 10.0) < 0.02 and fresh.vel_ne_mps[0, 0] == 1.0
+    assert len(t.fresh(1.01)) == 0  # stale: not used by the FCM ...
+    assert 2 in t.entries  # ... but still held
+    t.prune(9.9)
+    assert 2 in t.entries
+    t.prune(10.01)
+    assert 2 not in t.entries and t.dropped == 1
+
+
+def test_every_rejection_reason_is_counted():
+    t = _table()
+    t.on_global_position(_gpi(2, 1000, (0.0, 0.0)), 0.0)
+    bad_lat = _gpi(2, 1100)
+    bad_lat.lat = 1_000_000_000
+    cases = {
+        "bad_field": bad_lat,
+        "jump": _gpi(2, 1200, (500.0, 0.0)),  # 500 m in 0.2 s
+        "unknown_sysid": _gpi(77, 1000),
+        "own_sysid": _gpi(OWN, 1000),
+        "out_of_order": _gpi(2, 900),
+        "duplicate": _gpi(2, 1000),
+        "bad_component": _gpi(3, 1000, compid=191),
+    }
+    for reason, msg in cases.items():
+        before = t.rejected[reason]
+        assert not t.on_global_position(msg, 0.1), reason
+        assert t.rejected[reason] == before + 1, reason
+    assert not t.on_formation(3, 7, 0.1)
+    assert t.rejected["bad_formation"] == 1
+    assert set(REJECT_REASONS) <= set(t.rejected)
+    assert t.accepted == 1  # nothing rejected reached the table
+    assert t.entries[2].state.time_boot_ms == 1000
+
+
+def test_fast_but_physical_move_accepted():
+    t = _table()
+    assert t.on_global_position(_gpi(2, 1000, (0.0, 0.0)), 0.0)
+    assert t.on_global_position(_gpi(2, 1100, (1.9, 0.0)), 0.1)  # 19 m/s < 20 m/s
+    assert t.on_global_position(_gpi(2, 2100, (25.0, 0.0)), 1.1)
+
+
+def test_stale_entry_accepts_a_restart():
+    t = _table()
+    t.on_global_position(_gpi(2, 50_000, (0.0, 0.0)), 0.0)
+    # the peer rebooted (time_boot_ms restarts) and was unheard for longer than the timeout
+    assert t.on_global_position(_gpi(2, 100, (300.0, 0.0)), 2.0)
+    assert t.entries[2].state.time_boot_ms == 100
+
+
+def test_formation_membership_updates_and_pending():
+    t = _table()
+    assert t.on_formation(4, 0, 0.0)  # before its position: remembered
+    t.on_global_position(_gpi(4, 10), 0.1)
+    assert t.entries[4].formation == 0
+    t.on_global_position(_gpi(3, 10), 0.1)
+    assert t.entries[3].formation == 1  # from the mission until told otherwise
+    assert t.on_formation(3, 0, 0.2)
+    assert t.fresh(0.3).formation.tolist() == [0, 0]
+
+
+def test_open_swarm_accepts_strangers_with_unknown_formation():
+    t = _table(closed=False)
+    assert t.on_global_position(_gpi(77, 10), 0.0)
+    assert t.entries[77].formation == UNKNOWN_FORMATION
+    assert not t.on_global_position(_gpi(OWN, 10), 0.0)
+
+
+def test_timeout_must_be_positive():
+    with pytest.raises(ValueError):
+        PeerTable(FRAME, 1, {}, closed=False, n_formations=1, max_speed_mps=10.0, timeout_s=0.0)
+
+
+_i32 = st.integers(-(2**31), 2**31 - 1)
+_i16 = st.integers(-(2**15), 2**15 - 1)
+
+
+@settings(max_examples=200, deadline=None)
+@given(sysid=st.integers(0, 255), compid=st.integers(0, 255), tb=st.integers(0, 2**32 - 1), lat=_i32,
+       lon=_i32, alt=_i32, rel=_i32, vx=_i16, vy=_i16, vz=_i16, now=st.floats(0, 1e6))
+def test_hostile_fields_never_raise(sysid, compid, tb, lat, lon, alt, rel, vx, vy, vz, now):
+    t = _table(closed=False)
+    msg = mavlink.MAVLink_global_position_int_message(tb, lat, lon, alt, rel, vx, vy, vz, 0)
+    buf = msg.pack(mavlink.MAVLink(None, sysid, compid))
+    parsed = mavlink.MAVLink(None, 1, 1).parse_buffer(buf)[0]
+    ok = t.on_global_position(parsed, now)
+    assert ok == (len(t.entries) == 1)
+    if ok:
+        e = next(iter(t.entries.values()))
+        assert all(abs(v) < 2e6 for v in e.state.pos_ne_m)
+
+
+class _NullLink:
+    name = "null"
+
+    def fileno(self):
+        return None
+
+    def read(self):
+        return []
+
+    def write(self, data):
+        pass
+
+    def wakeup_at(self):
+        return None
+
+    def close(self):
+        pass
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.binary(max_size=400), prefix=st.booleans())
+def test_random_bytes_through_decoder_into_table_never_raise(data, prefix):
+    t = _table()
+    ch = Channel(_NullLink(), OWN, 191)
+    good = _gpi(2, 1000).pack(mavlink.MAVLink(None, 2, 1)) + formation_message(5, 1).pack(
+        mavlink.MAVLink(None, 3, 191))
+    for msg in ch.parse((data + good) if prefix else (good + data)):
+        if msg.get_type() == "GLOBAL_POSITION_INT":
+            t.on_global_position(msg, 0.0)
+        elif msg.get_type() == "NAMED_VALUE_INT":
+            t.on_formation(msg.get_srcSystem(), int(msg.value), 0.0)
+    assert sum(t.rejected.values()) + t.accepted >= 0
