@@ -305,8 +305,12 @@ class Personality(ABC):
         """Maximum climb rate [m/s] from the parameters."""
 
     @abstractmethod
-    def limit_params(self, vmax_mps: float, amax_mps2: float, takeoff_alt_m: float) -> dict[str, float]:
-        """Parameter values that encode a vehicle's Vmax, Amax and takeoff altitude."""
+    def limit_params(self, vmax_mps: float, amax_mps2: float) -> dict[str, float]:
+        """Parameter values that encode a vehicle's Vmax and Amax."""
+
+    @abstractmethod
+    def takeoff_params(self, takeoff_alt_m: float) -> dict[str, float]:
+        """Parameter values that encode the default takeoff altitude [m above home]."""
 
     def auto_disarm_delay_s(self, params: dict[str, float]) -> float:
         """Seconds on the ground after landing before the vehicle disarms itself."""
@@ -442,8 +446,11 @@ class Px4(Personality):
     def climb_limit_mps(self, params: dict[str, float]) -> float:
         return params["MPC_Z_VEL_MAX_UP"]
 
-    def limit_params(self, vmax_mps: float, amax_mps2: float, takeoff_alt_m: float) -> dict[str, float]:
-        return {"MPC_XY_VEL_MAX": vmax_mps, "MPC_ACC_HOR_MAX": amax_mps2, "MIS_TAKEOFF_ALT": takeoff_alt_m}
+    def limit_params(self, vmax_mps: float, amax_mps2: float) -> dict[str, float]:
+        return {"MPC_XY_VEL_MAX": vmax_mps, "MPC_ACC_HOR_MAX": amax_mps2}
+
+    def takeoff_params(self, takeoff_alt_m: float) -> dict[str, float]:
+        return {"MIS_TAKEOFF_ALT": takeoff_alt_m}
 
     def auto_disarm_delay_s(self, params: dict[str, float]) -> float:
         return params["COM_DISARM_LAND"]
@@ -570,9 +577,11 @@ class ArduPilotCopter(Personality):
     def climb_limit_mps(self, params: dict[str, float]) -> float:
         return params["PILOT_SPEED_UP"] / 100.0
 
-    def limit_params(self, vmax_mps: float, amax_mps2: float, takeoff_alt_m: float) -> dict[str, float]:
-        return {"WPNAV_SPEED": vmax_mps * 100.0, "WPNAV_ACCEL": amax_mps2 * 100.0,
-                "PILOT_TKOFF_ALT": takeoff_alt_m * 100.0}
+    def limit_params(self, vmax_mps: float, amax_mps2: float) -> dict[str, float]:
+        return {"WPNAV_SPEED": vmax_mps * 100.0, "WPNAV_ACCEL": amax_mps2 * 100.0}
+
+    def takeoff_params(self, takeoff_alt_m: float) -> dict[str, float]:
+        return {"PILOT_TKOFF_ALT": takeoff_alt_m * 100.0}
 
     def auto_disarm_delay_s(self, params: dict[str, float]) -> float:
         return 1.0

@@ -311,8 +311,8 @@ class EmulatedVehicle:
         self._specs: dict[str, ParamSpec] = {p.name: p for p in personality.param_specs}
         self._param_order = [p.name for p in personality.param_specs]
         self.params: dict[str, float] = personality.default_params()
-        self.params.update(personality.limit_params(self.config.vmax_mps, self.config.amax_mps2,
-                                                    self.config.takeoff_alt_m))
+        self.params.update(personality.limit_params(self.config.vmax_mps, self.config.amax_mps2))
+        self.params.update(personality.takeoff_params(self.config.takeoff_alt_m))
         self.params[personality.sysid_param] = float(sysid)
         for name, value in self.params.items():
             spec = self._specs[name]
@@ -538,6 +538,7 @@ class EmulatedVehicle:
         self.stats.commands += 1
         handler = self._COMMANDS.get(command)
         result = MAV_RESULT_UNSUPPORTED if handler is None else handler(self, p)
+        self._log.debug("command %d %s from %d/%d -> result %d", command, p, src_sys, src_comp, result)
         self._ack(command, result, src_sys, src_comp)
         # Messages a command asks for go out after its ACK, as PX4 does.
         if result == MAV_RESULT_ACCEPTED and command in (MAV_CMD_REQUEST_MESSAGE,
@@ -647,6 +648,15 @@ class EmulatedVehicle:
         if mode != self.mode:
             self._set_mode(mode)
         return MAV_RESULT_ACCEPTED
+
+    def set_limits(self, vmax_mps: float, amax_mps2: float) -> None:
+        """Change Vmax/Amax in flight (through the firmware's parameters, as a PARAM_SET would)."""
+        new = self.personality.limit_params(vmax_mps, amax_mps2)
+        for name, value in new.items():
+            spec = self._specs[name]
+            if not (math.isfinite(value) and spec.minimum <= value <= spec.maximum):
+                raise ParameterError(name, value, f"{spec.minimum}..{spec.maximum}")
+        self.params.update(new)
 
     def set_mode(self, mode: str) -> None:
         """Put the vehicle in ``mode`` without any check (operator/orchestrator override)."""

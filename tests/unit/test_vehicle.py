@@ -177,8 +177,9 @@ def test_param_encodings() -> None:
     assert wire != 1.0 and px4.decode_param(spec, wire) == 1  # bytewise
     spec = next(p for p in ap.param_specs if p.name == "FRAME_CLASS")
     assert ap.encode_param(spec, 1) == 1.0  # C cast
-    assert px4.speed_limit_mps(px4.limit_params(7.0, 3.0, 5.0) | px4.default_params()) == 12.0
-    assert ap.speed_limit_mps(ap.default_params() | ap.limit_params(7.0, 3.0, 5.0)) == 7.0
+    assert px4.speed_limit_mps(px4.limit_params(7.0, 3.0) | px4.default_params()) == 12.0
+    assert ap.speed_limit_mps(ap.default_params() | ap.limit_params(7.0, 3.0)) == 7.0
+    assert ap.takeoff_params(5.0) == {"PILOT_TKOFF_ALT": 500.0}
     with pytest.raises(ValueError, match="unknown personality"):
         personality_by_name("inav")
 
@@ -421,6 +422,11 @@ def test_config_and_spawn_validation() -> None:
         EmulatedVehicle(0, Px4(), FRAME)
     with pytest.raises(ParameterError):
         EmulatedVehicle(1, Px4(), FRAME, config=VehicleConfig(vmax_mps=99.0))  # MPC_XY_VEL_MAX <= 30
+    v = EmulatedVehicle(1, ArduPilotCopter(), FRAME)
+    v.set_limits(7.5, 3.0)
+    assert (v.vmax_mps, v.amax_mps2, v.params["WPNAV_SPEED"]) == (7.5, 3.0, 750.0)
+    with pytest.raises(ParameterError):
+        v.set_limits(math.inf, 3.0)
 
 
 def test_host_over_loopback_sockets() -> None:
