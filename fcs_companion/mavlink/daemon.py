@@ -441,8 +441,7 @@ class Daemon:
                 self._status(f"FCS end action {self.end_action}: autopilot took over")
             else:
                 # Someone else (pilot, ground station, failsafe) took the vehicle: stop at once.
-                self._set_phase(Phase.OVERRIDDEN,
-                                f"mode changed to {self.strategy.describe_mode(base, custom)} by another")
+                self._set_phase(Phase.OVERRIDDEN, f"mode now {self.strategy.describe_mode(base, custom)}")
         self._update_phase(now)
 
     def _on_own_position(self, msg: Any) -> None:
@@ -563,7 +562,7 @@ class Daemon:
             return
         if phase == Phase.WAIT_AUTOPILOT:
             if hb_fresh and self._position_fresh(now) and self.strategy is not None:
-                self._set_phase(Phase.PRESTREAM, "autopilot and position ok, streaming hold setpoints")
+                self._set_phase(Phase.PRESTREAM, "autopilot and position ok")
             return
         if phase == Phase.PRESTREAM:
             if now - self.phase_since_s >= cfg.prestream_s:

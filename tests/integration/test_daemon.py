@@ -1,0 +1,455 @@
+"""The real ``fcs-companion`` process against a fake autopilot (pymavlink over loopback UDP),
+and against the harness's emulated vehicle.
+
+Each test uses its own ports (34000+) on 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["MAVLINK20"] = "1"
+
+import contextlib
+import itertools
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from fcs_companion.geodesy import LocalFrame
+from fcs_companion.mavlink.packets import encode_global_position
+
+pytestmark = [pytest.mark.integration]
+
+FRAME = LocalFrame(47.397742, 8.545594, 488.0)
+LOOPBACK = "127.0.0.1"
+PX4_POSCTL, PX4_OFFBOARD, APM_LOITER, APM_GUIDED = 3 << 16, 6 << 16, 5, 4
+
+MISSION = """
+version: 1
+name: itest
+origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
+rate_hz: 10
+guide_paths:
+  - {name: north, points_ne_m: [[0, 0], [600, 0]]}
+formations:
+  - {name: alpha, altitude_m: 20, guide_path: north, end_action: hold,
+     vehicles: {sysids: [1, 2, 3], vmax_mps: 8, amax_mps2: 5}}
+"""
+
+
+@pytest.fixture
+def mission_file(tmp_path: Path) -> Path:
+    p = tmp_path / "mission.yaml"
+    p.write_text(MISSION)
+    return p
+
+
+def _companion(mission: Path, ap_port: int, swarm_port: int, *extra: str) -> subprocess.Popen[str]:
+    cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission), "--sysid", "1",
+           "--autopilot", f"udpin:{LOOPBACK}:{ap_port}", "--swarm", f"udpout:{LOOPBACK}:{swarm_port}",
+           "--log-format", "json", *extra]
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _stop(proc: subprocess.Popen[str], timeout: float = 10.0) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        _, err = proc.communicate()
+        raise AssertionError(f"companion did not stop on SIGTERM:\n{err[-3000:]}") from None
+    return proc.returncode, err
+
+
+@dataclass
+class Received:
+    t: float
+    msg: Any
+
+
+@dataclass
+class FakeAutopilot:
+    """A minimal autopilot: HEARTBEAT, GLOBAL_POSITION_INT, COMMAND_ACK; accepts DO_SET_MODE if told to."""
+
+    companion_port: int
+    autopilot: int = mavlink.MAV_AUTOPILOT_PX4
+    custom_mode: int = PX4_POSCTL
+    accept_mode: bool = True
+    send_heartbeat: bool = True
+    send_position: bool = True
+    pos_ne_m: tuple[float, float] = (0.0, 0.0)
+    rate_hz: float = 10.0
+    received: list[Received] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((LOOPBACK, 0))
+        self.sock.settimeout(0.02)
+        self.mav = mavlink.MAVLink(None, 1, 1)
+        self.parser = mavlink.MAVLink(None, 255, 0)
+        self.parser.robust_parsing = True
+        self.lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._t0 = time.monotonic()
+
+    def start(self) -> FakeAutopilot:
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self.sock.close()
+
+    def send(self, msg: Any) -> None:
+        self.send_raw(msg.pack(self.mav))
+
+    def send_raw(self, data: bytes) -> None:
+        with contextlib.suppress(OSError):
+            self.sock.sendto(data, (LOOPBACK, self.companion_port))
+
+    def _run(self) -> None:
+        next_tick = time.monotonic()
+        k = 0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now >= next_tick:
+                next_tick += 1.0 / self.rate_hz
+                tb = round((now - self._t0) * 1000)
+                if self.send_heartbeat and k % 2 == 0:
+                    self.send(mavlink.MAVLink_heartbeat_message(2, self.autopilot, 1 | 128, self.custom_mode,
+                                                                4, 3))
+                if self.send_position:
+                    self.send(encode_global_position(FRAME, tb, self.pos_ne_m, 20.0, (0.0, 0.0)))
+                k += 1
+            try:
+                data = self.sock.recv(65535)
+            except (TimeoutError, BlockingIOError):
+                continue
+            except OSError:
+                continue
+            for m in self.parser.parse_buffer(data) or []:
+                if m.get_type() == "BAD_DATA":
+                    continue
+                with self.lock:
+                    self.received.append(Received(time.monotonic(), m))
+                if m.get_type() == "COMMAND_LONG":
+                    ok = True
+                    if m.command == mavlink.MAV_CMD_DO_SET_MODE:
+                        ok = self.accept_mode
+                        if ok:
+                            p2 = int(m.param2)
+                            self.custom_mode = p2 << 16 if self.autopilot == 12 else p2
+                    self.send(mavlink.MAVLink_command_ack_message(
+                        m.command, mavlink.MAV_RESULT_ACCEPTED if ok else mavlink.MAV_RESULT_DENIED))
+
+    def of_type(self, mtype: str, since: float = 0.0) -> list[Received]:
+        with self.lock:
+            return [r for r in self.received if r.msg.get_type() == mtype and r.t >= since]
+
+    def wait_for(self, pred: Any, timeout: float, what: str) -> Received:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self.lock:
+                for r in self.received:
+                    if pred(r.msg):
+                        return r
+            time.sleep(0.02)
+        raise AssertionError(f"timed out waiting for {what}")
+
+    def statustexts(self) -> list[str]:
+        return [r.msg.text for r in self.of_type("STATUSTEXT")]
+
+
+class SwarmSink:
+    """The network emulator's side of the companion's ``udpout`` swarm link."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind((LOOPBACK, port))
+        self.sock.settimeout(0.05)
+        self.parser = mavlink.MAVLink(None, 255, 0)
+        self.parser.robust_parsing = True
+        self.peer_addr: tuple[str, int] | None = None
+
+    def read(self, duration: float) -> list[Any]:
+        out: list[Any] = []
+        deadline = time.monotonic() + duration
+        while time.monotonic() < deadline:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (TimeoutError, BlockingIOError):
+                continue
+            self.peer_addr = addr
+            out.extend(m for m in self.parser.parse_buffer(data) or [] if m.get_type() != "BAD_DATA")
+        return out
+
+    def send_raw(self, data: bytes) -> None:
+        if self.peer_addr is not None:
+            self.sock.sendto(data, self.peer_addr)
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def _engaged(ap: FakeAutopilot, timeout: float = 10.0) -> None:
+    ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "NAVIGATE" in m.text, timeout, "NAVIGATE")
+
+
+@pytest.mark.timeout(60)
+def test_px4_sequence_rate_and_foreign_mode_change(mission_file: Path) -> None:
+    ap = FakeAutopilot(34001).start()
+    swarm = SwarmSink(34002)
+    proc = _companion(mission_file, 34001, 34002)
+    try:
+        hb = ap.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191, 15,
+                         "companion HB")
+        assert (hb.msg.type, hb.msg.autopilot, hb.msg.get_srcSystem()) == (18, 8, 1)
+        ap.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 511 and m.param1 == 33
+                    and m.param2 == 100_000, 10, "SET_MESSAGE_INTERVAL")
+        req = ap.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 176, 10, "DO_SET_MODE")
+        assert (req.msg.param1, req.msg.param2) == (1, 6)
+        assert (req.msg.target_system, req.msg.target_component) == (1, 1)
+        sps = ap.of_type("SET_POSITION_TARGET_LOCAL_NED")
+        first = sps[0].t
+        before = [r for r in sps if r.t < req.t]
+        assert req.t - first > 1.0 and len(before) >= 10  # streamed > 1 s before the mode request
+        _engaged(ap)
+        t0 = time.monotonic()
+        time.sleep(2.0)
+        window = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t0)
+        rate = len(window) / 2.0
+        assert 8.0 <= rate <= 12.0, rate
+        assert all(r.msg.type_mask == 0x0D23 and r.msg.coordinate_frame == 1 and r.msg.z == -20.0
+                   and r.msg.target_system == 1 and r.msg.target_component == 1 for r in window)
+        assert window[-1].msg.afx > 0.5  # pulled north along the guide path
+        gaps = [b.t - a.t for a, b in itertools.pairwise(window)]
+        assert max(gaps) < 0.5  # never below 2 Hz
+        relays = [m for m in swarm.read(0.5) if m.get_type() == "GLOBAL_POSITION_INT"]
+        assert relays and all(m.get_srcSystem() == 1 and m.get_srcComponent() == 1 for m in relays)
+        texts = ap.statustexts()
+        for phase in ("PRESTREAM", "ENGAGE", "NAVIGATE"):  # WAIT went out before udpin had a peer
+            assert any(phase in t for t in texts), (phase, texts)
+        # a ground station switches the vehicle to POSCTL: the companion stops at once, for good
+        ap.custom_mode = PX4_POSCTL
+        ap.accept_mode = False
+        t_switch = time.monotonic()
+        ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "OVERRIDDEN" in m.text, 3, "OVERRIDDEN")
+        time.sleep(3.0)
+        late = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t_switch + 0.6)
+        assert late == [], f"{len(late)} setpoints after the override"
+        assert [r for r in ap.of_type("COMMAND_LONG", since=t_switch) if r.msg.command == 176] == []
+        code, err = _stop(proc)
+        assert code == 0 and "Traceback" not in err
+        assert '"sysid": 1' in err  # every JSON record carries the vehicle's sysid
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        ap.close()
+        swarm.close()
+
+
+@pytest.mark.timeout(60)
+def test_ardupilot_mask_stale_position_hold_and_heartbeat_loss(mission_file: Path) -> None:
+    ap = FakeAutopilot(34011, autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode=APM_LOITER).start()
+    swarm = SwarmSink(34012)
+    proc = _companion(mission_file, 34011, 34012)
+    try:
+        req = ap.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 176, 15, "DO_SET_MODE")
+        assert (req.msg.param1, req.msg.param2) == (1, 4)
+        _engaged(ap)
+        time.sleep(0.5)
+        assert all(r.msg.type_mask == 0x0C3F for r in ap.of_type("SET_POSITION_TARGET_LOCAL_NED"))
+        # own position goes stale: hold setpoints keep streaming (brake and hover)
+        ap.send_position = False
+        t_stale = time.monotonic()
+        ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "stale" in m.text, 4, "stale STATUSTEXT")
+        time.sleep(1.0)
+        held = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t_stale + 1.5)
+        assert len(held) >= 5 and all(abs(r.msg.afx) < 1e-3 and abs(r.msg.vx) < 1e-3 for r in held[-3:])
+        ap.send_position = True
+        ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "back" in m.text, 4, "position back")
+        # the autopilot's heartbeat stops: stop commanding
+        ap.send_heartbeat = False
+        ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "LOST" in m.text, 6, "LOST")
+        t_lost = time.monotonic()
+        time.sleep(1.5)
+        assert ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t_lost + 0.3) == []
+        code, err = _stop(proc)
+        assert code == 0, err[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        ap.close()
+        swarm.close()
+
+
+@pytest.mark.timeout(60)
+def test_param_refusal_garbage_and_sigterm(mission_file: Path) -> None:
+    ap = FakeAutopilot(34021).start()
+    swarm = SwarmSink(34022)
+    proc = _companion(mission_file, 34021, 34022)
+    try:
+        ap.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191, 15, "companion HB")
+        gcs = mavlink.MAVLink(None, 255, 190)
+        ap.send_raw(mavlink.MAVLink_param_set_message(1, 191, b"FCS_RS", -5.0, 9).pack(gcs))
+        pv = ap.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FCS_RS", 5, "PARAM_VALUE")
+        assert pv.msg.param_value == 50.0 and pv.msg.param_count == 14
+        ap.send_raw(mavlink.MAVLink_param_set_message(1, 191, b"FCS_VMAX", 7.5, 9).pack(gcs))
+        ap.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FCS_VMAX"
+                    and m.param_value == 7.5, 5, "FCS_VMAX accepted")
+        # garbage on both links: random bytes, truncated packets, a wrong sysid, absurd fields
+        swarm.read(0.5)  # learn the companion's swarm address
+        junk = [os.urandom(n) for n in (1, 7, 60, 300, 1000)]
+        peer = mavlink.MAVLink(None, 2, 1)
+        good = encode_global_position(FRAME, 5, (1.0, 1.0), 20.0, (0.0, 0.0)).pack(peer)
+        absurd = mavlink.MAVLink_global_position_int_message(9, 2**31 - 1, -(2**31), 0, 0, 32767, -32768,
+                                                             0, 0)
+        junk += [good[:10], good[:-1], b"\xfd" * 50, absurd.pack(mavlink.MAVLink(None, 2, 1)),
+                 absurd.pack(mavlink.MAVLink(None, 99, 1)), absurd.pack(mavlink.MAVLink(None, 1, 1))]
+        for _ in range(20):
+            for j in junk:
+                ap.send_raw(j)
+                swarm.send_raw(j)
+        time.sleep(1.0)
+        assert proc.poll() is None
+        t = time.monotonic()
+        ap.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191
+                    and time.monotonic() > t, 3, "heartbeat after garbage")
+        code, err = _stop(proc)
+        assert code == 0 and "Traceback" not in err, err[-3000:]
+        assert "stopped (SIGTERM)" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        ap.close()
+        swarm.close()
+
+
+@pytest.mark.timeout(60)
+def test_lockstep_over_udp(mission_file: Path) -> None:
+    """The harness's lock-step protocol: GPI(t) -> relay -> SYSTEM_TIME(t) -> setpoint(t)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((LOOPBACK, 0))
+    sock.settimeout(0.05)
+    swarm = SwarmSink(34032)
+    proc = _companion(mission_file, 34031, 34032, "--lockstep")
+    mav, parser = mavlink.MAVLink(None, 1, 1), mavlink.MAVLink(None, 255, 0)
+    parser.robust_parsing = True
+
+    def send(msg: Any) -> None:
+        sock.sendto(msg.pack(mav), (LOOPBACK, 34031))
+
+    def recv(duration: float) -> list[Any]:
+        out: list[Any] = []
+        deadline = time.monotonic() + duration
+        while time.monotonic() < deadline:
+            try:
+                data = sock.recv(65535)
+            except (TimeoutError, BlockingIOError):
+                continue
+            out.extend(m for m in parser.parse_buffer(data) or [] if m.get_type() != "BAD_DATA")
+        return out
+
+    try:
+        # announce ourselves until the companion's wall-clock heartbeat shows it is up
+        deadline = time.monotonic() + 15
+        up = False
+        while not up and time.monotonic() < deadline:
+            send(mavlink.MAVLink_heartbeat_message(2, 12, 129, PX4_POSCTL, 4, 3))
+            up = any(m.get_type() == "HEARTBEAT" for m in recv(0.3))
+        assert up
+        setpoints = []
+        for tick in range(1, 31):
+            tb = tick * 100
+            send(mavlink.MAVLink_heartbeat_message(2, 12, 129, PX4_POSCTL, 4, 3))
+            send(encode_global_position(FRAME, tb, (0.0, 0.0), 20.0, (0.0, 0.0)))
+            relays = [m for m in swarm.read(0.3) if m.get_type() == "GLOBAL_POSITION_INT"]
+            assert relays and relays[-1].time_boot_ms == tb  # relayed on receipt, before SYSTEM_TIME
+            send(mavlink.MAVLink_system_time_message(0, tb))
+            got = [m for m in recv(0.3) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+            setpoints.extend(got)
+            if tick > 1:  # the first tick only moves WAIT -> PRESTREAM
+                assert got and got[-1].time_boot_ms == tb
+        assert len(setpoints) >= 25
+        code, err = _stop(proc)
+        assert code == 0, err[-2000:]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        sock.close()
+        swarm.close()
+
+
+@pytest.mark.timeout(60)
+def test_cli_errors_are_one_line(mission_file: Path, tmp_path: Path) -> None:
+    base = [sys.executable, "-m", "fcs_companion.mavlink.cli"]
+    ok = ["--autopilot", "udpin:127.0.0.1:34041", "--swarm", "udpout:127.0.0.1:34042"]
+    bad_mission = tmp_path / "bad.yaml"
+    bad_mission.write_text("version: 1\nname: x\norigin: {lat_deg: 100, lon_deg: 0}\n")
+    cases = [
+        (["--mission", str(mission_file), "--sysid", "0", *ok], 2),
+        (["--mission", str(mission_file), *ok], 2),
+        (["--mission", str(mission_file), "--sysid", "1", "--autopilot", "udpin:x", "--swarm", "y"], 1),
+        (["--mission", str(mission_file), "--sysid", "9", *ok], 1),
+        (["--mission", str(bad_mission), "--sysid", "1", *ok], 1),
+        (["--mission", str(tmp_path / "missing.yaml"), "--sysid", "1", *ok], 1),
+        (["--mission", str(mission_file), "--sysid", "1", "--signing-key", str(tmp_path / "nokey"), *ok], 1),
+    ]
+    for args, code in cases:
+        r = subprocess.run(base + args, capture_output=True, text=True, timeout=30)
+        assert r.returncode == code, (args, r.returncode, r.stderr)
+        assert "Traceback" not in r.stderr, r.stderr
+        lines = [ln for ln in r.stderr.splitlines() if ln.startswith("fcs-companion")]
+        assert lines, r.stderr
+
+
+@pytest.mark.timeout(90)
+def test_flies_the_emulated_px4_vehicle(mission_file: Path) -> None:
+    """The companion against the harness's emulated PX4 (sitl_harness.vehicle), on the wall clock."""
+    vehicle = pytest.importorskip("sitl_harness.vehicle")
+    host = vehicle.VehicleHost.create(
+        1, "px4", frame=FRAME, config=vehicle.VehicleConfig(vmax_mps=8.0, amax_mps2=5.0),
+        spawns=[vehicle.SpawnState(airborne=True, alt_m=20.0)], base_port=34051, gcs_port=None)
+    stop = threading.Event()
+    thread = threading.Thread(target=host.run, args=(stop,), daemon=True)
+    swarm = SwarmSink(34052)
+    proc = _companion(mission_file, 34051, 34052)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 30
+        state = host.states()[0]
+        while time.monotonic() < deadline:
+            state = host.states()[0]
+            if state.mode == "OFFBOARD" and state.pos_ne_m[0] > 10.0:
+                break
+            time.sleep(0.2)
+        assert state.mode == "OFFBOARD", state
+        assert state.pos_ne_m[0] > 10.0 and abs(state.alt_m - 20.0) < 2.0, state
+        code, err = _stop(proc)
+        assert code == 0, err[-2000:]
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        host.close()
+        swarm.close()
