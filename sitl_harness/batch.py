@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion import __version__
-from fcs_companion.core import FcsParams, compute_accelerations, plant_step
+from fcs_companion.core import FcsParams, compute_accelerations, plant_step, velocity_disturbance
 from fcs_companion.mission import ResolvedMission, load_mission, resolve, with_count
 from fcs_companion.mission.model import Mission, MissionEvent
 from fcs_companion.mission.resolve import draw_limit, limit_rng
@@ -247,13 +247,9 @@ class BatchEngine:
         return accel, escaped
 
     def _disturbance(self) -> FloatArray | None:
-        """Experiment 5: uniform velocity noise, magnitude up to ``disturbance * Vmax``, any direction."""
+        """Experiment 5's velocity noise (the core's one definition), or None when off."""
         frac = self.mission.sim.disturbance
-        if frac <= 0:
-            return None
-        mag = self.noise_rng.uniform(0.0, 1.0, self.n) * frac * self.vmax
-        ang = self.noise_rng.uniform(0.0, 2.0 * np.pi, self.n)
-        return np.stack([mag * np.cos(ang), mag * np.sin(ang)], axis=1)
+        return velocity_disturbance(self.noise_rng, self.vmax, frac) if frac > 0 else None
 
     def step(self) -> None:
         """One control tick: events, triggers, FCM on previous states, plant step, metrics."""

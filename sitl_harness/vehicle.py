@@ -46,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
-from fcs_companion.core.plant import hold_accelerations, plant_step, saturate
+from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 from fcs_companion.errors import ParameterError
 from fcs_companion.geodesy import LocalFrame, encode_gpi
 from sitl_harness.personalities import (
@@ -165,8 +165,9 @@ class VehicleConfig:
         amax_mps2: horizontal acceleration limit Amax [m/s^2] (MPC_ACC_HOR_MAX / WPNAV_ACCEL).
         takeoff_alt_m: default takeoff altitude [m above home] (MIS_TAKEOFF_ALT / PILOT_TKOFF_ALT).
         rate_hz: control and default telemetry rate [Hz].
-        disturbance: per-tick velocity disturbance, each north/east component uniform in
-            ±disturbance·Vmax (Experiment 5), added to the flown velocity [fraction of Vmax].
+        disturbance: per-tick velocity disturbance, uniform over the disc of radius
+            disturbance·Vmax (Experiment 5, :func:`velocity_disturbance`), added to the flown
+            velocity [fraction of Vmax].
         gps_pos_noise_m: standard deviation of the reported position's Gaussian noise [m].
         gps_vel_noise_mps: standard deviation of the reported velocity's Gaussian noise [m/s].
         vz_max_mps: vertical speed limit [m/s].
@@ -702,7 +703,7 @@ class EmulatedVehicle:
         now = self._clock()
         self.time_s = now
         # Draw every tick whatever the state, so the random streams do not depend on it.
-        disturbance = self._rng_disturbance.uniform(-1.0, 1.0, 2) * self.config.disturbance * self.vmax_mps
+        disturbance = velocity_disturbance(self._rng_disturbance, self.vmax_mps, self.config.disturbance)[0]
         noise_pos = self._rng_noise.normal(0.0, 1.0, 3) * self.config.gps_pos_noise_m
         noise_vel = self._rng_noise.normal(0.0, 1.0, 3) * self.config.gps_vel_noise_mps
 

@@ -11,7 +11,7 @@ Public contract (stable; the daemon, the batch engine and outside checks call it
 from fcs_companion.core.fcm import compute_accelerations, unit
 from fcs_companion.core.guide_path import GuidePath
 from fcs_companion.core.params import FcsParams
-from fcs_companion.core.plant import hold_accelerations, plant_step, saturate
+from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 
 __all__ = [
     "FcsParams",
@@ -21,4 +21,5 @@ __all__ = [
     "plant_step",
     "saturate",
     "unit",
+    "velocity_disturbance",
 ]

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["hold_accelerations", "plant_step", "saturate"]
+__all__ = ["hold_accelerations", "plant_step", "saturate", "velocity_disturbance"]
 
 FloatArray = NDArray[np.float64]
 
@@ -67,3 +67,18 @@ def hold_accelerations(vel_ne_mps: ArrayLike, amax_mps2: ArrayLike, dt_s: float)
     """
     vel = np.asarray(vel_ne_mps, dtype=np.float64)
     return saturate(-vel / dt_s, amax_mps2)
+
+
+def velocity_disturbance(rng: np.random.Generator, vmax_mps: ArrayLike, fraction: float) -> FloatArray:
+    """Experiment 5's disturbance: one velocity kick per vehicle, uniform over the disc
+    of radius ``fraction * Vmax_i`` (so its largest magnitude is the stated maximum).
+
+    Draws exactly two uniforms per vehicle, in row order, whatever ``fraction`` is,
+    so a run's random stream does not depend on the disturbance level.
+    Returns shape (N, 2) [m/s; north-east].
+    """
+    vmax = np.atleast_1d(np.asarray(vmax_mps, dtype=np.float64))
+    u = rng.uniform(0.0, 1.0, (len(vmax), 2))
+    radius = fraction * vmax * np.sqrt(u[:, 0])
+    angle = 2.0 * np.pi * u[:, 1]
+    return np.stack([radius * np.cos(angle), radius * np.sin(angle)], axis=1)
