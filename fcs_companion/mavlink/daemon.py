@@ -734,6 +734,10 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
         daemon: the daemon (its channels' links provide the descriptors).
         should_stop: checked after every wake-up.
         wake_fd: a readable descriptor that wakes the loop (a signal handler's self-pipe).
+
+    A :class:`~fcs_companion.mavlink.link.FaultyLink` used here must take its
+    time from ``time.monotonic`` (its default): its ``wakeup_at`` is compared
+    with the machine's clock to bound the select timeout.
     """
     sel = selectors.DefaultSelector()
     registered: dict[str, int] = {}
