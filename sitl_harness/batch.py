@@ -264,7 +264,7 @@ class BatchEngine:
         if self.finished.any() and not np.isfinite(self.first_finish_s):
             self.first_finish_s = self.t
         accel, escaped = self._accelerations(obs_pos, obs_vel, target)
-        accel = self.obs.command(accel)
+        accel = self.obs.command(accel, self.amax)
         noise = self._disturbance()
         prev_vel = self.vel
         new_pos, new_vel = plant_step(self.pos, self.vel, accel, self.vmax, self.dt, noise)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
+from fcs_companion.core import saturate
 from fcs_companion.geodesy import LocalFrame, decode_gpi, encode_gpi
 
 __all__ = ["ExactObservation", "Observation", "WireObservation"]
@@ -27,7 +28,7 @@ class Observation:
         """The (pos, vel) the FCM computes with."""
         raise NotImplementedError
 
-    def command(self, accel_ne_mps2: FloatArray) -> FloatArray:
+    def command(self, accel_ne_mps2: FloatArray, amax_mps2: FloatArray) -> FloatArray:
         """The acceleration the plant receives."""
         raise NotImplementedError
 
@@ -39,7 +40,7 @@ class ExactObservation(Observation):
                 altitude_m: FloatArray) -> tuple[FloatArray, FloatArray]:
         return pos_ne_m, vel_ne_mps
 
-    def command(self, accel_ne_mps2: FloatArray) -> FloatArray:
+    def command(self, accel_ne_mps2: FloatArray, amax_mps2: FloatArray) -> FloatArray:
         return accel_ne_mps2
 
 
@@ -57,5 +58,7 @@ class WireObservation(Observation):
         pos, vel = decode_gpi(self.frame, encode_gpi(self.frame, pos_ned, vel_ned))
         return pos[:, :2].copy(), vel[:, :2].copy()
 
-    def command(self, accel_ne_mps2: FloatArray) -> FloatArray:
-        return accel_ne_mps2.astype(np.float32).astype(np.float64)
+    def command(self, accel_ne_mps2: FloatArray, amax_mps2: FloatArray) -> FloatArray:
+        # The float32 fields of SET_POSITION_TARGET_LOCAL_NED, then the autopilot's own
+        # Amax limit (rounding can put a full-Amax escape command a hair above it).
+        return saturate(accel_ne_mps2.astype(np.float32).astype(np.float64), amax_mps2)

@@ -97,6 +97,7 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MSG_ID_SET_MODE = 11
+COMPANION_COMPID = 191  # MAV_COMP_ID_ONBOARD_COMPUTER
 FORCE_MAGIC = 21196  # ARM_DISARM param2: skip checks (force disarm in flight)
 
 MSG_HEARTBEAT = 0
@@ -308,6 +309,10 @@ class EmulatedVehicle:
         self._mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
         self._outbox: list[bytes] = []
         self.stats = VehicleStats()
+        self.companion_phase: int | None = None
+        """custom_mode of the last HEARTBEAT from this vehicle's own companion (its phase)."""
+        self.last_setpoint_boot_ms: int | None = None
+        """time_boot_ms of the last SET_POSITION_TARGET_LOCAL_NED received."""
 
         self._specs: dict[str, ParamSpec] = {p.name: p for p in personality.param_specs}
         self._param_order = [p.name for p in personality.param_specs]
@@ -461,10 +466,17 @@ class EmulatedVehicle:
         if self.personality.acks_set_mode_message:
             self._ack(MSG_ID_SET_MODE, result, msg.get_srcSystem(), msg.get_srcComponent())
 
+    def _on_heartbeat(self, msg: Any) -> None:
+        # Our own companion (same sysid, onboard-computer component) reports its phase in
+        # custom_mode; the swarm orchestrator reads it to know who is navigating or finished.
+        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPANION_COMPID:
+            self.companion_phase = int(msg.custom_mode)
+
     def _on_setpoint(self, msg: Any) -> None:
         if not self._for_me(msg.target_system, msg.target_component):
             return
         self.stats.setpoints += 1
+        self.last_setpoint_boot_ms = int(msg.time_boot_ms)
         now = self._clock()
         cmd = None
         if self.personality.accepts_setpoints_in(self.mode):
@@ -528,6 +540,7 @@ class EmulatedVehicle:
         "COMMAND_INT": _on_command_int,
         "SET_MODE": _on_set_mode,
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,
+        "HEARTBEAT": _on_heartbeat,
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
@@ -695,7 +708,21 @@ class EmulatedVehicle:
         self._statustext(MAV_SEVERITY_INFO, reason)
         self._emit(MSG_HEARTBEAT)
 
+    def send(self, msg: mavlink2.MAVLink_message) -> None:
+        """Queue any message from this autopilot (sysid, compid 1); the host sends it."""
+        self._send(msg)
+
+    def system_time(self, time_boot_ms: int, time_unix_usec: int = 0) -> mavlink2.MAVLink_message:
+        """A SYSTEM_TIME message (the lock-step harness's tick to the companion)."""
+        return self._mav.system_time_encode(time_unix_usec, time_boot_ms)
+
     # ------------------------------------------------------------------ time
+    def publish(self, dt_s: float) -> None:
+        """Queue the telemetry that is due without moving the vehicle (a frozen start-up tick)."""
+        now = self._clock()
+        self.time_s = now
+        self._emit_due(now, dt_s)
+
     def step(self, dt_s: float) -> None:
         """Advance the vehicle by one tick of ``dt_s`` and queue the telemetry that is due."""
         if not (dt_s > 0.0 and math.isfinite(dt_s)):
@@ -943,6 +970,7 @@ class _Slot:
     vehicle: EmulatedVehicle
     sock: socket.socket
     endpoint: Endpoint
+    index: int
     send_errors: int = 0
     sent: int = 0
     destinations: list[tuple[str, int]] = field(default_factory=list)
@@ -961,6 +989,8 @@ class VehicleHost:
         gcs_port: ground-station port every vehicle also sends to (14550), or None.
         rate_hz: tick rate of :meth:`run` / :meth:`run_async` [Hz].
         clock: wall-clock time source for :meth:`run` (the vehicles keep their own).
+        tap: called with (vehicle index, outgoing?, datagram) for every datagram a
+            vehicle receives or sends (telemetry logs).
 
     Lock-step use (the swarm orchestrator)::
 
@@ -974,7 +1004,9 @@ class VehicleHost:
     """
 
     def __init__(self, vehicles: Sequence[EmulatedVehicle], *, base_port: int = 14540,
-                 gcs_port: int | None = 14550, rate_hz: float = 10.0, clock: Clock = time.monotonic) -> None:
+                 gcs_port: int | None = 14550, rate_hz: float = 10.0, clock: Clock = time.monotonic,
+                 tap: Callable[[int, bool, bytes], None] | None = None) -> None:
+        self._tap = tap
         if not vehicles:
             raise ParameterError("vehicles", len(vehicles), "at least one")
         if not 1 <= base_port <= 65535 - len(vehicles) + 1:
@@ -993,7 +1025,7 @@ class VehicleHost:
                 gcs = (LOOPBACK, gcs_port) if gcs_port else None
                 bound = sock.getsockname()
                 endpoint = Endpoint(vehicle.sysid, (bound[0], int(bound[1])), api, gcs)
-                slot = _Slot(vehicle, sock, endpoint)
+                slot = _Slot(vehicle, sock, endpoint, k)
                 slot.destinations = [api] + ([gcs] if gcs else [])
                 self._slots.append(slot)
         except OSError:
@@ -1004,7 +1036,8 @@ class VehicleHost:
     def create(cls, count: int, personality: str | Personality, *, frame: LocalFrame,
                config: VehicleConfig | None = None, spawns: Sequence[SpawnState] | None = None,
                sysids: Sequence[int] | None = None, seed: int = 0, clock: Clock = time.monotonic,
-               base_port: int = 14540, gcs_port: int | None = 14550) -> VehicleHost:
+               base_port: int = 14540, gcs_port: int | None = 14550,
+               tap: Callable[[int, bool, bytes], None] | None = None) -> VehicleHost:
         """``count`` vehicles of one personality, sysids 1..count unless given, seeded from ``seed``."""
         if count < 1:
             raise ParameterError("count", count, ">= 1")
@@ -1020,7 +1053,8 @@ class VehicleHost:
                             frame, config=cfg, spawn=spawn, rng=np.random.default_rng(ss), clock=clock)
             for sysid, spawn, ss in zip(sysids, spawns, seeds, strict=True)
         ]
-        return cls(vehicles, base_port=base_port, gcs_port=gcs_port, rate_hz=cfg.rate_hz, clock=clock)
+        return cls(vehicles, base_port=base_port, gcs_port=gcs_port, rate_hz=cfg.rate_hz, clock=clock,
+                   tap=tap)
 
     # ------------------------------------------------------------------ access
     @property
@@ -1063,6 +1097,8 @@ class VehicleHost:
             count += 1
             if addr[0] != LOOPBACK:
                 continue
+            if self._tap is not None:
+                self._tap(index, False, data)
             slot.vehicle.handle_datagram(data)
         self._flush(slot)
         return count
@@ -1080,6 +1116,8 @@ class VehicleHost:
 
     def _flush(self, slot: _Slot) -> None:
         for packet in slot.vehicle.drain_outbox():
+            if self._tap is not None:
+                self._tap(slot.index, True, packet)
             for dest in slot.destinations:
                 try:
                     slot.sock.sendto(packet, dest)

@@ -666,24 +666,27 @@ class Daemon:
         path = self._path()
         pos = np.array([self.own.pos_ne_m], dtype=np.float64)
         vel = np.array([self.own.vel_ne_mps], dtype=np.float64)
-        k, laps = path.advance(pos, [self.trigger_index], [self.laps], st.params.trigger_radius_m)
+        k, laps, target = path.update(pos, [self.trigger_index], [self.laps], st.params.trigger_radius_m)
         if int(k[0]) != self.trigger_index:
             log.debug("trigger points consumed: next %d of %d", int(k[0]), path.n_points)
         self.trigger_index, self.laps = int(k[0]), int(laps[0])
         if path.finished(k)[0]:
             return None
-        target = path.target(pos, k)
         peers = self.peers.fresh(now)
         n = len(peers)
         limits = [self._peer_limits.get(int(s), (st.vmax_mps, st.amax_mps2)) for s in peers.sysid]
-        all_pos = np.vstack([pos, peers.pos_ne_m])
-        all_vel = np.vstack([vel, peers.vel_ne_mps])
-        formation = np.concatenate([[st.formation], peers.formation]).astype(np.int64)
-        vmax = np.array([st.vmax_mps] + [lim[0] for lim in limits], dtype=np.float64)
-        amax = np.array([st.amax_mps2] + [lim[1] for lim in limits], dtype=np.float64)
-        targets = np.vstack([target, np.full((n, 2), np.nan)])
+        # Rows in sysid order, as the batch engine keeps them: the FCM then sums every
+        # neighbour in the same order, so this row equals the batch engine's bit for bit.
+        order = np.argsort(np.concatenate([[self.sysid], peers.sysid]), kind="stable")
+        own_row = int(np.flatnonzero(order == 0)[0])
+        all_pos = np.vstack([pos, peers.pos_ne_m])[order]
+        all_vel = np.vstack([vel, peers.vel_ne_mps])[order]
+        formation = np.concatenate([[st.formation], peers.formation]).astype(np.int64)[order]
+        vmax = np.array([st.vmax_mps] + [lim[0] for lim in limits], dtype=np.float64)[order]
+        amax = np.array([st.amax_mps2] + [lim[1] for lim in limits], dtype=np.float64)[order]
+        targets = np.vstack([target, np.full((n, 2), np.nan)])[order]
         accel, escaped = compute_accelerations(all_pos, all_vel, formation, vmax, amax, targets, st.params,
-                                               rows=[0])
+                                               rows=[own_row])
         if bool(escaped[0]):
             self.counters["escapes"] += 1
         _, vel_next = plant_step(pos, vel, accel, st.vmax_mps, self.dt_s)
