@@ -21,6 +21,7 @@ __all__ = ["build_parser", "main"]
 _COMMAND_MODULES = (
     "sitl_harness.batch",
     "sitl_harness.bench",
+    "sitl_harness.swarm",
     "sitl_harness.vehicle",
 )
 

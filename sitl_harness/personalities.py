@@ -581,7 +581,8 @@ class ArduPilotCopter(Personality):
         return {"WPNAV_SPEED": vmax_mps * 100.0, "WPNAV_ACCEL": amax_mps2 * 100.0}
 
     def takeoff_params(self, takeoff_alt_m: float) -> dict[str, float]:
-        return {"PILOT_TKOFF_ALT": takeoff_alt_m * 100.0}
+        # The parameter only goes to 10 m (1000 cm); higher take-offs come with NAV_TAKEOFF's param7.
+        return {"PILOT_TKOFF_ALT": min(takeoff_alt_m * 100.0, 1000.0)}
 
     def auto_disarm_delay_s(self, params: dict[str, float]) -> float:
         return 1.0

@@ -1,0 +1,534 @@
+"""``fcs-sitl swarm``: a whole mission flown by one real ``fcs-companion`` process per vehicle.
+
+The orchestrator hosts the emulated autopilots (:mod:`sitl_harness.vehicle`)
+and the swarm network emulator (:mod:`sitl_harness.netem`) in this process and
+starts one companion daemon per vehicle as a real subprocess, talking real
+MAVLink over loopback UDP. It is the harness's referee: it scores the true
+states with the same metrics as the batch engine and writes the same JSON and
+plots, plus one MAVLink telemetry log (.tlog) per vehicle.
+
+Lock-step (the default) makes a run deterministic for a seed and independent
+of machine load. Per tick, at simulated boot time T:
+
+1. every vehicle has sent its GLOBAL_POSITION_INT(T) to its companion, which
+   relays it to the swarm link at once;
+2. the orchestrator waits until every companion's relay has reached the
+   network emulator (or the tick's deadline passed), then delivers them;
+3. it sends SYSTEM_TIME(T) to every companion, which then computes its FCM
+   row and answers with a setpoint stamped T;
+4. once every setpoint is in (or the deadline passed), the vehicles step.
+
+``--realtime`` runs the same protocol paced by the wall clock, without
+waiting for anybody.
+
+Processes are started with a parent-death signal and always terminated in a
+``finally``, so none outlives the orchestrator, even on Ctrl-C or a crash.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import dataclasses
+import logging
+import random
+import selectors
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+import yaml
+
+from fcs_companion.errors import FcsError, MissionError
+from fcs_companion.mission import Mission, ResolvedMission, load_mission, resolve, with_count
+from sitl_harness.batch import RunResult, Trajectory, versions, write_json
+from sitl_harness.metrics import MetricsAccumulator
+from sitl_harness.netem import NetemConfig, SwarmNetwork
+from sitl_harness.vehicle import ManualClock, SpawnState, VehicleConfig, VehicleHost
+
+__all__ = ["SwarmError", "SwarmOptions", "SwarmRun", "register", "run_swarm"]
+
+log = logging.getLogger(__name__)
+
+MSG_GLOBAL_POSITION_INT = 33
+PHASE_NAVIGATE = 3  # fcs_companion.mavlink.daemon.Phase
+PHASE_FINISHED = 4
+_CONTROLLED_MODE = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
+
+
+class SwarmError(FcsError, RuntimeError):
+    """The swarm could not be started or flown (companions not up, ports taken, ...)."""
+
+
+@dataclass(frozen=True, slots=True)
+class SwarmOptions:
+    """How a swarm run is flown."""
+
+    personality: str = "px4"
+    """Emulated autopilot: ``px4`` (OFFBOARD) or ``ardupilot`` (GUIDED)."""
+    realtime: bool = False
+    """Pace by the wall clock instead of lock-step."""
+    speed: float = 1.0
+    """With ``realtime``: simulated seconds per wall second."""
+    from_ground: bool = False
+    """Arm, take off and engage from the ground instead of starting airborne and navigating."""
+    netem: NetemConfig = field(default_factory=NetemConfig)
+    """Swarm radio: range, loss, latency, jitter."""
+    deadline_s: float = 5.0
+    """Wall seconds a lock-step tick waits for relays and setpoints before going on without them."""
+    startup_timeout_s: float = 120.0
+    """Wall seconds for every companion to come up and start navigating."""
+
+
+@dataclass
+class _TickWait:
+    relays: set[int] = field(default_factory=set)
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _free_port_range(n: int) -> int:
+    """First port of ``n`` consecutive free UDP ports on 127.0.0.1 (probed by binding)."""
+    rnd = random.Random()  # ports do not affect results: no need to seed
+    for _ in range(200):
+        base = rnd.randrange(20000, 60000 - n)
+        socks: list[socket.socket] = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise SwarmError(f"no {n} consecutive free UDP ports on 127.0.0.1")
+
+
+class _TlogWriter:
+    """One .tlog per vehicle: every datagram in and out, stamped with a microsecond time (big-endian)."""
+
+    def __init__(self, folder: Path, sysids: list[int], epoch_us: int, clock: Callable[[], float]) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        self.paths = [folder / f"vehicle_{s:03d}.tlog" for s in sysids]
+        self._files: list[IO[bytes]] = [p.open("wb") for p in self.paths]
+        self._epoch_us = epoch_us
+        self._clock = clock
+
+    def __call__(self, index: int, outgoing: bool, data: bytes) -> None:
+        stamp = struct.pack(">Q", self._epoch_us + round(self._clock() * 1e6))
+        self._files[index].write(stamp + data)
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+
+
+class SwarmRun:
+    """One swarm run: vehicles, network, companions; use as a context manager.
+
+    Args:
+        resolved: the mission resolved for the run's seed.
+        mission_file: the mission file the companions load (same vehicles as ``resolved``).
+        options: how to fly.
+        out: folder for logs and telemetry logs.
+    """
+
+    def __init__(self, resolved: ResolvedMission, mission_file: Path, options: SwarmOptions,
+                 out: Path) -> None:
+        m = resolved.mission
+        vs = sorted(resolved.vehicles, key=lambda v: v.sysid)
+        if any(v.sysid > 250 for v in vs):
+            raise SwarmError("MAVLink swarms need sysids 1..250; this mission has more vehicles")
+        if any(v.join_s > 0 for v in vs):
+            raise SwarmError("vehicles joining later (spawn.join_interval_s, start_s) are batch-engine only")
+        if options.personality not in _CONTROLLED_MODE:
+            raise SwarmError(f"personality {options.personality!r}: use px4 or ardupilot")
+        self.resolved, self.mission, self.options, self.out = resolved, m, options, out
+        self.vehicles = vs
+        self.sysid = np.array([v.sysid for v in vs], dtype=np.int64)
+        self.dt = resolved.params.dt_s
+        self.clock = ManualClock()
+        self._procs: list[subprocess.Popen[bytes]] = []
+        self._logs: list[IO[bytes]] = []
+        self._wait = _TickWait()
+        self._mission_file = mission_file
+        self._boot_ms = 0
+        out.mkdir(parents=True, exist_ok=True)
+        self.tlog = _TlogWriter(out / "tlogs", [v.sysid for v in vs], int(time.time() * 1e6), self.clock)
+        n = len(vs)
+        self._base_port = _free_port_range(n)
+        spawns = [SpawnState(pos_ne_m=v.spawn_pos_ne_m, vel_ne_mps=v.spawn_vel_ne_mps, alt_m=v.altitude_m,
+                             airborne=not options.from_ground,
+                             mode=None if options.from_ground else _CONTROLLED_MODE[options.personality],
+                             armed=not options.from_ground) for v in vs]
+        config = VehicleConfig(rate_hz=m.rate_hz, disturbance=m.sim.disturbance,
+                               takeoff_alt_m=max(v.altitude_m for v in vs))
+        self.host = VehicleHost.create(n, options.personality, frame=resolved.frame, config=config,
+                                       spawns=spawns, sysids=[v.sysid for v in vs], seed=resolved.seed,
+                                       clock=self.clock,
+                                       base_port=self._base_port, gcs_port=None, tap=self.tlog)
+        for veh, spec in zip(self.host.vehicles, vs, strict=True):
+            veh.set_limits(spec.vmax_mps, spec.amax_mps2)
+        self.net = SwarmNetwork(n, options.netem, np.random.default_rng([resolved.seed, 6]), self.clock,
+                                position_of=self._position_of, on_receive=self._on_relay)
+        self._sel = selectors.DefaultSelector()
+        for s in self.host.sockets() + self.net.sockets():
+            self._sel.register(s, selectors.EVENT_READ)
+
+    # ------------------------------------------------------------------ plumbing
+
+    def _position_of(self, k: int) -> tuple[float, float]:
+        p = self.host.vehicles[k].pos_ne_m
+        return float(p[0]), float(p[1])
+
+    def _on_relay(self, member: int, msg_ids: list[int]) -> None:
+        if MSG_GLOBAL_POSITION_INT in msg_ids:
+            self._wait.relays.add(member)
+
+    def __enter__(self) -> SwarmRun:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def start_companions(self) -> None:
+        """Start one ``fcs-companion`` process per vehicle, logs in ``out/logs``."""
+        logs = self.out / "logs"
+        logs.mkdir(parents=True, exist_ok=True)
+        for k, spec in enumerate(self.vehicles):
+            cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(self._mission_file),
+                   "--sysid", str(spec.sysid), "--autopilot", f"udpin:127.0.0.1:{self._base_port + k}",
+                   "--swarm", f"udpout:127.0.0.1:{self.net.ports[k]}", "--seed", str(self.resolved.seed),
+                   "--lockstep", "--log-format", "json"]
+            f = (logs / f"companion_{spec.sysid:03d}.log").open("wb")
+            self._logs.append(f)
+            self._procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f,
+                                                stderr=subprocess.STDOUT, preexec_fn=_die_with_parent))
+
+    def close(self) -> None:
+        """Stop every companion (SIGTERM, then SIGKILL), close sockets and logs."""
+        for p in self._procs:
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + 5.0
+        for p in self._procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for f in self._logs:
+            f.close()
+        self._logs = []
+        with contextlib.suppress(Exception):
+            self._sel.close()
+        self.host.close()
+        self.net.close()
+        self.tlog.close()
+
+    def _pump(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for any datagram, then read everything waiting (no busy wait)."""
+        if self._sel.select(timeout=max(0.0, timeout_s)):
+            self.host.pump()
+            self.net.pump()
+            self.net.deliver_due()
+
+    def _wait_until(self, done: Callable[[], bool], timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        self.host.pump()
+        self.net.pump()
+        while not done():
+            left = end - time.monotonic()
+            if left <= 0:
+                return False
+            self._check_alive()
+            self._pump(min(left, 0.05))
+        return True
+
+    def _check_alive(self) -> None:
+        dead = [(s.sysid, p.returncode) for s, p in zip(self.vehicles, self._procs, strict=True)
+                if p.poll() is not None]
+        if dead:
+            raise SwarmError(f"companion process(es) exited: {dead}; see {self.out / 'logs'}")
+
+    # ------------------------------------------------------------------ one tick of the protocol
+
+    def _barrier(self, deadline_s: float) -> tuple[int, int]:
+        """Steps 2-3 of the protocol at the current boot time; returns (relays missed, setpoints missed)."""
+        n = len(self.vehicles)
+        alive = set(range(n))
+        self._wait_until(lambda: self._wait.relays >= alive, deadline_s)
+        missed_relays = n - len(self._wait.relays & alive)
+        self.net.deliver_due()
+        self._boot_ms = round(self.clock() * 1000.0)
+        for veh in self.host.vehicles:
+            veh.send(veh.system_time(self._boot_ms))
+        self.host.flush()
+        stamp = self._boot_ms
+
+        def answered() -> bool:
+            return all(v.last_setpoint_boot_ms == stamp for v in self.host.vehicles)
+
+        self._wait_until(answered, deadline_s)
+        missed_sp = sum(v.last_setpoint_boot_ms != stamp for v in self.host.vehicles)
+        return missed_relays, missed_sp
+
+    def _advance(self, move: bool) -> None:
+        """Step 4 and step 1 of the next tick: move (or only publish) and send telemetry."""
+        self._wait.relays = set()
+        self.clock.advance(self.dt)
+        if move:
+            self.host.step(self.dt)
+        else:
+            for veh in self.host.vehicles:
+                veh.publish(self.dt)
+            self.host.flush()
+
+    def phases(self) -> list[int | None]:
+        """Each companion's phase, from its last HEARTBEAT."""
+        return [v.companion_phase for v in self.host.vehicles]
+
+    def start_up(self) -> float:
+        """Bring every companion to NAVIGATE with the vehicles frozen at their spawn states.
+
+        Returns the simulated time it took. From the ground, the vehicles are
+        armed and take off first (as an operator would) and do move.
+        """
+        self.start_companions()
+        wall_end = time.monotonic() + self.options.startup_timeout_s
+        if self.options.from_ground:
+            self._launch()
+        self._advance(move=self.options.from_ground)
+        while True:
+            if time.monotonic() > wall_end:
+                stuck = {int(s): ph for s, ph in zip(self.sysid, self.phases(), strict=True)
+                         if ph != PHASE_NAVIGATE}
+                raise SwarmError(f"companions not navigating after {self.options.startup_timeout_s:g} s "
+                                 f"(sysid: phase) {stuck}; see {self.out / 'logs'}")
+            self._barrier(0.5)
+            if all(ph == PHASE_NAVIGATE for ph in self.phases()) and \
+                    all(v.last_setpoint_boot_ms == self._boot_ms for v in self.host.vehicles):
+                return self.clock()
+            self._advance(move=self.options.from_ground)
+
+    def _launch(self) -> None:
+        """What an operator's ground station does before the companions engage: the
+        flight mode to take off in (ArduPilot: GUIDED), arm, take off (to the
+        configured take-off altitude: MIS_TAKEOFF_ALT / the formation altitude)."""
+        from pymavlink.dialects.v20 import common as mavlink
+
+        gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        nan = float("nan")
+        for veh, spec in zip(self.host.vehicles, self.vehicles, strict=True):
+            # ArduPilot takes off in GUIDED to param7 above home; PX4 to MIS_TAKEOFF_ALT (param7 NaN).
+            ardupilot = self.options.personality == "ardupilot"
+            if ardupilot:
+                veh.set_mode("GUIDED")
+            arm = mavlink.MAVLink_command_long_message(veh.sysid, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0,
+                                                       1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+            takeoff = mavlink.MAVLink_command_long_message(veh.sysid, 1, mavlink.MAV_CMD_NAV_TAKEOFF, 0,
+                                                           nan, nan, nan, nan, nan, nan,
+                                                           spec.altitude_m if ardupilot else nan)
+            for msg in (arm, takeoff):
+                veh.handle_datagram(bytes(msg.pack(gcs)))
+        self.host.flush()
+
+    # ------------------------------------------------------------------ the run
+
+    def fly(self, duration_s: float, record: bool = True,
+            progress: Callable[[float], None] | None = None) -> RunResult:
+        """Fly the mission for ``duration_s`` simulated seconds (after start-up) and score it."""
+        wall0 = time.perf_counter()
+        boot0 = self.start_up()
+        log.info("all %d companions navigating after %.1f simulated s of start-up", len(self.vehicles), boot0)
+        p = self.resolved.params
+        n = len(self.vehicles)
+        acc = MetricsAccumulator(n, p.escape_radius_m, self.dt)
+        rec = Trajectory() if record else None
+        vmax = np.array([v.vmax_mps for v in self.vehicles])
+        amax = np.array([v.amax_mps2 for v in self.vehicles])
+        radius = np.array([v.radius_m for v in self.vehicles])
+        finish_t = np.full(n, np.nan)
+        first_finish = np.inf
+        missed = [0, 0]
+        ticks = 0
+        t = 0.0
+        realtime0 = time.monotonic()
+        prev_vel = np.array([s.vel_ne_mps for s in self.host.states()])
+        while t < duration_s - 1e-9:
+            self._advance(move=True)
+            ticks += 1
+            t = ticks * self.dt
+            states = self.host.states()
+            pos = np.array([s.pos_ne_m for s in states])
+            vel = np.array([s.vel_ne_mps for s in states])
+            phases = self.phases()
+            done = np.array([ph == PHASE_FINISHED for ph in phases]) & np.isnan(finish_t)
+            finish_t[done] = t
+            if done.any() and not np.isfinite(first_finish):
+                first_finish = t
+            active = np.isnan(finish_t)  # a finished vehicle has left the formation flight
+            in_window = t >= self.mission.sim.warmup_s - 1e-9 and (
+                self.mission.sim.window == "all" or not np.isfinite(first_finish))
+            acc.add_tick(t, pos, vel, prev_vel, vmax, amax, radius, active, in_window)
+            prev_vel = vel
+            if rec is not None:
+                rec.t_s.append(t)
+                rec.pos_ne_m.append(pos.astype(np.float32))
+                rec.vel_ne_mps.append(vel.astype(np.float32))
+                rec.active.append(active.copy())
+                rec.guide_path.append(np.array([v.guide_path for v in self.vehicles], dtype=np.int16))
+            if progress is not None and ticks % max(1, round(10.0 / self.dt)) == 0:
+                progress(t)
+            if self.mission.sim.stop_when_finished and not active.any():
+                break
+            if self.options.realtime:
+                self._pace(realtime0, t)
+            else:
+                r, s = self._barrier(self.options.deadline_s)
+                missed[0] += r
+                missed[1] += s
+        finish = {}
+        lengths = {}
+        for f, ids in zip(self.mission.formations, self.mission.sysids_by_formation(), strict=True):
+            ft = finish_t[np.isin(self.sysid, ids)]
+            finish[f.name] = float(ft.max()) if len(ft) and np.all(np.isfinite(ft)) else float("nan")
+            lengths[f.name] = self.resolved.paths[self.mission.path_index(f.guide_path)].length_m
+        metrics = acc.result(run_time_s=finish, path_length_m=lengths)
+        settings = {"mission": self.mission.name, "seed": self.resolved.seed, "n_vehicles": n,
+                    "duration_s": duration_s, "dt_s": self.dt, "engine": "swarm",
+                    "lockstep": not self.options.realtime, "personality": self.options.personality,
+                    "from_ground": self.options.from_ground, "netem": dataclasses.asdict(self.options.netem),
+                    "startup_s": boot0, "missed_relays": missed[0], "missed_setpoints": missed[1],
+                    "netem_stats": self.net.stats.as_dict(),
+                    "params": dataclasses.asdict(p), "sim": self.mission.sim.model_dump()}
+        return RunResult(metrics=metrics, settings=settings, finish_time_s=finish, ticks=ticks,
+                         wall_s=time.perf_counter() - wall0, trajectory=rec, sysid=self.sysid,
+                         formation=np.array([v.formation for v in self.vehicles], dtype=np.int64))
+
+    def _pace(self, wall0: float, t: float) -> None:
+        """Realtime: keep serving datagrams until the wall clock reaches simulated time t."""
+        end = wall0 + t / self.options.speed
+        self.net.deliver_due()
+        self._boot_ms = round(self.clock() * 1000.0)
+        for veh in self.host.vehicles:
+            veh.send(veh.system_time(self._boot_ms))
+        self.host.flush()
+        while (left := end - time.monotonic()) > 0:
+            self._pump(left)
+        self._check_alive()
+
+
+def write_companion_mission(mission: Mission, folder: Path) -> Path:
+    """The mission as the companions load it (after ``--n``), written next to the run's results."""
+    path = folder / "mission.yaml"
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(mission.model_dump(mode="json"), sort_keys=False), encoding="utf-8")
+    return path
+
+
+def run_swarm(mission: Mission, out: Path, *, seed: int | None = None, duration_s: float | None = None,
+              options: SwarmOptions | None = None, record: bool = True,
+              progress: Callable[[float], None] | None = None) -> RunResult:
+    """Fly ``mission`` with one companion process per vehicle; logs and tlogs go to ``out``."""
+    options = options or SwarmOptions()
+    resolved = resolve(mission, seed)
+    mission_file = write_companion_mission(mission, out)
+    with SwarmRun(resolved, mission_file, options, out) as run:
+        return run.fly(mission.sim.duration_s if duration_s is None else duration_s, record, progress)
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt() -> Iterator[None]:
+    """Treat SIGTERM like Ctrl-C so the ``finally`` clean-up runs."""
+    def handler(_sig: int, _frame: object) -> None:
+        raise KeyboardInterrupt
+
+    old = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _cmd_swarm(args: Any) -> int:
+    from sitl_harness.batch import _summarise, format_table
+    from sitl_harness.plots import save_run
+    from sitl_harness.progress import progress_bar
+
+    try:
+        mission = load_mission(args.mission)
+        if args.n is not None:
+            mission = with_count(mission, args.n)
+        netem = NetemConfig(range_m=args.range, loss=args.loss, latency_s=args.latency, jitter_s=args.jitter)
+    except MissionError as exc:
+        for line in exc.problems:
+            print(line, file=sys.stderr)
+        return 1
+    except FcsError as exc:
+        print(f"fcs-sitl swarm: {exc}", file=sys.stderr)
+        return 2
+    options = SwarmOptions(personality=args.personality, realtime=args.realtime, speed=args.speed,
+                           from_ground=args.from_ground, netem=netem)
+    duration = mission.sim.duration_s if args.duration is None else args.duration
+    out = Path(args.out) if args.out else Path("runs") / f"swarm-{mission.name}"
+    try:
+        with _sigterm_as_interrupt(), progress_bar(total=duration, unit="sim-s", desc=mission.name) as bar:
+            done = [0.0]
+
+            def tick(t: float) -> None:
+                bar.update(t - done[0])
+                done[0] = t
+
+            result = run_swarm(mission, out, seed=args.seed, duration_s=duration, options=options,
+                               progress=tick)
+    except SwarmError as exc:
+        print(f"fcs-sitl swarm: {exc}", file=sys.stderr)
+        return 1
+    summary = _summarise([result])
+    print(format_table(summary, 1))
+    settings = {**result.settings, "mission_file": str(args.mission), "versions": versions()}
+    payload = {"settings": settings, "metrics": summary}
+    if args.json:
+        write_json(Path(args.json), payload)
+    for path in save_run(out, result, mission, payload):
+        print(f"wrote {path}")
+    print(f"wrote {out / 'tlogs'} ({len(result.sysid)} telemetry logs), companion logs in {out / 'logs'}")
+    return 0
+
+
+def register(sub: Any) -> None:
+    """Add ``fcs-sitl swarm``."""
+    p = sub.add_parser("swarm", help="fly a mission with one real fcs-companion process per vehicle",
+                       description=__doc__.splitlines()[0])
+    p.add_argument("mission", help="mission YAML file")
+    p.add_argument("--n", type=int, help="vehicle count of a single-formation mission")
+    p.add_argument("--seed", type=int, help="seed (default: the mission's)")
+    p.add_argument("--duration", type=float, help="simulated seconds after start-up (default: the mission's)")
+    p.add_argument("--personality", choices=sorted(_CONTROLLED_MODE), default="px4",
+                   help="emulated autopilot")
+    p.add_argument("--realtime", action="store_true", help="wall-clock pacing instead of lock-step")
+    p.add_argument("--speed", type=float, default=1.0, help="with --realtime: simulated s per wall s")
+    p.add_argument("--from-ground", action="store_true",
+                   help="arm, take off and engage instead of starting airborne")
+    p.add_argument("--range", type=float, default=None, help="swarm radio range [m] (default unlimited)")
+    p.add_argument("--loss", type=float, default=0.0, help="swarm radio loss probability")
+    p.add_argument("--latency", type=float, default=0.0, help="swarm radio latency [s]")
+    p.add_argument("--jitter", type=float, default=0.0, help="swarm radio jitter [s]")
+    p.add_argument("--json", help="write settings and metrics here")
+    p.add_argument("--out", help="directory for trajectories, plots, tlogs and companion logs")
+    p.set_defaults(func=_cmd_swarm)
