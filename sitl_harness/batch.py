@@ -29,8 +29,8 @@ from numpy.typing import NDArray
 from fcs_companion import __version__
 from fcs_companion.core import FcsParams, compute_accelerations, plant_step, velocity_disturbance
 from fcs_companion.mission import ResolvedMission, load_mission, resolve, with_count
-from fcs_companion.mission.model import Mission, MissionEvent
-from fcs_companion.mission.resolve import draw_limit, limit_rng
+from fcs_companion.mission.model import Mission
+from sitl_harness.events import MissionEvents, TaskUpdate
 from sitl_harness.metrics import Metrics, MetricsAccumulator
 from sitl_harness.observation import ExactObservation, Observation, WireObservation
 
@@ -42,7 +42,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-_EVENT_STREAM, _UPDATE_STREAM, _NOISE_STREAM = 3, 4, 5
+_NOISE_STREAM = 5
 
 
 @dataclass
@@ -127,68 +127,29 @@ class BatchEngine:
         self.first_finish_s = np.inf
         self.t = 0.0
         self.tick = 0
-        self._update_count = 0
-        self._fired_timed: set[int] = set()
+        self.events = MissionEvents(m, resolved.seed, self.sysid)
 
-    # -- events (the task controller's updates, ALGORITHM.md / MAVLINK.md) -------------------------
+    # -- the task controller's updates (sitl_harness.events decides them) --------------------------
 
-    def _select(self, k: int, ev: MissionEvent, candidates: BoolArray) -> BoolArray:
-        sel = candidates & self.active
-        if ev.select.formation is not None:
-            sel &= self.formation == self.mission.formation_index(ev.select.formation)
-        if ev.select.sysids is not None:
-            sel &= np.isin(self.sysid, ev.select.sysids)
-        if ev.select.probability < 1.0:
-            # One draw per (vehicle, event, lap): independent of which other vehicles exist.
-            idx = np.flatnonzero(sel)
-            draws = np.array([limit_rng(self.r.seed, int(self.sysid[i]), _EVENT_STREAM, k,
-                                        int(self.laps[i])).uniform() for i in idx])
-            sel[idx] = draws < ev.select.probability
-        return sel
-
-    def _apply(self, k: int, ev: MissionEvent, sel: BoolArray) -> None:
-        if not sel.any():
-            return
-        s = ev.set
-        if s.formation is not None:
-            self.formation[sel] = self.mission.formation_index(s.formation)
-        if s.guide_path is not None:
-            self.path[sel] = self.mission.path_index(s.guide_path)
-            self.next_index[sel] = 0
-            self.laps[sel] = 0
-            self.finished[sel] = False
-        for name, arr in (("vmax_mps", self.vmax), ("amax_mps2", self.amax)):
-            limit = getattr(s, name)
-            if limit is not None:
-                for i in np.flatnonzero(sel):  # event time only, not per tick
-                    arr[i] = draw_limit(limit, limit_rng(self.r.seed, int(self.sysid[i]),
-                                                         _EVENT_STREAM, k, 1 + (name == "amax_mps2")))
-        if s.params is not None:
-            patch = s.params.model_dump(exclude_none=True)
-            for g in np.unique(self.param_group[sel]):
-                new = dataclasses.replace(self.param_sets[g], **patch)
-                if new not in self.param_sets:
-                    self.param_sets.append(new)
-                self.param_group[sel & (self.param_group == g)] = self.param_sets.index(new)
-        log.debug("t=%.1f event %d (%s) applied to %d vehicles", self.t, k, ev.name or "", int(sel.sum()))
-
-    def _timed_events(self) -> None:
-        for k, ev in enumerate(self.mission.events):
-            if ev.at_s is not None and k not in self._fired_timed and ev.at_s <= self.t + 1e-9:
-                self._fired_timed.add(k)
-                self._apply(k, ev, self._select(k, ev, np.ones(self.n, dtype=bool)))
-
-    def _parameter_update(self) -> None:
-        """Experiment 5 PU: every vehicle's Vmax/Amax redrawn in its formation's range."""
-        period = self.mission.sim.param_update_period_s
-        if period is None or self.t < (self._update_count + 1) * period - 1e-9:
-            return
-        self._update_count += 1
-        for i in range(self.n):  # once per update period, not per tick
-            veh = self.mission.formations[int(self.formation[i])].vehicles
-            rng = limit_rng(self.r.seed, int(self.sysid[i]), _UPDATE_STREAM, self._update_count)
-            self.vmax[i] = draw_limit(veh.vmax_mps, rng)
-            self.amax[i] = draw_limit(veh.amax_mps2, rng)
+    def _apply(self, u: TaskUpdate) -> None:
+        i = u.row
+        if u.formation is not None:
+            self.formation[i] = u.formation
+        if u.guide_path is not None:
+            self.path[i] = u.guide_path
+            self.next_index[i] = 0
+            self.laps[i] = 0
+            self.finished[i] = False
+        if u.vmax_mps is not None:
+            self.vmax[i] = u.vmax_mps
+        if u.amax_mps2 is not None:
+            self.amax[i] = u.amax_mps2
+        if u.params:
+            new = dataclasses.replace(self.param_sets[self.param_group[i]], **u.params)
+            if new not in self.param_sets:
+                self.param_sets.append(new)
+            self.param_group[i] = self.param_sets.index(new)
+        log.debug("t=%.1f %s: sysid %d updated", self.t, u.source, int(self.sysid[i]))
 
     # -- one tick ----------------------------------------------------------------------------------
 
@@ -210,25 +171,16 @@ class BatchEngine:
             done = path.finished(new_k)
             self.finished[rows[done]] = True
             self.finish_t[rows[done]] = self.t
-            before = self.path.copy()
-            self._trigger_events(p_idx, rows, old_k, old_lap, new_k, new_lap)
-            rerouted |= self.path != before
+            for u in self.events.triggered(p_idx, rows, old_k, old_lap, new_k, new_lap, self.formation,
+                                           self.laps):
+                self._apply(u)
+                rerouted[u.row] |= u.guide_path is not None
         for i in np.flatnonzero(rerouted):  # rare: a split or merge moved a vehicle to another path
-            target[i] = self.r.paths[int(self.path[i])].target(obs_pos[i:i + 1], self.next_index[i:i + 1])[0]
+            # The new path's trigger points are consumed at once, as every tick does (Eq. 6-7).
+            path = self.r.paths[int(self.path[i])]
+            k, lap, tgt = path.update(obs_pos[i:i + 1], [0], [0], self.params.trigger_radius_m)
+            self.next_index[i], self.laps[i], target[i] = k[0], lap[0], tgt[0]
         return target
-
-    def _trigger_events(self, p_idx: int, rows: IntArray, old_k: IntArray, old_lap: IntArray,
-                        new_k: IntArray, new_lap: IntArray) -> None:
-        """Fire the events whose trigger point these vehicles consumed this tick."""
-        for k, ev in enumerate(self.mission.events):
-            if ev.when is None or self.mission.path_index(ev.when.guide_path) != p_idx:
-                continue
-            ti = ev.when.trigger_index
-            crossed = np.where(new_lap > old_lap, (ti >= old_k) | (ti < new_k), (old_k <= ti) & (ti < new_k))
-            if crossed.any():
-                cand = np.zeros(self.n, dtype=bool)
-                cand[rows[crossed]] = True
-                self._apply(k, ev, self._select(k, ev, cand))
 
     def _accelerations(self, obs_pos: FloatArray, obs_vel: FloatArray,
                        target: FloatArray) -> tuple[FloatArray, BoolArray]:
@@ -256,8 +208,8 @@ class BatchEngine:
         # A vehicle is in the airspace from its join time until it finishes its guide path:
         # its end action (hold, land, RTL, hand-off) takes it out of the formation flight.
         self.active = (self.join_s <= self.t + 1e-9) & ~self.finished
-        self._timed_events()
-        self._parameter_update()
+        for u in self.events.due(self.t, self.active, self.formation, self.laps):
+            self._apply(u)
         obs_pos, obs_vel = self.obs.observe(self.pos, self.vel, self.altitude)
         target = self._advance_triggers(obs_pos)
         self.active &= ~self.finished

@@ -48,10 +48,13 @@ import numpy as np
 import yaml
 
 from fcs_companion.errors import FcsError, MissionError
+from fcs_companion.mavlink.params import FIELD_PARAMS
 from fcs_companion.mission import Mission, ResolvedMission, load_mission, resolve, with_count
 from sitl_harness.batch import RunResult, Trajectory, versions, write_json
+from sitl_harness.events import MissionEvents, TaskUpdate
 from sitl_harness.metrics import MetricsAccumulator
 from sitl_harness.netem import NetemConfig, SwarmNetwork
+from sitl_harness.observation import WireObservation
 from sitl_harness.vehicle import ManualClock, SpawnState, VehicleConfig, VehicleHost
 
 __all__ = ["SwarmError", "SwarmOptions", "SwarmRun", "register", "run_swarm"]
@@ -59,6 +62,9 @@ __all__ = ["SwarmError", "SwarmOptions", "SwarmRun", "register", "run_swarm"]
 log = logging.getLogger(__name__)
 
 MSG_GLOBAL_POSITION_INT = 33
+MSG_NAMED_VALUE_INT = 251  # FCS_FORM membership
+MAV_PARAM_TYPE_REAL32 = 9
+COMPANION_COMPID = 191
 PHASE_NAVIGATE = 3  # fcs_companion.mavlink.daemon.Phase
 PHASE_FINISHED = 4
 _CONTROLLED_MODE = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
@@ -91,6 +97,8 @@ class SwarmOptions:
 @dataclass
 class _TickWait:
     relays: set[int] = field(default_factory=set)
+    forms: set[int] = field(default_factory=set)
+    forms_expected: set[int] = field(default_factory=set)
 
 
 def _die_with_parent() -> None:  # runs in the child between fork and exec
@@ -183,6 +191,18 @@ class SwarmRun:
                                        base_port=self._base_port, gcs_port=None, tap=self.tlog)
         for veh, spec in zip(self.host.vehicles, vs, strict=True):
             veh.set_limits(spec.vmax_mps, spec.amax_mps2)
+        # The referee: what every companion's trigger state is (it computes it from the same
+        # GLOBAL_POSITION_INT), so events fire at the same ticks as in the batch engine.
+        self.events = MissionEvents(m, resolved.seed, self.sysid)
+        self.obs = WireObservation(resolved.frame)
+        self.formation = np.array([v.formation for v in vs], dtype=np.int64)
+        self.path = np.array([v.guide_path for v in vs], dtype=np.int64)
+        self.next_index = np.zeros(n, dtype=np.int64)
+        self.laps = np.zeros(n, dtype=np.int64)
+        self.vmax = np.array([v.vmax_mps for v in vs])
+        self.amax = np.array([v.amax_mps2 for v in vs])
+        self.altitude = np.array([v.altitude_m for v in vs])
+        self.updates_sent = 0
         self.net = SwarmNetwork(n, options.netem, np.random.default_rng([resolved.seed, 6]), self.clock,
                                 position_of=self._position_of, on_receive=self._on_relay)
         self._sel = selectors.DefaultSelector()
@@ -198,6 +218,8 @@ class SwarmRun:
     def _on_relay(self, member: int, msg_ids: list[int]) -> None:
         if MSG_GLOBAL_POSITION_INT in msg_ids:
             self._wait.relays.add(member)
+        if MSG_NAMED_VALUE_INT in msg_ids:
+            self._wait.forms.add(member)
 
     def __enter__(self) -> SwarmRun:
         return self
@@ -271,7 +293,8 @@ class SwarmRun:
         """Steps 2-3 of the protocol at the current boot time; returns (relays missed, setpoints missed)."""
         n = len(self.vehicles)
         alive = set(range(n))
-        self._wait_until(lambda: self._wait.relays >= alive, deadline_s)
+        w = self._wait
+        self._wait_until(lambda: w.relays >= alive and w.forms >= w.forms_expected, deadline_s)
         missed_relays = n - len(self._wait.relays & alive)
         self.net.deliver_due()
         self._boot_ms = round(self.clock() * 1000.0)
@@ -289,7 +312,7 @@ class SwarmRun:
 
     def _advance(self, move: bool) -> None:
         """Step 4 and step 1 of the next tick: move (or only publish) and send telemetry."""
-        self._wait.relays = set()
+        self._wait = _TickWait()
         self.clock.advance(self.dt)
         if move:
             self.host.step(self.dt)
@@ -347,6 +370,65 @@ class SwarmRun:
                 veh.handle_datagram(bytes(msg.pack(gcs)))
         self.host.flush()
 
+    # ------------------------------------------------------------------ the referee and the task controller
+
+    def _referee(self, t_s: float, pos: np.ndarray, vel: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """Trigger state from what the companions see, events, updates; returns who finished now."""
+        obs_pos, _ = self.obs.observe(pos, vel, self.altitude)
+        updates = self.events.due(t_s, active, self.formation, self.laps)
+        finished = np.zeros(len(self.vehicles), dtype=bool)
+        for p_idx, path in enumerate(self.resolved.paths):
+            rows = np.flatnonzero(active & (self.path == p_idx))
+            if len(rows) == 0:
+                continue
+            old_k, old_lap = self.next_index[rows], self.laps[rows]
+            new_k, new_lap, _ = path.update(obs_pos[rows], old_k, old_lap,
+                                            self.resolved.params.trigger_radius_m)
+            self.next_index[rows], self.laps[rows] = new_k, new_lap
+            finished[rows[path.finished(new_k)]] = True
+            updates += self.events.triggered(p_idx, rows, old_k, old_lap, new_k, new_lap, self.formation,
+                                             self.laps)
+        for u in updates:
+            self._deliver(u, obs_pos)
+            if u.guide_path is not None:
+                finished[u.row] = False
+        self.host.flush()
+        return finished
+
+    def _deliver(self, u: TaskUpdate, obs_pos: np.ndarray) -> None:
+        """A task-controller update: PARAM_SET to the companion (from a ground station's
+        identity, forwarded by the autopilot), and the vehicle's new limits."""
+        from pymavlink.dialects.v20 import common as mavlink
+
+        i, veh = u.row, self.host.vehicles[u.row]
+        sets: list[tuple[str, float]] = [(FIELD_PARAMS[k], v) for k, v in u.params.items()]
+        if u.formation is not None:
+            self.formation[i] = u.formation
+            sets.append(("FCS_FORM", float(u.formation)))
+            self._wait.forms_expected.add(i)
+        if u.guide_path is not None:
+            self.path[i] = u.guide_path
+            path = self.resolved.paths[u.guide_path]
+            k, lap, _ = path.update(obs_pos[i:i + 1], [0], [0], self.resolved.params.trigger_radius_m)
+            self.next_index[i], self.laps[i] = k[0], lap[0]
+            sets.append(("FCS_PATH", float(u.guide_path)))
+        if u.vmax_mps is not None:
+            self.vmax[i] = u.vmax_mps
+            sets.append(("FCS_VMAX", u.vmax_mps))
+        if u.amax_mps2 is not None:
+            self.amax[i] = u.amax_mps2
+            sets.append(("FCS_AMAX", u.amax_mps2))
+        if u.vmax_mps is not None or u.amax_mps2 is not None:
+            veh.set_limits(float(self.vmax[i]), float(self.amax[i]))  # the vehicle itself changed
+        gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        for name, value in sets:
+            msg = mavlink.MAVLink_param_set_message(veh.sysid, COMPANION_COMPID, name.encode(), value,
+                                                    MAV_PARAM_TYPE_REAL32)
+            veh.forward(bytes(msg.pack(gcs)))
+            self.updates_sent += 1
+        log.info("t=%.1f %s: sysid %d gets %s", self.clock(), u.source, veh.sysid,
+                 ", ".join(f"{k}={v:g}" for k, v in sets))
+
     # ------------------------------------------------------------------ the run
 
     def fly(self, duration_s: float, record: bool = True,
@@ -359,8 +441,6 @@ class SwarmRun:
         n = len(self.vehicles)
         acc = MetricsAccumulator(n, p.escape_radius_m, self.dt)
         rec = Trajectory() if record else None
-        vmax = np.array([v.vmax_mps for v in self.vehicles])
-        amax = np.array([v.amax_mps2 for v in self.vehicles])
         radius = np.array([v.radius_m for v in self.vehicles])
         finish_t = np.full(n, np.nan)
         first_finish = np.inf
@@ -376,22 +456,21 @@ class SwarmRun:
             states = self.host.states()
             pos = np.array([s.pos_ne_m for s in states])
             vel = np.array([s.vel_ne_mps for s in states])
-            phases = self.phases()
-            done = np.array([ph == PHASE_FINISHED for ph in phases]) & np.isnan(finish_t)
+            done = self._referee(t, pos, vel, np.isnan(finish_t)) & np.isnan(finish_t)
             finish_t[done] = t
             if done.any() and not np.isfinite(first_finish):
                 first_finish = t
             active = np.isnan(finish_t)  # a finished vehicle has left the formation flight
             in_window = t >= self.mission.sim.warmup_s - 1e-9 and (
                 self.mission.sim.window == "all" or not np.isfinite(first_finish))
-            acc.add_tick(t, pos, vel, prev_vel, vmax, amax, radius, active, in_window)
+            acc.add_tick(t, pos, vel, prev_vel, self.vmax, self.amax, radius, active, in_window)
             prev_vel = vel
             if rec is not None:
                 rec.t_s.append(t)
                 rec.pos_ne_m.append(pos.astype(np.float32))
                 rec.vel_ne_mps.append(vel.astype(np.float32))
                 rec.active.append(active.copy())
-                rec.guide_path.append(np.array([v.guide_path for v in self.vehicles], dtype=np.int16))
+                rec.guide_path.append(self.path.astype(np.int16))
             if progress is not None and ticks % max(1, round(10.0 / self.dt)) == 0:
                 progress(t)
             if self.mission.sim.stop_when_finished and not active.any():
@@ -414,7 +493,7 @@ class SwarmRun:
                     "lockstep": not self.options.realtime, "personality": self.options.personality,
                     "from_ground": self.options.from_ground, "netem": dataclasses.asdict(self.options.netem),
                     "startup_s": boot0, "missed_relays": missed[0], "missed_setpoints": missed[1],
-                    "netem_stats": self.net.stats.as_dict(),
+                    "netem_stats": self.net.stats.as_dict(), "task_updates_sent": self.updates_sent,
                     "params": dataclasses.asdict(p), "sim": self.mission.sim.model_dump()}
         return RunResult(metrics=metrics, settings=settings, finish_time_s=finish, ticks=ticks,
                          wall_s=time.perf_counter() - wall0, trajectory=rec, sysid=self.sysid,

@@ -712,6 +712,11 @@ class EmulatedVehicle:
         """Queue any message from this autopilot (sysid, compid 1); the host sends it."""
         self._send(msg)
 
+    def forward(self, packet: bytes) -> None:
+        """Queue a packet from someone else unchanged, as MAVLink routing forwards a
+        ground station's message to the companion."""
+        self._outbox.append(bytes(packet))
+
     def system_time(self, time_boot_ms: int, time_unix_usec: int = 0) -> mavlink2.MAVLink_message:
         """A SYSTEM_TIME message (the lock-step harness's tick to the companion)."""
         return self._mav.system_time_encode(time_unix_usec, time_boot_ms)

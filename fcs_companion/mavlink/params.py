@@ -22,7 +22,7 @@ from fcs_companion.core import FcsParams
 from fcs_companion.errors import ParameterError
 from fcs_companion.mavlink.packets import COMPANION_COMPID, param_value, text_of
 
-__all__ = ["PARAM_NAMES", "TaskController", "TaskState"]
+__all__ = ["FIELD_PARAMS", "PARAM_NAMES", "TaskController", "TaskState"]
 
 log = logging.getLogger(__name__)
 
@@ -39,6 +39,8 @@ _FCS_FIELDS = {
 }
 PARAM_NAMES: tuple[str, ...] = (*_FCS_FIELDS, "FCS_VMAX", "FCS_AMAX", "FCS_FORM", "FCS_PATH", "FCS_ENGAGE")
 """Every task-controller parameter, in PARAM_VALUE index order."""
+FIELD_PARAMS: dict[str, str] = {field: name for name, field in _FCS_FIELDS.items()}
+"""FcsParams field name -> task-controller parameter name (what a ground station sets)."""
 
 _MAX_RADIUS_M = 10_000.0
 _MAX_WEIGHT = 1_000.0
