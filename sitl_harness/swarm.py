@@ -106,11 +106,23 @@ def _die_with_parent() -> None:  # runs in the child between fork and exec
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def _free_port_range(n: int) -> int:
-    """First port of ``n`` consecutive free UDP ports on 127.0.0.1 (probed by binding)."""
+    """First port of ``n`` consecutive free UDP ports on 127.0.0.1 (probed by binding).
+
+    Chosen below the kernel's ephemeral range, so the sockets this process and
+    its companions bind to port 0 can never take one of them.
+    """
     rnd = random.Random()  # ports do not affect results: no need to seed
+    high = _ephemeral_low() - n
     for _ in range(200):
-        base = rnd.randrange(20000, 60000 - n)
+        base = rnd.randrange(15000, max(15001, high))
         socks: list[socket.socket] = []
         try:
             for k in range(n):

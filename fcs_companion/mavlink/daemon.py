@@ -143,6 +143,8 @@ class DaemonConfig:
     """Autopilot heartbeat older than this: LOST [s]."""
     prestream_s: float = 1.5
     """Setpoints streamed this long before the mode may be requested (PX4 wants > 1 s) [s]."""
+    engage_altitude_tolerance_m: float = 2.0
+    """The companion requests the mode only this close to the formation altitude [m]."""
     retry_s: float = 1.0
     """Period of re-sent requests (mode, message interval, end action) [s]."""
     end_action_retries: int = 5
@@ -269,6 +271,11 @@ class Daemon:
     def altitude_target_m(self) -> float:
         """The own formation's altitude above the mission origin [m]."""
         return float(self.resolved.mission.formations[self.tc.state.formation].altitude_m)
+
+    def _at_altitude(self) -> bool:
+        """Near the formation altitude: the take-off is over (never take a vehicle mid-climb)."""
+        return self.own is not None and abs(self.own.alt_m - self.altitude_target_m) \
+            <= self.config.engage_altitude_tolerance_m
 
     def _position_fresh(self, now: float) -> bool:
         return self.own_rx_s is not None and now - self.own_rx_s <= self.config.position_timeout_s
@@ -574,7 +581,7 @@ class Daemon:
                 self._stale = False
                 self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
             elif (self.tc.state.engage and not self.engaged_once and self.strategy is not None
-                  and now >= self._mode_next_s):
+                  and now >= self._mode_next_s and self._at_altitude()):
                 self.autopilot.send(self.strategy.mode_request(self.sysid), COMPANION_COMPID)
                 self.counters["mode_requests"] += 1
                 self._mode_next_s = now + cfg.retry_s

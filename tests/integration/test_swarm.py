@@ -1,0 +1,184 @@
+"""``fcs-sitl swarm``: real companion processes, emulated vehicles and the network emulator.
+
+The central check (issue 3, item 7): a seeded lock-step swarm run matches the
+batch engine's wire-faithful mode to within 1 cm at every tick.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fcs_companion.mission import Mission, load_mission, resolve, with_count
+from sitl_harness.batch import BatchEngine
+from sitl_harness.swarm import SwarmOptions, run_swarm
+
+pytestmark = [pytest.mark.integration]
+
+ROOT = Path(__file__).resolve().parents[2]
+STRAIGHT = ROOT / "mission_files" / "exp1_straight.yaml"
+
+
+def _batch_wire(mission: Mission, seed: int, duration_s: float) -> dict[str, np.ndarray]:
+    engine = BatchEngine(resolve(mission, seed), duration_s=duration_s, record=True, wire=True)
+    result = engine.run()
+    assert result.trajectory is not None
+    return result.trajectory.arrays()
+
+
+def _companions_of(out: Path) -> list[int]:
+    """PIDs of live companion processes started for the run in ``out``."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        if not proc.name.isdigit():
+            continue
+        try:
+            cmd = (proc / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"fcs_companion.mavlink.cli" in cmd and any(str(out).encode() in c for c in cmd):
+            state = (proc / "stat").read_text().split()[2]
+            if state != "Z":
+                pids.append(int(proc.name))
+    return pids
+
+
+@pytest.mark.timeout(300)
+def test_lockstep_swarm_matches_batch_wire_mode_within_1_cm(tmp_path: Path) -> None:
+    mission = with_count(load_mission(STRAIGHT), 10)
+    res = run_swarm(mission, tmp_path, seed=7, duration_s=60.0, options=SwarmOptions(personality="ardupilot"))
+    assert res.trajectory is not None
+    swarm = res.trajectory.arrays()
+    batch = _batch_wire(mission, 7, 60.0)
+    assert swarm["pos_ne_m"].shape == batch["pos_ne_m"].shape == (600, 10, 2)
+    np.testing.assert_array_equal(swarm["t_s"], batch["t_s"])
+    gap = np.abs(swarm["pos_ne_m"].astype(float) - batch["pos_ne_m"].astype(float)).max(axis=(1, 2))
+    assert gap.max() < 0.01, f"tick {gap.argmax()}: {gap.max():.4f} m apart"
+    # The swarm really flew: a formation moving north along the path, nobody lost on the way.
+    assert swarm["pos_ne_m"][-1, :, 0].mean() > 300.0
+    assert res.settings["missed_relays"] == 0 and res.settings["missed_setpoints"] == 0
+    assert res.metrics.collisions == 0
+
+
+@pytest.mark.timeout(300)
+def test_events_reach_the_companions_as_task_controller_updates(tmp_path: Path) -> None:
+    mission = Mission.model_validate({
+        "name": "events",
+        "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
+        "guide_paths": [{"name": "p", "points_ne_m": [[0, 0], [1500, 0]]},
+                        {"name": "q", "points_ne_m": [[0, 200], [1500, 200]]}],
+        "formations": [
+            {"name": "A", "altitude_m": 30, "guide_path": "p", "vehicles": {"count": 5},
+             "spawn": {"radius_m": 25}},
+            {"name": "B", "altitude_m": 40, "guide_path": "q", "vehicles": {"count": 3},
+             "spawn": {"center_ne_m": [0, 200], "radius_m": 20}}],
+        "events": [
+            {"at_s": 8, "select": {"sysids": [1, 2]}, "set": {"formation": "B", "guide_path": "q"}},
+            {"when": {"guide_path": "q", "trigger_index": 12},
+             "select": {"formation": "B", "probability": 0.5}, "set": {"params": {"w_separation": 1.5}, "vmax_mps": 9.0}}],
+        "sim": {"duration_s": 30, "warmup_s": 5, "seed": 5},
+    })
+    res = run_swarm(mission, tmp_path, options=SwarmOptions(personality="ardupilot"))
+    # Two vehicles moved (FCS_FORM + FCS_PATH each); the trigger event picked some of B (FCS_WS, FCS_VMAX).
+    assert res.settings["task_updates_sent"] >= 6
+    assert res.trajectory is not None
+    gap = np.abs(res.trajectory.arrays()["pos_ne_m"].astype(float)
+                 - _batch_wire(mission, 5, 30.0)["pos_ne_m"].astype(float)).max()
+    assert gap < 0.01
+    log = (tmp_path / "logs" / "companion_001.log").read_text()
+    assert "FCS_FORM" in log and "FCS_PATH" in log
+
+
+@pytest.mark.timeout(300)
+def test_tlogs_are_read_by_mavlogdump(tmp_path: Path) -> None:
+    mission = with_count(load_mission(STRAIGHT), 3)
+    run_swarm(mission, tmp_path, duration_s=5.0, options=SwarmOptions(personality="px4"))
+    tlog = tmp_path / "tlogs" / "vehicle_002.tlog"
+    tool = Path(sys.executable).parent / "mavlogdump.py"
+    types = "GLOBAL_POSITION_INT,SET_POSITION_TARGET_LOCAL_NED"
+    out = subprocess.run([sys.executable, str(tool), "--types", types, str(tlog)], capture_output=True, text=True, timeout=120, check=True,
+                         env={**os.environ, "MAVLINK20": "1"}).stdout
+    assert out.count("GLOBAL_POSITION_INT") >= 40
+    assert out.count("SET_POSITION_TARGET_LOCAL_NED") >= 40
+
+
+@pytest.mark.timeout(300)
+def test_px4_swarm_flies_the_mission_close_to_the_batch_engine(tmp_path: Path) -> None:
+    mission = with_count(load_mission(STRAIGHT), 5)
+    res = run_swarm(mission, tmp_path, seed=3, duration_s=20.0, options=SwarmOptions(personality="px4"))
+    assert res.trajectory is not None
+    pos = res.trajectory.arrays()["pos_ne_m"].astype(float)
+    # PX4 gets velocity + acceleration setpoints (float32 velocity): close to, not bitwise, the batch run.
+    gap = np.abs(pos - _batch_wire(mission, 3, 20.0)["pos_ne_m"].astype(float)).max()
+    assert gap < 0.5
+    assert pos[-1, :, 0].mean() - pos[0, :, 0].mean() > 100.0
+
+
+@pytest.mark.timeout(300)
+def test_from_the_ground_the_vehicles_take_off_engage_and_navigate(tmp_path: Path) -> None:
+    mission = with_count(load_mission(STRAIGHT), 3)
+    options = SwarmOptions(personality="px4", from_ground=True)
+    res = run_swarm(mission, tmp_path, duration_s=15.0, options=options)
+    assert res.settings["startup_s"] > 5.0  # the climb to 30 m took time before everyone navigated
+    assert res.trajectory is not None
+    pos = res.trajectory.arrays()["pos_ne_m"].astype(float)
+    assert pos[-1, :, 0].mean() - pos[0, :, 0].mean() > 50.0
+
+
+def _start_cli(out: Path) -> subprocess.Popen[bytes]:
+    cmd = [sys.executable, "-m", "sitl_harness.cli", "swarm", str(STRAIGHT), "--n", "3", "--duration", "600",
+           "--out", str(out)]
+    with (out / "stderr.txt").open("wb") as err:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+    deadline = time.monotonic() + 60
+    while len(_companions_of(out)) < 3:
+        assert proc.poll() is None, (out / "stderr.txt").read_text()
+        assert time.monotonic() < deadline, "companions did not start"
+        time.sleep(0.2)
+    time.sleep(2.0)  # let the run get going
+    return proc
+
+
+def _wait_gone(out: Path, timeout_s: float = 15.0) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while (left := _companions_of(out)) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    return left
+
+
+@pytest.mark.timeout(120)
+def test_ctrl_c_stops_every_companion(tmp_path: Path) -> None:
+    proc = _start_cli(tmp_path)
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=30)
+    err = (tmp_path / "stderr.txt").read_text()
+    assert rc == 130, err
+    assert "Traceback" not in err
+    assert _wait_gone(tmp_path) == []
+
+
+@pytest.mark.timeout(120)
+def test_a_crashed_orchestrator_leaves_no_orphans(tmp_path: Path) -> None:
+    proc = _start_cli(tmp_path)
+    proc.kill()  # SIGKILL: no clean-up code runs; the parent-death signal does the job
+    proc.wait(timeout=10)
+    assert _wait_gone(tmp_path) == []
+
+
+def test_the_cli_writes_results_json(tmp_path: Path) -> None:
+    js = tmp_path / "r.json"
+    rc = subprocess.run([sys.executable, "-m", "sitl_harness.cli", "swarm", str(STRAIGHT), "--n", "3",
+                         "--duration", "5", "--out", str(tmp_path / "run"), "--json", str(js)],
+                        capture_output=True, timeout=120).returncode
+    assert rc == 0
+    data = json.loads(js.read_text())
+    assert data["settings"]["engine"] == "swarm" and data["settings"]["lockstep"] is True
+    assert "AMD" in data["metrics"] and (tmp_path / "run" / "trajectories.png").stat().st_size > 10_000
