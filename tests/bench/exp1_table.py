@@ -23,8 +23,10 @@ def main(results: Path) -> None:
             m = json.loads((results / f"{path}_n{n}.json").read_text())["metrics"]
             s = m["std"]
             amd_p, avir_p = TABLE4[path]["AMD"][n], TABLE4[path]["AVIR"][n]
-            print(f"| {path} | {n} | {m['AMD']:.2f} ± {s['AMD']:.2f} | {amd_p:.2f} | {m['AMD'] / amd_p:.2f} | "
-                  f"{round(m['AVIR'], 4) + 0.0:.4f} ± {s['AVIR']:.4f} | {avir_p:.4f} | {m['collisions']:.1f} | "
+            avir = round(m["AVIR"], 4) + 0.0  # -0.0000 from rounding reads as 0.0000
+            ratio = m["AMD"] / amd_p
+            print(f"| {path} | {n} | {m['AMD']:.2f} ± {s['AMD']:.2f} | {amd_p:.2f} | {ratio:.2f} | "
+                  f"{avir:.4f} ± {s['AVIR']:.4f} | {avir_p:.4f} | {m['collisions']:.1f} | "
                   f"{m['max_path_deviation_m']:.1f} | {m['ART_s_per_km']:.1f} |")
 
 

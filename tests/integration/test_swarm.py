@@ -83,7 +83,8 @@ def test_events_reach_the_companions_as_task_controller_updates(tmp_path: Path) 
         "events": [
             {"at_s": 8, "select": {"sysids": [1, 2]}, "set": {"formation": "B", "guide_path": "q"}},
             {"when": {"guide_path": "q", "trigger_index": 12},
-             "select": {"formation": "B", "probability": 0.5}, "set": {"params": {"w_separation": 1.5}, "vmax_mps": 9.0}}],
+             "select": {"formation": "B", "probability": 0.5},
+             "set": {"params": {"w_separation": 1.5}, "vmax_mps": 9.0}}],
         "sim": {"duration_s": 30, "warmup_s": 5, "seed": 5},
     })
     res = run_swarm(mission, tmp_path, options=SwarmOptions(personality="ardupilot"))
@@ -104,8 +105,8 @@ def test_tlogs_are_read_by_mavlogdump(tmp_path: Path) -> None:
     tlog = tmp_path / "tlogs" / "vehicle_002.tlog"
     tool = Path(sys.executable).parent / "mavlogdump.py"
     types = "GLOBAL_POSITION_INT,SET_POSITION_TARGET_LOCAL_NED"
-    out = subprocess.run([sys.executable, str(tool), "--types", types, str(tlog)], capture_output=True, text=True, timeout=120, check=True,
-                         env={**os.environ, "MAVLINK20": "1"}).stdout
+    out = subprocess.run([sys.executable, str(tool), "--types", types, str(tlog)], capture_output=True,
+                         text=True, timeout=120, check=True, env={**os.environ, "MAVLINK20": "1"}).stdout
     assert out.count("GLOBAL_POSITION_INT") >= 40
     assert out.count("SET_POSITION_TARGET_LOCAL_NED") >= 40
 

@@ -139,7 +139,7 @@ def test_vehicles_join_over_time() -> None:
 def test_wire_mode_stays_close_to_exact_observation() -> None:
     exact = run_batch(mission(), duration_s=40).metrics
     wire = run_batch(mission(), duration_s=40, wire=True).metrics
-    assert wire.AMD == pytest.approx(exact.AMD, rel=0.02)
+    assert abs(wire.AMD - exact.AMD) <= 0.02 * exact.AMD
     assert wire.AMD != exact.AMD  # the quantisation is really applied
 
 
@@ -148,8 +148,8 @@ def test_n_override_resizes_a_single_formation_mission() -> None:
     assert len(resolve(m).vehicles) == 7
 
 
-def test_cli_writes_json_with_settings_metrics_and_per_rep_values(tmp_path: Path,
-                                                                   capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_writes_json_with_settings_metrics_and_per_rep_values(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "run"
     js = tmp_path / "r.json"
     rc = sitl_main(["batch", str(EXAMPLE), "--n", "6", "--duration", "30", "--reps", "2", "--seed", "5",
