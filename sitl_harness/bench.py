@@ -26,6 +26,7 @@ import numpy as np
 from fcs_companion.core import compute_accelerations
 from fcs_companion.mission import resolve
 from fcs_companion.mission.model import Mission
+from sitl_harness.allocator import keep_freed_memory
 from sitl_harness.batch import BatchEngine, versions
 
 __all__ = ["lanes_mission", "register", "run_case"]
@@ -96,6 +97,27 @@ def run_case(n: int, sim_s: float, loop_ticks: int, metrics: bool) -> dict[str, 
     return out
 
 
+def swarm_case(n: int, sim_s: float, personality: str = "ardupilot") -> dict[str, Any]:
+    """Real-time factor of the lock-step MAVLink swarm: one companion process per vehicle."""
+    import tempfile
+    from pathlib import Path
+
+    from fcs_companion.mission import load_mission, with_count
+    from sitl_harness.swarm import SwarmOptions, run_swarm
+
+    mission = with_count(load_mission(Path(__file__).resolve().parents[1] / "mission_files" /
+                                      "exp1_straight.yaml"), n)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        res = run_swarm(mission, Path(tmp), duration_s=sim_s, options=SwarmOptions(personality=personality),
+                        record=False)
+        wall = time.perf_counter() - t0
+    startup_s = float(res.settings["startup_s"])  # simulated; wall time includes starting the processes
+    return {"n": n, "sim_s": sim_s, "wall_s": wall, "startup_sim_s": startup_s,
+            "real_time_factor": (sim_s + startup_s) / wall,
+            "missed_setpoints": res.settings["missed_setpoints"]}
+
+
 def _print_table(rows: list[dict[str, Any]]) -> None:
     print(f"{'N':>7} {'ticks':>6} {'veh-steps/s':>12} {'RTF':>8} {'peak MB':>8} "
           f"{'loop veh-steps/s':>17} {'loop RTF':>9} {'speed-up':>9}")
@@ -119,13 +141,23 @@ def _cmd_bench(args: argparse.Namespace) -> int:
         proc = subprocess.run(cmd, check=True, capture_output=True, text=True)
         rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     _print_table(rows)
+    swarm_rows = []
+    for n in [int(x) for x in args.swarm_sizes.split(",") if x]:
+        print(f"running the lock-step MAVLink swarm, N={n}: {args.swarm_duration:.0f} simulated s ...",
+              file=sys.stderr, flush=True)
+        swarm_rows.append(swarm_case(n, args.swarm_duration))
+    if swarm_rows:
+        print(f"\n{'swarm N':>7} {'sim s':>6} {'wall s':>7} {'RTF':>6} {'missed setpoints':>17}")
+        for r in swarm_rows:
+            print(f"{r['n']:>7} {r['sim_s'] + r['startup_sim_s']:>6.1f} {r['wall_s']:>7.1f} "
+                  f"{r['real_time_factor']:>6.2f} {r['missed_setpoints']:>17}")
     if args.json:
         from pathlib import Path
 
         from sitl_harness.batch import write_json
 
         write_json(Path(args.json), {"settings": vars(args) | {"func": None, "versions": versions()},
-                                     "results": rows})
+                                     "results": rows, "swarm": swarm_rows})
     return 0
 
 
@@ -136,6 +168,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-ticks", type=int, default=20, help="ticks of the per-vehicle-loop baseline")
     p.add_argument("--loop-max-n", type=int, default=1000, help="largest N that also runs the baseline")
     p.add_argument("--no-metrics", action="store_true", help="time the engine without the metrics")
+    p.add_argument("--swarm-sizes", default="", help="also time the lock-step MAVLink swarm, e.g. 10,25,50")
+    p.add_argument("--swarm-duration", type=float, default=20.0, help="simulated seconds per swarm case")
     p.add_argument("--json", help="write the figures here")
 
 
@@ -152,4 +186,5 @@ if __name__ == "__main__":  # one case in a fresh process (used by `fcs-sitl ben
     parser.add_argument("--case", type=int, required=True)
     _add_arguments(parser)
     a = parser.parse_args()
+    keep_freed_memory()  # as every fcs-sitl command does
     print(json.dumps(run_case(a.case, a.duration, a.loop_ticks, not a.no_metrics)))

@@ -14,6 +14,7 @@ import sys
 from collections.abc import Sequence
 
 from fcs_companion import __version__
+from sitl_harness.allocator import keep_freed_memory
 
 __all__ = ["build_parser", "main"]
 
@@ -21,6 +22,7 @@ __all__ = ["build_parser", "main"]
 _COMMAND_MODULES = (
     "sitl_harness.batch",
     "sitl_harness.bench",
+    "sitl_harness.bench_daemon",
     "sitl_harness.swarm",
     "sitl_harness.vehicle",
 )
@@ -46,6 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``fcs-sitl``; returns the process exit code."""
     args = build_parser().parse_args(argv)
+    keep_freed_memory()  # the batch engine's per-tick temporaries stay in the heap
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:

@@ -35,9 +35,8 @@ def unit(vec: FloatArray) -> FloatArray:
     """hat(F) = F / |F| row-wise, the zero vector where |F| <= 1e-9 or F is NaN."""
     norm = np.hypot(vec[:, 0], vec[:, 1])
     ok = norm > _TINY  # NaN compares False: no target means no guidance
-    out = np.zeros_like(vec)
-    out[ok] = vec[ok] / norm[ok, None]
-    return out
+    inv = np.divide(1.0, norm, out=np.zeros_like(norm), where=ok)
+    return np.where(ok[:, None], vec * inv[:, None], 0.0)
 
 
 class _Segments:
