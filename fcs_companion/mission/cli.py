@@ -108,9 +108,14 @@ def describe(mission: Mission, seed: int | None = None) -> str:
         vm = [v.vmax_mps for v in drawn]
         am = [v.amax_mps2 for v in drawn]
         sp = f.spawn
+        if not ids:  # the destination of splits: filled in flight by events
+            lines += [f"  {f.name}: no vehicles at start (filled in flight by events)",
+                      f"    altitude {f.altitude_m:g} m, guide path {f.guide_path!r}, "
+                      f"end action {f.end_action}"]
+            continue
         lines += [
             f"  {f.name}: {_plural(len(ids), 'vehicle')}, sysids {_id_ranges(ids)}"
-            + (" (above 250: batch engine only, not MAVLink)" if ids and max(ids) > 250 else ""),
+            + (" (above 250: batch engine only, not MAVLink)" if max(ids) > 250 else ""),
             f"    altitude {f.altitude_m:g} m, guide path {f.guide_path!r}, end action {f.end_action}",
             f"    Vmax {_limit(f.vehicles.vmax_mps, 'm/s')} (drawn {min(vm):.2f}..{max(vm):.2f}), "
             f"Amax {_limit(f.vehicles.amax_mps2, 'm/s^2')} (drawn {min(am):.2f}..{max(am):.2f}), "

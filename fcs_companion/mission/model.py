@@ -166,7 +166,9 @@ class Vehicles(_Model):
     """The vehicles of a formation: explicit sysids or a count, and their limits."""
 
     count: int | None = Field(
-        None, ge=1, le=10000, description="Number of vehicles (sysids assigned in file order)")
+        None, ge=0, le=10000,
+        description="Number of vehicles (sysids assigned in file order); 0: a formation that starts "
+                    "empty and is filled in flight by events (the destination of a split)")
     sysids: list[Sysid] | None = Field(None, min_length=1, description="Explicit MAVLink system ids")
     vmax_mps: Limit = Field(
         (7.0, 10.0), description="Max speed [m/s]: a number, or [low, high] drawn per vehicle")
@@ -405,6 +407,9 @@ class Mission(_Model):
                     problems.append((("events", k, "select", "sysids", j),
                                      f"sysid {s} is in no formation "
                                      f"(mission sysids: {_id_ranges(sorted(seen))})"))
+        if not seen:
+            problems.append((("formations",), "the mission has no vehicles: give at least one formation "
+                             "count >= 1 or sysids"))
         try:
             self.fcs.to_params(self.rate_hz)
         except ParameterError as exc:

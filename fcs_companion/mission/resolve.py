@@ -157,15 +157,22 @@ def resolve(mission: Mission, seed: int | None = None) -> ResolvedMission:
 
 
 def with_count(mission: Mission, n: int) -> Mission:
-    """The mission with its single formation resized to ``n`` vehicles (``--n``)."""
-    if len(mission.formations) != 1:
-        raise MissionError([f"--n needs a mission with exactly one formation; "
-                            f"{mission.name!r} has {len(mission.formations)}"])
-    form = mission.formations[0]
-    if form.vehicles.sysids is not None:
-        raise MissionError([f"--n cannot resize formation {form.name!r}: it lists explicit sysids"])
+    """The mission with every formation's size set to ``n`` vehicles (``--n``).
+
+    Formations that start empty (``count: 0``, the destinations of splits) stay
+    empty: they are filled in flight by events, and growing them would put
+    vehicles on the map that the scenario never meant to start. A mission that
+    lists explicit sysids anywhere is refused, since its ids say who flies.
+    """
+    for form in mission.formations:
+        if form.vehicles.sysids is not None:
+            raise MissionError([f"--n cannot resize formation {form.name!r}: it lists explicit sysids"])
+    if n < 1:
+        raise MissionError([f"--n {n}: the formation size must be at least 1"])
     data = mission.model_dump(mode="python")
-    data["formations"][0]["vehicles"]["count"] = n
+    for form in data["formations"]:
+        if form["vehicles"]["count"] != 0:
+            form["vehicles"]["count"] = n
     try:
         return Mission.model_validate(data)
     except ValueError as exc:

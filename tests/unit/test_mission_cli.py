@@ -151,9 +151,9 @@ def test_show_bad_file_exits_1(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert out == "" and err.startswith(f"{path}:1: version: ")
 
 
-def test_show_n_on_two_formations_exits_1(split_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_show_n_on_explicit_sysids_exits_1(split_file: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["show", str(split_file), "--n", "5"]) == 1
-    assert "exactly one formation" in capsys.readouterr().err
+    assert "--n cannot resize formation 'a': it lists explicit sysids" in capsys.readouterr().err
 
 
 def _png_size(data: bytes) -> tuple[int, int]:
@@ -233,7 +233,7 @@ def test_limits_do_not_depend_on_other_formations() -> None:
 
 def test_with_count_errors() -> None:
     m = parse_mission(SPLIT)
-    with pytest.raises(MissionError, match="exactly one formation"):
+    with pytest.raises(MissionError, match="formation 'a': it lists explicit sysids"):
         with_count(m, 3)
     single = load_mission(ROOT / "mission_files" / "exp1_straight.yaml")
     explicit = single.model_dump()
@@ -241,7 +241,7 @@ def test_with_count_errors() -> None:
     with pytest.raises(MissionError, match="explicit sysids"):
         with_count(Mission.model_validate(explicit), 3)
     for bad in (0, -1, 10001):
-        with pytest.raises(MissionError, match=f"--n {bad}"):
+        with pytest.raises(MissionError, match=f"^--n {bad}: "):
             with_count(single, bad)
     assert with_count(single, 7).formations[0].vehicles.count == 7
 
