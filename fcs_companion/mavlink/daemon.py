@@ -240,6 +240,8 @@ class Daemon:
         # timers
         self._lockstep_started = False
         self._next_tick_s = clock.monotonic()
+        self._last_tick_s = -math.inf
+        self._own_arrived = False
         self._next_second_s = clock.monotonic()
         self._next_stats_s = clock.monotonic() + config.stats_period_s
         self._next_wall_hb_s = -math.inf
@@ -342,7 +344,15 @@ class Daemon:
                     self._next_wall_hb_s = wall + 1.0
                 return max(0.0, self._next_wall_hb_s - wall)
             return None
-        self._run_timers(tick=None)
+        # A fresh own position triggers the tick at once (latency = processing time); the
+        # timer stays as the fallback that keeps setpoints flowing when positions stop.
+        arrived, self._own_arrived = self._own_arrived, False
+        now = self.now()
+        if arrived and now >= self._last_tick_s + 0.5 * self.dt_s:
+            self._run_timers(tick=True)
+            self._next_tick_s = now + 1.5 * self.dt_s
+        else:
+            self._run_timers(tick=None)
         return max(0.0, min(self._next_tick_s, self._next_second_s) - self.now())
 
     def shutdown(self, reason: str = "shutdown") -> None:
@@ -465,6 +475,7 @@ class Daemon:
             return
         self.own = state
         self.own_rx_s = now
+        self._own_arrived = True
         # Relay at once (lock-step relies on it: the harness forwards before SYSTEM_TIME).
         if self.config.lockstep or now - self._last_relay_s >= 0.5 * self.dt_s:
             self.swarm.send(relay_global_position(msg), AUTOPILOT_COMPID)
@@ -533,6 +544,7 @@ class Daemon:
                 if self._next_tick_s <= now:  # fell behind: skip, do not burst
                     self._next_tick_s = now + self.dt_s
         if tick:
+            self._last_tick_s = now
             self.counters["ticks"] += 1
             try:
                 self._control_tick(now)
@@ -753,7 +765,11 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
     registered: dict[str, int] = {}
     if wake_fd is not None:
         sel.register(wake_fd, selectors.EVENT_READ, "wake")
-    links = {"autopilot": daemon.autopilot.link, "swarm": daemon.swarm.link}
+    # Only the autopilot link (own state, SYSTEM_TIME) and the timers wake the loop. The swarm
+    # link is drained at every wake-up, which happens at least at the control rate, so peers
+    # are read just before each tick in one batch instead of one wake-up per datagram.
+    links = {"autopilot": daemon.autopilot.link}
+    swarm_link = daemon.swarm.link
 
     def _register() -> bool:
         polling = False
@@ -771,7 +787,7 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
             else:
                 sel.register(fd, selectors.EVENT_READ, key)
                 registered[key] = fd
-        return polling or any(v is None for v in (links["autopilot"].fileno(), links["swarm"].fileno()))
+        return polling or links["autopilot"].fileno() is None
 
     daemon.start()
     try:
@@ -779,7 +795,7 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
             polling = _register()
             timeout = daemon.service()
             mono = time.monotonic()
-            for link in links.values():
+            for link in (*links.values(), swarm_link):
                 due = link.wakeup_at()
                 if due is not None:
                     timeout = max(0.0, due - mono) if timeout is None else min(timeout, max(0.0, due - mono))

@@ -64,6 +64,7 @@ log = logging.getLogger(__name__)
 
 _UDP_MAX = 65535
 _MAX_CHUNKS_PER_READ = 4096  # bound one drain so a flood cannot starve the other link
+_UDP_RCVBUF = 4 * 1024 * 1024  # asked for; the kernel caps it at net.core.rmem_max
 # MAVLink 2 signing timestamps count 10 us units since 2015-01-01 (MAVLink spec).
 _SIGNING_EPOCH_S = 1420070400
 
@@ -160,6 +161,11 @@ class PymavlinkLink:
         except Exception as exc:  # pyserial's SerialException and friends
             raise LinkError(conn, f"{type(exc).__name__}: {exc}") from None
         self._serial = kind == "serial"
+        sock = getattr(self._file, "port", None)
+        if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
+            # A swarm link is drained once per control tick: room for a tick of every peer.
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _UDP_RCVBUF)
 
     def fileno(self) -> int | None:
         fd = getattr(self._file, "fd", None)
@@ -229,6 +235,8 @@ class BroadcastLink:
             if hasattr(socket, "SO_REUSEPORT"):
                 self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+            with contextlib.suppress(OSError):
+                self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _UDP_RCVBUF)
             self._rx.bind(("", port))
             self._rx.setblocking(False)
             self._tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)

@@ -13,25 +13,31 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from fcs_companion.errors import FcsError
 from fcs_companion.geodesy import GpiFields, LocalFrame, decode_gpi, encode_gpi
 from fcs_companion.mavlink.link import mavlink
+
+FloatArray = NDArray[np.float64]
 
 __all__ = [
     "AUTOPILOT_COMPID",
     "COMPANION_COMPID",
     "FORMATION_NAME",
     "PacketError",
+    "RawPosition",
     "Setpoint",
     "VehicleState",
     "command_long",
     "companion_heartbeat",
     "decode_formation",
     "decode_global_position",
+    "decode_raw_positions",
     "encode_global_position",
     "formation_message",
     "param_value",
+    "read_global_position",
     "relay_global_position",
     "set_message_interval",
     "setpoint_message",
@@ -83,13 +89,28 @@ class VehicleState:
     """Vertical speed [m/s; down positive]."""
 
 
-def decode_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | None = None) -> VehicleState:
-    """GLOBAL_POSITION_INT to a local state.
+@dataclass(frozen=True, slots=True)
+class RawPosition:
+    """A checked GLOBAL_POSITION_INT, still in wire units.
 
-    Args:
-        frame: the mission's local frame.
-        msg: a GLOBAL_POSITION_INT (anything with its fields).
-        max_speed_mps: reject velocity components above this [m/s].
+    The exact geodetic conversion is left for later so a peer table can
+    convert all its fresh peers in one vectorised call at the control tick
+    instead of one small call per message; ``approx_ne_m`` (flat earth about
+    the origin, ~0.5 % of the distance) serves the plausibility checks.
+    """
+
+    sysid: int
+    time_boot_ms: int
+    fields: tuple[int, int, int, int, int, int, int]
+    """lat, lon [1e-7 deg], alt, relative_alt [mm], vx, vy, vz [cm/s]."""
+    approx_ne_m: tuple[float, float]
+
+
+_EARTH_RADIUS_M = 6_371_000.0
+
+
+def read_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | None = None) -> RawPosition:
+    """Check a GLOBAL_POSITION_INT's fields without converting them (see :class:`RawPosition`).
 
     Raises:
         PacketError: ``bad_field`` for missing, non-integer, out-of-range
@@ -117,15 +138,36 @@ def decode_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | N
         lim = max_speed_mps * 100.0
         if abs(vx) > lim or abs(vy) > lim or abs(vz) > lim:
             raise PacketError("bad_field", f"velocity ({vx}, {vy}, {vz}) cm/s above {max_speed_mps} m/s")
-    fields = GpiFields(*(np.asarray(v, dtype=np.int64) for v in (lat, lon, alt, rel, vx, vy, vz)))
-    pos, vel = decode_gpi(frame, fields)
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
-        raise PacketError("bad_field", "position does not convert to a finite local position")
-    n, e, d = (float(x) for x in pos)
+    k = math.pi / 180.0 * 1e-7 * _EARTH_RADIUS_M
+    dlon = (lon - round(frame.lon_deg * 1e7) + 1_800_000_000) % 3_600_000_000 - 1_800_000_000
+    n = (lat - frame.lat_deg * 1e7) * k
+    e = dlon * k * math.cos(math.radians(frame.lat_deg))
     if math.hypot(n, e) > _MAX_RANGE_M:
         raise PacketError("bad_field", f"position {math.hypot(n, e) / 1000:.0f} km from the origin")
-    return VehicleState(sysid=sysid, time_boot_ms=tb, pos_ne_m=(n, e), alt_m=-d,
-                        vel_ne_mps=(float(vel[0]), float(vel[1])), vz_mps=float(vel[2]))
+    return RawPosition(sysid, tb, (lat, lon, alt, rel, vx, vy, vz), (n, e))
+
+
+def decode_raw_positions(frame: LocalFrame, raws: list[RawPosition]) -> tuple[FloatArray, FloatArray]:
+    """Exact local (pos_ned_m, vel_ned_mps), each (M, 3), for checked positions, in one call."""
+    cols = np.array([r.fields for r in raws], dtype=np.int64).reshape(-1, 7)
+    pos, vel = decode_gpi(frame, GpiFields(*(cols[:, k] for k in range(7))))
+    return pos.reshape(-1, 3), vel.reshape(-1, 3)
+
+
+def decode_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | None = None) -> VehicleState:
+    """GLOBAL_POSITION_INT to a local state (checked by :func:`read_global_position`).
+
+    Raises:
+        PacketError: ``bad_field`` as :func:`read_global_position`, or when the
+            position does not convert to a finite local position.
+    """
+    raw = read_global_position(frame, msg, max_speed_mps)
+    pos, vel = decode_raw_positions(frame, [raw])
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+        raise PacketError("bad_field", "position does not convert to a finite local position")
+    n, e, d = (float(x) for x in pos[0])
+    return VehicleState(sysid=raw.sysid, time_boot_ms=raw.time_boot_ms, pos_ne_m=(n, e), alt_m=-d,
+                        vel_ne_mps=(float(vel[0, 0]), float(vel[0, 1])), vz_mps=float(vel[0, 2]))
 
 
 def encode_global_position(frame: LocalFrame, time_boot_ms: int, pos_ne_m: tuple[float, float], alt_m: float,

@@ -29,7 +29,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion.geodesy import LocalFrame
-from fcs_companion.mavlink.packets import AUTOPILOT_COMPID, PacketError, VehicleState, decode_global_position
+from fcs_companion.mavlink.packets import (
+    AUTOPILOT_COMPID,
+    PacketError,
+    RawPosition,
+    decode_raw_positions,
+    read_global_position,
+)
 
 __all__ = ["REJECT_REASONS", "PeerArrays", "PeerEntry", "PeerTable"]
 
@@ -47,7 +53,8 @@ class PeerEntry:
     """The last accepted state of one peer."""
 
     sysid: int
-    state: VehicleState
+    state: RawPosition
+    """As received; converted to local metres, with every fresh peer at once, by :meth:`PeerTable.fresh`."""
     received_s: float
     """Our monotonic time of receipt [s]."""
     formation: int
@@ -128,20 +135,18 @@ class PeerTable:
         if compid != AUTOPILOT_COMPID:
             return self._reject("bad_component", sysid, f"compid {compid}")
         try:
-            state = decode_global_position(self.frame, msg, self.max_speed_mps)
+            state = read_global_position(self.frame, msg, self.max_speed_mps)
         except PacketError as exc:
             return self._reject(exc.reason, sysid, exc.detail)
         except Exception as exc:  # never let a hostile packet raise out of the table
             return self._reject("bad_field", sysid, repr(exc))
         return self.offer_state(state, now_s)
 
-    def offer_state(self, state: VehicleState, now_s: float) -> bool:
-        """Offer an already decoded state (checks order, jump, sysid); True if accepted."""
+    def offer_state(self, state: RawPosition, now_s: float) -> bool:
+        """Offer a checked position (checks order, jump, sysid); True if accepted."""
         sysid = state.sysid
         if not self._check_sysid(sysid):
             return False
-        if not all(math.isfinite(v) for v in (*state.pos_ne_m, *state.vel_ne_mps, state.alt_m)):
-            return self._reject("bad_field", sysid, "non-finite state")
         old = self.entries.get(sysid)
         # A stale entry is no reference: the peer may have rebooted (time_boot_ms
         # restarts) or flown far while unheard, so a fresh start is accepted.
@@ -151,8 +156,8 @@ class PeerTable:
                 return self._reject("duplicate", sysid)
             if dt_ms < 0:
                 return self._reject("out_of_order", sysid, f"{state.time_boot_ms} < {old.state.time_boot_ms}")
-            dist = math.hypot(state.pos_ne_m[0] - old.state.pos_ne_m[0],
-                              state.pos_ne_m[1] - old.state.pos_ne_m[1])
+            dist = math.hypot(state.approx_ne_m[0] - old.state.approx_ne_m[0],
+                              state.approx_ne_m[1] - old.state.approx_ne_m[1])
             if dist > self.max_speed_mps * dt_ms / 1000.0 + self.jump_slack_m:
                 return self._reject("jump", sysid, f"{dist:.1f} m in {dt_ms} ms")
         if old is not None:
@@ -200,13 +205,23 @@ class PeerTable:
                 if now_s - self.entries[s].received_s <= self.timeout_s]
 
     def fresh(self, now_s: float) -> PeerArrays:
-        """Fresh peers as FCM input rows."""
+        """Fresh peers as FCM input rows: one vectorised geodetic conversion for all of them.
+
+        A peer whose position does not convert to finite local numbers is left
+        out (and counted as ``bad_field``): nothing non-finite reaches the FCM.
+        """
         es = self.fresh_entries(now_s)
+        pos, vel = decode_raw_positions(self.frame, [e.state for e in es])
+        ok = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
+        if not ok.all():
+            for e in (e for e, good in zip(es, ok, strict=True) if not good):
+                self._reject("bad_field", e.sysid, "no finite local position")
+                del self.entries[e.sysid]
         return PeerArrays(
-            sysid=np.array([e.sysid for e in es], dtype=np.int64),
-            pos_ne_m=np.array([e.state.pos_ne_m for e in es], dtype=np.float64).reshape(-1, 2),
-            vel_ne_mps=np.array([e.state.vel_ne_mps for e in es], dtype=np.float64).reshape(-1, 2),
-            formation=np.array([e.formation for e in es], dtype=np.int64))
+            sysid=np.array([e.sysid for e in es], dtype=np.int64)[ok],
+            pos_ne_m=pos[ok, :2].copy(),
+            vel_ne_mps=vel[ok, :2].copy(),
+            formation=np.array([e.formation for e in es], dtype=np.int64)[ok])
 
     def counters(self) -> dict[str, int]:
         """Accepted / dropped / per-reason rejection counts."""

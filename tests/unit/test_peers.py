@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -120,7 +121,10 @@ def test_hostile_fields_never_raise(sysid, compid, tb, lat, lon, alt, rel, vx, v
     assert ok == (len(t.entries) == 1)
     if ok:
         e = next(iter(t.entries.values()))
-        assert all(abs(v) < 2e6 for v in e.state.pos_ne_m)
+        assert all(abs(v) < 2e6 for v in e.state.approx_ne_m)
+        fresh = t.fresh(now)  # the exact conversion, as the FCM gets it: finite, or left out and counted
+        assert np.all(np.isfinite(fresh.pos_ne_m)) and np.all(np.abs(fresh.pos_ne_m) < 2.1e6)
+        assert len(fresh) == 1 or t.rejected["bad_field"] == 1
 
 
 class _NullLink:
