@@ -91,7 +91,7 @@ _RUN_METRICS = ("AMD", "AVIR", "AVCR", "AWR", "ACR", "AESR", "ART_s_per_km", "co
                 "max_path_deviation_m", "samples")
 _SETTLE_METRICS = ("settle_AMD_s", "settle_AVCR_s", "settle_AVIR_s", "settle_AWR_s")
 MetricName = Literal["AMD", "AVIR", "AVCR", "AWR", "ACR", "AESR", "ART_s_per_km", "collisions", "escapes",
-                     "max_path_deviation_m", "samples", "run_time_s", "wall_s",
+                     "max_path_deviation_m", "samples", "run_time_s",
                      "settle_AMD_s", "settle_AVCR_s", "settle_AVIR_s", "settle_AWR_s"]
 FigureKind = Literal["trajectories", "time_curves", "phase_curves", "escape_phases", "size"]
 _DEFAULT_METRICS: list[MetricName] = ["AMD", "AVIR", "AWR", "collisions"]
@@ -444,13 +444,13 @@ def build_tasks(defn: ExperimentDef, cells: Sequence[Cell], reps: int) -> list[T
 
 
 def _bin_series(series: dict[str, list[float]], period_s: float) -> dict[str, list[float]]:
-    """Per-tick curves as means over ``period_s`` bins (t = bin end), NaN ticks left out."""
+    """Per-tick curves as means over ``period_s`` bins [t, t + period) (t = bin start), NaN ticks left out."""
     t = np.asarray(series.get("t_s", []), dtype=np.float64)
     if len(t) == 0:
         return {k: [] for k in SERIES_KEYS}
-    b = np.floor(t / period_s - 1e-6).astype(np.int64)
+    b = np.floor(t / period_s + 1e-6).astype(np.int64)
     bins, inv = np.unique(b, return_inverse=True)
-    out: dict[str, list[float]] = {"t_s": [round(float(x), 6) for x in (bins + 1) * period_s]}
+    out: dict[str, list[float]] = {"t_s": [round(float(x), 6) for x in bins * period_s]}
     for key in SERIES_KEYS[1:]:
         v = np.asarray(series[key], dtype=np.float64)
         ok = np.isfinite(v)
@@ -466,7 +466,9 @@ def run_task(task: Task) -> dict[str, Any]:
     res = run_batch(task.mission, seed=task.seed, record=task.trajectory_period_s is not None)
     m = res.metrics
     dt = float(res.settings["dt_s"])
-    finish = list(res.finish_time_s.values())
+    sizes = dict(zip((f.name for f in task.mission.formations), map(len, task.mission.sysids_by_formation()),
+                     strict=True))
+    finish = [t for name, t in res.finish_time_s.items() if sizes[name]]  # not formations that start empty
     metrics = {**m.as_dict(), "run_time_s": max(finish) if finish and all(map(math.isfinite, finish))
                else math.nan}
     record: dict[str, Any] = {
@@ -586,7 +588,6 @@ def _rep_metrics(rec: dict[str, Any]) -> dict[str, float]:
     s = rec["series"]
     for key in _SETTLE_METRICS:
         out[key] = settling_time_s(s["t_s"], s[key.removeprefix("settle_").removesuffix("_s")])
-    out["wall_s"] = float(rec["wall_s"])
     return out
 
 
@@ -610,7 +611,7 @@ def summarise_cell(cell: Cell, records: list[dict[str, Any]]) -> dict[str, Any]:
 
 _FORMATS = {"AMD": "{:.2f}", "AVIR": "{:.4f}", "AVCR": "{:.4f}", "AWR": "{:.5f}", "ACR": "{:.5f}",
             "AESR": "{:.4f}", "ART_s_per_km": "{:.1f}", "collisions": "{:.1f}", "escapes": "{:.1f}",
-            "max_path_deviation_m": "{:.1f}", "run_time_s": "{:.1f}", "wall_s": "{:.2f}"}
+            "max_path_deviation_m": "{:.1f}", "run_time_s": "{:.1f}"}
 
 
 def _fmt(key: str, value: float) -> str:
