@@ -46,6 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fcs_companion.clock import ManualClock
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 from fcs_companion.errors import ParameterError
 from fcs_companion.geodesy import LocalFrame, encode_gpi
@@ -138,23 +139,6 @@ class LandedState(IntEnum):
     IN_AIR = 2
     TAKEOFF = 3
     LANDING = 4
-
-
-class ManualClock:
-    """A clock that moves only when told to: the lock-step orchestrator's (and tests') time source."""
-
-    def __init__(self, start_s: float = 0.0) -> None:
-        self._now_s = float(start_s)
-
-    def __call__(self) -> float:
-        return self._now_s
-
-    def advance(self, dt_s: float) -> float:
-        """Move time forward by ``dt_s`` [s]; returns the new time."""
-        if dt_s < 0.0:
-            raise ParameterError("dt_s", dt_s, ">= 0")
-        self._now_s += dt_s
-        return self._now_s
 
 
 @dataclass(frozen=True, slots=True)

@@ -30,10 +30,11 @@ import selectors
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, Literal
 
 import numpy as np
 
+from fcs_companion.clock import Clock, ManualClock, WallClock
 from fcs_companion.core import compute_accelerations, hold_accelerations, plant_step
 from fcs_companion.errors import MissionError
 from fcs_companion.mavlink.autopilots import AutopilotStrategy, detect
@@ -60,41 +61,6 @@ from fcs_companion.mission import ResolvedMission
 __all__ = ["Clock", "Daemon", "DaemonConfig", "ManualClock", "Phase", "SimClock", "WallClock", "serve"]
 
 log = logging.getLogger(__name__)
-
-
-class Clock(Protocol):
-    """A monotonic time source [s]."""
-
-    def monotonic(self) -> float:
-        """Seconds on a clock that never goes back."""
-        ...
-
-
-class WallClock:
-    """The machine's monotonic clock."""
-
-    def monotonic(self) -> float:
-        return time.monotonic()
-
-
-class ManualClock:
-    """A clock that moves only when told to (tests)."""
-
-    def __init__(self, start_s: float = 0.0) -> None:
-        self._t = float(start_s)
-
-    def monotonic(self) -> float:
-        return self._t
-
-    def advance(self, dt_s: float) -> None:
-        if dt_s < 0:
-            raise ValueError("a monotonic clock cannot go back")
-        self._t += dt_s
-
-    def set(self, t_s: float) -> None:
-        if t_s < self._t:
-            raise ValueError("a monotonic clock cannot go back")
-        self._t = float(t_s)
 
 
 class SimClock:
