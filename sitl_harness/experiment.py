@@ -10,7 +10,8 @@ rep])``, so no result depends on the order or place a task runs in.
 
 A task flies the cell's mission once with the batch engine (:func:`run_task`,
 the one task function used serially, on a local process pool and on a Dask
-cluster) and returns a compact JSON record. The parent writes each record
+cluster, whose workers need this package installed at the same version) and
+returns a compact JSON record. The parent writes each record
 atomically to ``OUT/cells/<cell-id>/rep-<k>.json``; a rerun skips the tasks
 whose record is on disk, so an interrupted sweep resumes where it stopped and a
 finished one only re-makes its table and figures from the stored records.
@@ -500,10 +501,17 @@ def _execute(tasks: Sequence[Task], workers: int, scheduler: str | None,
     if not tasks:
         return
     if scheduler is not None:
-        from dask.distributed import Client
-        from dask.distributed import as_completed as dask_completed
-
-        with Client(scheduler) as client:
+        try:
+            from dask.distributed import Client
+            from dask.distributed import as_completed as dask_completed
+        except ImportError:
+            raise ExperimentError(["--scheduler needs dask.distributed: pip install 'fcs-companion[dask]'"]) \
+                from None
+        try:
+            client = Client(scheduler, timeout=30)
+        except (OSError, TimeoutError) as exc:
+            raise ExperimentError([f"--scheduler {scheduler}: cannot connect: {exc}"]) from None
+        with client:  # closes this client only; the cluster stays up
             futures = {client.submit(run_task, t, pure=False): t for t in tasks}
             for fut in dask_completed(futures):
                 done(futures[fut], fut.result())

@@ -25,5 +25,5 @@ metrics: [settle_AMD_s, settle_AVCR_s, settle_AVIR_s, AMD, AVCR, AVIR]
 figures: [time_curves, trajectories]
 trajectory_cells: {n: [50]}
 quick:
-  axes: {n: [10, 40]}
+  axes: {n: [10, 50]}
   reps: 2
