@@ -4,9 +4,10 @@
     fcs-mission show FILE [--n N]         formations, guide paths, events, sim
     fcs-mission plot FILE -o map.png      north-up map of paths, spawn discs, events
     fcs-mission schema [-o FILE]          the JSON Schema generated from the model
+    fcs-mission export-plan FILE --path NAME -o F.plan   a guide path as a QGroundControl plan
 
 The command functions (:func:`validate_files`, :func:`describe`, :func:`plot_map`,
-:func:`schema_text`) are what the tests call; :func:`main` only parses arguments
+:func:`schema_text`, :func:`export_plan`) are what the tests call; :func:`main` only parses arguments
 and turns :class:`MissionError` into lines on stderr and exit code 1.
 """
 
@@ -17,14 +18,24 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TextIO
+from typing import Any, TextIO
 
 from fcs_companion.errors import MissionError
+from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mission.loader import load_mission
-from fcs_companion.mission.model import Limit, Mission, MissionEvent, _id_ranges
-from fcs_companion.mission.resolve import ResolvedMission, resolve, with_count
+from fcs_companion.mission.model import Formation, Limit, Mission, MissionEvent, _id_ranges
+from fcs_companion.mission.resolve import ResolvedMission, build_path, resolve, with_count
 
-__all__ = ["describe", "main", "plot_map", "schema_text", "validate_files"]
+__all__ = ["FIRMWARE_TYPES", "describe", "export_plan", "main", "plot_map", "schema_text", "validate_files"]
+
+FIRMWARE_TYPES = {"px4": 12, "ardupilot": 3}
+"""MAV_AUTOPILOT of a plan file's ``firmwareType``: PX4 12, ArduPilot (ArduPilotMega) 3."""
+
+# MAVLink and QGroundControl numbers in a plan (mavlink.io common.xml; QGC's plan file format).
+_MAV_CMD_NAV_WAYPOINT = 16
+_MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
+_MAV_TYPE_QUADROTOR = 2
+_QGC_ALTITUDE_MODE_RELATIVE = 1  # QGroundControlQmlGlobal::AltitudeModeRelative
 
 
 def validate_files(paths: Sequence[str], out: TextIO, err: TextIO) -> int:
@@ -149,55 +160,177 @@ def describe(mission: Mission, seed: int | None = None) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _path_colours(mission: Mission) -> list[str]:
+    """Each guide path in the colour of the formation that flies it (grey if none does).
+
+    A path no formation starts on takes the colour of the formation an event sends onto
+    it, so a split's branch is drawn in its destination formation's colour.
+    """
+    colours = ["0.4"] * len(mission.guide_paths)
+    for fi, f in reversed(list(enumerate(mission.formations))):
+        colours[mission.path_index(f.guide_path)] = f"C{fi % 10}"
+    direct = {f.guide_path for f in mission.formations}
+    for e in mission.events:
+        gp, form = e.set.guide_path, e.set.formation or e.select.formation
+        if gp is not None and gp not in direct and form is not None:
+            colours[mission.path_index(gp)] = f"C{mission.formation_index(form) % 10}"
+    return colours
+
+
+def _event_label(e: MissionEvent, k: int) -> str:
+    """A trigger-driven event as a map label: its name and, shortly, what it does to whom."""
+    what = []
+    if e.select.probability < 1:
+        what.append(f"p {e.select.probability:.3g}")
+    if e.select.formation:
+        what.append(e.select.formation)
+    target = e.set.formation or (f"path {e.set.guide_path}" if e.set.guide_path else "update")
+    return f"{e.name or f'event {k}'}\n{' '.join(what)} \u2192 {target}".strip()
+
+
+class _LabelPlacer:
+    """Puts map labels where they cover the fewest paths, vehicles and other labels.
+
+    For each label a few candidate boxes around its anchor are scored by their distance
+    to everything already drawn; the clearest wins and becomes an obstacle itself. A
+    crude estimate of the text size in metres is enough to keep labels apart.
+    """
+
+    def __init__(self, obstacles_ne_m: Any, span_m: float) -> None:
+        import numpy as np
+
+        self.np = np
+        self.obstacles = np.asarray(obstacles_ne_m, dtype=float).reshape(-1, 2)
+        self.span = span_m
+
+    def place(self, anchor_ne_m: Any, text: str, radius_frac: float = 0.06) -> tuple[float, float, str, str]:
+        """(north, east, ha, va) of the best spot for ``text`` near ``anchor_ne_m``."""
+        np = self.np
+        lines = text.split("\n")
+        w = max(len(t) for t in lines) * 0.0085 * self.span  # metres, for fontsize ~9 on this figure
+        h = len(lines) * 0.028 * self.span
+        a = np.asarray(anchor_ne_m, dtype=float)
+        corners = np.array([[dn, de] for dn in (-0.5, 0.0, 0.5) for de in (-0.5, 0.0, 0.5)]) * (h, w)
+        best: tuple[float, Any, Any, Any] | None = None
+        for r in (radius_frac, 1.8 * radius_frac):
+            for ang in np.radians(np.arange(0, 360, 30)):
+                d = np.array([np.sin(ang), np.cos(ang)])  # (north, east)
+                spot = a + r * self.span * d
+                # The text grows away from its anchor: by half its width sideways, half its height up or down.
+                box_c = spot + np.array([h / 2 * np.sign(d[0]) if abs(d[0]) > 0.3 else 0.0,
+                                         w / 2 * np.sign(d[1]) if abs(d[1]) > 0.3 else 0.0])
+                samples = box_c + corners
+                gap = float("inf")
+                if len(self.obstacles):
+                    diff = samples[:, None, :] - self.obstacles[None]
+                    gap = float(np.sqrt(np.min(np.sum(diff * diff, axis=-1))))
+                score = gap - 0.2 * r * self.span  # prefer near spots among equally clear ones
+                if best is None or score > best[0]:
+                    best = (score, spot, d, samples)
+        assert best is not None
+        _, spot, d, samples = best
+        self.obstacles = np.vstack([self.obstacles, samples])
+        ha = "left" if d[1] > 0.3 else "right" if d[1] < -0.3 else "center"
+        va = "bottom" if d[0] > 0.3 else "top" if d[0] < -0.3 else "center"
+        return float(spot[0]), float(spot[1]), ha, va
+
+
 def plot_map(mission: Mission, out: str | Path, seed: int | None = None) -> None:
-    """Write a north-up PNG map: east on x, north on y, equal aspect, metres."""
+    """Write a north-up PNG map: east on x, north on y, equal aspect, metres.
+
+    Guide paths are dashed in the colour of the formation that flies them, with arrows
+    for the direction of travel; spawn discs show the drawn start positions; the trigger
+    points of trigger-driven events (splits, merges, joins) are stars labelled with the
+    event's name, probability and destination.
+    """
+    import numpy as np
     from matplotlib.figure import Figure  # no pyplot: no global state, Agg canvas
+    from matplotlib.lines import Line2D
     from matplotlib.patches import Circle
 
     rm = resolve(mission, seed)
-    fig = Figure(figsize=(9, 9), dpi=110, layout="constrained")
+    fig = Figure(figsize=(9, 10), dpi=110, layout="constrained")
     ax = fig.add_subplot()
     colours = [f"C{k % 10}" for k in range(len(mission.formations))]
+    path_colours = _path_colours(mission)
+    every_tp = np.vstack([p.trigger_points_ne_m for p in rm.paths])
+    extent = float(np.ptp(every_tp, axis=0).max()) or 1.0
     ends = 0
-    for k, (spec, path) in enumerate(zip(mission.guide_paths, rm.paths, strict=True)):
+    for k, path in enumerate(rm.paths):
+        c = path_colours[k]
         wp = path.waypoints_ne_m
-        loop = wp[[*range(len(wp)), 0]] if path.loop else wp
-        ax.plot(loop[:, 1], loop[:, 0], "--", color="0.35", lw=1.2,
-                label="guide path" if k == 0 else None)
+        line = wp[[*range(len(wp)), 0]] if path.loop else wp
+        ax.plot(line[:, 1], line[:, 0], "--", color=c, lw=1.4, label="guide path" if k == 0 else None)
         tp = path.trigger_points_ne_m
-        ax.plot(tp[:, 1], tp[:, 0], ".", color="tab:purple", ms=3, label="trigger points" if k == 0 else None)
-        ax.plot(wp[0, 1], wp[0, 0], "^", color="green", ms=10, label="path start" if k == 0 else None)
+        ax.plot(tp[:, 1], tp[:, 0], ".", color=c, ms=2.5, alpha=0.6,
+                label="trigger points" if k == 0 else None)
+        # Direction of travel: an arrow about every sixth of the map's size, at least two per path.
+        n_arrows = max(2, round(path.length_m / (extent / 6)))
+        for j in np.linspace(0, path.n_points - 1, n_arrows + 2)[1:-1].astype(int):
+            a, b = tp[j], tp[(j + 1) % path.n_points]
+            ax.annotate("", xy=(b[1], b[0]), xytext=(a[1], a[0]),
+                        arrowprops={"arrowstyle": "-|>", "color": c, "lw": 1.2, "mutation_scale": 16})
+        ax.plot(wp[0, 1], wp[0, 0], "^", color="green", ms=10, mec="k", mew=0.4,
+                label="path start" if k == 0 else None)
         if not path.loop:  # a closed track has no end
-            ax.plot(wp[-1, 1], wp[-1, 0], "s", color="red", ms=9, label="path end" if not ends else None)
+            ax.plot(wp[-1, 1], wp[-1, 0], "s", color="red", ms=8, mec="k", mew=0.4,
+                    label="path end" if not ends else None)
             ends += 1
-        mid = tp[len(tp) // 2]
-        ax.annotate(spec.name + (" (loop)" if path.loop else ""), (mid[1], mid[0]), xytext=(6, 6),
-                    textcoords="offset points", color="0.3", fontsize=9, style="italic")
     arr = rm.arrays()
+    handles = []
     for fi, f in enumerate(mission.formations):
         c = colours[fi]
-        cn, ce = f.spawn.center_ne_m
-        ax.add_patch(Circle((ce, cn), f.spawn.radius_m, color=c, alpha=0.15, lw=0))
-        ax.add_patch(Circle((ce, cn), f.spawn.radius_m, fill=False, ec=c, lw=1))
         rows = arr["formation"] == fi
+        n = int(rows.sum())
+        sp = f.spawn
+        if n == 0:  # the destination of splits: no start area
+            handles.append(Line2D([], [], color=c, lw=2, label=f"{f.name}: empty at start, filled by events"))
+            continue
+        cn, ce = sp.center_ne_m
+        ax.add_patch(Circle((ce, cn), sp.radius_m, color=c, alpha=0.15, lw=0))
+        ax.add_patch(Circle((ce, cn), sp.radius_m, fill=False, ec=c, lw=1))
         pos = arr["pos_ne_m"][rows]
-        ax.plot(pos[:, 1], pos[:, 0], "o", color=c, ms=3,
-                label=f"{f.name}: {int(rows.sum())} vehicles at {f.altitude_m:g} m")
-        ax.annotate(f.name, (ce, cn + f.spawn.radius_m), xytext=(0, 4), textcoords="offset points",
-                    ha="center", va="bottom", color=c, fontsize=11, weight="bold")
+        ax.plot(pos[:, 1], pos[:, 0], "o", color=c, ms=3)
+        joining = (f", one every {sp.join_interval_s:g} s from t = {sp.start_s:g} s" if sp.join_interval_s
+                   else f", from t = {sp.start_s:g} s" if sp.start_s else "")
+        handles.append(Line2D([], [], color=c, marker="o", ms=4, lw=2,
+                              label=f"{f.name}: {_plural(n, 'vehicle')} at {f.altitude_m:g} m{joining}"))
+        ax.annotate(f.name + (" (joining)" if sp.join_interval_s else ""), (ce, cn + sp.radius_m),
+                    xytext=(0, 4), textcoords="offset points", ha="center", va="bottom", color=c, fontsize=11,
+                    weight="bold")
+    obstacles = [every_tp, arr["pos_ne_m"]]
+    for f in mission.formations:
+        if f.spawn.radius_m > 0:
+            ring = np.radians(np.arange(0, 360, 30))
+            obstacles.append(np.asarray(f.spawn.center_ne_m) + f.spawn.radius_m * np.stack(
+                [np.sin(ring), np.cos(ring)], axis=1))
+    placer = _LabelPlacer(np.vstack(obstacles), extent)
     first = True
     for k, e in enumerate(mission.events):
         if e.when is None:
             continue
         path = rm.paths[mission.path_index(e.when.guide_path)]
         n, east = path.trigger_points_ne_m[e.when.trigger_index]
-        ax.plot(east, n, "*", color="darkorange", ms=15, mec="k", mew=0.5,
+        ax.plot(east, n, "*", color="darkorange", ms=16, mec="k", mew=0.6, zorder=5,
                 label="event trigger point" if first else None)
-        ax.annotate(e.name or f"event {k}", (east, n), xytext=(8, -10), textcoords="offset points",
-                    color="darkorange", fontsize=9)
+        ln, le, ha, va = placer.place((n, east), _event_label(e, k))
+        ax.update_datalim([(le, ln)])
+        ax.annotate(_event_label(e, k), (east, n), xytext=(le, ln), textcoords="data", color="saddlebrown",
+                    fontsize=8.5, zorder=6, ha=ha, va=va,
+                    arrowprops={"arrowstyle": "-", "color": "darkorange", "lw": 0.8, "shrinkB": 6},
+                    bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "darkorange", "alpha": 0.9})
         first = False
+    for k, (spec, path) in enumerate(zip(mission.guide_paths, rm.paths, strict=True)):
+        text = spec.name + (" (loop)" if path.loop else "")
+        anchor = path.trigger_points_ne_m[int(0.3 * (path.n_points - 1))]
+        ln, le, ha, va = placer.place(anchor, text, radius_frac=0.025)
+        ax.update_datalim([(le, ln)])  # keep every label inside the axes
+        ax.annotate(text, (le, ln), color=path_colours[k], fontsize=9, style="italic", ha=ha, va=va,
+                    bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.7})
     timed = sum(e.at_s is not None for e in mission.events)
+    ax.autoscale_view()
     ax.set_aspect("equal", adjustable="datalim")
+    ax.margins(0.08)
     ax.set_xlabel("east [m]")
     ax.set_ylabel("north [m]")
     ax.grid(True, lw=0.4, alpha=0.5)
@@ -206,9 +339,77 @@ def plot_map(mission: Mission, out: str | Path, seed: int | None = None) -> None
                  f"{_plural(n_veh, 'vehicle')}, {_plural(len(mission.guide_paths), 'guide path')}"
                  + (f", {_plural(timed, 'timed event')} (not shown)" if timed else "")
                  + f"\norigin {mission.origin.lat_deg:.5f}, {mission.origin.lon_deg:.5f}; north up; "
-                 f"spawn drawn with seed {rm.seed}", fontsize=11)
-    ax.legend(loc="best", fontsize=8, framealpha=0.85)
+                 f"arrows: direction of travel; spawn drawn with seed {rm.seed}", fontsize=11)
+    h, _ = ax.get_legend_handles_labels()
+    # Below the map, so it never hides a path end or a spawn disc.
+    fig.legend(handles=[*h, *handles], loc="outside lower center", ncols=3, fontsize=8, frameon=False)
     fig.savefig(out, format="png")
+
+
+def _flown_by(mission: Mission, path: str) -> Formation | None:
+    """A formation that flies ``path``: one that starts on it, else one that an event sends onto it."""
+    for f in mission.formations:
+        if f.guide_path == path:
+            return f
+    for e in mission.events:
+        form = e.set.formation or e.select.formation
+        if e.set.guide_path == path and form is not None:
+            return mission.formations[mission.formation_index(form)]
+    return None
+
+
+def export_plan(mission: Mission, path: str, *, firmware: str = "px4", alt_m: float | None = None,
+                source: str = "") -> dict[str, Any]:
+    """A guide path as a QGroundControl plan (``.plan`` JSON, the format of QGC's dev guide).
+
+    One MAV_CMD_NAV_WAYPOINT SimpleItem per vertex, at the altitude above home
+    (MAV_FRAME_GLOBAL_RELATIVE_ALT) of a formation that flies the path, or ``alt_m``.
+    Vertices given in lat/lon are written as given; north/east ones go through the
+    mission's local frame. The planned home position is the mission origin.
+
+    Raises:
+        MissionError: unknown path or firmware, or no altitude to give the waypoints.
+    """
+    where = f"{source}: " if source else ""
+    names = [p.name for p in mission.guide_paths]
+    if path not in names:
+        raise MissionError([f"{where}unknown guide path {path!r}; known: {', '.join(names)}"])
+    if firmware not in FIRMWARE_TYPES:
+        raise MissionError([f"unknown firmware {firmware!r}; use one of {', '.join(FIRMWARE_TYPES)}"])
+    spec = mission.guide_paths[names.index(path)]
+    user = _flown_by(mission, path)
+    if alt_m is None:
+        if user is None:
+            raise MissionError([f"{where}no formation flies guide path {path!r}; "
+                                f"give the altitude with --alt"])
+        alt_m = user.altitude_m
+    vmax = user.vehicles.vmax_mps if user is not None else 8.5
+    speed = float(sum(vmax) / 2 if isinstance(vmax, tuple) else vmax)
+    o = mission.origin
+    if spec.points_latlon_deg is not None:
+        latlon = [(float(lat), float(lon)) for lat, lon in spec.points_latlon_deg]
+    else:
+        frame = LocalFrame(o.lat_deg, o.lon_deg, o.alt_m)
+        ne = build_path(spec, frame).waypoints_ne_m
+        geo = frame.to_geodetic([(n, e, 0.0) for n, e in ne])  # at the origin's height, as build_path reads
+        latlon = [(float(g[0]), float(g[1])) for g in geo]
+    items = [{"AMSLAltAboveTerrain": None, "Altitude": alt_m, "AltitudeMode": _QGC_ALTITUDE_MODE_RELATIVE,
+              "autoContinue": True, "command": _MAV_CMD_NAV_WAYPOINT, "doJumpId": k,
+              "frame": _MAV_FRAME_GLOBAL_RELATIVE_ALT,
+              # hold 0 s, acceptance and pass radius 0 (autopilot defaults), yaw unchanged (null = NaN)
+              "params": [0, 0, 0, None, lat, lon, alt_m], "type": "SimpleItem"}
+             for k, (lat, lon) in enumerate(latlon, start=1)]
+    return {
+        "fileType": "Plan",
+        "geoFence": {"circles": [], "polygons": [], "version": 2},
+        "groundStation": "QGroundControl",
+        "mission": {"cruiseSpeed": speed, "firmwareType": FIRMWARE_TYPES[firmware],
+                    "globalPlanAltitudeMode": _QGC_ALTITUDE_MODE_RELATIVE, "hoverSpeed": speed,
+                    "items": items, "plannedHomePosition": [o.lat_deg, o.lon_deg, o.alt_m],
+                    "vehicleType": _MAV_TYPE_QUADROTOR, "version": 2},
+        "rallyPoints": {"points": [], "version": 2},
+        "version": 1,
+    }
 
 
 def schema_text() -> str:
@@ -233,6 +434,14 @@ def _parser() -> argparse.ArgumentParser:
         c.add_argument("--seed", type=int, default=None, help="seed of the draws (default: sim.seed)")
         if name == "plot":
             c.add_argument("-o", "--output", required=True, metavar="PNG", help="output PNG file")
+    e = sub.add_parser("export-plan", help="write a guide path as a QGroundControl plan file")
+    e.add_argument("file", metavar="FILE")
+    e.add_argument("--path", required=True, metavar="NAME", help="the guide path to export")
+    e.add_argument("-o", "--output", required=True, metavar="PLAN", help="output .plan file")
+    e.add_argument("--firmware", choices=sorted(FIRMWARE_TYPES), default="px4",
+                   help="firmwareType of the plan (default: px4)")
+    e.add_argument("--alt", type=float, default=None, metavar="M",
+                   help="waypoint altitude above home [m] (default: the altitude of a formation flying it)")
     s = sub.add_parser("schema", help="print or write the JSON Schema of mission files")
     s.add_argument("-o", "--output", metavar="FILE", help="write to FILE instead of stdout")
     return p
@@ -252,6 +461,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         elif args.command == "plot":
             plot_map(_load(args.file, args.n), args.output, args.seed)
             print(f"{args.output}: written")
+        elif args.command == "export-plan":
+            plan = export_plan(load_mission(args.file), args.path, firmware=args.firmware, alt_m=args.alt,
+                               source=args.file)
+            Path(args.output).write_text(json.dumps(plan, indent=4) + "\n", encoding="utf-8")
+            items = plan["mission"]["items"]
+            print(f"{args.output}: written ({_plural(len(items), 'waypoint')} of guide path {args.path!r} "
+                  f"at {items[0]['Altitude']:g} m, firmware {args.firmware})")
         elif args.command == "schema":
             if args.output:
                 Path(args.output).write_text(schema_text(), encoding="utf-8")
