@@ -228,6 +228,21 @@ CASES = [
         allowed="a number > 0 or a [low, high] pair",
     ),
     Case(
+        "negative-count",
+        [("count: 4", "count: -1")],
+        "formations.1.vehicles.count",
+        "count:",
+        allowed="greater than or equal to 0",
+    ),
+    Case(
+        "no-vehicles",
+        [("sysids: [1, 2, 3]", "count: 0"), ("count: 4", "count: 0"),
+         ("select: {sysids: [1]}", "select: {}")],
+        "formations",
+        "- name: a",  # the list's first item: where the formations begin
+        allowed="the mission has no vehicles",
+    ),
+    Case(
         "huge-int",
         [("count: 4", "count: 1" + "0" * 30)],
         "formations.1.vehicles.count",
