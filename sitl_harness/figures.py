@@ -17,6 +17,7 @@ experiment sweeps it). Every figure carries the command and seed that made it.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -72,7 +73,7 @@ def _line_label(cell: CellData, key: str) -> str:
 
 
 def _slug(text: str) -> str:
-    return "".join(ch if ch.isalnum() or ch in "._-" else "_" for ch in text).strip("_")[:80] or "all"
+    return re.sub(r"[^A-Za-z0-9.-]+", "_", text.replace("=", "")).strip("_")[:80] or "all"
 
 
 def _save(fig: Figure, path: Path, caption: str) -> Path:
