@@ -396,7 +396,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("batch", help="fly a mission in-process with the batch engine",
                        description="Fly a mission with the batch engine and print the paper's metrics.")
     p.add_argument("mission", help="mission YAML file")
-    p.add_argument("--n", type=int, help="vehicle count of a single-formation mission")
+    p.add_argument("--n", type=int, help="vehicles per formation (every formation that gives a count)")
     p.add_argument("--seed", type=int, help="seed of the first repetition (default: the mission's)")
     p.add_argument("--duration", type=float, help="simulated seconds (default: the mission's)")
     p.add_argument("--reps", type=int, default=1, help="repetitions, seeds seed..seed+reps-1")

@@ -607,7 +607,7 @@ def register(sub: Any) -> None:
     p = sub.add_parser("swarm", help="fly a mission with one real fcs-companion process per vehicle",
                        description=__doc__.splitlines()[0])
     p.add_argument("mission", help="mission YAML file")
-    p.add_argument("--n", type=int, help="vehicle count of a single-formation mission")
+    p.add_argument("--n", type=int, help="vehicles per formation (every formation that gives a count)")
     p.add_argument("--seed", type=int, help="seed (default: the mission's)")
     p.add_argument("--duration", type=float, help="simulated seconds after start-up (default: the mission's)")
     p.add_argument("--personality", choices=sorted(_CONTROLLED_MODE), default="px4",

@@ -180,11 +180,21 @@ def test_cli_reports_a_bad_mission_in_one_line(tmp_path: Path, capsys: pytest.Ca
     assert "bad.yaml:2: origin.lat_deg" in err and "Traceback" not in err
 
 
-def test_cli_refuses_n_for_a_multi_formation_mission(tmp_path: Path,
-                                                     capsys: pytest.CaptureFixture[str]) -> None:
-    path = tmp_path / "two.yaml"
+def test_n_sets_every_counted_formation_of_a_multi_formation_mission(tmp_path: Path) -> None:
     import yaml
 
+    path = tmp_path / "two.yaml"
     path.write_text(yaml.safe_dump(mission().model_dump(mode="json")))
+    js = tmp_path / "r.json"
+    assert sitl_main(["batch", str(path), "--n", "5", "--duration", "10", "--json", str(js)]) == 0
+    assert json.loads(js.read_text())["settings"]["n_vehicles"] == 10  # two formations of 5
+
+
+def test_cli_refuses_n_for_explicit_sysids(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import yaml
+
+    forms = [{"name": "A", "guide_path": "p", "vehicles": {"sysids": [3, 4, 5]}}]
+    path = tmp_path / "ids.yaml"
+    path.write_text(yaml.safe_dump(mission(formations=forms).model_dump(mode="json")))
     assert sitl_main(["batch", str(path), "--n", "5"]) == 1
-    assert "exactly one formation" in capsys.readouterr().err
+    assert "sysids" in capsys.readouterr().err
