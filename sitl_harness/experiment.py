@@ -5,8 +5,10 @@ by :class:`ExperimentDef`) names mission files and the axes to sweep over them:
 ``n`` (vehicles per formation) and any mission field by dotted path
 (``sim.disturbance``, ``fcs.escape``, ``guide_paths.0.points_ne_m``). The cells
 are the cartesian product missions x axes x variants; each (cell, repetition)
-is one :class:`Task`, seeded from ``SeedSequence([experiment seed, cell index,
-rep])``, so no result depends on the order or place a task runs in.
+is one :class:`Task`, seeded from ``SeedSequence([experiment seed, point index,
+rep])``, so no result depends on the order or place a task runs in. The point
+index counts missions x axes only: the variants of a point fly the same draws
+(common random numbers), so their differences are the variants' alone.
 
 A task flies the cell's mission once with the batch engine (:func:`run_task`,
 the one task function used serially, on a local process pool and on a Dask
@@ -302,6 +304,8 @@ class Cell:
     """One point of the sweep: a mission with the axes' and variant's values applied."""
 
     index: int
+    point: int
+    """Index of the cell's missions x axes point; its variants share it, and with it their seeds."""
     id: str
     """Directory name of its records: mission stem, axis values, variant."""
     params: dict[str, Any]
@@ -388,6 +392,7 @@ def expand_cells(defn: ExperimentDef, mission_dir: Path) -> list[Cell]:
     """Every cell of the sweep, in table order: missions x axes (in file order) x variants."""
     variants: list[Variant | None] = list(defn.variants) or [None]
     cells: list[Cell] = []
+    point_index = -1
     for mission_file in defn.missions:
         base = load_mission(mission_dir / mission_file)
         stem = Path(mission_file).stem
@@ -396,6 +401,7 @@ def expand_cells(defn: ExperimentDef, mission_dir: Path) -> list[Cell]:
             fixed["sim.duration_s"] = defn.duration_s
         for values in itertools.product(*defn.axes.values()):
             point = dict(zip(defn.axes, values, strict=True))
+            point_index += 1
             for variant in variants:
                 params: dict[str, Any] = {"mission": stem, **point}
                 parts = [stem, *(_id_part(k, v) for k, v in point.items())]
@@ -406,7 +412,7 @@ def expand_cells(defn: ExperimentDef, mission_dir: Path) -> list[Cell]:
                 m = base if "n" not in point else with_formation_size(base, point["n"])
                 over = {**fixed, **{k: v for k, v in point.items() if k != "n"},
                         **(variant.set if variant else {})}
-                cells.append(Cell(len(cells), cell_id, params, _apply(m, over, cell_id)))
+                cells.append(Cell(len(cells), point_index, cell_id, params, _apply(m, over, cell_id)))
     ids = [c.id for c in cells]
     dup = sorted({i for i in ids if ids.count(i) > 1})
     if dup:
@@ -416,9 +422,12 @@ def expand_cells(defn: ExperimentDef, mission_dir: Path) -> list[Cell]:
 
 # -- tasks ------------------------------------------------------------------------------------------
 
-def task_seed(experiment_seed: int, cell_index: int, rep: int) -> int:
-    """The seed of one (cell, repetition): independent of scheduling, and of the other tasks."""
-    state = np.random.SeedSequence([experiment_seed, cell_index, rep]).generate_state(1)
+def task_seed(experiment_seed: int, point: int, rep: int) -> int:
+    """The seed of one (cell, repetition): independent of scheduling, and of the other tasks.
+
+    ``point`` is the cell's missions x axes index (:attr:`Cell.point`), shared by its variants.
+    """
+    state = np.random.SeedSequence([experiment_seed, point, rep]).generate_state(1)
     return int(state[0]) >> 1  # a non-negative 31-bit int, as a mission's sim.seed
 
 
@@ -439,7 +448,7 @@ class Task:
 def build_tasks(defn: ExperimentDef, cells: Sequence[Cell], reps: int) -> list[Task]:
     """Every (cell, repetition) task, cell-major."""
     keep_traj = "trajectories" in defn.figures
-    return [Task(c.id, c.index, k, task_seed(defn.seed, c.index, k), c.mission, defn.series_period_s,
+    return [Task(c.id, c.index, k, task_seed(defn.seed, c.point, k), c.mission, defn.series_period_s,
                  defn.trajectory_period_s if keep_traj and k == 0 else None)
             for c in cells for k in range(reps)]
 
@@ -611,7 +620,8 @@ def summarise_cell(cell: Cell, records: list[dict[str, Any]]) -> dict[str, Any]:
     """A cell's parameters, seeds and per-metric mean, std (over finite values) and per-rep values."""
     per_rep = [_rep_metrics(r) for r in records]
     keys = list(per_rep[0]) if per_rep else []
-    return {"id": cell.id, "index": cell.index, "params": cell.params, "mission": cell.mission.name,
+    return {"id": cell.id, "index": cell.index, "point": cell.point, "params": cell.params,
+            "mission": cell.mission.name,
             "n_vehicles": records[0]["n_vehicles"] if records else None,
             "seeds": [r["seed"] for r in records],
             "metrics": {k: _stats([p[k] for p in per_rep]) for k in keys}}
@@ -756,7 +766,9 @@ def run_experiment(source: str | Path, out: str | Path, *, reps: int | None = No
     written.append(p)
     settings = {"experiment": defn.name, "description": defn.description, "definition_file": str(source),
                 "definition": defn.model_dump(mode="json"), "quick": quick, "command": command, "reps": reps,
-                "seed": defn.seed, "task_seeds": "numpy SeedSequence([seed, cell index, rep]), 31 bits",
+                "seed": defn.seed,
+                "task_seeds": "numpy SeedSequence([seed, point, rep]) >> 1; point = missions x axes index "
+                              "(variants share it)",
                 "settled": {"window_s": SETTLE_WINDOW_S, "tolerance_of_range": SETTLE_TOLERANCE},
                 "execution": {"workers": workers, "scheduler": scheduler, "ran": len(todo),
                               "skipped": len(tasks) - len(todo), "wall_s": wall},

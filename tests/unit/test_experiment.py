@@ -120,6 +120,19 @@ def test_cells_are_the_product_of_missions_axes_and_variants(tmp_path: Path) -> 
     assert c.mission.sim.disturbance == 0.1 and c.mission.sim.param_update_period_s == 30
     assert c.mission.sim.duration_s == 25 and c.mission.sim.warmup_s == 2
     assert cells[0].label == "exp1_straight, n=3, disturbance=0.0, variant=PF"
+    assert [c.point for c in cells] == [0, 0, 1, 1, 2, 2, 3, 3]  # variants share a point
+
+
+def test_variants_of_a_point_fly_the_same_draws(tmp_path: Path) -> None:
+    d = ex.load_experiment(_tiny(tmp_path, textwrap.dedent("""\
+        variants:
+          - {name: full, set: {}}
+          - {name: same, set: {fcs.escape_headings: 72}}
+        """)))
+    tasks = ex.build_tasks(d, ex.expand_cells(d, MISSIONS), 1)
+    assert [t.seed for t in tasks[:2]] == [ex.task_seed(7, 0, 0)] * 2
+    full, same = (ex.run_task(t) for t in tasks[:2])
+    assert full["metrics"] == same["metrics"]  # a variant that changes nothing changes no result
 
 
 def test_quick_version_replaces_only_what_it_names(tmp_path: Path) -> None:
