@@ -18,7 +18,7 @@ import logging
 import platform
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,14 +27,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion import __version__
-from fcs_companion.core import FcsParams, compute_accelerations, plant_step, velocity_disturbance
+from fcs_companion.core import FcsParams, GuidePath, compute_accelerations, plant_step, velocity_disturbance
 from fcs_companion.mission import ResolvedMission, load_mission, resolve, with_count
 from fcs_companion.mission.model import Mission
 from sitl_harness.events import MissionEvents, TaskUpdate
 from sitl_harness.metrics import Metrics, MetricsAccumulator
 from sitl_harness.observation import ExactObservation, Observation, WireObservation
 
-__all__ = ["BatchEngine", "RunResult", "Trajectory", "register", "run_batch"]
+__all__ = ["BatchEngine", "RunResult", "Trajectory", "path_deviation", "register", "run_batch"]
 
 log = logging.getLogger(__name__)
 
@@ -237,10 +237,8 @@ class BatchEngine:
             self.acc.add_tick(self.t, self.pos, self.vel, prev_vel, self.vmax, self.amax, self.radius,
                               self.active, in_window, escaped)
             if in_window:
-                for p_idx, path in enumerate(self.r.paths):
-                    rows = np.flatnonzero(self.active & ~self.finished & (self.path == p_idx))
-                    if len(rows):
-                        self.max_dev = max(self.max_dev, float(path.distance_to_path(self.pos[rows]).max()))
+                self.max_dev = max(self.max_dev, path_deviation(self.r.paths, self.pos, self.path,
+                                                                self.active & ~self.finished))
         if self.record is not None:
             rec = self.record
             rec.t_s.append(self.t)
@@ -287,6 +285,17 @@ class BatchEngine:
         return {"mission": self.mission.name, "seed": self.r.seed, "n_vehicles": self.n,
                 "duration_s": self.duration_s, "dt_s": self.dt, "wire": self.wire,
                 "params": dataclasses.asdict(self.params), "sim": self.mission.sim.model_dump()}
+
+
+def path_deviation(paths: Sequence[GuidePath], pos_ne_m: FloatArray, path: IntArray,
+                   mask: BoolArray) -> float:
+    """Largest distance of any masked vehicle from the guide path it follows [m] (0 if none)."""
+    worst = 0.0
+    for p_idx, gp in enumerate(paths):
+        rows = np.flatnonzero(mask & (path == p_idx))
+        if len(rows):
+            worst = max(worst, float(gp.distance_to_path(pos_ne_m[rows]).max()))
+    return worst
 
 
 def run_batch(mission: Mission, *, seed: int | None = None, duration_s: float | None = None,

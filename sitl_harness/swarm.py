@@ -50,7 +50,7 @@ import yaml
 from fcs_companion.errors import FcsError, MissionError
 from fcs_companion.mavlink.params import FIELD_PARAMS
 from fcs_companion.mission import Mission, ResolvedMission, load_mission, resolve, with_count
-from sitl_harness.batch import RunResult, Trajectory, versions, write_json
+from sitl_harness.batch import RunResult, Trajectory, path_deviation, versions, write_json
 from sitl_harness.events import MissionEvents, TaskUpdate
 from sitl_harness.metrics import MetricsAccumulator
 from sitl_harness.netem import NetemConfig, SwarmNetwork
@@ -456,6 +456,7 @@ class SwarmRun:
         radius = np.array([v.radius_m for v in self.vehicles])
         finish_t = np.full(n, np.nan)
         first_finish = np.inf
+        max_dev = 0.0
         missed = [0, 0]
         ticks = 0
         t = 0.0
@@ -476,6 +477,8 @@ class SwarmRun:
             in_window = t >= self.mission.sim.warmup_s - 1e-9 and (
                 self.mission.sim.window == "all" or not np.isfinite(first_finish))
             acc.add_tick(t, pos, vel, prev_vel, self.vmax, self.amax, radius, active, in_window)
+            if in_window:
+                max_dev = max(max_dev, path_deviation(self.resolved.paths, pos, self.path, active))
             prev_vel = vel
             if rec is not None:
                 rec.t_s.append(t)
@@ -499,7 +502,7 @@ class SwarmRun:
             ft = finish_t[np.isin(self.sysid, ids)]
             finish[f.name] = float(ft.max()) if len(ft) and np.all(np.isfinite(ft)) else float("nan")
             lengths[f.name] = self.resolved.paths[self.mission.path_index(f.guide_path)].length_m
-        metrics = acc.result(run_time_s=finish, path_length_m=lengths)
+        metrics = acc.result(run_time_s=finish, path_length_m=lengths, max_path_deviation_m=max_dev)
         settings = {"mission": self.mission.name, "seed": self.resolved.seed, "n_vehicles": n,
                     "duration_s": duration_s, "dt_s": self.dt, "engine": "swarm",
                     "lockstep": not self.options.realtime, "personality": self.options.personality,
