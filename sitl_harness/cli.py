@@ -23,6 +23,7 @@ _COMMAND_MODULES = (
     "sitl_harness.batch",
     "sitl_harness.bench",
     "sitl_harness.bench_daemon",
+    "sitl_harness.experiment",
     "sitl_harness.swarm",
     "sitl_harness.vehicle",
 )
