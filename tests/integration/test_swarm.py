@@ -183,3 +183,16 @@ def test_the_cli_writes_results_json(tmp_path: Path) -> None:
     data = json.loads(js.read_text())
     assert data["settings"]["engine"] == "swarm" and data["settings"]["lockstep"] is True
     assert "AMD" in data["metrics"] and (tmp_path / "run" / "trajectories.png").stat().st_size > 10_000
+
+
+@pytest.mark.timeout(120)
+def test_realtime_runs_on_the_wall_clock(tmp_path: Path) -> None:
+    mission = with_count(load_mission(STRAIGHT), 3)
+    t0 = time.monotonic()
+    res = run_swarm(mission, tmp_path, duration_s=6.0, options=SwarmOptions(realtime=True, speed=2.0))
+    flight_wall = time.monotonic() - t0
+    assert res.settings["lockstep"] is False
+    assert flight_wall >= 3.0  # 6 simulated s at 2x took at least 3 wall s
+    assert res.trajectory is not None
+    pos = res.trajectory.arrays()["pos_ne_m"].astype(float)
+    assert pos[-1, :, 0].mean() - pos[0, :, 0].mean() > 20.0
