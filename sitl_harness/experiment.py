@@ -320,23 +320,12 @@ class Cell:
 
 
 def with_formation_size(mission: Mission, n: int) -> Mission:
-    """The mission with every formation resized to ``n`` vehicles (the ``n`` axis).
-
-    A single-formation mission goes through :func:`with_count` (``--n``); in a
-    multi-formation mission every formation that starts with vehicles gets
-    ``n`` (a formation of ``count: 0`` stays empty: it is filled in flight by
-    splits and merges).
-    """
-    if len(mission.formations) == 1:
+    """The mission with every formation resized to ``n`` vehicles (the ``n`` axis): ``--n``'s rule,
+    :func:`fcs_companion.mission.with_count` (``count: 0`` formations stay empty)."""
+    try:
         return with_count(mission, n)
-    data = mission.model_dump(mode="python")
-    for form in data["formations"]:
-        if form["vehicles"]["sysids"] is not None:
-            raise ExperimentError([f"n={n}: formation {form['name']!r} of {mission.name!r} lists explicit "
-                                   f"sysids; the n axis needs counted formations"])
-        if form["vehicles"]["count"]:
-            form["vehicles"]["count"] = n
-    return _validated(data, f"n={n}")
+    except MissionError as exc:
+        raise ExperimentError([f"n={n}: {p}" for p in exc.problems]) from None
 
 
 def _set_path(data: dict[str, Any], path: str, value: Any) -> None:

@@ -74,6 +74,8 @@ class NetemStats:
     """The receiver had not sent anything yet, so its address was unknown."""
     dropped_foreign: int = 0
     """Arrived from somewhere other than the member's learned address or loopback."""
+    dropped_silent: int = 0
+    """Sent by a member that is not on the air (a vehicle that has not joined yet)."""
     send_errors: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -115,12 +117,14 @@ class SwarmNetwork:
         position_of: member index -> (north, east) [m], for the range limit.
         on_receive: called with (member, message ids) for every datagram a
             member sends (the lock-step orchestrator counts relays with it).
+        on_air: member index -> whether it transmits at all (default: everyone).
     """
 
     def __init__(self, n_members: int, config: NetemConfig, rng: np.random.Generator,
                  clock: Callable[[], float],
                  position_of: Callable[[int], tuple[float, float]] | None = None,
-                 on_receive: Callable[[int, list[int]], None] | None = None) -> None:
+                 on_receive: Callable[[int, list[int]], None] | None = None,
+                 on_air: Callable[[int], bool] | None = None) -> None:
         if n_members < 1:
             raise ParameterError("n_members", n_members, ">= 1")
         if config.range_m is not None and position_of is None:
@@ -131,6 +135,7 @@ class SwarmNetwork:
         self._clock = clock
         self._position_of = position_of
         self._on_receive = on_receive
+        self._on_air = on_air
         self._socks: list[socket.socket] = []
         self._peer_addr: list[tuple[str, int] | None] = [None] * n_members
         self._queue: list[_Pending] = []
@@ -192,6 +197,9 @@ class SwarmNetwork:
         return math.hypot(pa[0] - pb[0], pa[1] - pb[1]) <= self.config.range_m
 
     def _broadcast(self, sender: int, data: bytes) -> None:
+        if self._on_air is not None and not self._on_air(sender):
+            self.stats.dropped_silent += 1
+            return
         now = self._clock()
         cfg = self.config
         for r in range(len(self._socks)):

@@ -173,8 +173,6 @@ class SwarmRun:
         vs = sorted(resolved.vehicles, key=lambda v: v.sysid)
         if any(v.sysid > 250 for v in vs):
             raise SwarmError("MAVLink swarms need sysids 1..250; this mission has more vehicles")
-        if any(v.join_s > 0 for v in vs):
-            raise SwarmError("vehicles joining later (spawn.join_interval_s, start_s) are batch-engine only")
         if options.personality not in _CONTROLLED_MODE:
             raise SwarmError(f"personality {options.personality!r}: use px4 or ardupilot")
         self.resolved, self.mission, self.options, self.out = resolved, m, options, out
@@ -214,9 +212,14 @@ class SwarmRun:
         self.vmax = np.array([v.vmax_mps for v in vs])
         self.amax = np.array([v.amax_mps2 for v in vs])
         self.altitude = np.array([v.altitude_m for v in vs])
+        # Vehicles joining later wait frozen at their spawn state, their swarm traffic
+        # silenced, until their join time: the batch engine's inactive rows.
+        self.join_s = np.array([v.join_s for v in vs])
+        self.joined = self.join_s <= 1e-9
         self.updates_sent = 0
         self.net = SwarmNetwork(n, options.netem, np.random.default_rng([resolved.seed, 6]), self.clock,
-                                position_of=self._position_of, on_receive=self._on_relay)
+                                position_of=self._position_of, on_receive=self._on_relay,
+                                on_air=lambda k: bool(self.joined[k]))
         self._sel = selectors.DefaultSelector()
         for s in self.host.sockets() + self.net.sockets():
             self._sel.register(s, selectors.EVENT_READ)
@@ -327,7 +330,7 @@ class SwarmRun:
         self._wait = _TickWait()
         self.clock.advance(self.dt)
         if move:
-            self.host.step(self.dt)
+            self.host.step(self.dt, frozen=[not j for j in self.joined])
         else:
             for veh in self.host.vehicles:
                 veh.publish(self.dt)
@@ -469,11 +472,13 @@ class SwarmRun:
             states = self.host.states()
             pos = np.array([s.pos_ne_m for s in states])
             vel = np.array([s.vel_ne_mps for s in states])
-            done = self._referee(t, pos, vel, np.isnan(finish_t)) & np.isnan(finish_t)
+            flew = self.joined.copy()
+            self.joined = self.join_s <= t + 1e-9  # newcomers are on the air from this tick on
+            done = self._referee(t, pos, vel, self.joined & np.isnan(finish_t)) & np.isnan(finish_t)
             finish_t[done] = t
             if done.any() and not np.isfinite(first_finish):
                 first_finish = t
-            active = np.isnan(finish_t)  # a finished vehicle has left the formation flight
+            active = flew & np.isnan(finish_t)  # a finished vehicle has left the formation flight
             in_window = t >= self.mission.sim.warmup_s - 1e-9 and (
                 self.mission.sim.window == "all" or not np.isfinite(first_finish))
             acc.add_tick(t, pos, vel, prev_vel, self.vmax, self.amax, radius, active, in_window)
@@ -488,7 +493,7 @@ class SwarmRun:
                 rec.guide_path.append(self.path.astype(np.int16))
             if progress is not None and ticks % max(1, round(10.0 / self.dt)) == 0:
                 progress(t)
-            if self.mission.sim.stop_when_finished and not active.any():
+            if self.mission.sim.stop_when_finished and np.all(~np.isnan(finish_t)):
                 break
             if self.options.realtime:
                 self._pace(realtime0, t)

@@ -1092,10 +1092,17 @@ class VehicleHost:
         self._flush(slot)
         return count
 
-    def step(self, dt_s: float) -> None:
-        """Advance every vehicle by ``dt_s`` and send what they queued."""
+    def step(self, dt_s: float, frozen: Sequence[bool] | None = None) -> None:
+        """Advance every vehicle by ``dt_s`` and send what they queued.
+
+        ``frozen[k]``: vehicle k only publishes its telemetry and does not move
+        (a vehicle that has not joined the mission yet).
+        """
         for slot in self._slots:
-            slot.vehicle.step(dt_s)
+            if frozen is not None and frozen[slot.index]:
+                slot.vehicle.publish(dt_s)
+            else:
+                slot.vehicle.step(dt_s)
             self._flush(slot)
 
     def flush(self) -> None:
