@@ -1,0 +1,53 @@
+"""Issue 4, item 5: one cell of each experiment flown by the real MAVLink swarm.
+
+Each cell is flown once through ``fcs-sitl swarm`` (lock-step, one companion
+process per vehicle) and its metrics must lie within the spread of the batch
+engine's repetitions of the same cell: the experiments exercise the real
+daemon, not only the batch engine.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fcs_companion.mission import Mission, load_mission, with_count
+from sitl_harness.batch import run_batch
+from sitl_harness.swarm import SwarmOptions, run_swarm
+
+pytestmark = [pytest.mark.integration]
+
+MISSIONS = Path(__file__).resolve().parents[2] / "mission_files"
+BATCH_SEEDS = range(1, 7)
+
+
+def _cell(file: str, n: int, duration_s: float, **sim: Any) -> Mission:
+    data = with_count(load_mission(MISSIONS / file), n).model_dump(mode="python")
+    data["sim"].update(duration_s=duration_s, **sim)
+    return Mission.model_validate(data)
+
+
+CELLS = {
+    "exp3 at 90°, 5 + 5 vehicles": _cell("exp3_angle090.yaml", 5, 100.0),
+    "exp4 hexagon, 3 x 5 vehicles": _cell("exp4_hexagon.yaml", 5, 70.0),  # the splits at W, NW, SW, NE, SE
+    "exp5 circle, noise 0.10, 10 vehicles": _cell("exp5_circle.yaml", 10, 90.0, disturbance=0.10),
+}
+
+
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("name", list(CELLS))
+def test_a_swarm_run_lies_within_the_batch_engines_spread(name: str, tmp_path: Path) -> None:
+    mission = CELLS[name]
+    batch = [run_batch(mission, seed=s).metrics.as_dict() for s in BATCH_SEEDS]
+    swarm = run_swarm(mission, tmp_path, seed=1, options=SwarmOptions(personality="ardupilot"),
+                      record=False).metrics.as_dict()
+    for key in ("AMD", "AVIR", "AWR", "AVCR"):
+        values = np.array([b[key] for b in batch])
+        mean, std = float(values.mean()), float(values.std())
+        allowed = 3.0 * std + 0.05 * abs(mean) + 1e-3
+        assert abs(swarm[key] - mean) <= allowed, (
+            f"{name}: {key} swarm {swarm[key]:.4f}, batch {mean:.4f} ± {std:.4f} over {len(values)} seeds")
+    assert swarm["collisions"] <= max(b["collisions"] for b in batch) + 2
