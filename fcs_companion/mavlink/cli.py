@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import logging
 import signal
@@ -186,6 +187,10 @@ def run(args: argparse.Namespace) -> int:
     log.info("%s %s: mission %s (seed %d), autopilot %s, swarm %s%s", _PROG, __version__, mission.name,
              resolved.seed, args.autopilot, args.swarm, ", signed" if key else "")
     t0 = time.monotonic()
+    # Everything loaded so far (numpy, scipy, pydantic, the mission) lives as long as the
+    # daemon: take it out of the cyclic collector so collections stay small and short.
+    gc.collect()
+    gc.freeze()
     try:
         serve(daemon, lambda: bool(stop["flag"]), wake_r.fileno())
     finally:
