@@ -1,8 +1,8 @@
-"""Print docs/experiments.md's Experiment 1 table from the result files.
+"""Print docs/experiments.md's Experiment 1 comparison with the paper's Table 4.
 
-Usage (after the sweep in docs/experiments.md has written docs/results/exp1/*.json):
+Usage, after `fcs-sitl experiment exp1 --out runs/experiments/exp1` (30 repetitions):
 
-    python tests/bench/exp1_table.py docs/results/exp1
+    python tests/bench/exp1_table.py runs/experiments/exp1/results.json
 """
 
 from __future__ import annotations
@@ -13,22 +13,25 @@ from pathlib import Path
 
 from sitl_harness.paper import TABLE4
 
+PATHS = {"exp1_straight": "straight", "exp1_folded": "folded", "exp1_sine": "sine"}
+
 
 def main(results: Path) -> None:
-    print("| path | N | AMD (m), ours | AMD, paper | ratio | AVIR, ours | AVIR, paper | collisions | "
+    cells = json.loads(results.read_text())["cells"]
+    print("| path | N | AMD (m), ours | paper | ratio | AVIR, ours | paper | collisions per run | "
           "max deviation (m) | ART (s/km) |")
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for path in ("straight", "folded", "sine"):
-        for n in (10, 20, 50, 100):
-            m = json.loads((results / f"{path}_n{n}.json").read_text())["metrics"]
-            s = m["std"]
-            amd_p, avir_p = TABLE4[path]["AMD"][n], TABLE4[path]["AVIR"][n]
-            avir = round(m["AVIR"], 4) + 0.0  # -0.0000 from rounding reads as 0.0000
-            ratio = m["AMD"] / amd_p
-            print(f"| {path} | {n} | {m['AMD']:.2f} ± {s['AMD']:.2f} | {amd_p:.2f} | {ratio:.2f} | "
-                  f"{avir:.4f} ± {s['AVIR']:.4f} | {avir_p:.4f} | {m['collisions']:.1f} | "
-                  f"{m['max_path_deviation_m']:.1f} | {m['ART_s_per_km']:.1f} |")
+    for cell in cells:
+        path, n = PATHS[cell["mission"]], cell["n_vehicles"]
+        m = cell["metrics"]
+        amd_p, avir_p = TABLE4[path]["AMD"][n], TABLE4[path]["AVIR"][n]
+        amd, avir = m["AMD"], m["AVIR"]
+        ratio = amd["mean"] / amd_p
+        avir_mean = round(avir["mean"], 4) + 0.0  # -0.0000 from rounding reads as 0.0000
+        print(f"| {path} | {n} | {amd['mean']:.2f} ± {amd['std']:.2f} | {amd_p:.2f} | {ratio:.2f} | "
+              f"{avir_mean:.4f} ± {avir['std']:.4f} | {avir_p:.4f} | {m['collisions']['mean']:.2f} | "
+              f"{m['max_path_deviation_m']['mean']:.1f} | {m['ART_s_per_km']['mean']:.1f} |")
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "docs/results/exp1"))
+    main(Path(sys.argv[1] if len(sys.argv) > 1 else "docs/results/exp1/results.json"))
