@@ -27,10 +27,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion import __version__
-from fcs_companion.core import FcsParams, GuidePath, compute_accelerations, plant_step, velocity_disturbance
+from fcs_companion.core import (
+    FcsParams,
+    GuidePath,
+    GuidePathSet,
+    compute_accelerations,
+    plant_step,
+    velocity_disturbance,
+)
 from fcs_companion.mission import ResolvedMission, load_mission, resolve, with_count
 from fcs_companion.mission.model import Mission
-from sitl_harness.events import MissionEvents, TaskUpdate
+from sitl_harness.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.metrics import Metrics, MetricsAccumulator
 from sitl_harness.observation import ExactObservation, Observation, WireObservation
 
@@ -128,6 +135,7 @@ class BatchEngine:
         self.t = 0.0
         self.tick = 0
         self.events = MissionEvents(m, resolved.seed, self.sysid)
+        self.path_set = GuidePathSet(resolved.paths)
 
     # -- the task controller's updates (sitl_harness.events decides them) --------------------------
 
@@ -152,35 +160,6 @@ class BatchEngine:
         log.debug("t=%.1f %s: sysid %d updated", self.t, u.source, int(self.sysid[i]))
 
     # -- one tick ----------------------------------------------------------------------------------
-
-    def _advance_triggers(self, obs_pos: FloatArray) -> FloatArray:
-        """Eq. 6-7 for every guide path; fires trigger-driven events; returns Ptp per vehicle."""
-        target = np.full((self.n, 2), np.nan)
-        live = np.flatnonzero(self.active & ~self.finished)
-        by_path = live[np.argsort(self.path[live], kind="stable")]
-        bounds = np.searchsorted(self.path[by_path], np.arange(len(self.r.paths) + 1))
-        rerouted = np.zeros(self.n, dtype=bool)
-        for p_idx, path in enumerate(self.r.paths):
-            rows = by_path[bounds[p_idx]:bounds[p_idx + 1]]
-            if len(rows) == 0:
-                continue
-            old_k, old_lap = self.next_index[rows], self.laps[rows]
-            new_k, new_lap, target[rows] = path.update(obs_pos[rows], old_k, old_lap,
-                                                       self.params.trigger_radius_m)
-            self.next_index[rows], self.laps[rows] = new_k, new_lap
-            done = path.finished(new_k)
-            self.finished[rows[done]] = True
-            self.finish_t[rows[done]] = self.t
-            for u in self.events.triggered(p_idx, rows, old_k, old_lap, new_k, new_lap, self.formation,
-                                           self.laps):
-                self._apply(u)
-                rerouted[u.row] |= u.guide_path is not None
-        for i in np.flatnonzero(rerouted):  # rare: a split or merge moved a vehicle to another path
-            # The new path's trigger points are consumed at once, as every tick does (Eq. 6-7).
-            path = self.r.paths[int(self.path[i])]
-            k, lap, tgt = path.update(obs_pos[i:i + 1], [0], [0], self.params.trigger_radius_m)
-            self.next_index[i], self.laps[i], target[i] = k[0], lap[0], tgt[0]
-        return target
 
     def _accelerations(self, obs_pos: FloatArray, obs_vel: FloatArray,
                        target: FloatArray) -> tuple[FloatArray, BoolArray]:
@@ -208,10 +187,11 @@ class BatchEngine:
         # A vehicle is in the airspace from its join time until it finishes its guide path:
         # its end action (hold, land, RTL, hand-off) takes it out of the formation flight.
         self.active = (self.join_s <= self.t + 1e-9) & ~self.finished
-        for u in self.events.due(self.t, self.active, self.formation, self.laps):
-            self._apply(u)
         obs_pos, obs_vel = self.obs.observe(self.pos, self.vel, self.altitude)
-        target = self._advance_triggers(obs_pos)
+        target, done = advance_tasks(self, self.events, self.path_set, obs_pos, self.active, self.t,
+                                     self.params.trigger_radius_m, self._apply)
+        self.finished[done] = True
+        self.finish_t[done] = self.t
         self.active &= ~self.finished
         if self.finished.any() and not np.isfinite(self.first_finish_s):
             self.first_finish_s = self.t

@@ -14,20 +14,33 @@ takes part never depends on which other vehicles exist.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
 
+from fcs_companion.core import GuidePathSet
 from fcs_companion.mission.model import Mission, MissionEvent
 from fcs_companion.mission.resolve import draw_limit, limit_rng
 
-__all__ = ["MissionEvents", "TaskUpdate"]
+__all__ = ["Fleet", "MissionEvents", "TaskUpdate", "advance_tasks"]
 
 _EVENT_STREAM, _UPDATE_STREAM = 3, 4
 
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
+FloatArray = NDArray[np.float64]
+
+
+class Fleet(Protocol):
+    """The per-vehicle task data an engine keeps, by row (sysid order)."""
+
+    formation: IntArray
+    path: IntArray
+    next_index: IntArray
+    laps: IntArray
 
 
 @dataclass(frozen=True, slots=True)
@@ -61,6 +74,9 @@ class MissionEvents:
         self.sysid = sysid
         self._fired: set[int] = set()
         self._updates = 0
+        self.trigger_paths: Sequence[int] = sorted(
+            {mission.path_index(e.when.guide_path) for e in mission.events if e.when is not None})
+        """Guide paths that have trigger-driven events."""
 
     def _select(self, k: int, ev: MissionEvent, candidates: BoolArray, formation: IntArray,
                 laps: IntArray) -> IntArray:
@@ -126,3 +142,47 @@ class MissionEvents:
                 cand[rows[crossed]] = True
                 out += self._updates_for(k, ev, self._select(k, ev, cand, formation, laps))
         return out
+
+
+def advance_tasks(fleet: Fleet, events: MissionEvents, paths: GuidePathSet, obs_pos_ne_m: FloatArray,
+                  active: BoolArray, t_s: float, trigger_radius_m: float,
+                  apply: Callable[[TaskUpdate], None]) -> tuple[FloatArray, IntArray]:
+    """One tick of the vehicles' tasks, the same for the batch engine and the swarm referee.
+
+    Timed events and parameter updates first, then the trigger points of every
+    active vehicle (Eq. 6-7, from what the vehicles observe), then the events
+    those triggers fire. ``apply`` carries out an update (and, for a new
+    ``guide_path``, sets the row's path and resets its trigger state); a vehicle
+    moved to another path by a trigger event consumes the new path's nearby
+    points at once, as every tick does.
+
+    Returns:
+        ``(target, finished)``: each vehicle's trigger point Ptp (NaN where it
+        has none) and the rows that finished their guide path this tick.
+    """
+    n = len(fleet.path)
+    for u in events.due(t_s, active, fleet.formation, fleet.laps):
+        apply(u)
+    target = np.full((n, 2), np.nan)
+    live = np.flatnonzero(active)
+    if len(live) == 0:
+        return target, live
+    path = fleet.path[live]
+    old_k, old_lap = fleet.next_index[live], fleet.laps[live]
+    new_k, new_lap, target[live] = paths.update(path, obs_pos_ne_m[live], old_k, old_lap, trigger_radius_m)
+    fleet.next_index[live], fleet.laps[live] = new_k, new_lap
+    finished = paths.finished(path, new_k)
+    rerouted = np.zeros(n, dtype=bool)
+    for p_idx in events.trigger_paths:
+        on = path == p_idx
+        for u in events.triggered(p_idx, live[on], old_k[on], old_lap[on], new_k[on], new_lap[on],
+                                  fleet.formation, fleet.laps):
+            apply(u)
+            rerouted[u.row] |= u.guide_path is not None
+    moved = np.flatnonzero(rerouted)
+    if len(moved):
+        zero = np.zeros(len(moved), dtype=np.int64)
+        k, lap, target[moved] = paths.update(fleet.path[moved], obs_pos_ne_m[moved], zero, zero,
+                                             trigger_radius_m)
+        fleet.next_index[moved], fleet.laps[moved] = k, lap
+    return target, np.setdiff1d(live[finished], moved)

@@ -47,11 +47,12 @@ from typing import IO, Any
 import numpy as np
 import yaml
 
+from fcs_companion.core import GuidePathSet
 from fcs_companion.errors import FcsError, MissionError
 from fcs_companion.mavlink.params import FIELD_PARAMS
 from fcs_companion.mission import Mission, ResolvedMission, load_mission, resolve, with_count
 from sitl_harness.batch import RunResult, Trajectory, path_deviation, versions, write_json
-from sitl_harness.events import MissionEvents, TaskUpdate
+from sitl_harness.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.metrics import MetricsAccumulator
 from sitl_harness.netem import NetemConfig, SwarmNetwork
 from sitl_harness.observation import WireObservation
@@ -204,6 +205,7 @@ class SwarmRun:
         # The referee: what every companion's trigger state is (it computes it from the same
         # GLOBAL_POSITION_INT), so events fire at the same ticks as in the batch engine.
         self.events = MissionEvents(m, resolved.seed, self.sysid)
+        self.path_set = GuidePathSet(resolved.paths)
         self.obs = WireObservation(resolved.frame)
         self.formation = np.array([v.formation for v in vs], dtype=np.int64)
         self.path = np.array([v.guide_path for v in vs], dtype=np.int64)
@@ -390,27 +392,14 @@ class SwarmRun:
     def _referee(self, t_s: float, pos: np.ndarray, vel: np.ndarray, active: np.ndarray) -> np.ndarray:
         """Trigger state from what the companions see, events, updates; returns who finished now."""
         obs_pos, _ = self.obs.observe(pos, vel, self.altitude)
-        updates = self.events.due(t_s, active, self.formation, self.laps)
-        finished = np.zeros(len(self.vehicles), dtype=bool)
-        for p_idx, path in enumerate(self.resolved.paths):
-            rows = np.flatnonzero(active & (self.path == p_idx))
-            if len(rows) == 0:
-                continue
-            old_k, old_lap = self.next_index[rows], self.laps[rows]
-            new_k, new_lap, _ = path.update(obs_pos[rows], old_k, old_lap,
-                                            self.resolved.params.trigger_radius_m)
-            self.next_index[rows], self.laps[rows] = new_k, new_lap
-            finished[rows[path.finished(new_k)]] = True
-            updates += self.events.triggered(p_idx, rows, old_k, old_lap, new_k, new_lap, self.formation,
-                                             self.laps)
-        for u in updates:
-            self._deliver(u, obs_pos)
-            if u.guide_path is not None:
-                finished[u.row] = False
+        _, done = advance_tasks(self, self.events, self.path_set, obs_pos, active, t_s,
+                                self.resolved.params.trigger_radius_m, self._deliver)
         self.host.flush()
+        finished = np.zeros(len(self.vehicles), dtype=bool)
+        finished[done] = True
         return finished
 
-    def _deliver(self, u: TaskUpdate, obs_pos: np.ndarray) -> None:
+    def _deliver(self, u: TaskUpdate) -> None:
         """A task-controller update: PARAM_SET to the companion (from a ground station's
         identity, forwarded by the autopilot), and the vehicle's new limits."""
         from pymavlink.dialects.v20 import common as mavlink
@@ -423,9 +412,7 @@ class SwarmRun:
             self._wait.forms_expected.add(i)
         if u.guide_path is not None:
             self.path[i] = u.guide_path
-            path = self.resolved.paths[u.guide_path]
-            k, lap, _ = path.update(obs_pos[i:i + 1], [0], [0], self.resolved.params.trigger_radius_m)
-            self.next_index[i], self.laps[i] = k[0], lap[0]
+            self.next_index[i], self.laps[i] = 0, 0  # as the companion's FCS_PATH does
             sets.append(("FCS_PATH", float(u.guide_path)))
         if u.vmax_mps is not None:
             self.vmax[i] = u.vmax_mps

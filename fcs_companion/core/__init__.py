@@ -9,13 +9,14 @@ Public contract (stable; the daemon, the batch engine and outside checks call it
 """
 
 from fcs_companion.core.fcm import compute_accelerations, unit
-from fcs_companion.core.guide_path import GuidePath
+from fcs_companion.core.guide_path import GuidePath, GuidePathSet
 from fcs_companion.core.params import FcsParams
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 
 __all__ = [
     "FcsParams",
     "GuidePath",
+    "GuidePathSet",
     "compute_accelerations",
     "hold_accelerations",
     "plant_step",

@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fcs_companion.errors import ParameterError
 
-__all__ = ["GuidePath"]
+__all__ = ["GuidePath", "GuidePathSet"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -65,6 +65,7 @@ class GuidePath:
         s = self.spacing_m * np.arange(n if loop else n + 1, dtype=np.float64)
         self.trigger_points_ne_m: FloatArray = self._point_at(s, np.cumsum(np.r_[0.0, seg_len]))
         self.trigger_points_ne_m.setflags(write=False)
+        self._set: GuidePathSet | None = None
 
     def _point_at(self, s: FloatArray, cum: FloatArray) -> FloatArray:
         k = np.clip(np.searchsorted(cum, s, side="right") - 1, 0, len(self._seg_vec) - 1)
@@ -77,33 +78,10 @@ class GuidePath:
         """Number of trigger points Nt."""
         return len(self.trigger_points_ne_m)
 
-    def _window(self, k: IntArray) -> tuple[int, int]:
-        """Columns [lo, hi) that hold every point any of these vehicles may still use.
-
-        On an open path that is every index >= k. On a loop the closing points of
-        the lap lie next to its start, so a vehicle starting a lap is within Rtp of
-        them: consuming them would end the lap at once, on every tick. A loop
-        therefore only looks half a lap ahead, ``k <= index < k + Nt // 2``.
-        """
-        lo = int(k.min(initial=self.n_points))
-        hi = min(self.n_points, int(k.max(initial=0)) + max(1, self.n_points // 2)) if self.loop \
-            else self.n_points
-        return lo, max(lo, hi)
-
-    def _ahead_d2(self, pos_ne_m: ArrayLike, k: IntArray) -> tuple[FloatArray, IntArray]:
-        """Squared distances to the points each vehicle may still use (+inf elsewhere),
-        over the window's columns only, and the window's point indices."""
-        p = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
-        lo, hi = self._window(k)
-        idx = np.arange(lo, hi)
-        tp = self.trigger_points_ne_m[lo:hi]
-        dn = p[:, None, 0] - tp[None, :, 0]
-        de = p[:, None, 1] - tp[None, :, 1]
-        d2 = dn * dn + de * de
-        ok = idx[None, :] >= k[:, None]
-        if self.loop:
-            ok &= idx[None, :] < k[:, None] + max(1, self.n_points // 2)
-        return np.where(ok, d2, np.inf), idx
+    def _as_set(self) -> GuidePathSet:
+        if self._set is None:
+            self._set = GuidePathSet((self,))
+        return self._set
 
     def advance(
         self, pos_ne_m: ArrayLike, next_index: ArrayLike, laps: ArrayLike, trigger_radius_m: float
@@ -118,44 +96,19 @@ class GuidePath:
         Returns:
             new ``(next_index, laps)`` arrays, shape (M,).
         """
-        k_new, lap, _ = self.update(pos_ne_m, next_index, laps, trigger_radius_m, with_target=False)
+        k_new, lap, _ = self.update(pos_ne_m, next_index, laps, trigger_radius_m)
         return k_new, lap
 
     def update(
-        self, pos_ne_m: ArrayLike, next_index: ArrayLike, laps: ArrayLike, trigger_radius_m: float,
-        with_target: bool = True,
+        self, pos_ne_m: ArrayLike, next_index: ArrayLike, laps: ArrayLike, trigger_radius_m: float
     ) -> tuple[IntArray, IntArray, FloatArray]:
         """:meth:`advance`, then :meth:`target` at the same positions, sharing one distance matrix.
 
         Returns:
-            new ``(next_index, laps, target)``; target is (M, 2), NaN where finished
-            (empty (0, 2) when ``with_target`` is False).
+            new ``(next_index, laps, target)``; target is (M, 2), NaN where finished.
         """
         k = np.asarray(next_index, dtype=np.int64).reshape(-1)
-        lap = np.asarray(laps, dtype=np.int64).reshape(-1)
-        d2, idx = self._ahead_d2(pos_ne_m, k)
-        hit = d2 <= trigger_radius_m * trigger_radius_m
-        furthest = np.where(hit, idx[None, :], -1).max(axis=1, initial=-1)
-        k_new = np.where(furthest >= 0, furthest + 1, k)
-        if self.loop:
-            wrapped = k_new >= self.n_points
-            k_new = np.where(wrapped, 0, k_new)
-            lap = lap + wrapped
-        if not with_target:
-            return k_new, lap, np.zeros((0, 2))
-        if self.loop and np.any(k_new != k):
-            # A lap restart moves the window: recompute; otherwise drop the consumed columns.
-            return k_new, lap, self.target(pos_ne_m, k_new)
-        consumed = idx[None, :] < k_new[:, None]
-        return k_new, lap, self._nearest(np.where(consumed, np.inf, d2), idx, k_new)
-
-    def _nearest(self, d2: FloatArray, idx: IntArray, k: IntArray) -> FloatArray:
-        if d2.shape[1] == 0:
-            return np.full((len(k), 2), np.nan)
-        best = idx[np.argmin(d2, axis=1)]
-        out = self.trigger_points_ne_m[best].copy()
-        out[k >= self.n_points] = np.nan
-        return out
+        return self._as_set().update(np.zeros(len(k), dtype=np.int64), pos_ne_m, k, laps, trigger_radius_m)
 
     def target(self, pos_ne_m: ArrayLike, next_index: ArrayLike) -> FloatArray:
         """Ptp: the closest untriggered point (index >= k) to each vehicle (Eq. 8).
@@ -164,8 +117,7 @@ class GuidePath:
         has finished its navigation phase and has no guidance target.
         """
         k = np.asarray(next_index, dtype=np.int64).reshape(-1)
-        d2, idx = self._ahead_d2(pos_ne_m, k)
-        return self._nearest(d2, idx, k)
+        return self._as_set().target(np.zeros(len(k), dtype=np.int64), pos_ne_m, k)
 
     def finished(self, next_index: ArrayLike) -> NDArray[np.bool_]:
         """True where a vehicle has triggered every point of an open path."""
@@ -184,3 +136,87 @@ class GuidePath:
     def __repr__(self) -> str:
         return (f"GuidePath(length_m={self.length_m:.1f}, n_points={self.n_points}, "
                 f"spacing_m={self.spacing_m:.2f}, loop={self.loop})")
+
+
+class GuidePathSet:
+    """Several guide paths, so vehicles on different paths advance in one vectorised pass.
+
+    Every vehicle looks at the window of its own path's points it may still use:
+    indices ``k <= index < Nt`` on an open path; on a loop only half a lap ahead,
+    ``k <= index < k + Nt // 2``, because the closing points of a lap lie next to
+    its start and consuming them would end the lap at once, on every tick. The
+    windows are padded to one width, so a batch of vehicles on a hundred paths
+    costs one array pass instead of a hundred small ones.
+    """
+
+    def __init__(self, paths: tuple[GuidePath, ...]) -> None:
+        self.paths = paths
+        self._points = np.concatenate([p.trigger_points_ne_m for p in paths])
+        self._n = np.array([p.n_points for p in paths], dtype=np.int64)
+        self._offset = np.concatenate([[0], np.cumsum(self._n)[:-1]]).astype(np.int64)
+        self._loop = np.array([p.loop for p in paths], dtype=bool)
+
+    def _d2(self, path: IntArray, pos: FloatArray, k: IntArray) -> tuple[FloatArray, IntArray]:
+        """Squared distances to each vehicle's window of points (+inf beyond it), and the point indices."""
+        n = self._n[path]
+        hi = np.where(self._loop[path], np.minimum(n, k + np.maximum(1, n // 2)), n)
+        width = int(np.max(hi - k, initial=0))
+        idx = k[:, None] + np.arange(max(width, 0))[None, :]
+        flat = self._offset[path][:, None] + np.minimum(idx, n[:, None] - 1)
+        tp = self._points[flat]
+        dn = pos[:, None, 0] - tp[..., 0]
+        de = pos[:, None, 1] - tp[..., 1]
+        return np.where(idx < hi[:, None], dn * dn + de * de, np.inf), idx
+
+    def _nearest(self, path: IntArray, d2: FloatArray, idx: IntArray, k: IntArray) -> FloatArray:
+        out = np.full((len(k), 2), np.nan)
+        if d2.shape[1] == 0:
+            return out
+        best = idx[np.arange(len(k)), np.argmin(d2, axis=1)]
+        ok = np.isfinite(np.min(d2, axis=1)) & (k < self._n[path])
+        out[ok] = self._points[self._offset[path[ok]] + best[ok]]
+        return out
+
+    def update(self, path_index: ArrayLike, pos_ne_m: ArrayLike, next_index: ArrayLike, laps: ArrayLike,
+               trigger_radius_m: float) -> tuple[IntArray, IntArray, FloatArray]:
+        """Eq. 6-7 and Eq. 8 for vehicles on any of the paths.
+
+        Args:
+            path_index: each vehicle's path (index into ``paths``), (M,).
+            pos_ne_m, next_index, laps: the vehicles' positions and trigger states.
+
+        Returns:
+            new ``(next_index, laps, target)``, target NaN where an open path is finished.
+        """
+        path = np.asarray(path_index, dtype=np.int64).reshape(-1)
+        pos = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
+        k = np.asarray(next_index, dtype=np.int64).reshape(-1)
+        lap = np.asarray(laps, dtype=np.int64).reshape(-1)
+        d2, idx = self._d2(path, pos, k)
+        hit = d2 <= trigger_radius_m * trigger_radius_m
+        furthest = np.where(hit, idx, -1).max(axis=1, initial=-1)
+        k_new = np.where(furthest >= 0, furthest + 1, k)
+        wrapped = self._loop[path] & (k_new >= self._n[path])
+        k_new = np.where(wrapped, 0, k_new)
+        lap = lap + wrapped
+        # The target: the same distances without the points just consumed; a loop vehicle whose
+        # index moved has a new window, so its distances are taken again.
+        target = self._nearest(path, np.where(idx < k_new[:, None], np.inf, d2), idx, k_new)
+        moved = np.flatnonzero(self._loop[path] & (k_new != k))
+        if len(moved):
+            target[moved] = self.target(path[moved], pos[moved], k_new[moved])
+        return k_new, lap, target
+
+    def finished(self, path_index: ArrayLike, next_index: ArrayLike) -> NDArray[np.bool_]:
+        """True where a vehicle has triggered every point of an open path."""
+        path = np.asarray(path_index, dtype=np.int64).reshape(-1)
+        k = np.asarray(next_index, dtype=np.int64).reshape(-1)
+        return ~self._loop[path] & (k >= self._n[path])
+
+    def target(self, path_index: ArrayLike, pos_ne_m: ArrayLike, next_index: ArrayLike) -> FloatArray:
+        """Ptp for vehicles on any of the paths (Eq. 8)."""
+        path = np.asarray(path_index, dtype=np.int64).reshape(-1)
+        pos = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
+        k = np.asarray(next_index, dtype=np.int64).reshape(-1)
+        d2, idx = self._d2(path, pos, k)
+        return self._nearest(path, d2, idx, k)
