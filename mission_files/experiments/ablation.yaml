@@ -9,6 +9,8 @@ description: >-
   without the linear separation factor (a_i = 1), without the escape system, and without local
   interaction (no alignment, no cohesion).
 missions: [exp5_circle.yaml]
+axes:
+  n: [40]        # as Experiment 5
 set:
   sim.disturbance: 0.10
   sim.param_update_period_s: null
@@ -26,5 +28,6 @@ seed: 6
 metrics: [AMD, AVIR, AWR, ACR, collisions, escapes]
 figures: [trajectories]
 quick:
+  axes: {n: [20]}
   reps: 2
   duration_s: 120

@@ -10,6 +10,7 @@ description: >-
   velocity disturbance of 0, 5, 10, 15 % of Vmax; parameters fixed (PF) or updated (PU).
 missions: [exp5_circle.yaml]
 axes:
+  n: [40]        # 40 vehicles joining one every 5 s: the track fills to about 16 m apart
   sim.disturbance: [0.0, 0.05, 0.10, 0.15]
 variants:
   - name: PF
@@ -22,6 +23,6 @@ metrics: [AMD, AWR, AVIR, collisions, escapes]
 figures: [trajectories, time_curves]
 trajectory_cells: {sim.disturbance: [0.0, 0.15]}
 quick:
-  axes: {sim.disturbance: [0.0, 0.15]}
+  axes: {n: [10], sim.disturbance: [0.0, 0.15]}
   reps: 2
   duration_s: 120
