@@ -145,8 +145,8 @@ class GuidePathSet:
     indices ``k <= index < Nt`` on an open path; on a loop only half a lap ahead,
     ``k <= index < k + Nt // 2``, because the closing points of a lap lie next to
     its start and consuming them would end the lap at once, on every tick. The
-    windows are padded to one width, so a batch of vehicles on a hundred paths
-    costs one array pass instead of a hundred small ones.
+    vehicles of one path share one small distance matrix (its points broadcast
+    against them); the engines make one call per tick for all paths.
     """
 
     def __init__(self, paths: tuple[GuidePath, ...]) -> None:
@@ -156,25 +156,39 @@ class GuidePathSet:
         self._offset = np.concatenate([[0], np.cumsum(self._n)[:-1]]).astype(np.int64)
         self._loop = np.array([p.loop for p in paths], dtype=bool)
 
-    def _d2(self, path: IntArray, pos: FloatArray, k: IntArray) -> tuple[FloatArray, IntArray]:
-        """Squared distances to each vehicle's window of points (+inf beyond it), and the point indices."""
-        n = self._n[path]
-        hi = np.where(self._loop[path], np.minimum(n, k + np.maximum(1, n // 2)), n)
-        width = int(np.max(hi - k, initial=0))
-        idx = k[:, None] + np.arange(max(width, 0))[None, :]
-        flat = self._offset[path][:, None] + np.minimum(idx, n[:, None] - 1)
-        tp = self._points[flat]
-        dn = pos[:, None, 0] - tp[..., 0]
-        de = pos[:, None, 1] - tp[..., 1]
-        return np.where(idx < hi[:, None], dn * dn + de * de, np.inf), idx
+    def _groups(self, path: IntArray) -> list[tuple[int, IntArray]]:
+        """(path, rows on it) for every path with vehicles; rows ascending."""
+        order = np.argsort(path, kind="stable")
+        bounds = np.searchsorted(path[order], np.arange(len(self.paths) + 1))
+        return [(p, order[bounds[p]:bounds[p + 1]]) for p in range(len(self.paths))
+                if bounds[p + 1] > bounds[p]]
 
-    def _nearest(self, path: IntArray, d2: FloatArray, idx: IntArray, k: IntArray) -> FloatArray:
+    def _d2(self, p: int, pos: FloatArray, k: IntArray) -> tuple[FloatArray, IntArray]:
+        """Squared distances from vehicles on path ``p`` to the points they may still use
+        (+inf elsewhere), over the columns any of them may use, and those columns' indices.
+
+        The points of one path broadcast against its vehicles: no gather, one small
+        matrix per path.
+        """
+        n = int(self._n[p])
+        half = max(1, n // 2)
+        hi_row = np.minimum(n, k + half) if self._loop[p] else np.full(len(k), n)
+        lo = int(k.min(initial=n))
+        hi = max(lo, int(hi_row.max(initial=0)))
+        idx = np.arange(lo, hi)
+        tp = self._points[self._offset[p] + lo:self._offset[p] + hi]
+        dn = pos[:, None, 0] - tp[None, :, 0]
+        de = pos[:, None, 1] - tp[None, :, 1]
+        ok = (idx[None, :] >= k[:, None]) & (idx[None, :] < hi_row[:, None])
+        return np.where(ok, dn * dn + de * de, np.inf), idx
+
+    def _nearest(self, p: int, d2: FloatArray, idx: IntArray, k: IntArray) -> FloatArray:
         out = np.full((len(k), 2), np.nan)
         if d2.shape[1] == 0:
             return out
-        best = idx[np.arange(len(k)), np.argmin(d2, axis=1)]
-        ok = np.isfinite(np.min(d2, axis=1)) & (k < self._n[path])
-        out[ok] = self._points[self._offset[path[ok]] + best[ok]]
+        col = np.argmin(d2, axis=1)
+        ok = np.isfinite(d2[np.arange(len(k)), col]) & (k < self._n[p])
+        out[ok] = self._points[self._offset[p] + idx[col[ok]]]
         return out
 
     def update(self, path_index: ArrayLike, pos_ne_m: ArrayLike, next_index: ArrayLike, laps: ArrayLike,
@@ -190,22 +204,29 @@ class GuidePathSet:
         """
         path = np.asarray(path_index, dtype=np.int64).reshape(-1)
         pos = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
-        k = np.asarray(next_index, dtype=np.int64).reshape(-1)
-        lap = np.asarray(laps, dtype=np.int64).reshape(-1)
-        d2, idx = self._d2(path, pos, k)
-        hit = d2 <= trigger_radius_m * trigger_radius_m
-        furthest = np.where(hit, idx, -1).max(axis=1, initial=-1)
-        k_new = np.where(furthest >= 0, furthest + 1, k)
-        wrapped = self._loop[path] & (k_new >= self._n[path])
-        k_new = np.where(wrapped, 0, k_new)
-        lap = lap + wrapped
-        # The target: the same distances without the points just consumed; a loop vehicle whose
-        # index moved has a new window, so its distances are taken again.
-        target = self._nearest(path, np.where(idx < k_new[:, None], np.inf, d2), idx, k_new)
-        moved = np.flatnonzero(self._loop[path] & (k_new != k))
-        if len(moved):
-            target[moved] = self.target(path[moved], pos[moved], k_new[moved])
-        return k_new, lap, target
+        k_all = np.asarray(next_index, dtype=np.int64).reshape(-1)
+        k_out = k_all.copy()
+        lap_out = np.asarray(laps, dtype=np.int64).reshape(-1).copy()
+        target = np.full((len(path), 2), np.nan)
+        r2 = trigger_radius_m * trigger_radius_m
+        for p, rows in self._groups(path):
+            k = k_all[rows]
+            d2, idx = self._d2(p, pos[rows], k)
+            furthest = np.where(d2 <= r2, idx[None, :], -1).max(axis=1, initial=-1)
+            k_new = np.where(furthest >= 0, furthest + 1, k)
+            if self._loop[p]:
+                wrapped = k_new >= self._n[p]
+                k_new = np.where(wrapped, 0, k_new)
+                lap_out[rows] += wrapped
+            k_out[rows] = k_new
+            # The target: the same distances without the points just consumed; on a loop
+            # a moved index moves the window, so those distances are taken again.
+            target[rows] = self._nearest(p, np.where(idx[None, :] < k_new[:, None], np.inf, d2), idx, k_new)
+            moved = np.flatnonzero(k_new != k) if self._loop[p] else np.zeros(0, dtype=np.int64)
+            if len(moved):
+                d2m, idxm = self._d2(p, pos[rows[moved]], k_new[moved])
+                target[rows[moved]] = self._nearest(p, d2m, idxm, k_new[moved])
+        return k_out, lap_out, target
 
     def finished(self, path_index: ArrayLike, next_index: ArrayLike) -> NDArray[np.bool_]:
         """True where a vehicle has triggered every point of an open path."""
@@ -218,5 +239,8 @@ class GuidePathSet:
         path = np.asarray(path_index, dtype=np.int64).reshape(-1)
         pos = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
         k = np.asarray(next_index, dtype=np.int64).reshape(-1)
-        d2, idx = self._d2(path, pos, k)
-        return self._nearest(path, d2, idx, k)
+        out = np.full((len(path), 2), np.nan)
+        for p, rows in self._groups(path):
+            d2, idx = self._d2(p, pos[rows], k[rows])
+            out[rows] = self._nearest(p, d2, idx, k[rows])
+        return out
