@@ -18,7 +18,7 @@ import logging
 import platform
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -29,7 +29,6 @@ from numpy.typing import NDArray
 from fcs_companion import __version__
 from fcs_companion.core import (
     FcsParams,
-    GuidePath,
     GuidePathSet,
     compute_accelerations,
     plant_step,
@@ -217,7 +216,7 @@ class BatchEngine:
             self.acc.add_tick(self.t, self.pos, self.vel, prev_vel, self.vmax, self.amax, self.radius,
                               self.active, in_window, escaped)
             if in_window:
-                self.max_dev = max(self.max_dev, path_deviation(self.r.paths, self.pos, self.path,
+                self.max_dev = max(self.max_dev, path_deviation(self.path_set, self.pos, self.path,
                                                                 self.active & ~self.finished))
         if self.record is not None:
             rec = self.record
@@ -267,15 +266,12 @@ class BatchEngine:
                 "params": dataclasses.asdict(self.params), "sim": self.mission.sim.model_dump()}
 
 
-def path_deviation(paths: Sequence[GuidePath], pos_ne_m: FloatArray, path: IntArray,
-                   mask: BoolArray) -> float:
+def path_deviation(paths: GuidePathSet, pos_ne_m: FloatArray, path: IntArray, mask: BoolArray) -> float:
     """Largest distance of any masked vehicle from the guide path it follows [m] (0 if none)."""
-    worst = 0.0
-    for p_idx, gp in enumerate(paths):
-        rows = np.flatnonzero(mask & (path == p_idx))
-        if len(rows):
-            worst = max(worst, float(gp.distance_to_path(pos_ne_m[rows]).max()))
-    return worst
+    rows = np.flatnonzero(mask)
+    if len(rows) == 0:
+        return 0.0
+    return float(paths.distance_to_path(path[rows], pos_ne_m[rows]).max())
 
 
 def run_batch(mission: Mission, *, seed: int | None = None, duration_s: float | None = None,

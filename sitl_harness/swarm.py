@@ -470,7 +470,7 @@ class SwarmRun:
                 self.mission.sim.window == "all" or not np.isfinite(first_finish))
             acc.add_tick(t, pos, vel, prev_vel, self.vmax, self.amax, radius, active, in_window)
             if in_window:
-                max_dev = max(max_dev, path_deviation(self.resolved.paths, pos, self.path, active))
+                max_dev = max(max_dev, path_deviation(self.path_set, pos, self.path, active))
             prev_vel = vel
             if rec is not None:
                 rec.t_s.append(t)

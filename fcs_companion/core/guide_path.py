@@ -127,11 +127,7 @@ class GuidePath:
     def distance_to_path(self, pos_ne_m: ArrayLike) -> FloatArray:
         """Shortest distance from each position to the polyline [m]."""
         p = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
-        rel = p[:, None, :] - self._seg_start[None, :, :]
-        t = np.einsum("msk,sk->ms", rel, self._seg_vec)
-        t = np.clip(np.divide(t, self._seg_len2, out=np.zeros_like(t), where=self._seg_len2 > 0), 0.0, 1.0)
-        closest = self._seg_start[None] + t[..., None] * self._seg_vec[None]
-        return np.min(np.hypot(p[:, None, 0] - closest[..., 0], p[:, None, 1] - closest[..., 1]), axis=1)
+        return self._as_set().distance_to_path(np.zeros(len(p), dtype=np.int64), p)
 
     def __repr__(self) -> str:
         return (f"GuidePath(length_m={self.length_m:.1f}, n_points={self.n_points}, "
@@ -155,6 +151,13 @@ class GuidePathSet:
         self._n = np.array([p.n_points for p in paths], dtype=np.int64)
         self._offset = np.concatenate([[0], np.cumsum(self._n)[:-1]]).astype(np.int64)
         self._loop = np.array([p.loop for p in paths], dtype=bool)
+        # Segments padded to the longest path by repeating each path's last segment
+        # (a repeated segment cannot change a minimum distance).
+        width = max(len(p._seg_start) for p in paths)
+        pad = [np.arange(width).clip(max=len(p._seg_start) - 1) for p in paths]
+        self._seg_start = np.stack([p._seg_start[i] for p, i in zip(paths, pad, strict=True)])
+        self._seg_vec = np.stack([p._seg_vec[i] for p, i in zip(paths, pad, strict=True)])
+        self._seg_len2 = np.stack([p._seg_len2[i] for p, i in zip(paths, pad, strict=True)])
 
     def _groups(self, path: IntArray) -> list[tuple[int, IntArray]]:
         """(path, rows on it) for every path with vehicles; rows ascending."""
@@ -227,6 +230,18 @@ class GuidePathSet:
                 d2m, idxm = self._d2(p, pos[rows[moved]], k_new[moved])
                 target[rows[moved]] = self._nearest(p, d2m, idxm, k_new[moved])
         return k_out, lap_out, target
+
+    def distance_to_path(self, path_index: ArrayLike, pos_ne_m: ArrayLike) -> FloatArray:
+        """Shortest distance from each vehicle to its own path's polyline [m], all paths at once."""
+        path = np.asarray(path_index, dtype=np.int64).reshape(-1)
+        p = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
+        start, vec, len2 = self._seg_start[path], self._seg_vec[path], self._seg_len2[path]
+        rel = p[:, None, :] - start
+        t = np.einsum("msk,msk->ms", rel, vec)
+        t = np.clip(np.divide(t, len2, out=np.zeros_like(t), where=len2 > 0), 0.0, 1.0)
+        closest = start + t[..., None] * vec
+        return np.min(np.hypot(p[:, None, 0] - closest[..., 0], p[:, None, 1] - closest[..., 1]), axis=1,
+                      initial=np.inf)
 
     def finished(self, path_index: ArrayLike, next_index: ArrayLike) -> NDArray[np.bool_]:
         """True where a vehicle has triggered every point of an open path."""
