@@ -94,15 +94,21 @@ class Gcs:
                 return msg
         raise AssertionError(f"no {msg_type} matching within {timeout_s} s")
 
-    def stream(self, duration_s: float, send: Callable[[], None]) -> None:
-        """Call ``send`` at 10 Hz for ``duration_s`` while reading everything that arrives."""
+    def stream(self, duration_s: float, send: Callable[[], None]) -> float:
+        """Call ``send`` at 10 Hz for ``duration_s`` while reading everything that arrives.
+
+        Returns the monotonic time of the last call (the last setpoint actually sent).
+        """
         end = time.monotonic() + duration_s
         next_call = time.monotonic()
+        last = next_call
         while (now := time.monotonic()) < end:
             if now >= next_call:
                 send()
+                last = time.monotonic()
                 next_call += 0.1
             self.poll(min(next_call, end) - time.monotonic())
+        return last
 
     def command(self, command: int, *params: float, every: Callable[[], None] | None = None) -> int:
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
@@ -178,7 +184,7 @@ def test_ardupilot_guided_flight(ardupilot: Gcs) -> None:
     # Accel-only targets (0x0C3F): east velocity ramps at 1 m/s^2, altitude held by the autopilot.
     before = gcs.gpi()
     t0 = time.monotonic()
-    gcs.stream(2.0, lambda: gcs.setpoint(ACCEL_ONLY, acc=(0.0, 1.0, 0.0)))
+    last_sent = gcs.stream(2.0, lambda: gcs.setpoint(ACCEL_ONLY, acc=(0.0, 1.0, 0.0)))
     after = gcs.gpi()
     ramp = (after.vy - before.vy) / 100.0 / (time.monotonic() - t0)
     assert ramp == pytest.approx(1.0, abs=0.3)
@@ -186,7 +192,6 @@ def test_ardupilot_guided_flight(ardupilot: Gcs) -> None:
     assert after.relative_alt == pytest.approx(5000, abs=300)
 
     # No more targets: the last one is flown until GUID_TIMEOUT (3 s), then the vehicle brakes.
-    last_sent = time.monotonic()
     mid = gcs.wait("GLOBAL_POSITION_INT", lambda m: time.monotonic() - last_sent > 2.0, timeout_s=4)
     assert math.hypot(mid.vx, mid.vy) > 300  # still accelerating east, not braking yet
     gcs.wait("STATUSTEXT", lambda m: "Setpoint loss" in m.text, timeout_s=5)
@@ -223,11 +228,10 @@ def test_px4_offboard_prestream_and_loss_failsafe(px4: Gcs) -> None:
     gcs.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_OFFBOARD, timeout_s=3, every=hold_here)
 
     # Velocity + feed-forward is followed in OFFBOARD.
-    gcs.stream(1.5, lambda: gcs.setpoint(0x0C07, vel=(1.5, 0.0, 0.0), acc=(0.0, 0.0, 0.0)))
+    last_sent = gcs.stream(1.5, lambda: gcs.setpoint(0x0C07, vel=(1.5, 0.0, 0.0), acc=(0.0, 0.0, 0.0)))
     assert gcs.gpi().vx == pytest.approx(150, abs=5)
 
     # Stop streaming: after COM_OF_LOSS_T = 1 s the vehicle falls back to AUTO.LOITER and brakes.
-    last_sent = time.monotonic()
     gcs.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_LOITER, timeout_s=4)
     waited = time.monotonic() - last_sent
     assert 0.9 < waited < 1.7, waited
