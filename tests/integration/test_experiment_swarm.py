@@ -1,4 +1,4 @@
-"""Issue 4, item 5: one cell of each experiment flown by the real MAVLink swarm.
+"""Issue 4, item 5: a cell of each experiment flown by the real MAVLink swarm.
 
 Each cell is flown once through ``fcs-sitl swarm`` (lock-step, one companion
 process per vehicle) and its metrics must lie within the spread of the batch
@@ -24,16 +24,25 @@ MISSIONS = Path(__file__).resolve().parents[2] / "mission_files"
 BATCH_SEEDS = range(1, 7)
 
 
-def _cell(file: str, n: int, duration_s: float, **sim: Any) -> Mission:
+def _cell(file: str, n: int, duration_s: float, fcs: dict[str, Any] | None = None,
+          path: list[list[float]] | None = None, **sim: Any) -> Mission:
     data = with_count(load_mission(MISSIONS / file), n).model_dump(mode="python")
     data["sim"].update(duration_s=duration_s, **sim)
+    data["fcs"].update(fcs or {})
+    if path is not None:
+        data["guide_paths"][0]["points_ne_m"] = path
     return Mission.model_validate(data)
 
 
 CELLS = {
+    # Experiment 1's straight path is flown by the swarm in test_swarm.py (bit-identical to --wire).
+    "exp2 convergence, 10 vehicles": _cell("exp1_straight.yaml", 10, 60.0, path=[[0, 0], [2500, 0]],
+                                           warmup_s=0.0, window="all", stop_when_finished=False),
     "exp3 at 90°, 5 + 5 vehicles": _cell("exp3_angle090.yaml", 5, 100.0),
     "exp4 hexagon, 3 x 5 vehicles": _cell("exp4_hexagon.yaml", 5, 70.0),  # the splits at W, NW, SW, NE, SE
     "exp5 circle, noise 0.10, 10 vehicles": _cell("exp5_circle.yaml", 10, 90.0, disturbance=0.10),
+    "ablation without linear separation, 10 vehicles": _cell(
+        "exp5_circle.yaml", 10, 90.0, fcs={"linear_separation": False}, disturbance=0.10),
 }
 
 
