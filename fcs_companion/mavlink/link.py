@@ -53,6 +53,7 @@ __all__ = [
     "FaultyLink",
     "Link",
     "MemoryLink",
+    "NullLink",
     "PymavlinkLink",
     "load_signing_key",
     "mavlink",
@@ -318,6 +319,28 @@ class MemoryLink:
 
     def close(self) -> None:
         self._sock.close()
+
+
+class NullLink:
+    """A link that carries nothing: a :class:`Channel` over it only packs and parses
+    (decoding recorded bytes, tests)."""
+
+    name = "null"
+
+    def fileno(self) -> int | None:
+        return None
+
+    def read(self) -> list[bytes]:
+        return []
+
+    def write(self, data: bytes) -> None:
+        """Drops the bytes: there is nobody on the other end."""
+
+    def wakeup_at(self) -> float | None:
+        return None
+
+    def close(self) -> None:
+        """Nothing to close."""
 
 
 def memory_pair(name_a: str = "mem-a", name_b: str = "mem-b") -> tuple[MemoryLink, MemoryLink]:

@@ -16,6 +16,7 @@ from fcs_companion.mavlink.link import (
     Channel,
     FaultSpec,
     FaultyLink,
+    NullLink,
     load_signing_key,
     mavlink,
     memory_pair,
@@ -37,27 +38,6 @@ from fcs_companion.mavlink.packets import (
 )
 
 FRAME = LocalFrame(47.397742, 8.545594, 488.0)
-
-
-class _NullLink:
-    """A link that carries nothing (for parse-only channels)."""
-
-    name = "null"
-
-    def fileno(self):
-        return None
-
-    def read(self):
-        return []
-
-    def write(self, data):
-        pass
-
-    def wakeup_at(self):
-        return None
-
-    def close(self):
-        pass
 
 
 def _wire(msg, sysid=7, compid=1):
@@ -175,7 +155,7 @@ def test_channel_source_component_and_garbage_counted():
 @settings(max_examples=200, deadline=None)
 @given(data=st.binary(max_size=300))
 def test_random_bytes_never_raise_through_the_decoder(data):
-    ch = Channel(_NullLink(), 1, 191)
+    ch = Channel(NullLink(), 1, 191)
     for m in ch.parse(data):
         assert m.get_type() != "BAD_DATA"
     ch.parse(data + formation_message(1, 0).pack(mavlink.MAVLink(None, 2, 1)))
@@ -281,7 +261,7 @@ def test_fault_wrapper_delay_and_reorder_are_seeded():
         clock.t = 0.25
         got = link.read()
         assert len(got) == 30 and link.wakeup_at() is None
-        order = [Channel(_NullLink(), 1, 1).parse(c)[0].time_boot_ms for c in got]
+        order = [Channel(NullLink(), 1, 1).parse(c)[0].time_boot_ms for c in got]
         a.close(), b.close()
         return order
 

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fcs_companion.geodesy import LocalFrame
-from fcs_companion.mavlink.link import Channel, mavlink
+from fcs_companion.mavlink.link import Channel, NullLink, mavlink
 from fcs_companion.mavlink.packets import encode_global_position, formation_message
 from fcs_companion.mavlink.peers import REJECT_REASONS, UNKNOWN_FORMATION, PeerTable
 
@@ -127,30 +127,11 @@ def test_hostile_fields_never_raise(sysid, compid, tb, lat, lon, alt, rel, vx, v
         assert len(fresh) == 1 or t.rejected["bad_field"] == 1
 
 
-class _NullLink:
-    name = "null"
-
-    def fileno(self):
-        return None
-
-    def read(self):
-        return []
-
-    def write(self, data):
-        pass
-
-    def wakeup_at(self):
-        return None
-
-    def close(self):
-        pass
-
-
 @settings(max_examples=200, deadline=None)
 @given(data=st.binary(max_size=400), prefix=st.booleans())
 def test_random_bytes_through_decoder_into_table_never_raise(data, prefix):
     t = _table()
-    ch = Channel(_NullLink(), OWN, 191)
+    ch = Channel(NullLink(), OWN, 191)
     good = _gpi(2, 1000).pack(mavlink.MAVLink(None, 2, 1)) + formation_message(5, 1).pack(
         mavlink.MAVLink(None, 3, 191))
     for msg in ch.parse((data + good) if prefix else (good + data)):
