@@ -5,7 +5,12 @@ Every error the package raises on purpose derives from :class:`FcsError`::
     FcsError
     ├── ParameterError(ValueError)   a parameter value outside its allowed range
     ├── MissionError(ValueError)     a mission file that cannot be used
-    └── LinkError(OSError)           a MAVLink connection that cannot be opened or used
+    │   └── sitl_harness.experiment.ExperimentError   an experiment definition that cannot be used
+    ├── LinkError(OSError)           a MAVLink connection that cannot be opened or used
+    └── sitl_harness.swarm.SwarmError(RuntimeError)   a swarm run that cannot start or go on
+
+(``fcs_companion.mavlink.packets.PacketError`` is internal: a rejected packet is counted,
+never raised out of the daemon.)
 
 Errors carry their facts as fields, so callers (the CLIs, the task controller)
 can format them for their audience instead of parsing strings.
