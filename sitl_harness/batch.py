@@ -40,7 +40,8 @@ from sitl_harness.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.metrics import Metrics, MetricsAccumulator
 from sitl_harness.observation import ExactObservation, Observation, WireObservation
 
-__all__ = ["BatchEngine", "RunResult", "Trajectory", "path_deviation", "register", "run_batch"]
+__all__ = ["BatchEngine", "RunResult", "Trajectory", "format_table", "path_deviation", "register",
+           "run_batch", "summarise"]
 
 log = logging.getLogger(__name__)
 
@@ -292,7 +293,8 @@ def versions() -> dict[str, str]:
             "scipy": scipy.__version__, "platform": platform.platform()}
 
 
-def _summarise(results: list[RunResult]) -> dict[str, Any]:
+def summarise(results: list[RunResult]) -> dict[str, Any]:
+    """Means over repetitions of every metric, their spread, and the per-repetition values."""
     per_rep = [r.metrics.as_dict() for r in results]
     keys = per_rep[0].keys()
     mean = {k: float(np.nanmean([p[k] for p in per_rep])) if any(np.isfinite(p[k]) for p in per_rep)
@@ -360,7 +362,7 @@ def _cmd_batch(args: Any) -> int:
                             record=args.out is not None and rep == 0, wire=args.wire, progress=tick)
             bar.update(duration - done[0])
             results.append(res)
-    summary = _summarise(results)
+    summary = summarise(results)
     print(format_table(summary, args.reps))
     settings = {**results[0].settings, "mission_file": str(args.mission), "seeds":
                 [seed0 + k for k in range(args.reps)], "reps": args.reps, "versions": versions()}

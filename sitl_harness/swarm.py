@@ -49,9 +49,18 @@ import yaml
 
 from fcs_companion.core import GuidePathSet
 from fcs_companion.errors import FcsError, MissionError
+from fcs_companion.mavlink.link import mavlink
 from fcs_companion.mavlink.params import FIELD_PARAMS
 from fcs_companion.mission import Mission, ResolvedMission, load_mission, resolve, with_count
-from sitl_harness.batch import RunResult, Trajectory, path_deviation, versions, write_json
+from sitl_harness.batch import (
+    RunResult,
+    Trajectory,
+    format_table,
+    path_deviation,
+    summarise,
+    versions,
+    write_json,
+)
 from sitl_harness.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.metrics import MetricsAccumulator
 from sitl_harness.netem import NetemConfig, SwarmNetwork
@@ -67,7 +76,6 @@ MSG_NAMED_VALUE_INT = 251  # FCS_FORM membership
 MAV_PARAM_TYPE_REAL32 = 9
 COMPANION_COMPID = 191
 PHASE_NAVIGATE = 3  # fcs_companion.mavlink.daemon.Phase
-PHASE_FINISHED = 4
 _CONTROLLED_MODE = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 
 
@@ -219,6 +227,8 @@ class SwarmRun:
         self.join_s = np.array([v.join_s for v in vs])
         self.joined = self.join_s <= 1e-9
         self.updates_sent = 0
+        # What an operator's ground station sends (take-off, task-controller updates) comes from here.
+        self._gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         self.net = SwarmNetwork(n, options.netem, np.random.default_rng([resolved.seed, 6]), self.clock,
                                 position_of=self._position_of, on_receive=self._on_relay,
                                 on_air=lambda k: bool(self.joined[k]))
@@ -369,9 +379,7 @@ class SwarmRun:
         """What an operator's ground station does before the companions engage: the
         flight mode to take off in (ArduPilot: GUIDED), arm, take off (to the
         configured take-off altitude: MIS_TAKEOFF_ALT / the formation altitude)."""
-        from pymavlink.dialects.v20 import common as mavlink
-
-        gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        gcs = self._gcs
         nan = float("nan")
         for veh, spec in zip(self.host.vehicles, self.vehicles, strict=True):
             # ArduPilot takes off in GUIDED to param7 above home; PX4 to MIS_TAKEOFF_ALT (param7 NaN).
@@ -402,8 +410,6 @@ class SwarmRun:
     def _deliver(self, u: TaskUpdate) -> None:
         """A task-controller update: PARAM_SET to the companion (from a ground station's
         identity, forwarded by the autopilot), and the vehicle's new limits."""
-        from pymavlink.dialects.v20 import common as mavlink
-
         i, veh = u.row, self.host.vehicles[u.row]
         sets: list[tuple[str, float]] = [(FIELD_PARAMS[k], v) for k, v in u.params.items()]
         if u.formation is not None:
@@ -422,11 +428,10 @@ class SwarmRun:
             sets.append(("FCS_AMAX", u.amax_mps2))
         if u.vmax_mps is not None or u.amax_mps2 is not None:
             veh.set_limits(float(self.vmax[i]), float(self.amax[i]))  # the vehicle itself changed
-        gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         for name, value in sets:
             msg = mavlink.MAVLink_param_set_message(veh.sysid, COMPANION_COMPID, name.encode(), value,
                                                     MAV_PARAM_TYPE_REAL32)
-            veh.forward(bytes(msg.pack(gcs)))
+            veh.forward(bytes(msg.pack(self._gcs)))
             self.updates_sent += 1
         log.info("t=%.1f %s: sysid %d gets %s", self.clock(), u.source, veh.sysid,
                  ", ".join(f"{k}={v:g}" for k, v in sets))
@@ -552,7 +557,6 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 
 def _cmd_swarm(args: Any) -> int:
-    from sitl_harness.batch import _summarise, format_table
     from sitl_harness.plots import save_run
     from sitl_harness.progress import progress_bar
 
@@ -585,7 +589,7 @@ def _cmd_swarm(args: Any) -> int:
     except SwarmError as exc:
         print(f"fcs-sitl swarm: {exc}", file=sys.stderr)
         return 1
-    summary = _summarise([result])
+    summary = summarise([result])
     print(format_table(summary, 1))
     settings = {**result.settings, "mission_file": str(args.mission), "versions": versions()}
     payload = {"settings": settings, "metrics": summary}

@@ -132,32 +132,28 @@ class Gcs:
         self.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == 2, timeout_s=3)
 
 
-@pytest.fixture
-def ardupilot() -> Iterator[Gcs]:
-    proc = _start("ardupilot", ARDUPILOT_PORT)
+def _flying(personality: str, port: int) -> Iterator[Gcs]:
+    """A ``fcs-sitl vehicles`` process and a ground station on it; stopped cleanly afterwards."""
+    proc = _start(personality, port)
     gcs = None
     try:
-        gcs = Gcs(ARDUPILOT_PORT)
+        gcs = Gcs(port)
         yield gcs
     finally:
         if gcs is not None:
             gcs.close()
         out = _stop(proc)
         assert "Traceback" not in out, out
+
+
+@pytest.fixture
+def ardupilot() -> Iterator[Gcs]:
+    yield from _flying("ardupilot", ARDUPILOT_PORT)
 
 
 @pytest.fixture
 def px4() -> Iterator[Gcs]:
-    proc = _start("px4", PX4_PORT)
-    gcs = None
-    try:
-        gcs = Gcs(PX4_PORT)
-        yield gcs
-    finally:
-        if gcs is not None:
-            gcs.close()
-        out = _stop(proc)
-        assert "Traceback" not in out, out
+    yield from _flying("px4", PX4_PORT)
 
 
 def test_ardupilot_guided_flight(ardupilot: Gcs) -> None:
