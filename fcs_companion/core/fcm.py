@@ -45,11 +45,18 @@ class _Segments:
     ``np.add.reduceat`` over the runs is several times faster than a scatter
     (``np.bincount``) and, like it, adds each row's terms in pair order.
     Masked-out pairs contribute an exact 0.0, which leaves a sum unchanged.
+    A mask of ``None`` means "every pair": it saves the passes of applying it.
     """
 
     def __init__(self, pairs: NeighbourPairs) -> None:
+        self.pairs = pairs
         self.n_rows = pairs.n_rows
         self.present, self.starts = pairs.segments()
+        self.counts = np.diff(np.append(self.starts, len(pairs.row)))
+
+    def spread(self, per_row: FloatArray) -> FloatArray:
+        """The value of each pair's row, for every pair (a repeat: cheaper than a gather)."""
+        return np.repeat(per_row[self.present], self.counts)
 
     def sum(self, values: FloatArray) -> FloatArray:
         out = np.zeros(self.n_rows)
@@ -63,20 +70,34 @@ class _Segments:
             out[self.present] = np.minimum.reduceat(values, self.starts)
         return out
 
-    def mean(self, mask: BoolArray, x: FloatArray, y: FloatArray,
+    def mean(self, mask: BoolArray | None, x: FloatArray, y: FloatArray,
              premasked: bool = False) -> tuple[FloatArray, FloatArray]:
         """Mean of (x, y) over the pairs where ``mask`` holds; zero vector and count 0 for none.
 
         ``premasked``: x and y are already zero outside the mask (saves two passes).
         """
         count = np.zeros(self.n_rows)
-        if len(self.present):
+        if mask is None:
+            count[self.present] = self.counts
+        elif len(self.present):
             count[self.present] = np.add.reduceat(mask, self.starts, dtype=np.float64)
-        if not premasked:
-            x, y = x * mask, y * mask
+            if not premasked:
+                x, y = x * mask, y * mask
         total = np.stack([self.sum(x), self.sum(y)], axis=1)
         mean = np.divide(total, count[:, None], out=np.zeros_like(total), where=count[:, None] > 0)
         return mean, count
+
+
+def _and(a: BoolArray | None, b: BoolArray | None) -> BoolArray | None:
+    """``a & b`` where ``None`` stands for all-true."""
+    if a is None:
+        return b
+    return a if b is None else a & b
+
+
+def _unless_all(mask: BoolArray) -> BoolArray | None:
+    """``None`` (all-true) when every pair passes, so later steps skip applying it."""
+    return None if mask.all() else mask
 
 
 def _row_min(pairs: NeighbourPairs, values: FloatArray) -> FloatArray:
@@ -86,6 +107,28 @@ def _row_min(pairs: NeighbourPairs, values: FloatArray) -> FloatArray:
     if len(present):
         out[present] = np.minimum.reduceat(values, starts, axis=0)
     return out
+
+
+def _within(pairs: NeighbourPairs, idx: IntArray, pn: FloatArray, pe: FloatArray,
+            cut: float) -> tuple[_Segments, IntArray, FloatArray, FloatArray, FloatArray]:
+    """Keep exactly the pairs with d^2 <= cut^2: their runs, neighbours, P_i - P_j and d^2.
+
+    The tree search pads its radius, so it may return a hair more. The per-row
+    sums run over every kept pair, masked terms adding 0.0, and numpy's
+    pairwise summation depends on each term's position in the row: so the kept
+    set is decided by this one arithmetic, the same for one row or all rows.
+    """
+    seg = _Segments(pairs)
+    j = pairs.other
+    dn = seg.spread(pn[idx]) - pn[j]  # P_i - P_j
+    de = seg.spread(pe[idx]) - pe[j]
+    d2 = dn * dn + de * de
+    keep = d2 <= cut * cut
+    if keep.all():
+        return seg, j, dn, de, d2
+    at = np.flatnonzero(keep)
+    kept = pairs.take(at, keep)
+    return _Segments(kept), kept.other, dn.take(at), de.take(at), d2.take(at)
 
 
 def _check_inputs(arrays: dict[str, NDArray[np.generic]], n: int, rows: IntArray) -> None:
@@ -147,20 +190,16 @@ def compute_accelerations(
     p = params
     speed_max = float(np.max(np.hypot(vel[:, 0], vel[:, 1]), initial=0.0))
     reach = p.escape_radius_m + p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
-    pairs = neighbour_pairs(pos, idx, max(p.separation_radius_m, p.alignment_radius_m,
-                                          p.cohesion_radius_m, reach), full=full)
-    r, j = pairs.row, pairs.other
-    i = r if full else idx[r]
-    seg = _Segments(pairs)
+    cut = max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m, reach)
+    pairs = neighbour_pairs(pos, idx, cut, full=full)
     pn, pe = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
-    dn, de = pn[i] - pn[j], pe[i] - pe[j]  # P_i - P_j
-    d2 = dn * dn + de * de
-    apart = d2 > 0.0
+    seg, j, dn, de, d2 = _within(pairs, idx, pn, pe, cut)
+    apart = _unless_all(d2 > 0.0)  # coincident vehicles have no direction to each other
     in_rs = d2 <= p.separation_radius_m**2
 
     # Eq. 4-5: separation from every vehicle within Rs, any formation. The clamp only
     # keeps 1/d^2 finite for coincident vehicles, which the mask then leaves out.
-    sep = in_rs & apart
+    sep = in_rs if apart is None else in_rs & apart
     w_sep = sep / np.maximum(d2, 1e-300)
     f_sep, _ = seg.mean(sep, dn * w_sep, de * w_sep, premasked=True)
     # Eq. 14: a_i from the nearest known vehicle; pairs beyond Rs give a_i <= 0, clipped to 0.
@@ -172,15 +211,18 @@ def compute_accelerations(
     f_gui = target[idx] - pos[idx]
     terms = p.w_separation * a_lin[:, None] * unit(f_sep) + p.w_guidance * unit(f_gui)
     if p.local_interaction:
-        same = form[i] == form[j]
+        same = None if form.min() == form.max() else _unless_all(seg.spread(form[idx]) == form[j])
         own_v = vel[idx]
         # Eq. 9-10: alignment with same-formation vehicles in the ring Rs < d <= Ra.
-        ali = same & ~in_rs & (d2 <= p.alignment_radius_m**2)
+        ring = ~in_rs if p.alignment_radius_m >= cut else ~in_rs & (d2 <= p.alignment_radius_m**2)
+        ali = _and(same, ring)
         vn, ve = np.ascontiguousarray(vel[:, 0]), np.ascontiguousarray(vel[:, 1])
         mean_v, n_ali = seg.mean(ali, vn[j], ve[j])
         f_ali = np.where(n_ali[:, None] > 0, mean_v - own_v, 0.0)
-        # Eq. 11-12: cohesion towards same-formation vehicles within Rc (own velocity subtracted).
-        coh = same & apart & (d2 <= p.cohesion_radius_m**2)
+        # Eq. 11-12: cohesion towards same-formation vehicles within Rc (own velocity
+        # subtracted). Every kept pair is within Rc when Rc is the search radius.
+        within_rc = None if p.cohesion_radius_m >= cut else d2 <= p.cohesion_radius_m**2
+        coh = _and(_and(same, apart), within_rc)
         mean_rel, n_coh = seg.mean(coh, dn, de)  # mean of P_i - P_j: negate for P_j - P_i
         f_coh = np.where(n_coh[:, None] > 0, -mean_rel - own_v, 0.0)
         terms = terms + p.w_alignment * unit(f_ali) + p.w_cohesion * unit(f_coh)
@@ -188,7 +230,7 @@ def compute_accelerations(
     accel = amax[idx, None] * terms / p.weight_sum
     escaped = np.zeros(m, dtype=bool)
     if p.escape:
-        close = pairs.select(d2 <= reach * reach)
+        close = seg.pairs.select(d2 <= reach * reach)
         accel, escaped = _escape(pos, vel, vmax, amax, idx, close, accel, p)
     return accel, escaped
 

@@ -21,6 +21,9 @@ __all__ = ["GuidePath", "GuidePathSet"]
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
+_WINDOW = 16
+"""Trigger points each vehicle looks at first; farther ones only when they could matter."""
+
 
 class GuidePath:
     """A polyline cut into trigger points, optionally a closed track.
@@ -143,6 +146,12 @@ class GuidePathSet:
     its start and consuming them would end the lap at once, on every tick. The
     vehicles of one path share one small distance matrix (its points broadcast
     against them); the engines make one call per tick for all paths.
+
+    Most vehicles are settled by their next ``_WINDOW`` points: a point past
+    them is at least ``far(k) - |P - Tp_k|`` away (triangle inequality, ``far``
+    precomputed per point), and when that is beyond both Rtp and the nearest
+    point found, the window's answer is the whole path's. Only the others
+    take the full distance matrix of their path.
     """
 
     def __init__(self, paths: tuple[GuidePath, ...]) -> None:
@@ -151,6 +160,10 @@ class GuidePathSet:
         self._n = np.array([p.n_points for p in paths], dtype=np.int64)
         self._offset = np.concatenate([[0], np.cumsum(self._n)[:-1]]).astype(np.int64)
         self._loop = np.array([p.loop for p in paths], dtype=bool)
+        self._half = np.maximum(1, self._n // 2)
+        self._pn = np.ascontiguousarray(self._points[:, 0])
+        self._pe = np.ascontiguousarray(self._points[:, 1])
+        self._far = np.concatenate([_far_bound(p.trigger_points_ne_m, p.loop) for p in paths])
         # Segments padded to the longest path by repeating each path's last segment
         # (a repeated segment cannot change a minimum distance).
         width = max(len(p._seg_start) for p in paths)
@@ -208,8 +221,53 @@ class GuidePathSet:
         path = np.asarray(path_index, dtype=np.int64).reshape(-1)
         pos = np.asarray(pos_ne_m, dtype=np.float64).reshape(-1, 2)
         k_all = np.asarray(next_index, dtype=np.int64).reshape(-1)
-        k_out = k_all.copy()
         lap_out = np.asarray(laps, dtype=np.int64).reshape(-1).copy()
+        k_out, target, exact = self._window_update(path, pos, k_all, trigger_radius_m)
+        rest = np.flatnonzero(~exact)
+        if len(rest):
+            k_out[rest], lap_out[rest], target[rest] = self._full_update(
+                path[rest], pos[rest], k_all[rest], lap_out[rest], trigger_radius_m)
+        return k_out, lap_out, target
+
+    def _window_update(self, path: IntArray, pos: FloatArray, k: IntArray,
+                       trigger_radius_m: float) -> tuple[IntArray, FloatArray, NDArray[np.bool_]]:
+        """Eq. 6-8 over each vehicle's next ``_WINDOW`` points, and where that is provably exact.
+
+        Loop vehicles that consume a point are never marked exact: their window
+        (and maybe their lap) moves, which :meth:`_full_update` handles.
+        """
+        n, base = self._n[path], self._offset[path]
+        hi = np.where(self._loop[path], np.minimum(n, k + self._half[path]), n)
+        cols = k[:, None] + np.arange(_WINDOW)
+        g = base[:, None] + np.minimum(cols, n[:, None] - 1)
+        dn = pos[:, 0, None] - self._pn[g]
+        de = pos[:, 1, None] - self._pe[g]
+        d2 = np.where(cols < hi[:, None], dn * dn + de * de, np.inf)
+        r2 = trigger_radius_m * trigger_radius_m
+        furthest = np.where(d2 <= r2, cols, -1).max(axis=1)
+        k_new = np.where(furthest >= 0, furthest + 1, k)
+        cand = np.where(cols >= k_new[:, None], d2, np.inf)
+        rows = np.arange(len(k))
+        col = np.argmin(cand, axis=1)
+        best2 = cand[rows, col]
+        target = np.full((len(k), 2), np.nan)
+        found = np.isfinite(best2)
+        target[found] = self._points[g[rows, col][found]]
+        # Everything past the window is at least far - |P - Tp_k| away; a micrometre of
+        # margin absorbs rounding, so a point the full search would pick is never missed.
+        # (inf - inf where no point is left: the window covers that case.)
+        far = self._far[base + np.minimum(k, n - 1)]
+        with np.errstate(invalid="ignore"):
+            beyond = far - np.sqrt(d2[:, 0]) > np.sqrt(np.maximum(best2, r2)) + 1e-6
+        moved_loop = self._loop[path] & (k_new != k)
+        exact = ((k + _WINDOW >= hi) | beyond) & ~moved_loop
+        return k_new, target, exact
+
+    def _full_update(self, path: IntArray, pos: FloatArray, k_all: IntArray, laps: IntArray,
+                     trigger_radius_m: float) -> tuple[IntArray, IntArray, FloatArray]:
+        """Eq. 6-8 over every point each vehicle may still use, one distance matrix per path."""
+        k_out = k_all.copy()
+        lap_out = laps.copy()
         target = np.full((len(path), 2), np.nan)
         r2 = trigger_radius_m * trigger_radius_m
         for p, rows in self._groups(path):
@@ -259,3 +317,19 @@ class GuidePathSet:
             d2, idx = self._d2(p, pos[rows], k[rows])
             out[rows] = self._nearest(p, d2, idx, k[rows])
         return out
+
+
+def _far_bound(points: FloatArray, loop: bool, window: int = _WINDOW) -> FloatArray:
+    """far[a]: the smallest distance from point a to a point that a vehicle at index a may
+    use past its window (indices a + window up to its bound), +inf if there is none."""
+    n = len(points)
+    half = max(1, n // 2)
+    h = np.arange(n)
+    out = np.full(n, np.inf)
+    for lo in range(0, n, 256):  # blocks of rows keep the matrix small for long paths
+        a = np.arange(lo, min(n, lo + 256))
+        hi = np.minimum(n, a + half) if loop else np.full(len(a), n)
+        d = np.hypot(points[a, None, 0] - points[None, :, 0], points[a, None, 1] - points[None, :, 1])
+        ok = (h[None, :] >= a[:, None] + window) & (h[None, :] < hi[:, None])
+        out[a] = np.where(ok, d, np.inf).min(axis=1, initial=np.inf)
+    return out

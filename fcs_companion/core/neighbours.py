@@ -30,18 +30,35 @@ class NeighbourPairs:
         row: index into the requested rows, sorted ascending, shape (P,).
         other: index of the neighbouring vehicle, ascending within a row.
         n_rows: number of requested rows.
+        runs: optional ``(rows that have pairs, index of each one's first pair)``
+            when the builder already knows them (saves a pass over the pairs).
     """
 
     row: IntArray
     other: IntArray
     n_rows: int
+    runs: tuple[IntArray, IntArray] | None = None
 
     def select(self, mask: NDArray[np.bool_]) -> NeighbourPairs:
         """The pairs where ``mask`` holds (order kept, so still canonical)."""
-        return NeighbourPairs(self.row[mask], self.other[mask], self.n_rows)
+        return self.take(np.flatnonzero(mask), mask)
+
+    def take(self, at: IntArray, mask: NDArray[np.bool_]) -> NeighbourPairs:
+        """The pairs at the ascending indices ``at``, which are ``flatnonzero(mask)``."""
+        present, starts = self.segments()
+        if len(present) == 0:
+            return self
+        # Per-row counts of the kept pairs give the new runs without another pass.
+        counts = np.add.reduceat(mask, starts, dtype=np.int64)
+        has = counts > 0
+        kept = counts[has]
+        return NeighbourPairs(self.row.take(at), self.other.take(at), self.n_rows,
+                              (present[has], np.cumsum(kept) - kept))
 
     def segments(self) -> tuple[IntArray, IntArray]:
         """(rows that have at least one pair, index of each such row's first pair)."""
+        if self.runs is not None:
+            return self.runs
         if len(self.row) == 0:
             return self.row, np.zeros(0, dtype=np.int64)
         starts = np.flatnonzero(np.r_[True, self.row[1:] != self.row[:-1]])
@@ -56,8 +73,11 @@ def _canonical(r: NDArray[np.integer], j: NDArray[np.integer], n: int, m: int) -
     """
     dtype = np.int32 if m * n < 2**31 else np.int64
     key = np.sort(np.add(np.multiply(r, n, dtype=dtype), j, dtype=dtype))
-    row = np.repeat(np.arange(m, dtype=np.int64), np.bincount(r, minlength=m))
-    return NeighbourPairs(row, key.astype(np.int64) - row * n, m)
+    counts = np.bincount(r, minlength=m)
+    row = np.repeat(np.arange(m, dtype=np.int64), counts)
+    present = np.flatnonzero(counts)
+    starts = (np.cumsum(counts) - counts)[present]
+    return NeighbourPairs(row, key.astype(np.int64) - row * n, m, (present, starts))
 
 
 def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: float,
@@ -84,3 +104,4 @@ def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: flo
     r, j = rec["i"], rec["j"]
     keep = rows[r] != j
     return _canonical(r[keep], j[keep], n, m)
+

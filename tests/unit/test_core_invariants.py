@@ -196,3 +196,25 @@ def test_trigger_state_only_moves_forward(path: GuidePath, seed: int, rtp: float
             to = np.where(np.isnan(tgt), 0.0, tgt - pos)
             step += to * np.minimum(1.0, 10.0 / np.maximum(np.hypot(to[:, 0], to[:, 1]), 1e-9))[:, None]
         pos = pos + step
+
+
+@settings(max_examples=60, deadline=None)
+@given(path=paths(), seed=st.integers(0, 2**32 - 1), rtp=_floats(5.0, 80.0), near=st.booleans())
+def test_windowed_trigger_update_equals_the_full_search(path: GuidePath, seed: int, rtp: float,
+                                                        near: bool) -> None:
+    """The fast window (next few points, triangle-inequality bound) gives exactly what one
+    distance matrix over every usable point gives: indices, laps and targets."""
+    rng = np.random.default_rng(seed)
+    m = 200
+    pts = path.trigger_points_ne_m
+    k = rng.integers(0, path.n_points if path.loop else path.n_points + 1, m)
+    # Near the path (the usual case, mostly settled by the window) or anywhere.
+    around = pts[rng.integers(0, path.n_points, m)] + rng.normal(0.0, 30.0, (m, 2))
+    pos = around if near else rng.uniform(-400.0, 400.0, (m, 2))
+    laps = rng.integers(0, 3, m)
+    paths_set = path._as_set()
+    which = np.zeros(m, dtype=np.int64)
+    fast = paths_set.update(which, pos, k, laps, rtp)
+    full = paths_set._full_update(which, pos, k, laps, rtp)
+    for got, want in zip(fast, full, strict=True):
+        np.testing.assert_array_equal(got, want)
