@@ -14,6 +14,8 @@ arrays, and no per-pair square root is needed (Eq. 14 only takes the minimum).
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -54,7 +56,7 @@ class _Segments:
         self.present, self.starts = pairs.segments()
         self.counts = np.diff(np.append(self.starts, len(pairs.row)))
 
-    def spread(self, per_row: FloatArray) -> FloatArray:
+    def spread(self, per_row: NDArray[Any]) -> NDArray[Any]:
         """The value of each pair's row, for every pair (a repeat: cheaper than a gather)."""
         return np.repeat(per_row[self.present], self.counts)
 
