@@ -30,6 +30,7 @@ from fcs_companion import __version__
 from fcs_companion.core import (
     FcsParams,
     GuidePathSet,
+    NeighbourList,
     compute_accelerations,
     plant_step,
     velocity_disturbance,
@@ -136,6 +137,9 @@ class BatchEngine:
         self.tick = 0
         self.events = MissionEvents(m, resolved.seed, self.sysid)
         self.path_set = GuidePathSet(resolved.paths)
+        # Kept between ticks: while one parameter set computes all rows at once, most
+        # ticks reuse the neighbour pairs instead of searching the tree again.
+        self.neighbours: NeighbourList | None = NeighbourList()
 
     # -- the task controller's updates (sitl_harness.events decides them) --------------------------
 
@@ -172,7 +176,7 @@ class BatchEngine:
         groups = self.param_group[act]
         for g in np.unique(groups):
             rows = None if len(self.param_sets) == 1 else np.flatnonzero(groups == g)
-            a, e = compute_accelerations(*sub, self.param_sets[g], rows=rows)
+            a, e = compute_accelerations(*sub, self.param_sets[g], rows=rows, neighbours=self.neighbours)
             dest = act if rows is None else act[rows]
             accel[dest], escaped[dest] = a, e
         return accel, escaped

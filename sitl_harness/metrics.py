@@ -90,24 +90,62 @@ def _per_vehicle(value: ArrayLike, n: int, name: str) -> FloatArray:
 
 
 def _nearest_in_tree(
-    tree: cKDTree | None, pos: FloatArray, rows: IntArray, n: int
+    tree: cKDTree | None, pos: FloatArray, rows: IntArray, n: int, within_m: float = 0.0
 ) -> tuple[FloatArray, IntArray]:
-    """MD and nearest index for all n vehicles, given a tree over ``pos[rows]``."""
+    """MD and nearest index for all n vehicles, given a tree over ``pos[rows]``.
+
+    ``within_m``: look for each vehicle's nearest first among the pairs closer
+    than this (one pair query: much cheaper than a k-nearest query in a dense
+    swarm); only vehicles with no neighbour that close take the k-nearest
+    query. The distances are the same either way; of equally near neighbours
+    the pair search names the lowest index.
+    """
     md = np.full(n, np.nan)
     nearest = np.full(n, -1, dtype=np.int64)
     if len(rows) == 1:
         md[rows] = np.inf
     if tree is None or len(rows) < 2:
         return md, nearest
-    d, idx = tree.query(pos[rows], k=2)
-    # With coincident points the tree may list the other vehicle before the
-    # vehicle itself; in either case column 0 is at distance 0 = the true MD.
-    self_first = idx[:, 0] == np.arange(len(rows))
-    col = np.where(self_first, 1, 0)
-    pick = np.arange(len(rows))
-    md[rows] = d[pick, col]
-    nearest[rows] = rows[idx[pick, col]]
+    local = pos[rows]
+    md_l, nb_l = _nearest_among_pairs(tree, local, within_m)
+    rest = np.flatnonzero(nb_l < 0)
+    if len(rest):
+        d, idx = tree.query(local[rest], k=2)
+        # With coincident points the tree may list the other vehicle before the
+        # vehicle itself; in either case column 0 is at distance 0 = the true MD.
+        col = np.where(idx[:, 0] == rest, 1, 0)
+        pick = np.arange(len(rest))
+        md_l[rest] = d[pick, col]
+        nb_l[rest] = idx[pick, col]
+    md[rows] = md_l
+    nearest[rows] = rows[nb_l]
     return md, nearest
+
+
+def _nearest_among_pairs(tree: cKDTree, local: FloatArray, within_m: float) -> tuple[FloatArray, IntArray]:
+    """Per point: distance to and index of the nearest other point closer than ``within_m``
+    (inf and -1 where there is none)."""
+    m = len(local)
+    md = np.full(m, np.inf)
+    nb = np.full(m, -1, dtype=np.int64)
+    if not within_m > 0.0:
+        return md, nb
+    half = tree.query_pairs(within_m * (1.0 + _TREE_PAD), output_type="ndarray")
+    if len(half) == 0:
+        return md, nb
+    diff = local[half[:, 0]] - local[half[:, 1]]
+    d = np.sqrt(diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1])
+    src = np.concatenate([half[:, 0], half[:, 1]])
+    dst = np.concatenate([half[:, 1], half[:, 0]])
+    dd = np.concatenate([d, d])
+    np.minimum.at(md, src, dd)
+    hit = dd == md[src]
+    lowest = np.full(m, m, dtype=np.int64)
+    np.minimum.at(lowest, src[hit], dst[hit])
+    settled = md <= within_m  # beyond it a nearer vehicle might be missing from the pairs
+    nb[settled] = lowest[settled]
+    md[~settled] = np.inf
+    return md, nb
 
 
 def _contacts_in_tree(
@@ -316,6 +354,7 @@ class MetricsAccumulator:
         self.dt_s = float(dt_s)
         self.keep_series = keep_series
         self._contacts: IntArray = np.zeros(0, dtype=np.int64)
+        self._md_within_m = 0.0  # the pair search radius for MD (a speed hint only)
         self._collisions = 0
         self._escapes = 0
         self._escape_times: list[float] = []
@@ -378,9 +417,13 @@ class MetricsAccumulator:
         if not in_window:
             return
 
-        md_all, nearest_all = _nearest_in_tree(tree, pos, rows, n)
+        md_all, nearest_all = _nearest_in_tree(tree, pos, rows, n, self._md_within_m)
         md = md_all[rows]
         nearest = nearest_all[rows]
+        # Next tick, about 95 % of the vehicles will have their nearest this close.
+        finite = md[np.isfinite(md)]
+        q = (len(finite) * 19) // 20
+        self._md_within_m = float(np.partition(finite, q)[q]) if q < len(finite) else 0.0
         vel = np.asarray(vel_ne_mps, dtype=np.float64)[rows]
         prev = np.asarray(prev_vel_ne_mps, dtype=np.float64)[rows]
         vmax = _per_vehicle(vmax_mps, n, "vmax_mps")[rows]

@@ -6,10 +6,13 @@ Public contract (stable; the daemon, the batch engine and outside checks call it
 - :func:`compute_accelerations` - Eq. 4-17 for any subset of rows.
 - :func:`plant_step` - Eq. 2-3, the one plant model.
 - :class:`GuidePath` - trigger points and per-vehicle trigger state (Eq. 6-7).
+- :class:`NeighbourList` - a Verlet list a caller may keep between ticks to
+  make all-rows calls of :func:`compute_accelerations` faster (same results).
 """
 
 from fcs_companion.core.fcm import compute_accelerations, unit
 from fcs_companion.core.guide_path import GuidePath, GuidePathSet
+from fcs_companion.core.neighbours import NeighbourList
 from fcs_companion.core.params import FcsParams
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 
@@ -17,6 +20,7 @@ __all__ = [
     "FcsParams",
     "GuidePath",
     "GuidePathSet",
+    "NeighbourList",
     "compute_accelerations",
     "hold_accelerations",
     "plant_step",

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fcs_companion.core.neighbours import NeighbourPairs, neighbour_pairs
+from fcs_companion.core.neighbours import NeighbourList, NeighbourPairs, neighbour_pairs
 from fcs_companion.core.params import FcsParams
 from fcs_companion.core.plant import plant_step
 from fcs_companion.errors import ParameterError
@@ -153,6 +153,7 @@ def compute_accelerations(
     target_ne_m: ArrayLike,
     params: FcsParams,
     rows: ArrayLike | None = None,
+    neighbours: NeighbourList | None = None,
 ) -> tuple[FloatArray, BoolArray]:
     """Commanded accelerations of the FCM (Eq. 4-17) for the requested rows.
 
@@ -168,6 +169,10 @@ def compute_accelerations(
         params: FCM parameters (Table 1 defaults).
         rows: indices of the vehicles to compute, default all. The result for a
             row never depends on which other rows were asked for.
+        neighbours: optional Verlet list that a caller computing all rows every
+            tick keeps between calls, so most calls skip the tree search
+            (ignored when ``rows`` is given). The results are the same with or
+            without it: the pairs are cut to the exact radius here either way.
 
     Returns:
         ``(accel_ne_mps2, escaped)``: shape (M, 2) and (M,) for the M requested
@@ -193,7 +198,10 @@ def compute_accelerations(
     speed_max = float(np.max(np.hypot(vel[:, 0], vel[:, 1]), initial=0.0))
     reach = p.escape_radius_m + p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
     cut = max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m, reach)
-    pairs = neighbour_pairs(pos, idx, cut, full=full)
+    if full and neighbours is not None:
+        pairs = neighbours.pairs(pos, cut)
+    else:
+        pairs = neighbour_pairs(pos, idx, cut, full=full)
     pn, pe = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
     seg, j, dn, de, d2 = _within(pairs, idx, pn, pe, cut)
     apart = _unless_all(d2 > 0.0)  # coincident vehicles have no direction to each other

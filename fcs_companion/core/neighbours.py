@@ -7,6 +7,12 @@ a k-d tree rather than a dense N x N matrix. The pairs are returned sorted by
 order whichever rows were asked for, which makes a single-row result (the
 daemon's) bit-identical to the same row of an all-rows result (the batch
 engine's).
+
+A :class:`NeighbourList` (a Verlet list) lets a caller that computes every row
+each tick skip the tree search on most ticks: it keeps the pairs within the
+radius plus a skin and reuses them while no vehicle can have come closer than
+that skin allows. The FCM keeps only the pairs within its exact radius, so the
+pairs it sums over, and their order, are the same either way.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-__all__ = ["NeighbourPairs", "neighbour_pairs"]
+__all__ = ["NeighbourList", "NeighbourPairs", "neighbour_pairs"]
 
 IntArray = NDArray[np.int64]
 
@@ -105,3 +111,50 @@ def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: flo
     keep = rows[r] != j
     return _canonical(r[keep], j[keep], n, m)
 
+
+class NeighbourList:
+    """All-rows pairs within ``radius + skin``, reused while they hold every pair within ``radius``.
+
+    A Verlet list. Pairs closer than ``radius`` now were closer than
+    ``radius + 2 * dev`` at the build, where ``dev`` is the largest
+    displacement of any vehicle since the build after removing the common
+    shift of them all (a formation flying straight moves together, so only the
+    jostling inside it counts). The list is rebuilt when that could miss a
+    pair, or when the number of vehicles changes. The rows are positions in
+    the array: whoever occupies a row, the bound holds for that row's position.
+
+    Args:
+        skin_m: extra search radius [m]; larger means fewer rebuilds but more pairs.
+    """
+
+    def __init__(self, skin_m: float = 20.0) -> None:
+        if not skin_m > 0.0:
+            raise ValueError(f"skin_m must be > 0, got {skin_m}")
+        self.skin_m = float(skin_m)
+        self.builds = 0
+        self._pos0: NDArray[np.float64] | None = None
+        self._radius0 = 0.0
+        self._pairs: NeighbourPairs | None = None
+
+    def pairs(self, pos_ne_m: NDArray[np.float64], radius_m: float) -> NeighbourPairs:
+        """A canonical superset of every pair within ``radius_m`` of ``pos_ne_m``, all rows."""
+        if self._pairs is None or not self._holds(pos_ne_m, radius_m):
+            n = len(pos_ne_m)
+            self._radius0 = radius_m + self.skin_m
+            self._pairs = neighbour_pairs(pos_ne_m, np.arange(n, dtype=np.int64), self._radius0, full=True)
+            self._pos0 = np.array(pos_ne_m, dtype=np.float64)
+            self.builds += 1
+        return self._pairs
+
+    def _holds(self, pos: NDArray[np.float64], radius_m: float) -> bool:
+        pos0 = self._pos0
+        if pos0 is None or pos.shape != pos0.shape:
+            return False
+        if len(pos) == 0:
+            return True
+        dn, de = pos[:, 0] - pos0[:, 0], pos[:, 1] - pos0[:, 1]
+        dn -= 0.5 * (dn.max() + dn.min())  # the common shift: the middle of the displacements
+        de -= 0.5 * (de.max() + de.min())
+        dev = float(np.sqrt(np.max(dn * dn + de * de)))
+        # The relative margin covers rounding in dev and in the caller's distances.
+        return (radius_m + 2.0 * dev) * (1.0 + 1e-9) <= self._radius0

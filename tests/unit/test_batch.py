@@ -50,6 +50,18 @@ def test_a_run_finishes_and_reports_every_metric() -> None:
     assert 100 < m["ART_s_per_km"] < 200  # 7..10 m/s vehicles: about 100..145 s per km
 
 
+def test_the_neighbour_list_changes_nothing_in_a_flown_mission() -> None:
+    """Kept between ticks, the Verlet list skips tree searches but not a single bit."""
+    m = with_count(load_mission(ROOT / "mission_files" / "exp1_folded.yaml"), 40)
+    fast, plain = BatchEngine(resolve(m), duration_s=60.0), BatchEngine(resolve(m), duration_s=60.0)
+    plain.neighbours = None
+    a, b = fast.run(), plain.run()
+    np.testing.assert_array_equal(fast.pos, plain.pos)
+    np.testing.assert_array_equal(fast.next_index, plain.next_index)
+    assert a.metrics.as_dict() == b.metrics.as_dict()
+    assert fast.neighbours is not None and 1 < fast.neighbours.builds < fast.tick // 2
+
+
 def test_runs_are_reproducible_from_the_seed() -> None:
     a = run_batch(mission()).metrics.as_dict()
     b = run_batch(mission()).metrics.as_dict()

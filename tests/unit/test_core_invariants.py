@@ -14,10 +14,11 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fcs_companion.core import FcsParams, GuidePath, compute_accelerations
+from fcs_companion.core import FcsParams, GuidePath, NeighbourList, compute_accelerations
 
 SETTINGS = settings(max_examples=100, deadline=None)
 
@@ -218,3 +219,68 @@ def test_windowed_trigger_update_equals_the_full_search(path: GuidePath, seed: i
     full = paths_set._full_update(which, pos, k, laps, rtp)
     for got, want in zip(fast, full, strict=True):
         np.testing.assert_array_equal(got, want)
+
+
+# --------------------------------------------------------------------------- Verlet list
+
+
+@settings(max_examples=40, deadline=None)
+@given(swarm=swarms(max_n=40), params=fcs_params(), seed=st.integers(0, 2**32 - 1),
+       skin=st.sampled_from([0.5, 3.0, 10.0]), drift=st.sampled_from([0.3, 2.0, 8.0]))
+def test_a_neighbour_list_kept_between_calls_changes_no_result(
+        swarm: Swarm, params: FcsParams, seed: int, skin: float, drift: float) -> None:
+    """A swarm that moves (with a common shift, jostling and sometimes a vehicle fewer)
+    gets bit-identical accelerations with the Verlet list as without it."""
+    rng = np.random.default_rng(seed)
+    nlist = NeighbourList(skin)
+    s = swarm
+    for step in range(12):
+        want = accel(s, params)
+        got = compute_accelerations(*s.args(), params, neighbours=nlist)
+        np.testing.assert_array_equal(got[0], want[0])
+        np.testing.assert_array_equal(got[1], want[1])
+        shift = rng.normal(0.0, 5.0, 2)
+        moved = s.pos + shift + rng.normal(0.0, drift, s.pos.shape)
+        keep = np.arange(s.n) if step % 5 or s.n < 3 else np.arange(1, s.n)
+        s = Swarm(moved[keep], s.vel[keep], s.formation[keep], s.vmax[keep], s.amax[keep], s.target[keep])
+    assert nlist.builds >= 1
+
+
+def test_a_neighbour_list_rebuilds_only_when_a_pair_could_be_missed() -> None:
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(0.0, 100.0, (50, 2))
+    nlist = NeighbourList(skin_m=4.0)
+    nlist.pairs(pos, 20.0)
+    nlist.pairs(pos + np.array([500.0, -300.0]), 20.0)  # the whole swarm moved together
+    wiggle = pos.copy()
+    wiggle[7] += [1.9, 0.0]  # two vehicles 3.8 m closer to each other than at the build:
+    wiggle[8] -= [1.9, 0.0]  # less than 4 m of skin
+    nlist.pairs(wiggle, 20.0)
+    assert nlist.builds == 1
+    wiggle[7] += [0.2, 0.0]  # now 4.0 m: a pair may have closed in by more than the skin
+    wiggle[8] -= [0.2, 0.0]
+    nlist.pairs(wiggle, 20.0)
+    assert nlist.builds == 2
+    nlist.pairs(wiggle, 23.9)  # a larger radius, still within the skin
+    assert nlist.builds == 2
+    nlist.pairs(wiggle, 24.1)  # beyond it
+    assert nlist.builds == 3
+    nlist.pairs(wiggle[:-1], 24.1)  # a vehicle fewer
+    assert nlist.builds == 4
+    with pytest.raises(ValueError, match="skin_m"):
+        NeighbourList(0.0)
+
+
+def test_a_neighbour_list_never_misses_two_vehicles_closing_in() -> None:
+    """Two vehicles beyond the list's radius at the build fly at each other until they are
+    within the radius: the list must have been rebuilt to hold them."""
+    radius, skin = 20.0, 4.0
+    pos = np.array([[0.0, 0.0], [radius + skin + 0.5, 0.0], [0.0, 50.0], [30.0, 60.0]])
+    nlist = NeighbourList(skin)
+    nlist.pairs(pos, radius)
+    half = (skin + 0.5) / 2.0 + 0.01  # each moves this far: the gap closes to radius - 0.02
+    pos[0, 0] += half
+    pos[1, 0] -= half
+    pairs = nlist.pairs(pos, radius)
+    listed = set(zip(pairs.row.tolist(), pairs.other.tolist(), strict=True))
+    assert {(0, 1), (1, 0)} <= listed

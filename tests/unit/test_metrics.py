@@ -394,3 +394,22 @@ def test_compute_metrics_equals_accumulator() -> None:
     assert got.series == m.series and got.escape_times_s == m.escape_times_s
     assert m.escapes == int(escaped.sum())
     assert m.samples == int(active[window].sum())
+
+
+@pytest.mark.parametrize("within_m", [0.0, 0.5, 3.0, 8.0, 1e4])
+def test_nearest_search_radius_is_only_a_speed_hint(within_m: float) -> None:
+    """The accumulator first looks for nearest neighbours among the pairs closer than a
+    hint (last tick's 95th percentile); whatever the hint, MD and the nearest vehicle
+    are those of the dense brute force."""
+    from scipy.spatial import cKDTree
+
+    from sitl_harness.metrics import _nearest_in_tree
+
+    rng = np.random.default_rng(7)
+    pos = np.concatenate([rng.uniform(0.0, 40.0, (150, 2)), rng.uniform(500.0, 900.0, (30, 2))])
+    rows = np.flatnonzero(rng.random(len(pos)) < 0.9)
+    md, nearest = _nearest_in_tree(cKDTree(pos[rows]), pos, rows, len(pos), within_m)
+    d = np.linalg.norm(pos[rows, None, :] - pos[None, rows, :], axis=2)
+    np.fill_diagonal(d, np.inf)
+    np.testing.assert_allclose(md[rows], d.min(axis=1), rtol=1e-12)
+    np.testing.assert_array_equal(nearest[rows], rows[d.argmin(axis=1)])
