@@ -37,6 +37,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
+from fcs_companion.core.neighbours import position_tree
+
 __all__ = [
     "SERIES_KEYS",
     "Metrics",
@@ -89,16 +91,37 @@ def _per_vehicle(value: ArrayLike, n: int, name: str) -> FloatArray:
         raise ValueError(f"{name} must be a scalar or have shape ({n},), got {arr.shape}") from None
 
 
+@dataclass(frozen=True)
+class _ClosePairs:
+    """Active pairs closer than ``within_m``: local indices ``a < b`` into the rows, distances."""
+
+    a: IntArray
+    b: IntArray
+    d: FloatArray
+    within_m: float
+
+
+def _close_pairs(tree: cKDTree | None, local: FloatArray, within_m: float) -> _ClosePairs:
+    """One pair query serves both the contacts and the nearest-neighbour search of a tick."""
+    empty = np.zeros(0, dtype=np.int64)
+    if tree is None or not within_m > 0.0:
+        return _ClosePairs(empty, empty, np.zeros(0), 0.0)
+    half = tree.query_pairs(within_m * (1.0 + _TREE_PAD), output_type="ndarray")
+    diff = local[half[:, 0]] - local[half[:, 1]]
+    d = np.sqrt(diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1])
+    return _ClosePairs(half[:, 0], half[:, 1], d, within_m)
+
+
 def _nearest_in_tree(
-    tree: cKDTree | None, pos: FloatArray, rows: IntArray, n: int, within_m: float = 0.0
+    tree: cKDTree | None, pos: FloatArray, rows: IntArray, n: int, close: _ClosePairs | None = None
 ) -> tuple[FloatArray, IntArray]:
     """MD and nearest index for all n vehicles, given a tree over ``pos[rows]``.
 
-    ``within_m``: look for each vehicle's nearest first among the pairs closer
-    than this (one pair query: much cheaper than a k-nearest query in a dense
-    swarm); only vehicles with no neighbour that close take the k-nearest
-    query. The distances are the same either way; of equally near neighbours
-    the pair search names the lowest index.
+    ``close``: pairs closer than some radius, where each vehicle's nearest is
+    looked for first (in a dense swarm much cheaper than a k-nearest query);
+    only vehicles with no neighbour that close take the k-nearest query. The
+    distances are the same either way; of equally near neighbours the pairs
+    name the lowest index.
     """
     md = np.full(n, np.nan)
     nearest = np.full(n, -1, dtype=np.int64)
@@ -107,7 +130,7 @@ def _nearest_in_tree(
     if tree is None or len(rows) < 2:
         return md, nearest
     local = pos[rows]
-    md_l, nb_l = _nearest_among_pairs(tree, local, within_m)
+    md_l, nb_l = _nearest_among_pairs(close, len(rows))
     rest = np.flatnonzero(nb_l < 0)
     if len(rest):
         d, idx = tree.query(local[rest], k=2)
@@ -122,55 +145,43 @@ def _nearest_in_tree(
     return md, nearest
 
 
-def _nearest_among_pairs(tree: cKDTree, local: FloatArray, within_m: float) -> tuple[FloatArray, IntArray]:
-    """Per point: distance to and index of the nearest other point closer than ``within_m``
-    (inf and -1 where there is none)."""
-    m = len(local)
+def _nearest_among_pairs(close: _ClosePairs | None, m: int) -> tuple[FloatArray, IntArray]:
+    """Per row: distance to and index of the nearest other row among the close pairs
+    (inf and -1 where none is within ``close.within_m``)."""
     md = np.full(m, np.inf)
     nb = np.full(m, -1, dtype=np.int64)
-    if not within_m > 0.0:
+    if close is None or len(close.a) == 0:
         return md, nb
-    half = tree.query_pairs(within_m * (1.0 + _TREE_PAD), output_type="ndarray")
-    if len(half) == 0:
-        return md, nb
-    diff = local[half[:, 0]] - local[half[:, 1]]
-    d = np.sqrt(diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1])
-    src = np.concatenate([half[:, 0], half[:, 1]])
-    dst = np.concatenate([half[:, 1], half[:, 0]])
-    dd = np.concatenate([d, d])
+    src = np.concatenate([close.a, close.b])
+    dst = np.concatenate([close.b, close.a])
+    dd = np.concatenate([close.d, close.d])
     np.minimum.at(md, src, dd)
     hit = dd == md[src]
     lowest = np.full(m, m, dtype=np.int64)
     np.minimum.at(lowest, src[hit], dst[hit])
-    settled = md <= within_m  # beyond it a nearer vehicle might be missing from the pairs
+    settled = md <= close.within_m  # beyond it a nearer vehicle might be missing from the pairs
     nb[settled] = lowest[settled]
     md[~settled] = np.inf
     return md, nb
 
 
-def _contacts_in_tree(
-    tree: cKDTree | None, pos: FloatArray, rows: IntArray, radius: FloatArray, n: int
-) -> IntArray:
-    """Sorted int64 keys i*n+j (i<j) of active pairs with d_ij < R_i + R_j."""
-    empty = np.zeros(0, dtype=np.int64)
-    if tree is None or len(rows) < 2:
-        return empty
-    r_max = float(np.max(radius[rows]))
-    if not r_max > 0.0:
-        return empty
-    half = tree.query_pairs(2.0 * r_max * (1.0 + _TREE_PAD), output_type="ndarray")
-    if len(half) == 0:
-        return empty
+def _contacts(close: _ClosePairs, rows: IntArray, radius: FloatArray, n: int) -> IntArray:
+    """Sorted int64 keys i*n+j (i<j) of active pairs with d_ij < R_i + R_j
+    (``close`` must reach at least twice the largest radius)."""
     # rows is ascending and query_pairs gives local a < b, so global i < j.
-    i = rows[half[:, 0]]
-    j = rows[half[:, 1]]
-    d = np.hypot(*(pos[i] - pos[j]).T)
-    hit = d < radius[i] + radius[j]
+    i = rows[close.a]
+    j = rows[close.b]
+    hit = close.d < radius[i] + radius[j]
     return np.sort(i[hit] * n + j[hit])
 
 
+def _contact_reach(radius: FloatArray, rows: IntArray) -> float:
+    """Twice the largest active radius: no pair farther apart can be in contact."""
+    return 2.0 * float(np.max(radius[rows])) if len(rows) else 0.0
+
+
 def _tree(pos: FloatArray, rows: IntArray) -> cKDTree | None:
-    return cKDTree(pos[rows]) if len(rows) >= 2 else None
+    return position_tree(pos[rows]) if len(rows) >= 2 else None
 
 
 def nearest_distances(pos_ne_m: ArrayLike, active: ArrayLike | None = None) -> tuple[FloatArray, IntArray]:
@@ -207,7 +218,8 @@ def contact_pairs(pos_ne_m: ArrayLike, radius_m: ArrayLike, active: ArrayLike | 
     n = len(pos)
     rows = _active_rows(active, n)
     radius = _per_vehicle(radius_m, n, "radius_m")
-    return _contacts_in_tree(_tree(pos, rows), pos, rows, radius, n)
+    close = _close_pairs(_tree(pos, rows), pos[rows], _contact_reach(radius, rows))
+    return _contacts(close, rows, radius, n)
 
 
 # --------------------------------------------------------------------------- scalar metrics
@@ -402,9 +414,12 @@ class MetricsAccumulator:
         rows = _active_rows(active, n)
         radius = _per_vehicle(radius_m, n, "radius_m")
         tree = _tree(pos, rows)
+        # One pair query for the contacts and, in the window, most nearest neighbours.
+        reach = _contact_reach(radius, rows)
+        close = _close_pairs(tree, pos[rows], max(reach, self._md_within_m) if in_window else reach)
 
         # A pair entering contact is one event; it stays one until the pair separates.
-        contacts = _contacts_in_tree(tree, pos, rows, radius, n)
+        contacts = _contacts(close, rows, radius, n)
         self._collisions += int(np.count_nonzero(~np.isin(contacts, self._contacts, assume_unique=True)))
         self._contacts = contacts
 
@@ -417,7 +432,7 @@ class MetricsAccumulator:
         if not in_window:
             return
 
-        md_all, nearest_all = _nearest_in_tree(tree, pos, rows, n, self._md_within_m)
+        md_all, nearest_all = _nearest_in_tree(tree, pos, rows, n, close)
         md = md_all[rows]
         nearest = nearest_all[rows]
         # Next tick, about 95 % of the vehicles will have their nearest this close.

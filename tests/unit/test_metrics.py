@@ -403,12 +403,13 @@ def test_nearest_search_radius_is_only_a_speed_hint(within_m: float) -> None:
     are those of the dense brute force."""
     from scipy.spatial import cKDTree
 
-    from sitl_harness.metrics import _nearest_in_tree
+    from sitl_harness.metrics import _close_pairs, _nearest_in_tree
 
     rng = np.random.default_rng(7)
     pos = np.concatenate([rng.uniform(0.0, 40.0, (150, 2)), rng.uniform(500.0, 900.0, (30, 2))])
     rows = np.flatnonzero(rng.random(len(pos)) < 0.9)
-    md, nearest = _nearest_in_tree(cKDTree(pos[rows]), pos, rows, len(pos), within_m)
+    tree = cKDTree(pos[rows])
+    md, nearest = _nearest_in_tree(tree, pos, rows, len(pos), _close_pairs(tree, pos[rows], within_m))
     d = np.linalg.norm(pos[rows, None, :] - pos[None, rows, :], axis=2)
     np.fill_diagonal(d, np.inf)
     np.testing.assert_allclose(md[rows], d.min(axis=1), rtol=1e-12)
