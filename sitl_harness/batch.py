@@ -41,8 +41,8 @@ from sitl_harness.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.metrics import Metrics, MetricsAccumulator
 from sitl_harness.observation import ExactObservation, Observation, WireObservation
 
-__all__ = ["BatchEngine", "RunResult", "Trajectory", "format_table", "path_deviation", "register",
-           "run_batch", "summarise"]
+__all__ = ["BatchEngine", "RunResult", "Trajectory", "format_table", "json_safe", "path_deviation",
+           "register", "run_batch", "summarise", "write_json"]
 
 log = logging.getLogger(__name__)
 
@@ -323,20 +323,21 @@ def format_table(summary: dict[str, Any], reps: int) -> str:
     return "\n".join(lines)
 
 
-def _json_safe(obj: Any) -> Any:
+def json_safe(obj: Any) -> Any:
+    """The object with non-finite floats as None, so strict JSON writers and readers take it."""
     if isinstance(obj, float) and not np.isfinite(obj):
         return None
     if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
+        return {k: json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
+        return [json_safe(v) for v in obj]
     return obj
 
 
 def write_json(path: Path, payload: dict[str, Any]) -> None:
     """Write a result file (NaN as null, so any JSON reader takes it)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(_json_safe(payload), indent=2) + "\n", encoding="utf-8")
+    path.write_text(json.dumps(json_safe(payload), indent=2) + "\n", encoding="utf-8")
 
 
 def _cmd_batch(args: Any) -> int:

@@ -56,8 +56,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from fcs_companion.errors import MissionError
 from fcs_companion.mission import Mission, load_mission, with_count
-from fcs_companion.mission.loader import _compose, _format, _line_of
-from sitl_harness.batch import _json_safe, run_batch, versions
+from fcs_companion.mission.loader import compose_yaml, format_problem, line_of
+from sitl_harness.batch import json_safe, run_batch, versions
 from sitl_harness.metrics import SERIES_KEYS
 
 __all__ = [
@@ -249,11 +249,11 @@ def _model_at(loc: tuple[int | str, ...]) -> type[BaseModel] | None:
 def parse_experiment(text: str, source: str = "<string>") -> ExperimentDef:
     """Validate definition YAML text; raise :class:`ExperimentError` with ``file:line: field: message``."""
     try:
-        root, data = _compose(text, source)
+        root, data = compose_yaml(text, source)
     except MissionError as exc:
         raise ExperimentError(exc.problems) from None
     if not isinstance(data, dict):
-        raise ExperimentError([_format(source, 1, (), "an experiment definition is a YAML mapping "
+        raise ExperimentError([format_problem(source, 1, (), "an experiment definition is a YAML mapping "
                                                       "(name, missions, axes, ...)")])
     try:
         return ExperimentDef.model_validate(data)
@@ -270,7 +270,7 @@ def parse_experiment(text: str, source: str = "<string>") -> ExperimentDef:
                 msg = "required field is missing"
             elif "got" not in msg and isinstance(err.get("input"), (str, int, float, bool)):
                 msg = f"{msg} (got {err['input']!r})"
-            problems.append(_format(source, _line_of(root, loc), loc, msg))
+            problems.append(format_problem(source, line_of(root, loc), loc, msg))
         raise ExperimentError(problems) from None
 
 
@@ -731,7 +731,7 @@ def run_experiment(source: str | Path, out: str | Path, *, reps: int | None = No
                       **({} if progress is None else {"disable": not progress})) as bar:
         def done(task: Task, rec: dict[str, Any]) -> None:
             _write_atomic(_record_path(out, task.cell_id, task.rep),
-                          json.dumps(_json_safe(rec), allow_nan=False, separators=(",", ":")))
+                          json.dumps(json_safe(rec), allow_nan=False, separators=(",", ":")))
             records[task.cell_id, task.rep] = rec
             bar.update(1)
 
@@ -763,7 +763,7 @@ def run_experiment(source: str | Path, out: str | Path, *, reps: int | None = No
                               "skipped": len(tasks) - len(todo), "wall_s": wall},
                 "versions": versions()}
     p = out / "results.json"
-    _write_atomic(p, json.dumps(_json_safe({"settings": settings, "cells": summaries}), indent=1,
+    _write_atomic(p, json.dumps(json_safe({"settings": settings, "cells": summaries}), indent=1,
                                 allow_nan=False) + "\n")
     written.append(p)
     data = [CellData(c.id, c.label, c.params, c.mission, by_cell[c.id]) for c in cells]

@@ -21,7 +21,8 @@ from fcs_companion.errors import MissionError, ParameterError
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mission.model import FieldProblem, Mission
 
-__all__ = ["MAX_BYTES", "MAX_NODES", "load_mission", "parse_mission"]
+__all__ = ["MAX_BYTES", "MAX_NODES", "compose_yaml", "format_problem", "line_of", "load_mission",
+           "parse_mission"]
 
 MAX_BYTES = 16 * 1024 * 1024
 """Largest mission file read [bytes]."""
@@ -31,7 +32,7 @@ MAX_NODES = 1_000_000
 Loc = tuple[int | str, ...]
 
 
-def _line_of(node: yaml.Node | None, loc: Loc) -> int | None:
+def line_of(node: yaml.Node | None, loc: Loc) -> int | None:
     """1-based line of the YAML node at a pydantic error location, or of its nearest parent."""
     line = node.start_mark.line + 1 if node is not None else None
     for key in loc:
@@ -48,7 +49,8 @@ def _line_of(node: yaml.Node | None, loc: Loc) -> int | None:
     return line
 
 
-def _format(source: str, line: int | None, loc: Loc, msg: str) -> str:
+def format_problem(source: str, line: int | None, loc: Loc, msg: str) -> str:
+    """One problem line, ``file:line: field.path: message`` (also used for experiment files)."""
     path = ".".join(str(p) for p in loc) or "(top level)"
     return f"{source}:{line if line is not None else '?'}: {path}: {msg}"
 
@@ -69,7 +71,7 @@ def _duplicate_keys(node: yaml.Node, source: str) -> list[str]:
                 if isinstance(k, yaml.ScalarNode) and k.tag != "tag:yaml.org,2002:merge":
                     line = k.start_mark.line + 1
                     if k.value in first:
-                        problems.append((line, _format(source, line, (*loc, k.value),
+                        problems.append((line, format_problem(source, line, (*loc, k.value),
                                                        f"duplicate key {k.value!r} (first given at line "
                                                        f"{first[k.value]}); give each key once")))
                     else:
@@ -101,15 +103,18 @@ def _yaml_problem(exc: yaml.YAMLError, source: str, text: str) -> str:
         problem = getattr(exc, "problem", None) or str(exc)
         context = getattr(exc, "context", None)
         where = f" ({context})" if context and "while" not in context else ""
-        return _format(source, mark.line + 1, (), f"not valid YAML: {problem}{where}")
+        return format_problem(source, mark.line + 1, (), f"not valid YAML: {problem}{where}")
     if isinstance(exc, yaml.reader.ReaderError):
         line = text[: exc.position].count("\n") + 1
-        return _format(source, line, (), f"not a text file: unacceptable character #x{exc.character:04x} "
-                                         f"at offset {exc.position}; a mission file is UTF-8 YAML text")
-    return _format(source, None, (), f"not valid YAML: {exc}")
+        return format_problem(source, line, (),
+                              f"not a text file: unacceptable character #x{exc.character:04x} "
+                              f"at offset {exc.position}; a mission file is UTF-8 YAML text")
+    return format_problem(source, None, (), f"not valid YAML: {exc}")
 
 
-def _compose(text: str, source: str) -> tuple[yaml.Node | None, Any]:
+def compose_yaml(text: str, source: str) -> tuple[yaml.Node | None, Any]:
+    """Parse YAML safely into (node tree for line numbers, plain data); MissionError on bad
+    YAML, duplicate keys or alias bombs. Also used for experiment files."""
     try:
         loader = yaml.SafeLoader(text)
     except yaml.YAMLError as exc:
@@ -122,13 +127,15 @@ def _compose(text: str, source: str) -> tuple[yaml.Node | None, Any]:
         if dup:
             raise MissionError(dup)
         if _expanded_size(root, {}) > MAX_NODES:
-            raise MissionError([_format(source, 1, (), f"the document expands to more than {MAX_NODES} "
-                                                       f"YAML nodes through aliases; write it out plainly")])
+            raise MissionError([format_problem(
+                source, 1, (), f"the document expands to more than {MAX_NODES} "
+                               f"YAML nodes through aliases; write it out plainly")])
         return root, loader.construct_document(root)
     except yaml.YAMLError as exc:
         raise MissionError([_yaml_problem(exc, source, text)]) from None
     except RecursionError:
-        raise MissionError([_format(source, 1, (), "nested too deeply to be a mission file")]) from None
+        raise MissionError([format_problem(source, 1, (), "nested too deeply to be a mission file")]) \
+            from None
     finally:
         loader.dispose()
 
@@ -209,15 +216,16 @@ def _message(err: Any, loc: Loc) -> str:
 
 def parse_mission(text: str, source: str = "<string>") -> Mission:
     """Validate mission YAML text; raise MissionError with one line per problem."""
-    root, data = _compose(text, source)
+    root, data = compose_yaml(text, source)
     if root is None:
-        raise MissionError([_format(source, 1, (), "the file is empty; a mission file is a YAML mapping "
-                                                   "with at least name, origin, guide_paths and formations")])
+        raise MissionError([format_problem(source, 1, (), "the file is empty; a mission file is a YAML "
+                                                          "mapping with at least name, origin, guide_paths "
+                                                          "and formations")])
     if not isinstance(data, dict):
         kinds: dict[type, str] = {list: "a list", str: "a single string", int: "a single number",
                                   float: "a single number", bool: "a single true/false"}
         kind = kinds.get(type(data), f"a single {type(data).__name__}")
-        raise MissionError([_format(source, root.start_mark.line + 1, (),
+        raise MissionError([format_problem(source, root.start_mark.line + 1, (),
                                     f"a mission file must be a YAML mapping of fields (name, origin, "
                                     f"guide_paths, formations, ...), got {kind}")])
     try:
@@ -226,11 +234,11 @@ def parse_mission(text: str, source: str = "<string>") -> Mission:
         problems = []
         for err in exc.errors(include_url=False):
             loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
-            problems.append(_format(source, _line_of(root, loc), loc, _message(err, loc)))
+            problems.append(format_problem(source, line_of(root, loc), loc, _message(err, loc)))
         raise MissionError(problems) from None
     refs = mission.reference_problems() or _geometry_problems(mission)
     if refs:
-        raise MissionError([_format(source, _line_of(root, loc), loc, msg) for loc, msg in refs])
+        raise MissionError([format_problem(source, line_of(root, loc), loc, msg) for loc, msg in refs])
     return mission
 
 
@@ -275,5 +283,5 @@ def load_mission(path: str | Path) -> Mission:
     except UnicodeDecodeError as exc:
         line = raw[: exc.start].count(b"\n") + 1
         msg = f"not UTF-8 text: byte 0x{raw[exc.start]:02x} at offset {exc.start}; save the file as UTF-8"
-        raise MissionError([_format(str(p), line, (), msg)]) from None
+        raise MissionError([format_problem(str(p), line, (), msg)]) from None
     return parse_mission(text.removeprefix("\ufeff"), str(p))
