@@ -15,11 +15,12 @@ import contextlib
 import gc
 import json
 import logging
+import math
 import signal
 import socket
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
 from fcs_companion import __version__
@@ -71,34 +72,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _sysid(text: str) -> int:
+def _number(text: str, kind: type[int] | type[float], ok: Callable[[float], bool], allowed: str) -> Any:
+    """Parse one command-line number; argparse prints the error and exits 2."""
     try:
-        v = int(text)
+        v = kind(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if not 1 <= v <= 250:
-        raise argparse.ArgumentTypeError(f"{v} is not in 1..250")
+        what = "a whole number" if kind is int else "a number"
+        raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
+    if not (math.isfinite(v) and ok(v)):
+        raise argparse.ArgumentTypeError(f"{text} is not {allowed}")
     return v
+
+
+def _sysid(text: str) -> int:
+    return int(_number(text, int, lambda v: 1 <= v <= 250, "in 1..250"))
 
 
 def _nonneg_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{v} < 0")
-    return v
+    return int(_number(text, int, lambda v: v >= 0, "a whole number >= 0"))
 
 
 def _positive(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
-    if not v > 0 or v != v or v == float("inf"):
-        raise argparse.ArgumentTypeError(f"{text} is not a positive number")
-    return v
+    return float(_number(text, float, lambda v: v > 0, "a positive number"))
 
 
 class _SysidFilter(logging.Filter):
