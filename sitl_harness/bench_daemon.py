@@ -202,8 +202,10 @@ def inprocess_costs(peers: int, ticks: int = 100, rate_hz: float = 10.0) -> dict
     The real :class:`~fcs_companion.mavlink.daemon.Daemon` on in-memory links
     and a manual clock: per tick period the P peer positions (+ FCS_FORM for a
     tenth of them) and the own position are written, ``service()`` is timed
-    once before the tick is due (parse + peer table) and once at the tick
-    (FCM row, encode, send). No OS scheduling is in these figures.
+    once with the peers (parse + peer table) and once after the own position,
+    which triggers the tick (own decode, relay, FCM row, encode, send). No OS
+    scheduling is in these figures, and the caches are warm: in the real
+    process, which sleeps between ticks, the same work takes a few times longer.
     """
     from fcs_companion.mavlink.daemon import Daemon, DaemonConfig, ManualClock, Phase
     from fcs_companion.mavlink.link import Channel, memory_pair
@@ -241,10 +243,11 @@ def inprocess_costs(peers: int, ticks: int = 100, rate_hz: float = 10.0) -> dict
                         tb, FORMATION_NAME.encode("ascii"), 0).pack(form_enc[i]))
             if k % round(rate_hz) == 0:
                 ap_f.write(hb.pack(own_enc))
-            ap_f.write(encode_global_position(frame, tb, (n0, e0), ALTITUDE_M, vel).pack(own_enc))
             c0 = time.perf_counter()
             daemon.service()
             c1 = time.perf_counter()
+            # The own position arrives last and triggers the tick at once, as on the wall clock.
+            ap_f.write(encode_global_position(frame, tb, (n0, e0), ALTITUDE_M, vel).pack(own_enc))
             clock.set(t)
             c2 = time.perf_counter()
             daemon.service()
