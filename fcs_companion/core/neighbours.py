@@ -60,6 +60,21 @@ def _canonical(r: NDArray[np.integer], j: NDArray[np.integer], n: int, m: int) -
     return NeighbourPairs(row, key.astype(np.int64) - row * n, m)
 
 
+_BRUTE_FORCE_PAIRS = 1 << 16
+"""Up to this many (row, vehicle) distances, testing them all beats building two k-d trees
+(the daemon's one row among a few hundred vehicles: about 10 times faster)."""
+
+
+def _brute_force(pos_ne_m: NDArray[np.float64], rows: IntArray, search_r: float) -> NeighbourPairs:
+    """Every (row, vehicle) distance tested; ``nonzero`` yields them in canonical order already."""
+    dn = pos_ne_m[rows, 0][:, None] - pos_ne_m[None, :, 0]
+    de = pos_ne_m[rows, 1][:, None] - pos_ne_m[None, :, 1]
+    near = dn * dn + de * de <= search_r * search_r
+    near[np.arange(len(rows)), rows] = False
+    r, j = np.nonzero(near)
+    return NeighbourPairs(r.astype(np.int64), j.astype(np.int64), len(rows))
+
+
 def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: float,
                     full: bool = False) -> NeighbourPairs:
     """All pairs (r, j), j != rows[r], with |P_rows[r] - P_j| <= radius_m (or a hair more).
@@ -75,6 +90,8 @@ def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: flo
     if n < 2 or m == 0:
         empty = np.zeros(0, dtype=np.int64)
         return NeighbourPairs(empty, empty, m)
+    if not full and m * n <= _BRUTE_FORCE_PAIRS:
+        return _brute_force(pos_ne_m, rows, search_r)
     tree = cKDTree(pos_ne_m)
     if full:
         half = tree.query_pairs(search_r, output_type="ndarray")

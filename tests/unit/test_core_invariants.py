@@ -196,3 +196,30 @@ def test_trigger_state_only_moves_forward(path: GuidePath, seed: int, rtp: float
             to = np.where(np.isnan(tgt), 0.0, tgt - pos)
             step += to * np.minimum(1.0, 10.0 / np.maximum(np.hypot(to[:, 0], to[:, 1]), 1e-9))[:, None]
         pos = pos + step
+
+
+@settings(max_examples=50, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(2, 300), radius=st.floats(1.0, 80.0))
+def test_brute_force_pairs_equal_the_tree_pairs(seed: int, n: int, radius: float) -> None:
+    """Few rows are tested against every vehicle instead of two k-d trees: same pairs within the radius."""
+    from fcs_companion.core import neighbours
+
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-100.0, 100.0, (n, 2))
+    pos[rng.integers(n)] = pos[0]  # coincident vehicles too
+    rows = rng.choice(n, size=min(n, 3), replace=False).astype(np.int64)
+    brute = neighbours._brute_force(pos, rows, radius * (1.0 + 1e-9) + 1e-9)
+    limit = neighbours._BRUTE_FORCE_PAIRS
+    try:
+        neighbours._BRUTE_FORCE_PAIRS = 0
+        tree = neighbours.neighbour_pairs(pos, rows, radius)
+    finally:
+        neighbours._BRUTE_FORCE_PAIRS = limit
+
+    def within(p: neighbours.NeighbourPairs) -> list[tuple[int, int]]:
+        d = pos[rows[p.row]] - pos[p.other]
+        keep = np.hypot(d[:, 0], d[:, 1]) <= radius
+        return list(zip(p.row[keep].tolist(), p.other[keep].tolist(), strict=True))
+
+    assert within(brute) == within(tree)
+    assert np.all(np.diff(brute.row) >= 0) and brute.n_rows == len(rows)
