@@ -45,6 +45,7 @@ import contextlib
 from pymavlink.dialects.v20 import common as mavlink
 
 from fcs_companion.errors import LinkError
+from fcs_companion.mavlink.fastgpi import GlobalPositionInt, split_frames
 
 __all__ = [
     "BroadcastLink",
@@ -68,6 +69,7 @@ _MAX_CHUNKS_PER_READ = 4096  # bound one drain so a flood cannot starve the othe
 _UDP_RCVBUF = 4 * 1024 * 1024  # asked for; the kernel caps it at net.core.rmem_max
 # MAVLink 2 signing timestamps count 10 us units since 2015-01-01 (MAVLink spec).
 _SIGNING_EPOCH_S = 1420070400
+_GPI = "GLOBAL_POSITION_INT"
 
 
 @runtime_checkable
@@ -613,7 +615,31 @@ class Channel:
         self.stats.tx_packets += 1
 
     def parse(self, data: bytes) -> list[Any]:
-        """Decode bytes into messages; garbage and rejected signatures only bump counters."""
+        """Decode bytes into messages; garbage and rejected signatures only bump counters.
+
+        Clean GLOBAL_POSITION_INT frames are decoded by :mod:`~fcs_companion.mavlink.fastgpi`,
+        everything else by pymavlink. Signed channels (pymavlink checks every signature and
+        rejects unsigned frames) and chunks that continue a frame pymavlink holds part of go
+        to pymavlink whole.
+        """
+        if self.signed or self.mav.buf_len() > 0:
+            return self._parse_pymavlink(data)
+        out: list[Any] = []
+        stats = self.stats
+        try:
+            for item in split_frames(data):
+                if isinstance(item, GlobalPositionInt):
+                    stats.rx_packets += 1
+                    stats.by_type[_GPI] = stats.by_type.get(_GPI, 0) + 1
+                    out.append(item)
+                else:
+                    out.extend(self._parse_pymavlink(item))
+        except Exception as exc:  # a decoder bug must not take the daemon down
+            log.debug("%s: fast decoder error %s; rest of the chunk dropped", self.name, exc)
+            self.stats.bad_data += 1
+        return out
+
+    def _parse_pymavlink(self, data: bytes) -> list[Any]:
         sig = self.mav.signing
         bad_before, rej_before = sig.badsig_count, sig.reject_count
         try:
