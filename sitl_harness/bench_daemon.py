@@ -21,10 +21,14 @@ Figures over the measurement window (after NAVIGATE and a warm-up):
   window's wall time [% of one core];
 - **setpoint rate** - SET_POSITION_TARGET_LOCAL_NED per second;
 - **arrival -> setpoint** - from sending an own GLOBAL_POSITION_INT to
-  receiving the next setpoint. On the wall clock the daemon's control tick is
-  a 10 Hz *timer*, not triggered by the own state, so this is mostly the
-  phase between our position stream and the daemon's timer (constant within
-  a run), not processing time;
+  receiving the next setpoint (a fresh own position triggers the daemon's
+  tick at once), in three parts: as this process sees it; to the setpoint's
+  kernel receive timestamp (``SO_TIMESTAMPNS``), which leaves out this
+  process's own wake-up delay; and the daemon's own figure from its final
+  log line, from the wake-up that read the position to the setpoint sent
+  (over its whole run), which leaves out its wake-up delay too. The gap
+  between the last two is the operating system waking the daemon, the
+  machine's floor that ``--calibrate`` measures with an idle ``select()``;
 - **tick lateness** (wall clock) - how late after its scheduled time each
   tick's setpoint left, read from its ``time_boot_ms`` stamp (ticks are due at
   ``k x dt`` of the daemon's clock and the stamp is taken after the FCM ran),
@@ -51,6 +55,7 @@ import re
 import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -360,6 +365,22 @@ def _stop(proc: subprocess.Popen[Any] | None, timeout_s: float = 5.0) -> None:
 
 
 _STATS_RE = re.compile(r"(\w+)=(\d+)")
+_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)  # Linux; Python names it from 3.12 on only
+_SCM_TIMESTAMPNS = _SO_TIMESTAMPNS
+_TIMESPEC = struct.Struct("@qq")
+
+
+def _kernel_rx(ancdata: list[tuple[int, int, bytes]], real_to_mono: float, fallback: float) -> float:
+    """A datagram's kernel receive time on the monotonic clock (``fallback`` without a timestamp)."""
+    for level, kind, raw in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SCM_TIMESTAMPNS and len(raw) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(raw)
+            return sec + nsec * 1e-9 + real_to_mono
+    return fallback
+
+
+def _us_to_ms(us: int | None) -> float:
+    return us / 1000.0 if us is not None else math.nan
 
 
 def _final_counters(log_text: str) -> dict[str, int]:
@@ -392,11 +413,14 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     ap.bind((LOOPBACK, 0))
     ap.setblocking(False)
+    # Kernel receive timestamps take this process's own wake-up delay out of the round trip.
+    ap.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    real_to_mono = time.monotonic() - time.time()
     swarm: subprocess.Popen[str] | None = None
     daemon: subprocess.Popen[bytes] | None = None
     log_file: IO[bytes] | None = None
     sends: list[float] = []  # own GLOBAL_POSITION_INT send times (monotonic)
-    setpoints: list[tuple[float, int]] = []  # (receive time, time_boot_ms)
+    setpoints: list[tuple[float, int, float]] = []  # (receive time, time_boot_ms, kernel receive time)
     try:
         swarm = subprocess.Popen([sys.executable, "-m", "sitl_harness.bench_daemon", "--swarm-child",
                                   "--peers", str(peers), "--t0", repr(t0), "--until", repr(hard_end),
@@ -446,14 +470,15 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
                 t_rx = time.monotonic()
                 for _ in range(1000):
                     try:
-                        data, addr = ap.recvfrom(65535)
+                        data, anc, _, addr = ap.recvmsg(65535, 64)
                     except (BlockingIOError, InterruptedError):
                         break
                     companion = addr
+                    t_kernel = _kernel_rx(anc, real_to_mono, t_rx)
                     for m in parser.parse_buffer(data) or []:
                         mtype = m.get_type()
                         if mtype == "SET_POSITION_TARGET_LOCAL_NED":
-                            setpoints.append((t_rx, int(m.time_boot_ms)))
+                            setpoints.append((t_rx, int(m.time_boot_ms), t_kernel))
                         elif mtype == "HEARTBEAT" and m.get_srcComponent() == COMPANION_COMPID:
                             phase = int(m.custom_mode)
                             if phase == _NAVIGATE and t_nav is None:
@@ -491,20 +516,21 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     log_text = log_path.read_text()
     workdir.cleanup()
     counters = _final_counters(log_text)
-    rx = [t for t, _ in setpoints]
+    rx = [t for t, _, _ in setpoints]
     win_sends = [s for s in sends if w0 <= s < w1]
-    latency = []
+    latency, latency_kernel = [], []
     for s in win_sends:
         j = bisect.bisect_right(rx, s)
         if j < len(rx) and rx[j] - s < 1.0:
             latency.append(rx[j] - s)
+            latency_kernel.append(max(0.0, setpoints[j][2] - s))
     dt_ms = round(dt * 1000.0)
     lateness: list[float] = []
     resets = 0
     if not lockstep:
-        all_late, _ = tick_lateness([tb for _, tb in setpoints], dt_ms)
-        lateness = [x for (t, _), x in zip(setpoints, all_late, strict=True) if w0 <= t < w1]
-        resets = tick_lateness([tb for t, tb in setpoints if w0 <= t < w1], dt_ms)[1]
+        all_late, _ = tick_lateness([tb for _, tb, _ in setpoints], dt_ms)
+        lateness = [x for (t, _, _), x in zip(setpoints, all_late, strict=True) if w0 <= t < w1]
+        resets = tick_lateness([tb for t, tb, _ in setpoints if w0 <= t < w1], dt_ms)[1]
     n_sp = sum(1 for t in rx if w0 <= t < w1)
     wall = w1 - w0
     rejected = sum(v for key, v in counters.items() if key.startswith("rejected_"))
@@ -516,6 +542,13 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
         "latency_samples": len(latency),
         "latency_p50_ms": percentile_ms(latency, 50), "latency_p99_ms": percentile_ms(latency, 99),
         "latency_max_ms": max(latency) * 1000.0 if latency else math.nan,
+        "latency_kernel_p50_ms": percentile_ms(latency_kernel, 50),
+        "latency_kernel_p99_ms": percentile_ms(latency_kernel, 99),
+        "latency_kernel_max_ms": max(latency_kernel) * 1000.0 if latency_kernel else math.nan,
+        # the daemon's own figure, over its whole run: the wake-up that read the position -> setpoint sent
+        "daemon_latency_p50_ms": _us_to_ms(counters.get("latency_p50_us")),
+        "daemon_latency_p99_ms": _us_to_ms(counters.get("latency_p99_us")),
+        "daemon_latency_max_ms": _us_to_ms(counters.get("latency_max_us")),
         "tick_lateness_p50_ms": percentile_ms(lateness, 50),
         "tick_lateness_p99_ms": percentile_ms(lateness, 99),
         "tick_lateness_max_ms": max(lateness) * 1000.0 if lateness else math.nan,
@@ -547,6 +580,7 @@ def run_cases(peer_counts: list[int], duration_s: float, warmup_s: float,
 def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
     """The figures as a plain table."""
     print(f"{'mode':>8} {'peers':>5} {'CPU %':>6} {'sp Hz':>6} {'arr->sp p50':>11} {'p99':>6} {'max':>6} "
+          f"{'kernel p50':>10} {'p99':>6} {'daemon p50':>10} {'p99':>5} {'max':>5} "
           f"{'late p50':>8} {'p99':>5} {'max':>5} {'table':>5} {'rejected':>8} {'host %':>6}", file=file)
     for r in rows:
         late = f"{'-':>8} {'-':>5} {'-':>5}"
@@ -555,8 +589,10 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
                     f"{r['tick_lateness_max_ms']:>5.1f}")
         print(f"{r['mode']:>8} {r['peers']:>5} {r['cpu_pct_one_core']:>6.2f} {r['setpoint_rate_hz']:>6.2f} "
               f"{r['latency_p50_ms']:>11.2f} {r['latency_p99_ms']:>6.2f} {r['latency_max_ms']:>6.2f} "
-              f"{late} {r['peer_table'] or 0:>5} {r['peers_rejected']:>8} {r['machine_busy_pct']:>6.1f}",
-              file=file)
+              f"{r['latency_kernel_p50_ms']:>10.2f} {r['latency_kernel_p99_ms']:>6.2f} "
+              f"{r['daemon_latency_p50_ms']:>10.2f} {r['daemon_latency_p99_ms']:>5.2f} "
+              f"{r['daemon_latency_max_ms']:>5.1f} {late} {r['peer_table'] or 0:>5} {r['peers_rejected']:>8} "
+              f"{r['machine_busy_pct']:>6.1f}", file=file)
     inproc = [r for r in rows if "inproc_tick_p50_ms" in r]
     if inproc:
         print(f"\nin-process (no OS scheduling): {'peers':>5} {'us/peer msg':>11} {'tick p50':>8} {'p99':>5} "
@@ -566,7 +602,9 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
                   f"{r['inproc_tick_p50_ms']:>8.2f} {r['inproc_tick_p99_ms']:>5.2f} "
                   f"{r['inproc_tick_max_ms']:>5.2f} {r['inproc_predicted_cpu_pct']:>15.2f}", file=file)
     print("CPU % of one core; latencies in ms. arr->sp: own GLOBAL_POSITION_INT sent -> next setpoint "
-          "received (wall: phase to the 10 Hz timer; lockstep: tick triggered by the arrival). late: "
+          "received (the own position triggers the tick); kernel: the same to the setpoint's kernel receive "
+          "time (without this process's wake-up delay); daemon: inside the companion, from the wake-up that "
+          "read the position to the setpoint sent (its whole run; wall clock only). late: "
           "setpoint's time_boot_ms after its scheduled tick (1 ms resolution). table: peers in the "
           "companion's table at exit; host %: all CPUs busy over the window.", file=file)
 

@@ -21,6 +21,7 @@ carries that same ``time_boot_ms``.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import enum
 import logging
@@ -89,6 +90,8 @@ class Phase(enum.IntEnum):
     LOST = 5
     OVERRIDDEN = 6
 
+
+_LATENCY_SAMPLES = 10_000  # the last ~17 minutes of own-position-triggered ticks at 10 Hz
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -218,6 +221,9 @@ class Daemon:
         }
         self.statustexts: list[str] = []
         """Every phase/status text sent (for tests and the final log line)."""
+        self._latency_s: collections.deque[float] = collections.deque(maxlen=_LATENCY_SAMPLES)
+        """Wall time from the wake-up that read an own position to its setpoint sent [s] (wall clock
+        only): the daemon's own latency, without the operating system's wake-up delay."""
 
     # ------------------------------------------------------------------ time
 
@@ -300,6 +306,7 @@ class Daemon:
         Returns:
             seconds until the next timer is due (None: nothing is timed, wait for data).
         """
+        wake_s = self.wall_clock.monotonic()
         self._drain_autopilot()
         self._drain_swarm()
         if self.config.lockstep:
@@ -315,8 +322,11 @@ class Daemon:
         arrived, self._own_arrived = self._own_arrived, False
         now = self.now()
         if arrived and now >= self._last_tick_s + 0.5 * self.dt_s:
+            sent = self.counters["setpoints"]
             self._run_timers(tick=True)
             self._next_tick_s = now + 1.5 * self.dt_s
+            if self.counters["setpoints"] > sent:
+                self._latency_s.append(self.wall_clock.monotonic() - wake_s)
         else:
             self._run_timers(tick=None)
         return max(0.0, min(self._next_tick_s, self._next_second_s) - self.now())
@@ -683,7 +693,7 @@ class Daemon:
     # ------------------------------------------------------------------ stats
 
     def stats(self) -> dict[str, int]:
-        """Every counter: daemon, peer table, both channels."""
+        """Every counter (daemon, peer table, both channels) and the daemon's own latency [us]."""
         out = dict(self.counters)
         out.update(self.peers.counters())
         for tag, ch in (("autopilot", self.autopilot), ("swarm", self.swarm)):
@@ -693,6 +703,11 @@ class Daemon:
                         f"{tag}_bad_signature": s.bad_signature})
         out["tc_refused"] = self.tc.refused
         out["tc_accepted"] = self.tc.accepted
+        if self._latency_s:
+            lat_us = np.asarray(self._latency_s) * 1e6
+            out["latency_p50_us"] = round(float(np.percentile(lat_us, 50)))
+            out["latency_p99_us"] = round(float(np.percentile(lat_us, 99)))
+            out["latency_max_us"] = round(float(lat_us.max()))
         return out
 
     def _log_stats(self, what: str) -> None:

@@ -33,7 +33,11 @@ def test_short_run_gives_sane_figures() -> None:
         assert r["peer_table"] == 5
         assert r["peers_rejected"] == 0
         assert r["tick_errors"] == 0
+        assert 0 < r["latency_kernel_p50_ms"] <= r["latency_p50_ms"]
     wall = rows[0]
+    # the daemon's own part of the round trip, from its log line
+    assert 0 < wall["daemon_latency_p50_ms"] <= wall["daemon_latency_p99_ms"] <= wall["daemon_latency_max_ms"]
+    assert wall["daemon_latency_p50_ms"] <= wall["latency_kernel_p50_ms"]
     assert 0 <= wall["tick_lateness_p50_ms"] <= wall["tick_lateness_max_ms"] < 100
     assert wall["inproc_tick_p50_ms"] > 0 and wall["inproc_peer_message_us"] > 0
     out = io.StringIO()
