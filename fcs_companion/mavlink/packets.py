@@ -8,6 +8,7 @@ Everything here is MAVLink 2 ``common``; MAVLINK.md lists the messages.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -107,6 +108,13 @@ class RawPosition:
 
 
 _EARTH_RADIUS_M = 6_371_000.0
+_M_PER_E7_DEG = math.pi / 180.0 * 1e-7 * _EARTH_RADIUS_M
+
+
+@functools.lru_cache(maxsize=16)
+def _flat_origin(frame: LocalFrame) -> tuple[float, int, float]:
+    """The origin in wire units and cos(latitude), for the flat-earth check (once per frame, not per peer)."""
+    return frame.lat_deg * 1e7, round(frame.lon_deg * 1e7), math.cos(math.radians(frame.lat_deg))
 
 
 def read_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | None = None) -> RawPosition:
@@ -138,10 +146,10 @@ def read_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | Non
         lim = max_speed_mps * 100.0
         if abs(vx) > lim or abs(vy) > lim or abs(vz) > lim:
             raise PacketError("bad_field", f"velocity ({vx}, {vy}, {vz}) cm/s above {max_speed_mps} m/s")
-    k = math.pi / 180.0 * 1e-7 * _EARTH_RADIUS_M
-    dlon = (lon - round(frame.lon_deg * 1e7) + 1_800_000_000) % 3_600_000_000 - 1_800_000_000
-    n = (lat - frame.lat_deg * 1e7) * k
-    e = dlon * k * math.cos(math.radians(frame.lat_deg))
+    lat0, lon0, cos_lat0 = _flat_origin(frame)
+    dlon = (lon - lon0 + 1_800_000_000) % 3_600_000_000 - 1_800_000_000
+    n = (lat - lat0) * _M_PER_E7_DEG
+    e = dlon * _M_PER_E7_DEG * cos_lat0
     if math.hypot(n, e) > _MAX_RANGE_M:
         raise PacketError("bad_field", f"position {math.hypot(n, e) / 1000:.0f} km from the origin")
     return RawPosition(sysid, tb, (lat, lon, alt, rel, vx, vy, vz), (n, e))
