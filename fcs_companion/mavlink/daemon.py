@@ -210,6 +210,7 @@ class Daemon:
         self._lockstep_started = False
         self._next_tick_s = clock.monotonic()
         self._last_tick_s = -math.inf
+        self._last_tick_by_timer = False
         self._own_arrived = False
         self._next_second_s = clock.monotonic()
         self._next_stats_s = clock.monotonic() + config.stats_period_s
@@ -318,10 +319,13 @@ class Daemon:
                 return max(0.0, self._next_wall_hb_s - wall)
             return None
         # A fresh own position triggers the tick at once (latency = processing time); the
-        # timer stays as the fallback that keeps setpoints flowing when positions stop.
+        # timer stays as the fallback that keeps setpoints flowing when positions stop. The
+        # half-period guard keeps a burst of positions from bursting setpoints, but must not
+        # hold back a position that comes just after a timer tick: the timer would then stay
+        # ahead of every position, and the latency would be the timer's phase for good.
         arrived, self._own_arrived = self._own_arrived, False
         now = self.now()
-        if arrived and now >= self._last_tick_s + 0.5 * self.dt_s:
+        if arrived and (self._last_tick_by_timer or now >= self._last_tick_s + 0.5 * self.dt_s):
             sent = self.counters["setpoints"]
             self._run_timers(tick=True)
             self._next_tick_s = now + 1.5 * self.dt_s
@@ -509,6 +513,7 @@ class Daemon:
 
     def _run_timers(self, tick: bool | None) -> None:
         now = self.now()
+        by_timer = tick is None
         if now >= self._next_second_s:
             self._second(now)
             self._next_second_s = max(self._next_second_s + 1.0, now + 0.5)
@@ -521,6 +526,7 @@ class Daemon:
                     self._next_tick_s = now + self.dt_s
         if tick:
             self._last_tick_s = now
+            self._last_tick_by_timer = by_timer
             self.counters["ticks"] += 1
             try:
                 self._control_tick(now)

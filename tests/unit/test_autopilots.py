@@ -222,6 +222,24 @@ def test_velocity_is_the_plant_models_next_velocity():
         rig.close()
 
 
+def test_own_position_triggers_the_tick_even_just_after_a_timer_tick():
+    """A position that comes just after a fallback timer tick still gets its setpoint at once, so the
+    timer cannot stay ahead of the positions and set the latency; a burst of positions after an
+    arrival-triggered tick does not burst setpoints."""
+    rig = Rig(PX4)
+    try:
+        _engage(rig)
+        assert len(rig.setpoints(rig.step(dt=0.15, hb=False, gpi=False))) == 1  # the fallback timer
+        for _ in range(5):
+            assert len(rig.setpoints(rig.step(dt=0.02, hb=False))) == 1  # the position, at once
+            assert rig.setpoints(rig.step(dt=0.08, hb=False, gpi=False)) == []  # no timer tick now
+        assert len(rig.setpoints(rig.step(dt=0.1, hb=False))) == 1
+        assert rig.setpoints(rig.step(dt=0.01, hb=False)) == []  # 10 ms after the last one: a burst
+        assert rig.daemon.stats()["latency_p50_us"] >= 0
+    finally:
+        rig.close()
+
+
 def test_foreign_mode_change_stops_at_once_and_never_reengages():
     rig = Rig(PX4)
     try:
