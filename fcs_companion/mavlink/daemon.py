@@ -21,6 +21,7 @@ carries that same ``time_boot_ms``.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import enum
 import logging
@@ -89,6 +90,8 @@ class Phase(enum.IntEnum):
     LOST = 5
     OVERRIDDEN = 6
 
+
+_LATENCY_SAMPLES = 10_000  # the last ~17 minutes of own-position-triggered ticks at 10 Hz
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -207,6 +210,7 @@ class Daemon:
         self._lockstep_started = False
         self._next_tick_s = clock.monotonic()
         self._last_tick_s = -math.inf
+        self._last_tick_by_timer = False
         self._own_arrived = False
         self._next_second_s = clock.monotonic()
         self._next_stats_s = clock.monotonic() + config.stats_period_s
@@ -218,6 +222,9 @@ class Daemon:
         }
         self.statustexts: list[str] = []
         """Every phase/status text sent (for tests and the final log line)."""
+        self._latency_s: collections.deque[float] = collections.deque(maxlen=_LATENCY_SAMPLES)
+        """Wall time from the wake-up that read an own position to its setpoint sent [s] (wall clock
+        only): the daemon's own latency, without the operating system's wake-up delay."""
 
     # ------------------------------------------------------------------ time
 
@@ -300,6 +307,7 @@ class Daemon:
         Returns:
             seconds until the next timer is due (None: nothing is timed, wait for data).
         """
+        wake_s = self.wall_clock.monotonic()
         self._drain_autopilot()
         self._drain_swarm()
         if self.config.lockstep:
@@ -311,12 +319,18 @@ class Daemon:
                 return max(0.0, self._next_wall_hb_s - wall)
             return None
         # A fresh own position triggers the tick at once (latency = processing time); the
-        # timer stays as the fallback that keeps setpoints flowing when positions stop.
+        # timer stays as the fallback that keeps setpoints flowing when positions stop. The
+        # half-period guard keeps a burst of positions from bursting setpoints, but must not
+        # hold back a position that comes just after a timer tick: the timer would then stay
+        # ahead of every position, and the latency would be the timer's phase for good.
         arrived, self._own_arrived = self._own_arrived, False
         now = self.now()
-        if arrived and now >= self._last_tick_s + 0.5 * self.dt_s:
+        if arrived and (self._last_tick_by_timer or now >= self._last_tick_s + 0.5 * self.dt_s):
+            sent = self.counters["setpoints"]
             self._run_timers(tick=True)
             self._next_tick_s = now + 1.5 * self.dt_s
+            if self.counters["setpoints"] > sent:
+                self._latency_s.append(self.wall_clock.monotonic() - wake_s)
         else:
             self._run_timers(tick=None)
         return max(0.0, min(self._next_tick_s, self._next_second_s) - self.now())
@@ -499,6 +513,7 @@ class Daemon:
 
     def _run_timers(self, tick: bool | None) -> None:
         now = self.now()
+        by_timer = tick is None
         if now >= self._next_second_s:
             self._second(now)
             self._next_second_s = max(self._next_second_s + 1.0, now + 0.5)
@@ -511,6 +526,7 @@ class Daemon:
                     self._next_tick_s = now + self.dt_s
         if tick:
             self._last_tick_s = now
+            self._last_tick_by_timer = by_timer
             self.counters["ticks"] += 1
             try:
                 self._control_tick(now)
@@ -683,7 +699,7 @@ class Daemon:
     # ------------------------------------------------------------------ stats
 
     def stats(self) -> dict[str, int]:
-        """Every counter: daemon, peer table, both channels."""
+        """Every counter (daemon, peer table, both channels) and the daemon's own latency [us]."""
         out = dict(self.counters)
         out.update(self.peers.counters())
         for tag, ch in (("autopilot", self.autopilot), ("swarm", self.swarm)):
@@ -693,6 +709,11 @@ class Daemon:
                         f"{tag}_bad_signature": s.bad_signature})
         out["tc_refused"] = self.tc.refused
         out["tc_accepted"] = self.tc.accepted
+        if self._latency_s:
+            lat_us = np.asarray(self._latency_s) * 1e6
+            out["latency_p50_us"] = round(float(np.percentile(lat_us, 50)))
+            out["latency_p99_us"] = round(float(np.percentile(lat_us, 99)))
+            out["latency_max_us"] = round(float(lat_us.max()))
         return out
 
     def _log_stats(self, what: str) -> None:
