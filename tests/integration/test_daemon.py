@@ -61,6 +61,19 @@ def _companion(mission: Path, ap_port: int, swarm_port: int, *extra: str) -> sub
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+@contextlib.contextmanager
+def _cleanup(proc: subprocess.Popen[str], *links: Any) -> Any:
+    """Whatever a test asserts, the companion is killed and every socket closed."""
+    try:
+        yield
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for link in links:
+            link.close()
+
+
 def _stop(proc: subprocess.Popen[str], timeout: float = 10.0) -> tuple[int, str]:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -214,7 +227,7 @@ def test_px4_sequence_rate_and_foreign_mode_change(mission_file: Path) -> None:
     ap = FakeAutopilot(34001).start()
     swarm = SwarmSink(34002)
     proc = _companion(mission_file, 34001, 34002)
-    try:
+    with _cleanup(proc, ap, swarm):
         hb = ap.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191, 15,
                          "companion HB")
         assert (hb.msg.type, hb.msg.autopilot, hb.msg.get_srcSystem()) == (18, 8, 1)
@@ -255,12 +268,6 @@ def test_px4_sequence_rate_and_foreign_mode_change(mission_file: Path) -> None:
         code, err = _stop(proc)
         assert code == 0 and "Traceback" not in err
         assert '"sysid": 1' in err  # every JSON record carries the vehicle's sysid
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        ap.close()
-        swarm.close()
 
 
 @pytest.mark.timeout(60)
@@ -268,7 +275,7 @@ def test_ardupilot_mask_stale_position_hold_and_heartbeat_loss(mission_file: Pat
     ap = FakeAutopilot(34011, autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode=APM_LOITER).start()
     swarm = SwarmSink(34012)
     proc = _companion(mission_file, 34011, 34012)
-    try:
+    with _cleanup(proc, ap, swarm):
         req = ap.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 176, 15, "DO_SET_MODE")
         assert (req.msg.param1, req.msg.param2) == (1, 4)
         _engaged(ap)
@@ -291,12 +298,6 @@ def test_ardupilot_mask_stale_position_hold_and_heartbeat_loss(mission_file: Pat
         assert ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t_lost + 0.3) == []
         code, err = _stop(proc)
         assert code == 0, err[-2000:]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        ap.close()
-        swarm.close()
 
 
 @pytest.mark.timeout(60)
@@ -304,7 +305,7 @@ def test_param_refusal_garbage_and_sigterm(mission_file: Path) -> None:
     ap = FakeAutopilot(34021).start()
     swarm = SwarmSink(34022)
     proc = _companion(mission_file, 34021, 34022)
-    try:
+    with _cleanup(proc, ap, swarm):
         ap.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191, 15, "companion HB")
         gcs = mavlink.MAVLink(None, 255, 190)
         ap.send_raw(mavlink.MAVLink_param_set_message(1, 191, b"FCS_RS", -5.0, 9).pack(gcs))
@@ -334,12 +335,6 @@ def test_param_refusal_garbage_and_sigterm(mission_file: Path) -> None:
         code, err = _stop(proc)
         assert code == 0 and "Traceback" not in err, err[-3000:]
         assert "stopped (SIGTERM)" in err
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        ap.close()
-        swarm.close()
 
 
 @pytest.mark.timeout(60)
@@ -367,7 +362,7 @@ def test_lockstep_over_udp(mission_file: Path) -> None:
             out.extend(m for m in parser.parse_buffer(data) or [] if m.get_type() != "BAD_DATA")
         return out
 
-    try:
+    with _cleanup(proc, sock, swarm):
         # announce ourselves until the companion's wall-clock heartbeat shows it is up
         deadline = time.monotonic() + 15
         up = False
@@ -390,12 +385,6 @@ def test_lockstep_over_udp(mission_file: Path) -> None:
         assert len(setpoints) >= 25
         code, err = _stop(proc)
         assert code == 0, err[-2000:]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-        sock.close()
-        swarm.close()
 
 
 @pytest.mark.timeout(60)
