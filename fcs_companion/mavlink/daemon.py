@@ -212,6 +212,9 @@ class Daemon:
         self._last_tick_s = -math.inf
         self._last_tick_by_timer = False
         self._own_arrived = False
+        """An own position has arrived that no tick has used yet."""
+        self._arrival_wake_s = 0.0
+        """Wall time of the wake-up that read the oldest such position [s]."""
         self._next_second_s = clock.monotonic()
         self._next_stats_s = clock.monotonic() + config.stats_period_s
         self._next_wall_hb_s = -math.inf
@@ -308,8 +311,11 @@ class Daemon:
             seconds until the next timer is due (None: nothing is timed, wait for data).
         """
         wake_s = self.wall_clock.monotonic()
+        held = self._own_arrived
         self._drain_autopilot()
         self._drain_swarm()
+        if self._own_arrived and not held:
+            self._arrival_wake_s = wake_s
         if self.config.lockstep:
             if not self._lockstep_started:  # announce ourselves until simulated time starts
                 wall = self.wall_clock.monotonic()
@@ -319,21 +325,25 @@ class Daemon:
                 return max(0.0, self._next_wall_hb_s - wall)
             return None
         # A fresh own position triggers the tick at once (latency = processing time); the
-        # timer stays as the fallback that keeps setpoints flowing when positions stop. The
-        # half-period guard keeps a burst of positions from bursting setpoints, but must not
-        # hold back a position that comes just after a timer tick: the timer would then stay
-        # ahead of every position, and the latency would be the timer's phase for good.
-        arrived, self._own_arrived = self._own_arrived, False
+        # timer stays as the fallback that keeps setpoints flowing when positions stop. No two
+        # position-triggered ticks are less than half a period apart (a burst of positions must
+        # not burst setpoints): a position held back by that waits half a period after the last
+        # tick, not for the fallback timer. A position just after a timer tick is never held
+        # back, or the timer could stay ahead of every position and its phase be the latency.
         now = self.now()
-        if arrived and (self._last_tick_by_timer or now >= self._last_tick_s + 0.5 * self.dt_s):
+        if self._own_arrived and (self._last_tick_by_timer or now >= self._last_tick_s + 0.5 * self.dt_s):
+            self._own_arrived = False
             sent = self.counters["setpoints"]
             self._run_timers(tick=True)
             self._next_tick_s = now + 1.5 * self.dt_s
             if self.counters["setpoints"] > sent:
-                self._latency_s.append(self.wall_clock.monotonic() - wake_s)
+                self._latency_s.append(self.wall_clock.monotonic() - self._arrival_wake_s)
         else:
             self._run_timers(tick=None)
-        return max(0.0, min(self._next_tick_s, self._next_second_s) - self.now())
+        next_s = min(self._next_tick_s, self._next_second_s)
+        if self._own_arrived:
+            next_s = min(next_s, self._last_tick_s + 0.5 * self.dt_s)
+        return max(0.0, next_s - self.now())
 
     def shutdown(self, reason: str = "shutdown") -> None:
         """Tell the autopilot side we stop (STATUSTEXT) and log the counters."""

@@ -225,7 +225,7 @@ def test_velocity_is_the_plant_models_next_velocity():
 def test_own_position_triggers_the_tick_even_just_after_a_timer_tick():
     """A position that comes just after a fallback timer tick still gets its setpoint at once, so the
     timer cannot stay ahead of the positions and set the latency; a burst of positions after an
-    arrival-triggered tick does not burst setpoints."""
+    arrival-triggered tick does not burst setpoints, and its position is used half a period later."""
     rig = Rig(PX4)
     try:
         _engage(rig)
@@ -235,6 +235,11 @@ def test_own_position_triggers_the_tick_even_just_after_a_timer_tick():
             assert rig.setpoints(rig.step(dt=0.08, hb=False, gpi=False)) == []  # no timer tick now
         assert len(rig.setpoints(rig.step(dt=0.1, hb=False))) == 1
         assert rig.setpoints(rig.step(dt=0.01, hb=False)) == []  # 10 ms after the last one: a burst
+        # ... whose position waits half a period after the last tick, not for the fallback timer
+        assert rig.daemon.service() == pytest.approx(0.04)
+        assert rig.setpoints(rig.step(dt=0.03, hb=False, gpi=False)) == []
+        assert len(rig.setpoints(rig.step(dt=0.01, hb=False, gpi=False))) == 1
+        assert rig.setpoints(rig.step(dt=0.05, hb=False, gpi=False)) == []
         assert rig.daemon.stats()["latency_p50_us"] >= 0
     finally:
         rig.close()
