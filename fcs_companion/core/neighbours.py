@@ -155,7 +155,7 @@ class NeighbourList:
         skin_m: extra search radius [m]; larger means fewer rebuilds but more pairs.
     """
 
-    def __init__(self, skin_m: float = 20.0) -> None:
+    def __init__(self, skin_m: float = 10.0) -> None:
         if not skin_m > 0.0:
             raise ValueError(f"skin_m must be > 0, got {skin_m}")
         self.skin_m = float(skin_m)
