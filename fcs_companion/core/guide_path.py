@@ -25,6 +25,13 @@ _WINDOW = 16
 """Trigger points each vehicle looks at first; farther ones only when they could matter."""
 
 
+def _usable_end(n: ArrayLike, k: ArrayLike, loop: ArrayLike) -> IntArray:
+    """One past the last point a vehicle at index ``k`` may use: ``Nt`` on an open path,
+    half a lap ahead on a loop (see :class:`GuidePathSet`). Broadcasts over arrays."""
+    n_, k_ = np.asarray(n, dtype=np.int64), np.asarray(k, dtype=np.int64)
+    return np.where(loop, np.minimum(n_, k_ + np.maximum(1, n_ // 2)), n_)
+
+
 class GuidePath:
     """A polyline cut into trigger points, optionally a closed track.
 
@@ -160,7 +167,6 @@ class GuidePathSet:
         self._n = np.array([p.n_points for p in paths], dtype=np.int64)
         self._offset = np.concatenate([[0], np.cumsum(self._n)[:-1]]).astype(np.int64)
         self._loop = np.array([p.loop for p in paths], dtype=bool)
-        self._half = np.maximum(1, self._n // 2)
         self._pn = np.ascontiguousarray(self._points[:, 0])
         self._pe = np.ascontiguousarray(self._points[:, 1])
         self._far = np.concatenate([_far_bound(p.trigger_points_ne_m, p.loop) for p in paths])
@@ -187,8 +193,7 @@ class GuidePathSet:
         matrix per path.
         """
         n = int(self._n[p])
-        half = max(1, n // 2)
-        hi_row = np.minimum(n, k + half) if self._loop[p] else np.full(len(k), n)
+        hi_row = _usable_end(n, k, self._loop[p])
         lo = int(k.min(initial=n))
         hi = max(lo, int(hi_row.max(initial=0)))
         idx = np.arange(lo, hi)
@@ -237,7 +242,7 @@ class GuidePathSet:
         (and maybe their lap) moves, which :meth:`_full_update` handles.
         """
         n, base = self._n[path], self._offset[path]
-        hi = np.where(self._loop[path], np.minimum(n, k + self._half[path]), n)
+        hi = _usable_end(n, k, self._loop[path])
         cols = k[:, None] + np.arange(_WINDOW)
         g = base[:, None] + np.minimum(cols, n[:, None] - 1)
         dn = pos[:, 0, None] - self._pn[g]
@@ -323,12 +328,11 @@ def _far_bound(points: FloatArray, loop: bool, window: int = _WINDOW) -> FloatAr
     """far[a]: the smallest distance from point a to a point that a vehicle at index a may
     use past its window (indices a + window up to its bound), +inf if there is none."""
     n = len(points)
-    half = max(1, n // 2)
     h = np.arange(n)
     out = np.full(n, np.inf)
     for lo in range(0, n, 256):  # blocks of rows keep the matrix small for long paths
         a = np.arange(lo, min(n, lo + 256))
-        hi = np.minimum(n, a + half) if loop else np.full(len(a), n)
+        hi = _usable_end(n, a, loop)
         d = np.hypot(points[a, None, 0] - points[None, :, 0], points[a, None, 1] - points[None, :, 1])
         ok = (h[None, :] >= a[:, None] + window) & (h[None, :] < hi[:, None])
         out[a] = np.where(ok, d, np.inf).min(axis=1, initial=np.inf)
