@@ -625,12 +625,10 @@ class Channel:
         if self.signed or self.mav.buf_len() > 0:
             return self._parse_pymavlink(data)
         out: list[Any] = []
-        stats = self.stats
         try:
             for item in split_frames(data):
                 if isinstance(item, GlobalPositionInt):
-                    stats.rx_packets += 1
-                    stats.by_type[_GPI] = stats.by_type.get(_GPI, 0) + 1
+                    self._count(_GPI)
                     out.append(item)
                 else:
                     out.extend(self._parse_pymavlink(item))
@@ -666,10 +664,14 @@ class Channel:
             if mtype == "UNKNOWN" or mtype.startswith("UNKNOWN_"):
                 self.stats.unknown_message += 1
                 continue
-            self.stats.rx_packets += 1
-            self.stats.by_type[mtype] = self.stats.by_type.get(mtype, 0) + 1
+            self._count(mtype)
             out.append(m)
         return out
+
+    def _count(self, mtype: str) -> None:
+        """One message received, whichever decoder read it."""
+        self.stats.rx_packets += 1
+        self.stats.by_type[mtype] = self.stats.by_type.get(mtype, 0) + 1
 
     def receive(self) -> list[Any]:
         """Every message waiting on the link now (non-blocking)."""
