@@ -157,6 +157,51 @@ def wake_overshoot(duration_s: float, sleep_s: float = 0.01) -> dict[str, float]
             "max_ms": max(over) * 1000.0, "over_5ms_pct": 100.0 * sum(o > 0.005 for o in over) / len(over)}
 
 
+def _echo_main() -> int:
+    """Echo every datagram back to its sender until an empty one arrives; prints the bound port first."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((LOOPBACK, 0))
+    print(sock.getsockname()[1], flush=True)
+    while True:
+        data, addr = sock.recvfrom(64)
+        if not data:
+            return 0
+        sock.sendto(data, addr)
+
+
+def echo_round_trip(duration_s: float, period_s: float = 0.1) -> dict[str, float]:
+    """Round trip of one datagram to a process that only echoes it, every ``period_s`` [ms].
+
+    The floor under arrival -> setpoint: the same two wake-ups (the receiver's
+    and this process's) with no work in between.
+    """
+    child = subprocess.Popen([sys.executable, "-m", "sitl_harness.bench_daemon", "--echo-child"],
+                             stdout=subprocess.PIPE, text=True)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        port = _read_port(child, 20.0)
+        sock.bind((LOOPBACK, 0))
+        sock.settimeout(1.0)
+        rtt: list[float] = []
+        end = time.monotonic() + duration_s
+        next_s = time.monotonic()
+        while time.monotonic() < end:
+            time.sleep(max(0.0, next_s - time.monotonic()))
+            t = time.monotonic()
+            sock.sendto(b"x", (LOOPBACK, port))
+            with contextlib.suppress(TimeoutError):
+                sock.recv(64)
+                rtt.append(time.monotonic() - t)
+            next_s += period_s
+        sock.sendto(b"", (LOOPBACK, port))
+    finally:
+        sock.close()
+        _stop(child)
+    return {"samples": len(rtt), "p50_ms": percentile_ms(rtt, 50), "p99_ms": percentile_ms(rtt, 99),
+            "max_ms": max(rtt) * 1000.0 if rtt else math.nan,
+            "over_5ms_pct": 100.0 * sum(r > 0.005 for r in rtt) / max(len(rtt), 1)}
+
+
 def tick_lateness(stamps_ms: list[int], dt_ms: int) -> tuple[list[float], int]:
     """Each setpoint's delay after its scheduled tick [s] from its ``time_boot_ms``, and the grid resets.
 
@@ -549,6 +594,10 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
         "daemon_latency_p50_ms": _us_to_ms(counters.get("latency_p50_us")),
         "daemon_latency_p99_ms": _us_to_ms(counters.get("latency_p99_us")),
         "daemon_latency_max_ms": _us_to_ms(counters.get("latency_max_us")),
+        # the same span in the daemon's CPU time: its processing latency without pre-emption
+        "daemon_latency_cpu_p50_ms": _us_to_ms(counters.get("latency_cpu_p50_us")),
+        "daemon_latency_cpu_p99_ms": _us_to_ms(counters.get("latency_cpu_p99_us")),
+        "daemon_latency_cpu_max_ms": _us_to_ms(counters.get("latency_cpu_max_us")),
         "tick_lateness_p50_ms": percentile_ms(lateness, 50),
         "tick_lateness_p99_ms": percentile_ms(lateness, 99),
         "tick_lateness_max_ms": max(lateness) * 1000.0 if lateness else math.nan,
@@ -580,7 +629,7 @@ def run_cases(peer_counts: list[int], duration_s: float, warmup_s: float,
 def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
     """The figures as a plain table."""
     print(f"{'mode':>8} {'peers':>5} {'CPU %':>6} {'sp Hz':>6} {'arr->sp p50':>11} {'p99':>6} {'max':>6} "
-          f"{'kernel p50':>10} {'p99':>6} {'daemon p50':>10} {'p99':>5} {'max':>5} "
+          f"{'kernel p50':>10} {'p99':>6} {'daemon p50':>10} {'p99':>5} {'max':>5} {'cpu p50':>7} {'p99':>5} "
           f"{'late p50':>8} {'p99':>5} {'max':>5} {'table':>5} {'rejected':>8} {'host %':>6}", file=file)
     for r in rows:
         late = f"{'-':>8} {'-':>5} {'-':>5}"
@@ -591,7 +640,8 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
               f"{r['latency_p50_ms']:>11.2f} {r['latency_p99_ms']:>6.2f} {r['latency_max_ms']:>6.2f} "
               f"{r['latency_kernel_p50_ms']:>10.2f} {r['latency_kernel_p99_ms']:>6.2f} "
               f"{r['daemon_latency_p50_ms']:>10.2f} {r['daemon_latency_p99_ms']:>5.2f} "
-              f"{r['daemon_latency_max_ms']:>5.1f} {late} {r['peer_table'] or 0:>5} {r['peers_rejected']:>8} "
+              f"{r['daemon_latency_max_ms']:>5.1f} {r['daemon_latency_cpu_p50_ms']:>7.2f} "
+              f"{r['daemon_latency_cpu_p99_ms']:>5.2f} {late} {r['peer_table'] or 0:>5} {r['peers_rejected']:>8} "
               f"{r['machine_busy_pct']:>6.1f}", file=file)
     inproc = [r for r in rows if "inproc_tick_p50_ms" in r]
     if inproc:
@@ -604,7 +654,8 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
     print("CPU % of one core; latencies in ms. arr->sp: own GLOBAL_POSITION_INT sent -> next setpoint "
           "received (the own position triggers the tick); kernel: the same to the setpoint's kernel receive "
           "time (without this process's wake-up delay); daemon: inside the companion, from the wake-up that "
-          "read the position to the setpoint sent (its whole run; wall clock only). late: "
+          "read the position to the setpoint sent (its whole run; wall clock only); cpu: the same span in the "
+          "daemon's CPU time (no pre-emption). late: "
           "setpoint's time_boot_ms after its scheduled tick (1 ms resolution). table: peers in the "
           "companion's table at exit; host %: all CPUs busy over the window.", file=file)
 
@@ -621,22 +672,29 @@ def _peer_list(text: str) -> list[int]:
 
 def _cmd_bench_daemon(args: argparse.Namespace) -> int:
     floor: dict[str, float] | None = None
+    echo: dict[str, float] | None = None
     if args.calibrate > 0:
-        print(f"measuring this machine's wake-up latency for {args.calibrate:g} s ...", file=sys.stderr,
-              flush=True)
+        print(f"measuring this machine's wake-up latency and an echo round trip for {args.calibrate:g} s "
+              "each ...", file=sys.stderr, flush=True)
         floor = wake_overshoot(args.calibrate)
+        echo = echo_round_trip(args.calibrate)
     rows = run_cases(args.peers, args.duration, args.warmup, args.lockstep)
     print_table(rows)
     if floor is not None:
         print(f"platform floor: an idle select(10 ms) here wakes late by p50 {floor['p50_ms']:.2f} ms, "
               f"p99 {floor['p99_ms']:.2f} ms, max {floor['max_ms']:.1f} ms ({floor['over_5ms_pct']:.1f} % of "
               f"wake-ups > 5 ms late)")
+    if echo is not None:
+        print(f"platform floor: a datagram echoed by a process that does nothing else returns in p50 "
+              f"{echo['p50_ms']:.2f} ms, p99 {echo['p99_ms']:.2f} ms, max {echo['max_ms']:.1f} ms "
+              f"({echo['over_5ms_pct']:.1f} % > 5 ms)")
     if args.json:
         from sitl_harness.batch import versions, write_json
 
         settings = {"peers": args.peers, "duration_s": args.duration, "warmup_s": args.warmup,
                     "lockstep": args.lockstep, "cpu_count": os.cpu_count(), "versions": versions()}
-        write_json(Path(args.json), {"settings": settings, "wake_overshoot": floor, "results": rows})
+        write_json(Path(args.json), {"settings": settings, "wake_overshoot": floor, "echo_round_trip": echo,
+                                     "results": rows})
     return 0
 
 
@@ -655,7 +713,10 @@ def register(sub: Any) -> None:
     p.set_defaults(func=_cmd_bench_daemon)
 
 
-if __name__ == "__main__":  # the fake swarm in its own process (used by run_case)
+if __name__ == "__main__":  # the fake swarm (used by run_case) or the echo (echo_round_trip), own process
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    if sys.argv[1:] == ["--echo-child"]:
+        sys.exit(_echo_main())
     ap_ = argparse.ArgumentParser()
     ap_.add_argument("--swarm-child", action="store_true", required=True)
     ap_.add_argument("--peers", type=int, required=True)
@@ -663,5 +724,4 @@ if __name__ == "__main__":  # the fake swarm in its own process (used by run_cas
     ap_.add_argument("--until", type=float, required=True)
     ap_.add_argument("--rate", type=float, default=10.0)
     a = ap_.parse_args()
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     sys.exit(_swarm_main(a.peers, a.t0, a.until, a.rate))

@@ -124,6 +124,8 @@ class DaemonConfig:
     """Physical maximum speed for plausibility checks; default 1.5 x the mission's largest Vmax + 5."""
     stats_period_s: float = 10.0
     """Period of the counters' log line [s]."""
+    swarm_poll_s: float | None = None
+    """Wall clock: the swarm link is read at least this often [s]; default half a control period."""
 
 
 def _max_vmax(resolved: ResolvedMission) -> float:
@@ -228,6 +230,12 @@ class Daemon:
         self._latency_s: collections.deque[float] = collections.deque(maxlen=_LATENCY_SAMPLES)
         """Wall time from the wake-up that read an own position to its setpoint sent [s] (wall clock
         only): the daemon's own latency, without the operating system's wake-up delay."""
+        self._latency_cpu_s: collections.deque[float] = collections.deque(maxlen=_LATENCY_SAMPLES)
+        """The CPU time this process spent over the same span [s]: the latency without pre-emption."""
+        self._arrival_cpu_s = 0.0
+        self._swarm_poll_s = config.swarm_poll_s if config.swarm_poll_s is not None else 0.5 * self.dt_s
+        if not self._swarm_poll_s > 0:
+            raise ValueError("swarm_poll_s must be > 0")
 
     # ------------------------------------------------------------------ time
 
@@ -311,12 +319,13 @@ class Daemon:
             seconds until the next timer is due (None: nothing is timed, wait for data).
         """
         wake_s = self.wall_clock.monotonic()
+        wake_cpu_s = time.thread_time()
         held = self._own_arrived
         self._drain_autopilot()
-        self._drain_swarm()
         if self._own_arrived and not held:
-            self._arrival_wake_s = wake_s
+            self._arrival_wake_s, self._arrival_cpu_s = wake_s, wake_cpu_s
         if self.config.lockstep:
+            self._drain_swarm()  # the harness delivered the peers of this tick before SYSTEM_TIME
             if not self._lockstep_started:  # announce ourselves until simulated time starts
                 wall = self.wall_clock.monotonic()
                 if wall >= self._next_wall_hb_s:
@@ -338,9 +347,13 @@ class Daemon:
             self._next_tick_s = now + 1.5 * self.dt_s
             if self.counters["setpoints"] > sent:
                 self._latency_s.append(self.wall_clock.monotonic() - self._arrival_wake_s)
+                self._latency_cpu_s.append(time.thread_time() - self._arrival_cpu_s)
         else:
             self._run_timers(tick=None)
-        next_s = min(self._next_tick_s, self._next_second_s)
+        # The peers are read after the tick, off the latency path: the tick uses the table as
+        # the last read left it (at most swarm_poll_s old), and every wake-up reads it.
+        self._drain_swarm()
+        next_s = min(self._next_tick_s, self._next_second_s, self.now() + self._swarm_poll_s)
         if self._own_arrived:
             next_s = min(next_s, self._last_tick_s + 0.5 * self.dt_s)
         return max(0.0, next_s - self.now())
@@ -719,11 +732,12 @@ class Daemon:
                         f"{tag}_bad_signature": s.bad_signature})
         out["tc_refused"] = self.tc.refused
         out["tc_accepted"] = self.tc.accepted
-        if self._latency_s:
-            lat_us = np.asarray(self._latency_s) * 1e6
-            out["latency_p50_us"] = round(float(np.percentile(lat_us, 50)))
-            out["latency_p99_us"] = round(float(np.percentile(lat_us, 99)))
-            out["latency_max_us"] = round(float(lat_us.max()))
+        for key, samples in (("latency", self._latency_s), ("latency_cpu", self._latency_cpu_s)):
+            if samples:
+                lat_us = np.asarray(samples) * 1e6
+                out[f"{key}_p50_us"] = round(float(np.percentile(lat_us, 50)))
+                out[f"{key}_p99_us"] = round(float(np.percentile(lat_us, 99)))
+                out[f"{key}_max_us"] = round(float(lat_us.max()))
         return out
 
     def _log_stats(self, what: str) -> None:
@@ -763,8 +777,8 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
     if wake_fd is not None:
         sel.register(wake_fd, selectors.EVENT_READ, "wake")
     # Only the autopilot link (own state, SYSTEM_TIME) and the timers wake the loop. The swarm
-    # link is drained at every wake-up, which happens at least at the control rate, so peers
-    # are read just before each tick in one batch instead of one wake-up per datagram.
+    # link is drained at every wake-up (after the tick, at least every swarm_poll_s), so peers
+    # are read in batches instead of one wake-up per datagram.
     links = {"autopilot": daemon.autopilot.link}
     swarm_link = daemon.swarm.link
 

@@ -38,11 +38,19 @@ def test_short_run_gives_sane_figures() -> None:
     # the daemon's own part of the round trip, from its log line
     assert 0 < wall["daemon_latency_p50_ms"] <= wall["daemon_latency_p99_ms"] <= wall["daemon_latency_max_ms"]
     assert wall["daemon_latency_p50_ms"] <= wall["latency_kernel_p50_ms"]
+    # its CPU time over that span cannot exceed the wall time (one thread)
+    assert 0 < wall["daemon_latency_cpu_p50_ms"] <= wall["daemon_latency_p50_ms"] * 1.05 + 0.05
     assert 0 <= wall["tick_lateness_p50_ms"] <= wall["tick_lateness_max_ms"] < 100
     assert wall["inproc_tick_p50_ms"] > 0 and wall["inproc_peer_message_us"] > 0
     out = io.StringIO()
     bench_daemon.print_table(rows, file=out)
     assert "lockstep" in out.getvalue() and "in-process" in out.getvalue()
+
+
+def test_echo_round_trip_measures_a_real_echo() -> None:
+    echo = bench_daemon.echo_round_trip(1.0, period_s=0.05)
+    assert 15 <= echo["samples"] <= 21
+    assert 0 < echo["p50_ms"] <= echo["p99_ms"] <= echo["max_ms"]
 
 
 def test_tick_lateness_follows_a_grid_reset() -> None:

@@ -161,7 +161,7 @@ def test_daemon_fcs_path_resets_trigger_state_and_form_is_announced():
         assert echoes and echoes[0].param_value == 1.0
         assert rig.daemon.trigger_index == 0  # reset; the east path's points are all > Rtp away
         rig.net.send(_set("FCS_PATH", 0.0, sysid=1))
-        rig.step()
+        rig.step(n=2)  # the swarm link is read after the tick: the second tick is the first on path 0
         before = rig.daemon.trigger_index
         assert before >= 20
         rig.net.send(_set("FCS_PATH", 0.0, sysid=1))  # same value again (a retry): no reset
