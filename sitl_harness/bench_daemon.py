@@ -641,7 +641,8 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
               f"{r['latency_kernel_p50_ms']:>10.2f} {r['latency_kernel_p99_ms']:>6.2f} "
               f"{r['daemon_latency_p50_ms']:>10.2f} {r['daemon_latency_p99_ms']:>5.2f} "
               f"{r['daemon_latency_max_ms']:>5.1f} {r['daemon_latency_cpu_p50_ms']:>7.2f} "
-              f"{r['daemon_latency_cpu_p99_ms']:>5.2f} {late} {r['peer_table'] or 0:>5} {r['peers_rejected']:>8} "
+              f"{r['daemon_latency_cpu_p99_ms']:>5.2f} {late} {r['peer_table'] or 0:>5} "
+              f"{r['peers_rejected']:>8} "
               f"{r['machine_busy_pct']:>6.1f}", file=file)
     inproc = [r for r in rows if "inproc_tick_p50_ms" in r]
     if inproc:
@@ -654,8 +655,8 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
     print("CPU % of one core; latencies in ms. arr->sp: own GLOBAL_POSITION_INT sent -> next setpoint "
           "received (the own position triggers the tick); kernel: the same to the setpoint's kernel receive "
           "time (without this process's wake-up delay); daemon: inside the companion, from the wake-up that "
-          "read the position to the setpoint sent (its whole run; wall clock only); cpu: the same span in the "
-          "daemon's CPU time (no pre-emption). late: "
+          "read the position to the setpoint sent (its whole run; wall clock only); cpu: the same span "
+          "in the daemon's CPU time (no pre-emption). late: "
           "setpoint's time_boot_ms after its scheduled tick (1 ms resolution). table: peers in the "
           "companion's table at exit; host %: all CPUs busy over the window.", file=file)
 
