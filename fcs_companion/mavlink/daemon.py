@@ -377,12 +377,19 @@ class Daemon:
                 log.exception("error handling %s from the autopilot link", msg.get_type())
 
     def _drain_swarm(self) -> None:
-        for msg in self.swarm.receive():
+        positions, others = self.swarm.receive_batch()
+        for msg in others:
             try:
                 self._on_swarm(msg)
             except Exception:
                 self.counters["handler_errors"] += 1
                 log.exception("error handling %s from the swarm link", msg.get_type())
+        # The peers' positions, the bulk of the traffic, are judged and stored in one pass.
+        try:
+            self.peers.offer(positions, self.now())
+        except Exception:
+            self.counters["handler_errors"] += 1
+            log.exception("error handling %d GLOBAL_POSITION_INT from the swarm link", len(positions))
 
     def _on_autopilot(self, msg: Any) -> None:
         mtype = msg.get_type()
@@ -407,9 +414,7 @@ class Daemon:
     def _on_swarm(self, msg: Any) -> None:
         mtype = msg.get_type()
         now = self.now()
-        if mtype == "GLOBAL_POSITION_INT":
-            self.peers.on_global_position(msg, now)
-        elif mtype == "NAMED_VALUE_INT":
+        if mtype == "NAMED_VALUE_INT":
             try:
                 form = decode_formation(msg)
             except PacketError:

@@ -17,15 +17,26 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 from fastcrc import crc16
+from numpy.typing import NDArray
 
-__all__ = ["GLOBAL_POSITION_INT_ID", "GlobalPositionInt", "split_frames"]
+__all__ = ["FIELDS", "GLOBAL_POSITION_INT_ID", "PAYLOAD_DTYPE", "GlobalPositionInt", "PositionBatch",
+           "pack_payload", "position_batch", "split_frames", "split_raw"]
 
 GLOBAL_POSITION_INT_ID = 33
 _CRC_EXTRA = bytes([104])  # crc_extra of GLOBAL_POSITION_INT in the common dialect
 _PAYLOAD = struct.Struct("<IiiiihhhH")  # wire order: fields sorted by size, as pymavlink packs them
 _PAYLOAD_LEN = _PAYLOAD.size  # 28
+PAYLOAD_DTYPE = np.dtype([("time_boot_ms", "<u4"), ("lat", "<i4"), ("lon", "<i4"), ("alt", "<i4"),
+                          ("relative_alt", "<i4"), ("vx", "<i2"), ("vy", "<i2"), ("vz", "<i2"),
+                          ("hdg", "<u2")])
+"""The same payload as a numpy record, to decode many at once with ``np.frombuffer``."""
+FIELDS = ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz")
+"""The columns of :attr:`PositionBatch.fields`: what a peer table keeps of a GLOBAL_POSITION_INT."""
 _ZEROS = bytes(_PAYLOAD_LEN)
 _CRC = struct.Struct("<H")
 _V2, _V1 = 0xFD, 0xFE
@@ -64,58 +75,103 @@ class GlobalPositionInt:
                 f"time_boot_ms={self.time_boot_ms}, lat={self.lat}, lon={self.lon}, alt={self.alt})")
 
 
-def _frame_at(data: bytes, o: int) -> tuple[int, GlobalPositionInt | None]:
-    """(length, message) of the frame starting at ``o``: message None when it is not a clean,
-    unsigned GLOBAL_POSITION_INT; length 0 when no whole frame can be delimited there."""
+Header = tuple[int, int, int]
+"""(sysid, compid, seq) of a frame."""
+
+
+def _frame_at(data: bytes, o: int) -> tuple[int, Header | None, bytes]:
+    """(length, header, 28-byte payload) of the frame starting at ``o``: header None when it is not
+    a clean, unsigned GLOBAL_POSITION_INT; length 0 when no whole frame can be delimited there."""
     n = len(data)
     magic = data[o]
     if magic == _V2:
         if o + _V2_HEADER > n:
-            return 0, None
+            return 0, None, b""
         plen, flags = data[o + 1], data[o + 2]
         length = _V2_HEADER + plen + 2 + (13 if flags & 0x01 else 0)
         if o + length > n:
-            return 0, None
+            return 0, None, b""
         msgid = data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16
         if msgid != GLOBAL_POSITION_INT_ID or flags != 0 or plen > _PAYLOAD_LEN:
-            return length, None
+            return length, None, b""
         header = _V2_HEADER
     elif magic == _V1:
         if o + _V1_HEADER > n:
-            return 0, None
+            return 0, None, b""
         plen = data[o + 1]
         length = _V1_HEADER + plen + 2
         if o + length > n:
-            return 0, None
+            return 0, None, b""
         if data[o + 5] != GLOBAL_POSITION_INT_ID or plen != _PAYLOAD_LEN:
-            return length, None
+            return length, None, b""
         header = _V1_HEADER
     else:
-        return 0, None
+        return 0, None, b""
     end = o + header + plen
     if _mcrf4xx(_CRC_EXTRA, _mcrf4xx(data[o + 1:end])) != _CRC.unpack_from(data, end)[0]:
-        return length, None  # pymavlink reports the bad CRC
+        return length, None, b""  # pymavlink reports the bad CRC
     payload = data[o + header:end]
     if plen < _PAYLOAD_LEN:  # MAVLink 2 cuts trailing zero bytes
         payload += _ZEROS[plen:]
-    seq, sysid, compid = (data[o + 4], data[o + 5], data[o + 6]) if magic == _V2 else (
-        data[o + 2], data[o + 3], data[o + 4])
-    return length, GlobalPositionInt(sysid, compid, seq, payload)
+    if magic == _V2:
+        head = (data[o + 5], data[o + 6], data[o + 4])
+    else:
+        head = (data[o + 3], data[o + 4], data[o + 2])
+    return length, head, payload
 
 
-def split_frames(data: bytes) -> Iterator[GlobalPositionInt | bytes]:
+def split_raw(data: bytes) -> Iterator[tuple[Header, bytes] | bytes]:
     """The frames of one chunk that starts on a frame boundary, in order.
 
-    Yields a :class:`GlobalPositionInt` for every clean one and, for everything
-    else, the bytes for pymavlink: one whole frame at a time while frames can
-    be delimited, then the rest of the chunk in one piece (garbage, a frame cut
-    off at the end of the chunk).
+    Yields ``(header, payload)`` for every clean GLOBAL_POSITION_INT and, for
+    everything else, the bytes for pymavlink: one whole frame at a time while
+    frames can be delimited, then the rest of the chunk in one piece (garbage,
+    a frame cut off at the end of the chunk).
     """
     o, n = 0, len(data)
     while o < n:
-        length, msg = _frame_at(data, o)
+        length, head, payload = _frame_at(data, o)
         if length == 0:
             yield data[o:]
             return
-        yield msg if msg is not None else data[o:o + length]
+        yield (head, payload) if head is not None else data[o:o + length]
         o += length
+
+
+def split_frames(data: bytes) -> Iterator[GlobalPositionInt | bytes]:
+    """:func:`split_raw` with every clean GLOBAL_POSITION_INT as a :class:`GlobalPositionInt`."""
+    for item in split_raw(data):
+        if isinstance(item, tuple):
+            (sysid, compid, seq), payload = item
+            yield GlobalPositionInt(sysid, compid, seq, payload)
+        else:
+            yield item
+
+
+def pack_payload(msg: Any) -> bytes:
+    """The 28-byte wire payload of a decoded GLOBAL_POSITION_INT (pymavlink's or ours)."""
+    return _PAYLOAD.pack(msg.time_boot_ms, msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy,
+                         msg.vz, msg.hdg)
+
+
+@dataclass(frozen=True, slots=True)
+class PositionBatch:
+    """Many received GLOBAL_POSITION_INTs as arrays, in arrival order."""
+
+    sysid: NDArray[np.int64]
+    compid: NDArray[np.int64]
+    fields: NDArray[np.int64]
+    """(M, 8) wire integers, columns :data:`FIELDS`."""
+
+    def __len__(self) -> int:
+        return len(self.sysid)
+
+
+def position_batch(headers: list[tuple[int, int]], payloads: list[bytes]) -> PositionBatch:
+    """One batch from each message's (sysid, compid) and 28-byte payload: one ``np.frombuffer`` for all."""
+    rec = np.frombuffer(b"".join(payloads), dtype=PAYLOAD_DTYPE)
+    head = np.array(headers, dtype=np.int64).reshape(-1, 2)
+    fields = np.empty((len(rec), len(FIELDS)), dtype=np.int64)
+    for k, name in enumerate(FIELDS):
+        fields[:, k] = rec[name]
+    return PositionBatch(head[:, 0], head[:, 1], fields)

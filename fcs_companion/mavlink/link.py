@@ -31,7 +31,7 @@ import logging
 import os
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -45,7 +45,14 @@ import contextlib
 from pymavlink.dialects.v20 import common as mavlink
 
 from fcs_companion.errors import LinkError
-from fcs_companion.mavlink.fastgpi import GlobalPositionInt, split_frames
+from fcs_companion.mavlink.fastgpi import (
+    GlobalPositionInt,
+    Header,
+    PositionBatch,
+    pack_payload,
+    position_batch,
+    split_raw,
+)
 
 __all__ = [
     "BroadcastLink",
@@ -615,27 +622,31 @@ class Channel:
         self.stats.tx_packets += 1
 
     def parse(self, data: bytes) -> list[Any]:
-        """Decode bytes into messages; garbage and rejected signatures only bump counters.
+        """Decode bytes into messages; garbage and rejected signatures only bump counters."""
+        return [GlobalPositionInt(item[0][0], item[0][1], item[0][2], item[1]) if isinstance(item, tuple)
+                else item for item in self._decode(data)]
 
-        Clean GLOBAL_POSITION_INT frames are decoded by :mod:`~fcs_companion.mavlink.fastgpi`,
-        everything else by pymavlink. Signed channels (pymavlink checks every signature and
-        rejects unsigned frames) and chunks that continue a frame pymavlink holds part of go
-        to pymavlink whole.
+    def _decode(self, data: bytes) -> Iterator[tuple[Header, bytes] | Any]:
+        """Clean GLOBAL_POSITION_INT frames as (header, payload), every other message decoded.
+
+        Those frames are split off by :mod:`~fcs_companion.mavlink.fastgpi`, everything else
+        goes to pymavlink. Signed channels (pymavlink checks every signature and rejects
+        unsigned frames) and chunks that continue a frame pymavlink holds part of go to
+        pymavlink whole.
         """
         if self.signed or self.mav.buf_len() > 0:
-            return self._parse_pymavlink(data)
-        out: list[Any] = []
+            yield from self._parse_pymavlink(data)
+            return
         try:
-            for item in split_frames(data):
-                if isinstance(item, GlobalPositionInt):
+            for item in split_raw(data):
+                if isinstance(item, tuple):
                     self._count(_GPI)
-                    out.append(item)
+                    yield item
                 else:
-                    out.extend(self._parse_pymavlink(item))
+                    yield from self._parse_pymavlink(item)
         except Exception as exc:  # a decoder bug must not take the daemon down
             log.debug("%s: fast decoder error %s; rest of the chunk dropped", self.name, exc)
             self.stats.bad_data += 1
-        return out
 
     def _parse_pymavlink(self, data: bytes) -> list[Any]:
         sig = self.mav.signing
@@ -679,6 +690,24 @@ class Channel:
         for chunk in self.link.read():
             out.extend(self.parse(chunk))
         return out
+
+    def receive_batch(self) -> tuple[PositionBatch, list[Any]]:
+        """:meth:`receive` with every GLOBAL_POSITION_INT in one :class:`PositionBatch` (a swarm
+        link's bulk, decoded with one ``np.frombuffer``), the other messages in order."""
+        headers: list[tuple[int, int]] = []
+        payloads: list[bytes] = []
+        others: list[Any] = []
+        for chunk in self.link.read():
+            for item in self._decode(chunk):
+                if isinstance(item, tuple):
+                    headers.append(item[0][:2])
+                    payloads.append(item[1])
+                elif item.get_type() == _GPI:  # from pymavlink: signed, or split across chunks
+                    headers.append((item.get_srcSystem(), item.get_srcComponent()))
+                    payloads.append(pack_payload(item))
+                else:
+                    others.append(item)
+        return position_batch(headers, payloads), others
 
     def close(self) -> None:
         self.link.close()

@@ -14,13 +14,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from fcs_companion.errors import FcsError
 from fcs_companion.geodesy import GpiFields, LocalFrame, decode_gpi, encode_gpi
+from fcs_companion.mavlink.fastgpi import FIELDS
 from fcs_companion.mavlink.link import mavlink
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 __all__ = [
     "AUTOPILOT_COMPID",
@@ -30,15 +32,17 @@ __all__ = [
     "RawPosition",
     "Setpoint",
     "VehicleState",
+    "check_positions",
     "command_long",
     "companion_heartbeat",
+    "decode_fields",
     "decode_formation",
     "decode_global_position",
-    "decode_raw_positions",
     "encode_global_position",
+    "fields_of",
     "formation_message",
     "param_value",
-    "read_global_position",
+    "position_problem",
     "relay_global_position",
     "set_message_interval",
     "setpoint_message",
@@ -92,23 +96,22 @@ class VehicleState:
 
 @dataclass(frozen=True, slots=True)
 class RawPosition:
-    """A checked GLOBAL_POSITION_INT, still in wire units.
-
-    The exact geodetic conversion is left for later so a peer table can
-    convert all its fresh peers in one vectorised call at the control tick
-    instead of one small call per message; ``approx_ne_m`` (flat earth about
-    the origin, ~0.5 % of the distance) serves the plausibility checks.
-    """
+    """A checked GLOBAL_POSITION_INT, still in wire units (a peer table entry as it is inspected)."""
 
     sysid: int
     time_boot_ms: int
     fields: tuple[int, int, int, int, int, int, int]
     """lat, lon [1e-7 deg], alt, relative_alt [mm], vx, vy, vz [cm/s]."""
     approx_ne_m: tuple[float, float]
+    """Flat earth about the origin (~0.5 % of the distance): for the plausibility checks."""
 
 
 _EARTH_RADIUS_M = 6_371_000.0
 _M_PER_E7_DEG = math.pi / 180.0 * 1e-7 * _EARTH_RADIUS_M
+_PROBLEMS = ("lat out of range", "lon out of range", "lat = lon = 0 (no position fix)", "alt out of range",
+             "relative_alt/time_boot_ms out of range", "velocity above the physical maximum",
+             "more than 1000 km from the origin")
+"""What :func:`check_positions` finds wrong, in the order it is looked for (problem code k + 1)."""
 
 
 @functools.lru_cache(maxsize=16)
@@ -117,64 +120,80 @@ def _flat_origin(frame: LocalFrame) -> tuple[float, int, float]:
     return frame.lat_deg * 1e7, round(frame.lon_deg * 1e7), math.cos(math.radians(frame.lat_deg))
 
 
-def read_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | None = None) -> RawPosition:
-    """Check a GLOBAL_POSITION_INT's fields without converting them (see :class:`RawPosition`).
+def check_positions(frame: LocalFrame, fields: IntArray,
+                    max_speed_mps: float | None = None) -> tuple[NDArray[np.int8], FloatArray]:
+    """Check GLOBAL_POSITION_INT fields without converting them, many at once.
+
+    Args:
+        fields: (M, 8) wire integers, columns :data:`~fcs_companion.mavlink.fastgpi.FIELDS`.
+        max_speed_mps: velocity fields above this are rejected.
+
+    Returns:
+        ``(problem, approx_ne_m)``: per row 0 when usable, else 1 + the index of
+        the first problem in ``_PROBLEMS`` (see :func:`position_problem`); and the
+        flat-earth north/east about the origin, (M, 2) [m].
+    """
+    tb, lat, lon, alt, rel = fields[:, 0], fields[:, 1], fields[:, 2], fields[:, 3], fields[:, 4]
+    lat0, lon0, cos_lat0 = _flat_origin(frame)
+    approx = np.empty((len(fields), 2))
+    north, east = approx[:, 0], approx[:, 1]
+    np.multiply(lat - lat0, _M_PER_E7_DEG, out=north)
+    dlon = (lon - lon0 + 1_800_000_000) % 3_600_000_000 - 1_800_000_000
+    np.multiply(dlon, _M_PER_E7_DEG * cos_lat0, out=east)
+    lim = math.inf if max_speed_mps is None else max_speed_mps * 100.0
+    bad = [np.abs(lat) > 900_000_000, np.abs(lon) > 1_800_000_000, (lat == 0) & (lon == 0),
+           (alt < _MIN_ALT_MM) | (alt > _MAX_ALT_MM), (np.abs(rel) > _INT32_MAX) | (tb < 0),
+           np.abs(fields[:, 5:8]).max(axis=1) > lim,
+           north * north + east * east > _MAX_RANGE_M * _MAX_RANGE_M]
+    problem = np.zeros(len(fields), dtype=np.int8)
+    if np.any(bad):  # the usual case: nothing wrong, one test
+        for k in range(len(bad) - 1, -1, -1):  # the first problem found wins
+            problem[bad[k]] = k + 1
+    return problem, approx
+
+
+def position_problem(code: int, row: ArrayLike) -> str:
+    """The log text of a :func:`check_positions` problem code for one row of fields."""
+    return f"{_PROBLEMS[code - 1]} (fields {[int(v) for v in np.asarray(row)]})"
+
+
+def fields_of(msg: Any) -> IntArray:
+    """A decoded GLOBAL_POSITION_INT's fields as one (1, 8) row.
 
     Raises:
-        PacketError: ``bad_field`` for missing, non-integer, out-of-range
-            or non-finite fields (including lat = lon = 0, "no fix").
+        PacketError: ``bad_field`` for missing or non-integer fields.
     """
     try:
-        lat, lon, alt = int(msg.lat), int(msg.lon), int(msg.alt)
-        vx, vy, vz = int(msg.vx), int(msg.vy), int(msg.vz)
-        tb = int(msg.time_boot_ms)
-        rel = int(msg.relative_alt)
-        sysid = int(msg.get_srcSystem()) if hasattr(msg, "get_srcSystem") else 0
+        row = [int(getattr(msg, name)) for name in FIELDS]
+        return np.array([row], dtype=np.int64)
     except (AttributeError, TypeError, ValueError, OverflowError) as exc:
         raise PacketError("bad_field", f"unreadable field: {exc}") from None
-    if not -900_000_000 <= lat <= 900_000_000:
-        raise PacketError("bad_field", f"lat {lat} out of range")
-    if not -1_800_000_000 <= lon <= 1_800_000_000:
-        raise PacketError("bad_field", f"lon {lon} out of range")
-    if lat == 0 and lon == 0:
-        raise PacketError("bad_field", "lat = lon = 0 (no position fix)")
-    if not _MIN_ALT_MM <= alt <= _MAX_ALT_MM:
-        raise PacketError("bad_field", f"alt {alt} mm out of range")
-    if not -_INT32_MAX <= rel <= _INT32_MAX or tb < 0:
-        raise PacketError("bad_field", "relative_alt/time_boot_ms out of range")
-    if max_speed_mps is not None:
-        lim = max_speed_mps * 100.0
-        if abs(vx) > lim or abs(vy) > lim or abs(vz) > lim:
-            raise PacketError("bad_field", f"velocity ({vx}, {vy}, {vz}) cm/s above {max_speed_mps} m/s")
-    lat0, lon0, cos_lat0 = _flat_origin(frame)
-    dlon = (lon - lon0 + 1_800_000_000) % 3_600_000_000 - 1_800_000_000
-    n = (lat - lat0) * _M_PER_E7_DEG
-    e = dlon * _M_PER_E7_DEG * cos_lat0
-    if math.hypot(n, e) > _MAX_RANGE_M:
-        raise PacketError("bad_field", f"position {math.hypot(n, e) / 1000:.0f} km from the origin")
-    return RawPosition(sysid, tb, (lat, lon, alt, rel, vx, vy, vz), (n, e))
 
 
-def decode_raw_positions(frame: LocalFrame, raws: list[RawPosition]) -> tuple[FloatArray, FloatArray]:
-    """Exact local (pos_ned_m, vel_ned_mps), each (M, 3), for checked positions, in one call."""
-    cols = np.array([r.fields for r in raws], dtype=np.int64).reshape(-1, 7)
-    pos, vel = decode_gpi(frame, GpiFields(*(cols[:, k] for k in range(7))))
+def decode_fields(frame: LocalFrame, fields: IntArray) -> tuple[FloatArray, FloatArray]:
+    """Exact local (pos_ned_m, vel_ned_mps), each (M, 3), for (M, 8) checked wire fields, in one call."""
+    pos, vel = decode_gpi(frame, GpiFields(*(fields[:, k] for k in range(1, 8))))
     return pos.reshape(-1, 3), vel.reshape(-1, 3)
 
 
 def decode_global_position(frame: LocalFrame, msg: Any, max_speed_mps: float | None = None) -> VehicleState:
-    """GLOBAL_POSITION_INT to a local state (checked by :func:`read_global_position`).
+    """GLOBAL_POSITION_INT to a local state (checked by :func:`check_positions`).
 
     Raises:
-        PacketError: ``bad_field`` as :func:`read_global_position`, or when the
+        PacketError: ``bad_field`` for missing, non-integer, out-of-range or
+            non-finite fields (including lat = lon = 0, "no fix"), or when the
             position does not convert to a finite local position.
     """
-    raw = read_global_position(frame, msg, max_speed_mps)
-    pos, vel = decode_raw_positions(frame, [raw])
+    fields = fields_of(msg)
+    problem, _ = check_positions(frame, fields, max_speed_mps)
+    if problem[0]:
+        raise PacketError("bad_field", position_problem(int(problem[0]), fields[0]))
+    pos, vel = decode_fields(frame, fields)
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
         raise PacketError("bad_field", "position does not convert to a finite local position")
     n, e, d = (float(x) for x in pos[0])
-    return VehicleState(sysid=raw.sysid, time_boot_ms=raw.time_boot_ms, pos_ne_m=(n, e), alt_m=-d,
+    sysid = int(msg.get_srcSystem()) if hasattr(msg, "get_srcSystem") else 0
+    return VehicleState(sysid=sysid, time_boot_ms=int(fields[0, 0]), pos_ne_m=(n, e), alt_m=-d,
                         vel_ne_mps=(float(vel[0, 0]), float(vel[0, 1])), vz_mps=float(vel[0, 2]))
 
 

@@ -29,12 +29,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion.geodesy import LocalFrame
+from fcs_companion.mavlink.fastgpi import PositionBatch
 from fcs_companion.mavlink.packets import (
     AUTOPILOT_COMPID,
     PacketError,
     RawPosition,
-    decode_raw_positions,
-    read_global_position,
+    check_positions,
+    decode_fields,
+    fields_of,
+    position_problem,
 )
 
 __all__ = ["REJECT_REASONS", "PeerArrays", "PeerEntry", "PeerTable"]
@@ -43,6 +46,8 @@ log = logging.getLogger(__name__)
 
 REJECT_REASONS = ("bad_field", "jump", "unknown_sysid", "own_sysid", "out_of_order", "duplicate",
                   "bad_component", "bad_formation")
+_CODE = {reason: k + 1 for k, reason in enumerate(REJECT_REASONS)}  # 0: not rejected
+_SLOTS = 256  # a MAVLink sysid indexes its own slot
 
 UNKNOWN_FORMATION = -1
 """Formation of a peer whose membership is not known (only separation applies to it)."""
@@ -50,11 +55,10 @@ UNKNOWN_FORMATION = -1
 
 @dataclass(slots=True)
 class PeerEntry:
-    """The last accepted state of one peer."""
+    """The last accepted state of one peer (a snapshot, see :attr:`PeerTable.entries`)."""
 
     sysid: int
     state: RawPosition
-    """As received; converted to local metres, with every fresh peer at once, by :meth:`PeerTable.fresh`."""
     received_s: float
     """Our monotonic time of receipt [s]."""
     formation: int
@@ -74,8 +78,28 @@ class PeerArrays:
         return len(self.sysid)
 
 
+def _repeat_passes(rows: NDArray[np.int64], slot: NDArray[np.int64]) -> list[NDArray[np.int64]]:
+    """``rows`` split into passes of distinct sysids: the k-th message of each sysid in pass k,
+    each pass in arrival order (usually one pass: a drain holds one message per peer)."""
+    if len(rows) == 0 or np.bincount(slot, minlength=_SLOTS).max() <= 1:
+        return [rows] if len(rows) else []
+    order = np.argsort(slot, kind="stable")
+    s = slot[order]
+    start = np.flatnonzero(np.r_[True, s[1:] != s[:-1]])
+    repeat = np.empty(len(rows), dtype=np.int64)
+    repeat[order] = np.arange(len(rows)) - np.repeat(start, np.diff(np.r_[start, len(rows)]))
+    return [rows[repeat == k] for k in range(int(repeat.max()) + 1)]
+
+
 class PeerTable:
     """Peers heard on the swarm link.
+
+    The table is a set of arrays with one slot per sysid, so a whole drain of
+    the swarm link is checked and stored in a few vectorised passes
+    (:meth:`offer`) and the tick converts every fresh peer in one call
+    (:meth:`fresh`). A message is judged exactly as if the batch came one
+    message at a time: repeats of a sysid within a batch are taken in arrival
+    order, one pass each.
 
     Args:
         frame: the mission's local frame (shared geodesy).
@@ -105,11 +129,22 @@ class PeerTable:
         self.timeout_s = timeout_s
         self.drop_after_s = 10.0 * timeout_s if drop_after_s is None else drop_after_s
         self.jump_slack_m = jump_slack_m
-        self.entries: dict[int, PeerEntry] = {}
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.accepted = 0
         self.dropped = 0
         self._pending_formation: dict[int, tuple[int, float]] = {}
+        self._known = np.zeros(_SLOTS, dtype=bool)
+        self._mission_formation = np.full(_SLOTS, UNKNOWN_FORMATION, dtype=np.int64)
+        for sysid, form in self.known_formations.items():
+            if 0 <= sysid < _SLOTS:
+                self._known[sysid] = True
+                self._mission_formation[sysid] = form
+        self._have = np.zeros(_SLOTS, dtype=bool)
+        self._rx_s = np.full(_SLOTS, -np.inf)
+        self._fields = np.zeros((_SLOTS, 8), dtype=np.int64)
+        self._approx = np.zeros((_SLOTS, 2))
+        self._formation = np.full(_SLOTS, UNKNOWN_FORMATION, dtype=np.int64)
+        self._formation_rx = np.full(_SLOTS, np.nan)
 
     def _reject(self, reason: str, sysid: object, detail: str = "") -> bool:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -119,12 +154,14 @@ class PeerTable:
     def _check_sysid(self, sysid: int) -> bool:
         if sysid == self.own_sysid:
             return self._reject("own_sysid", sysid)
-        if not 1 <= sysid <= 255 or (self.closed and sysid not in self.known_formations):
+        if not 1 <= sysid <= 255 or (self.closed and not self._known[sysid]):
             return self._reject("unknown_sysid", sysid)
         return True
 
+    # ------------------------------------------------------------------ positions
+
     def on_global_position(self, msg: object, now_s: float) -> bool:
-        """Offer a peer's GLOBAL_POSITION_INT; True if it was accepted."""
+        """Offer one peer's GLOBAL_POSITION_INT; True if it was accepted."""
         try:
             sysid = int(msg.get_srcSystem())  # type: ignore[attr-defined]
             compid = int(msg.get_srcComponent())  # type: ignore[attr-defined]
@@ -132,45 +169,72 @@ class PeerTable:
             return self._reject("bad_field", "?", "no header")
         if not self._check_sysid(sysid):
             return False
-        if compid != AUTOPILOT_COMPID:
-            return self._reject("bad_component", sysid, f"compid {compid}")
         try:
-            state = read_global_position(self.frame, msg, self.max_speed_mps)
+            fields = fields_of(msg)
         except PacketError as exc:
             return self._reject(exc.reason, sysid, exc.detail)
-        except Exception as exc:  # never let a hostile packet raise out of the table
-            return self._reject("bad_field", sysid, repr(exc))
-        return self.offer_state(state, now_s)
+        compid = compid if 0 <= compid <= 255 else -1  # any other value is bad_component: keep it in int64
+        batch = PositionBatch(np.array([sysid], dtype=np.int64), np.array([compid], dtype=np.int64), fields)
+        return bool(self.offer(batch, now_s)[0])
 
-    def offer_state(self, state: RawPosition, now_s: float) -> bool:
-        """Offer a checked position (checks order, jump, sysid); True if accepted."""
-        sysid = state.sysid
-        if not self._check_sysid(sysid):
-            return False
-        old = self.entries.get(sysid)
+    def offer(self, batch: PositionBatch, now_s: float) -> NDArray[np.bool_]:
+        """Offer a batch of peers' GLOBAL_POSITION_INTs (in arrival order); which were accepted."""
+        m = len(batch)
+        code = np.zeros(m, dtype=np.int8)
+        if m == 0:
+            return code == 0
+        sysid = batch.sysid
+        valid = (sysid >= 1) & (sysid <= 255)
+        slot = np.where(valid, sysid, 0)
+        problem, approx = check_positions(self.frame, batch.fields, self.max_speed_mps)
+        # the reasons in the order one message is judged: the first that applies is counted
+        for reason, bad in (("bad_field", problem > 0), ("bad_component", batch.compid != AUTOPILOT_COMPID),
+                            ("unknown_sysid", ~valid | (self.closed & ~self._known[slot])),
+                            ("own_sysid", sysid == self.own_sysid)):
+            code[bad] = _CODE[reason]
+        rest = np.flatnonzero(code == 0)
+        for rows in _repeat_passes(rest, slot[rest]):
+            code[rows] = self._store(rows, slot[rows], batch.fields, approx, now_s)
+        self._count(code, sysid, batch.fields, problem)
+        return code == 0
+
+    def _store(self, rows: NDArray[np.int64], slot: NDArray[np.int64], fields: NDArray[np.int64],
+               approx: NDArray[np.float64], now_s: float) -> NDArray[np.int8]:
+        """Order, duplicate and jump checks of rows with distinct sysids; store the good ones."""
         # A stale entry is no reference: the peer may have rebooted (time_boot_ms
         # restarts) or flown far while unheard, so a fresh start is accepted.
-        if old is not None and now_s - old.received_s <= self.timeout_s:
-            dt_ms = state.time_boot_ms - old.state.time_boot_ms
-            if dt_ms == 0:
-                return self._reject("duplicate", sysid)
-            if dt_ms < 0:
-                return self._reject("out_of_order", sysid, f"{state.time_boot_ms} < {old.state.time_boot_ms}")
-            dist = math.hypot(state.approx_ne_m[0] - old.state.approx_ne_m[0],
-                              state.approx_ne_m[1] - old.state.approx_ne_m[1])
-            if dist > self.max_speed_mps * dt_ms / 1000.0 + self.jump_slack_m:
-                return self._reject("jump", sysid, f"{dist:.1f} m in {dt_ms} ms")
-        if old is not None:
-            formation, f_rx = old.formation, old.formation_received_s
-        else:
-            formation = self.known_formations.get(sysid, UNKNOWN_FORMATION)
-            f_rx = None
-            pending = self._pending_formation.pop(sysid, None)
-            if pending is not None:
-                formation, f_rx = pending
-        self.entries[sysid] = PeerEntry(sysid, state, now_s, formation, f_rx)
-        self.accepted += 1
-        return True
+        ref = self._have[slot] & (now_s - self._rx_s[slot] <= self.timeout_s)
+        dt_ms = fields[rows, 0] - self._fields[slot, 0]
+        gap = approx[rows] - self._approx[slot]
+        too_far = np.hypot(gap[:, 0], gap[:, 1]) > self.max_speed_mps * dt_ms / 1000.0 + self.jump_slack_m
+        code = np.zeros(len(rows), dtype=np.int8)
+        code[ref & too_far] = _CODE["jump"]
+        code[ref & (dt_ms < 0)] = _CODE["out_of_order"]
+        code[ref & (dt_ms == 0)] = _CODE["duplicate"]
+        ok = code == 0
+        for s in slot[ok & ~self._have[slot]]:  # a new peer: its formation from FCS_FORM or the mission
+            form, f_rx = self._pending_formation.pop(int(s), (int(self._mission_formation[s]), math.nan))
+            self._formation[s], self._formation_rx[s] = form, f_rx
+        good = slot[ok]
+        self._have[good] = True
+        self._rx_s[good] = now_s
+        self._fields[good] = fields[rows[ok]]
+        self._approx[good] = approx[rows[ok]]
+        return code
+
+    def _count(self, code: NDArray[np.int8], sysid: NDArray[np.int64], fields: NDArray[np.int64],
+               problem: NDArray[np.int8]) -> None:
+        counts = np.bincount(code, minlength=len(_CODE) + 1)
+        self.accepted += int(counts[0])
+        for reason, k in _CODE.items():
+            self.rejected[reason] += int(counts[k])
+        if counts[0] < len(code) and log.isEnabledFor(logging.DEBUG):
+            for i in np.flatnonzero(code):
+                reason = REJECT_REASONS[code[i] - 1]
+                detail = position_problem(int(problem[i]), fields[i]) if reason == "bad_field" else ""
+                log.debug("peer %d rejected (%s) %s", sysid[i], reason, detail)
+
+    # ------------------------------------------------------------------ membership and age
 
     def on_formation(self, sysid: int, formation: int, now_s: float) -> bool:
         """A peer's FCS_FORM membership; True if accepted."""
@@ -178,31 +242,25 @@ class PeerTable:
             return False
         if not isinstance(formation, int) or not 0 <= formation < self.n_formations:
             return self._reject("bad_formation", sysid, f"{formation!r}")
-        entry = self.entries.get(sysid)
-        if entry is None:
+        if not self._have[sysid]:
             self._pending_formation[sysid] = (formation, now_s)
         else:
-            if entry.formation != formation:
-                log.info("peer %d now in formation %d (was %d)", sysid, formation, entry.formation)
-            entry.formation = formation
-            entry.formation_received_s = now_s
+            if self._formation[sysid] != formation:
+                log.info("peer %d now in formation %d (was %d)", sysid, formation, self._formation[sysid])
+            self._formation[sysid] = formation
+            self._formation_rx[sysid] = now_s
         return True
 
     def prune(self, now_s: float) -> int:
         """Forget entries older than ``drop_after_s``; returns how many were dropped."""
-        old = [s for s, e in self.entries.items() if now_s - e.received_s > self.drop_after_s]
-        for s in old:
-            del self.entries[s]
-            log.info("peer %d dropped (silent for > %.1f s)", s, self.drop_after_s)
+        old = np.flatnonzero(self._have & (now_s - self._rx_s > self.drop_after_s))
+        for slot in old:
+            log.info("peer %d dropped (silent for > %.1f s)", slot, self.drop_after_s)
+        self._have[old] = False
         for s in [s for s, (_, t) in self._pending_formation.items() if now_s - t > self.drop_after_s]:
             del self._pending_formation[s]
         self.dropped += len(old)
         return len(old)
-
-    def fresh_entries(self, now_s: float) -> list[PeerEntry]:
-        """Entries received within ``timeout_s``, sorted by sysid."""
-        return [self.entries[s] for s in sorted(self.entries)
-                if now_s - self.entries[s].received_s <= self.timeout_s]
 
     def fresh(self, now_s: float) -> PeerArrays:
         """Fresh peers as FCM input rows: one vectorised geodetic conversion for all of them.
@@ -210,23 +268,36 @@ class PeerTable:
         A peer whose position does not convert to finite local numbers is left
         out (and counted as ``bad_field``): nothing non-finite reaches the FCM.
         """
-        es = self.fresh_entries(now_s)
-        pos, vel = decode_raw_positions(self.frame, [e.state for e in es])
-        ok = np.all(np.isfinite(pos), axis=1) & np.all(np.isfinite(vel), axis=1)
+        slot = np.flatnonzero(self._have & (now_s - self._rx_s <= self.timeout_s))
+        pos, vel = decode_fields(self.frame, self._fields[slot])
+        ok = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
         if not ok.all():
-            for e in (e for e, good in zip(es, ok, strict=True) if not good):
-                self._reject("bad_field", e.sysid, "no finite local position")
-                del self.entries[e.sysid]
-        return PeerArrays(
-            sysid=np.array([e.sysid for e in es], dtype=np.int64)[ok],
-            pos_ne_m=pos[ok, :2].copy(),
-            vel_ne_mps=vel[ok, :2].copy(),
-            formation=np.array([e.formation for e in es], dtype=np.int64)[ok])
+            for s in slot[~ok]:
+                self._reject("bad_field", int(s), "no finite local position")
+            self._have[slot[~ok]] = False
+            slot, pos, vel = slot[ok], pos[ok], vel[ok]
+        return PeerArrays(sysid=slot.astype(np.int64), pos_ne_m=pos[:, :2].copy(),
+                          vel_ne_mps=vel[:, :2].copy(), formation=self._formation[slot])
+
+    # ------------------------------------------------------------------ inspection
+
+    @property
+    def entries(self) -> dict[int, PeerEntry]:
+        """Every held entry by sysid (a snapshot, for logs and tests)."""
+        out = {}
+        for s in (int(s) for s in np.flatnonzero(self._have)):
+            f = [int(v) for v in self._fields[s]]
+            approx = (float(self._approx[s, 0]), float(self._approx[s, 1]))
+            f_rx = float(self._formation_rx[s])
+            state = RawPosition(s, f[0], tuple(f[1:]), approx)  # type: ignore[arg-type]
+            out[s] = PeerEntry(s, state, float(self._rx_s[s]), int(self._formation[s]),
+                               None if math.isnan(f_rx) else f_rx)
+        return out
 
     def counters(self) -> dict[str, int]:
         """Accepted / dropped / per-reason rejection counts."""
-        return {"accepted": self.accepted, "dropped": self.dropped, "peers": len(self.entries),
+        return {"accepted": self.accepted, "dropped": self.dropped, "peers": int(self._have.sum()),
                 **{f"rejected_{k}": v for k, v in self.rejected.items()}}
 
     def sysids(self) -> Iterable[int]:
-        return sorted(self.entries)
+        return [int(s) for s in np.flatnonzero(self._have)]

@@ -12,8 +12,8 @@ import struct
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fcs_companion.mavlink.fastgpi import GlobalPositionInt, split_frames
-from fcs_companion.mavlink.link import Channel, NullLink, mavlink
+from fcs_companion.mavlink.fastgpi import FIELDS, GlobalPositionInt, split_frames
+from fcs_companion.mavlink.link import Channel, NullLink, mavlink, memory_pair
 
 _GPI_FIELDS = ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg")
 _I32 = st.integers(-(2**31), 2**31 - 1)
@@ -182,3 +182,29 @@ def test_the_decoded_message_serves_the_peer_table_and_the_relay():
     assert isinstance(m, GlobalPositionInt) and m.get_msgId() == 33 and "lat=473977420" in repr(m)
     relayed = relay_global_position(m)
     assert [getattr(relayed, f) for f in _GPI_FIELDS] == [getattr(msg, f) for f in _GPI_FIELDS]
+
+
+@settings(max_examples=100, deadline=None)
+@given(msgs=st.lists(gpi_messages, min_size=0, max_size=6), signed=st.booleans(), v1=st.booleans())
+def test_receive_batch_holds_every_position_and_keeps_the_rest_in_order(msgs, signed, v1):
+    """receive_batch() gives the GLOBAL_POSITION_INTs that receive() gives, as arrays in arrival
+    order, and every other message as receive() gives it - fast path and pymavlink path alike."""
+    key = bytes(range(32)) if signed else None
+    a, b = memory_pair()
+    c, d = memory_pair()
+    try:
+        senders = [Channel(x, 9, 1, signing_key=key) for x in (a, c)]
+        for k, m in enumerate(msgs):
+            for s in senders:
+                s.link.write(bytes(m.pack(s.mav, force_mavlink1=v1 and not signed)))
+                if k % 2:
+                    s.send(mavlink.MAVLink_named_value_int_message(k, b"FCS_FORM", k), 191)
+        whole = Channel(b, 250, 190, signing_key=key).receive()
+        batch, others = Channel(d, 250, 190, signing_key=key).receive_batch()
+        positions = [m for m in whole if m.get_type() == "GLOBAL_POSITION_INT"]
+        assert batch.sysid.tolist() == [9] * len(positions) and batch.compid.tolist() == [1] * len(positions)
+        assert batch.fields.tolist() == [[getattr(m, f) for f in FIELDS] for m in positions]
+        assert _view(others) == _view([m for m in whole if m.get_type() != "GLOBAL_POSITION_INT"])
+    finally:
+        for x in (a, b, c, d):
+            x.close()

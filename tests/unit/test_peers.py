@@ -8,8 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fcs_companion.geodesy import LocalFrame
+from fcs_companion.mavlink.fastgpi import PositionBatch
 from fcs_companion.mavlink.link import Channel, NullLink, mavlink
-from fcs_companion.mavlink.packets import encode_global_position, formation_message
+from fcs_companion.mavlink.packets import encode_global_position, fields_of, formation_message
 from fcs_companion.mavlink.peers import REJECT_REASONS, UNKNOWN_FORMATION, PeerTable
 
 FRAME = LocalFrame(47.397742, 8.545594, 488.0)
@@ -140,3 +141,34 @@ def test_random_bytes_through_decoder_into_table_never_raise(data, prefix):
         elif msg.get_type() == "NAMED_VALUE_INT":
             t.on_formation(msg.get_srcSystem(), int(msg.value), 0.0)
     assert sum(t.rejected.values()) + t.accepted >= 0
+
+
+_offers = st.lists(st.tuples(st.sampled_from([1, 2, 3, 4, 77]), st.sampled_from([1, 1, 1, 191]),
+                             st.integers(0, 3000), st.floats(-600.0, 600.0), st.booleans()),
+                   max_size=40)
+
+
+@settings(max_examples=150, deadline=None)
+@given(first=_offers, second=_offers)
+def test_a_batch_is_judged_as_its_messages_one_at_a_time(first, second):
+    """offer() of a whole drain (repeats, rejections, a jump, a bad field) ends in the same table
+    and counters as on_global_position() message by message, drain after drain."""
+    one, many = _table(), _table()
+    for k, drain in enumerate((first, second)):
+        now = 0.5 * k
+        msgs = []
+        for sysid, compid, tb, north, bad in drain:
+            m = _gpi(sysid, tb, (north, 0.0), compid=compid)
+            if bad:
+                m.lat = 0
+                m.lon = 0
+            msgs.append(m)
+        accepted = [one.on_global_position(m, now) for m in msgs]
+        batch = PositionBatch(np.array([m.get_srcSystem() for m in msgs], dtype=np.int64),
+                              np.array([m.get_srcComponent() for m in msgs], dtype=np.int64),
+                              np.concatenate([fields_of(m) for m in msgs]) if msgs
+                              else np.zeros((0, 8), dtype=np.int64))
+        assert many.offer(batch, now).tolist() == accepted
+        assert many.counters() == one.counters()
+        assert many.entries == one.entries
+    assert np.array_equal(many.fresh(0.6).pos_ne_m, one.fresh(0.6).pos_ne_m)
