@@ -10,6 +10,7 @@ the batch engine's wire-faithful mode and the daemon see the same numbers.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,12 +44,22 @@ class LocalFrame:
             raise ParameterError("lon_deg", self.lon_deg, "-180..180")
 
     def to_ned(self, lat_deg: ArrayLike, lon_deg: ArrayLike, alt_m: ArrayLike) -> FloatArray:
-        """WGS-84 (deg, deg, m AMSL) to (..., 3) north/east/down metres about the origin."""
-        n, e, d = pymap3d.geodetic2ned(np.asarray(lat_deg, dtype=np.float64),
-                                       np.asarray(lon_deg, dtype=np.float64),
-                                       np.asarray(alt_m, dtype=np.float64),
-                                       self.lat_deg, self.lon_deg, self.alt_m)
-        return np.stack(np.broadcast_arrays(n, e, d), axis=-1).astype(np.float64)
+        """WGS-84 (deg, deg, m AMSL) to (..., 3) north/east/down metres about the origin.
+
+        pymap3d's ``geodetic2ned``, operation for operation (so the same numbers), with the
+        origin's half of the work done once per frame: the daemon converts every tick.
+        """
+        lat = np.radians(np.asarray(lat_deg, dtype=np.float64))
+        lon = np.radians(np.asarray(lon_deg, dtype=np.float64))
+        x, y, z = _ecef(lat, lon, np.asarray(alt_m, dtype=np.float64))
+        x0, y0, z0, sin_lat0, cos_lat0, sin_lon0, cos_lon0 = _origin(self)
+        u, v, w = x - x0, y - y0, z - z0
+        t = cos_lon0 * u + sin_lon0 * v
+        out = np.empty(np.broadcast(t, w).shape + (3,))
+        out[..., 0] = -sin_lat0 * t + cos_lat0 * w
+        out[..., 1] = -sin_lon0 * u + cos_lon0 * v
+        out[..., 2] = -(cos_lat0 * t + sin_lat0 * w)
+        return out
 
     def to_geodetic(self, ned_m: ArrayLike) -> FloatArray:
         """(..., 3) north/east/down metres to (..., 3) lat [deg], lon [deg], alt [m AMSL]."""
@@ -56,6 +67,26 @@ class LocalFrame:
         lat, lon, alt = pymap3d.ned2geodetic(ned[..., 0], ned[..., 1], ned[..., 2],
                                              self.lat_deg, self.lon_deg, self.alt_m)
         return np.stack(np.broadcast_arrays(lat, lon, alt), axis=-1).astype(np.float64)
+
+
+_WGS84_A = 6378137.0
+_WGS84_B = 6356752.31424518  # pymap3d's WGS-84 semi-minor axis
+
+
+def _ecef(lat: FloatArray, lon: FloatArray, alt: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Geodetic [rad, rad, m] to ECEF [m], as pymap3d's ``geodetic2ecef``."""
+    cos_lat = np.cos(lat)
+    n = _WGS84_A**2 / np.hypot(_WGS84_A * cos_lat, _WGS84_B * np.sin(lat))
+    return ((n + alt) * cos_lat * np.cos(lon), (n + alt) * cos_lat * np.sin(lon),
+            (n * (_WGS84_B / _WGS84_A) ** 2 + alt) * np.sin(lat))
+
+
+@functools.lru_cache(maxsize=16)
+def _origin(frame: LocalFrame) -> tuple[float, ...]:
+    """A frame's origin in ECEF and the sines and cosines of its latitude and longitude."""
+    lat0, lon0 = np.radians(np.float64(frame.lat_deg)), np.radians(np.float64(frame.lon_deg))
+    x0, y0, z0 = _ecef(lat0, lon0, np.float64(frame.alt_m))
+    return tuple(float(v) for v in (x0, y0, z0, np.sin(lat0), np.cos(lat0), np.sin(lon0), np.cos(lon0)))
 
 
 @dataclass(frozen=True, slots=True)

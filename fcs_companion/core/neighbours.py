@@ -67,7 +67,7 @@ class NeighbourPairs:
             return self.runs
         if len(self.row) == 0:
             return self.row, np.zeros(0, dtype=np.int64)
-        starts = np.flatnonzero(np.r_[True, self.row[1:] != self.row[:-1]])
+        starts = np.flatnonzero(np.concatenate(([True], self.row[1:] != self.row[:-1])))
         return self.row[starts], starts
 
 
@@ -109,7 +109,10 @@ def _brute_force(pos_ne_m: NDArray[np.float64], rows: IntArray, search_r: float)
     near = dn * dn + de * de <= search_r * search_r
     near[np.arange(len(rows)), rows] = False
     r, j = np.nonzero(near)
-    return NeighbourPairs(r.astype(np.int64), j.astype(np.int64), len(rows))
+    counts = np.count_nonzero(near, axis=1)
+    present = np.flatnonzero(counts)
+    return NeighbourPairs(r.astype(np.int64), j.astype(np.int64), len(rows),
+                          (present, (np.cumsum(counts) - counts)[present]))
 
 
 def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: float,

@@ -181,7 +181,10 @@ class Daemon:
         self.peers = PeerTable(resolved.frame, config.sysid, known_formations,
                                closed=mission.closed_swarm, n_formations=len(mission.formations),
                                max_speed_mps=self.max_speed_mps, timeout_s=config.position_timeout_s)
-        self._peer_limits = {v.sysid: (v.vmax_mps, v.amax_mps2) for v in resolved.vehicles}
+        self._limits_by_sysid = np.full((256, 2), np.nan)
+        """(Vmax, Amax) of every vehicle the mission lists, by sysid; NaN for the others."""
+        for v in resolved.vehicles:
+            self._limits_by_sysid[v.sysid] = (v.vmax_mps, v.amax_mps2)
         self.strategy: AutopilotStrategy | None = None
         self.phase = Phase.WAIT_AUTOPILOT
         self.phase_since_s = clock.monotonic()
@@ -702,20 +705,21 @@ class Daemon:
         if path.finished(k)[0]:
             return None
         peers = self.peers.fresh(now)
-        n = len(peers)
-        limits = [self._peer_limits.get(int(s), (st.vmax_mps, st.amax_mps2)) for s in peers.sysid]
         # Rows in sysid order, as the batch engine keeps them: the FCM then sums every
         # neighbour in the same order, so this row equals the batch engine's bit for bit.
-        order = np.argsort(np.concatenate([[self.sysid], peers.sysid]), kind="stable")
-        own_row = int(np.flatnonzero(order == 0)[0])
-        all_pos = np.vstack([pos, peers.pos_ne_m])[order]
-        all_vel = np.vstack([vel, peers.vel_ne_mps])[order]
-        formation = np.concatenate([[st.formation], peers.formation]).astype(np.int64)[order]
-        vmax = np.array([st.vmax_mps] + [lim[0] for lim in limits], dtype=np.float64)[order]
-        amax = np.array([st.amax_mps2] + [lim[1] for lim in limits], dtype=np.float64)[order]
-        targets = np.vstack([target, np.full((n, 2), np.nan)])[order]
-        accel, escaped = compute_accelerations(all_pos, all_vel, formation, vmax, amax, targets, st.params,
-                                               rows=[own_row])
+        # (The peers come sorted by sysid; the own row goes in between.)
+        r = int(np.searchsorted(peers.sysid, self.sysid))
+        all_pos = np.concatenate([peers.pos_ne_m[:r], pos, peers.pos_ne_m[r:]])
+        all_vel = np.concatenate([peers.vel_ne_mps[:r], vel, peers.vel_ne_mps[r:]])
+        formation = np.insert(peers.formation, r, st.formation)
+        # Mission limits by sysid; a peer the mission does not list gets ours.
+        limits = self._limits_by_sysid[peers.sysid]
+        limits = np.where(np.isnan(limits), (st.vmax_mps, st.amax_mps2), limits)
+        limits = np.insert(limits, r, (st.vmax_mps, st.amax_mps2), axis=0)
+        targets = np.full((len(all_pos), 2), np.nan)
+        targets[r] = target[0]
+        accel, escaped = compute_accelerations(all_pos, all_vel, formation, limits[:, 0], limits[:, 1], targets,
+                                               st.params, rows=[r])
         if bool(escaped[0]):
             self.counters["escapes"] += 1
         _, vel_next = plant_step(pos, vel, accel, st.vmax_mps, self.dt_s)

@@ -120,6 +120,20 @@ def _flat_origin(frame: LocalFrame) -> tuple[float, int, float]:
     return frame.lat_deg * 1e7, round(frame.lon_deg * 1e7), math.cos(math.radians(frame.lat_deg))
 
 
+@functools.lru_cache(maxsize=16)
+def _field_bounds(max_speed_mps: float | None) -> tuple[IntArray, IntArray]:
+    """Per-column (low, high) of usable wire fields, columns as ``FIELDS``: problems 1, 2, 4, 5, 6."""
+    v = 2**62 if max_speed_mps is None else math.floor(max_speed_mps * 100.0)  # |v| > lim <=> |v| > floor(lim)
+    lo = np.array([0, -900_000_000, -1_800_000_000, _MIN_ALT_MM, -_INT32_MAX, -v, -v, -v], dtype=np.int64)
+    hi = np.array([2**62, 900_000_000, 1_800_000_000, _MAX_ALT_MM, _INT32_MAX, v, v, v], dtype=np.int64)
+    return lo, hi
+
+
+# The problem (1 + index into _PROBLEMS) of a field outside its bounds, columns as FIELDS.
+_COLUMN_PROBLEM = np.array([5, 1, 2, 4, 5, 6, 6, 6], dtype=np.int8)
+_NO_PROBLEM = np.int8(len(_PROBLEMS) + 1)
+
+
 def check_positions(frame: LocalFrame, fields: IntArray,
                     max_speed_mps: float | None = None) -> tuple[NDArray[np.int8], FloatArray]:
     """Check GLOBAL_POSITION_INT fields without converting them, many at once.
@@ -133,22 +147,20 @@ def check_positions(frame: LocalFrame, fields: IntArray,
         the first problem in ``_PROBLEMS`` (see :func:`position_problem`); and the
         flat-earth north/east about the origin, (M, 2) [m].
     """
-    tb, lat, lon, alt, rel = fields[:, 0], fields[:, 1], fields[:, 2], fields[:, 3], fields[:, 4]
+    lat, lon = fields[:, 1], fields[:, 2]
     lat0, lon0, cos_lat0 = _flat_origin(frame)
     approx = np.empty((len(fields), 2))
     north, east = approx[:, 0], approx[:, 1]
     np.multiply(lat - lat0, _M_PER_E7_DEG, out=north)
     dlon = (lon - lon0 + 1_800_000_000) % 3_600_000_000 - 1_800_000_000
     np.multiply(dlon, _M_PER_E7_DEG * cos_lat0, out=east)
-    lim = math.inf if max_speed_mps is None else max_speed_mps * 100.0
-    bad = [np.abs(lat) > 900_000_000, np.abs(lon) > 1_800_000_000, (lat == 0) & (lon == 0),
-           (alt < _MIN_ALT_MM) | (alt > _MAX_ALT_MM), (np.abs(rel) > _INT32_MAX) | (tb < 0),
-           np.abs(fields[:, 5:8]).max(axis=1) > lim,
-           north * north + east * east > _MAX_RANGE_M * _MAX_RANGE_M]
-    problem = np.zeros(len(fields), dtype=np.int8)
-    if np.any(bad):  # the usual case: nothing wrong, one test
-        for k in range(len(bad) - 1, -1, -1):  # the first problem found wins
-            problem[bad[k]] = k + 1
+    lo, hi = _field_bounds(max_speed_mps)
+    # Few passes over the whole batch (the daemon runs them cold, once per drain): the first
+    # problem of a row is the smallest code among its out-of-bounds fields, no fix and range.
+    problem = np.where((fields < lo) | (fields > hi), _COLUMN_PROBLEM, _NO_PROBLEM).min(axis=1)
+    problem[(lat == 0) & (lon == 0)] = np.minimum(problem[(lat == 0) & (lon == 0)], 3)
+    problem[(north * north + east * east > _MAX_RANGE_M * _MAX_RANGE_M) & (problem == _NO_PROBLEM)] = 7
+    problem[problem == _NO_PROBLEM] = 0
     return problem, approx
 
 

@@ -26,11 +26,14 @@ from fcs_companion.mavlink.packets import (
     COMPANION_COMPID,
     PacketError,
     Setpoint,
+    check_positions,
     companion_heartbeat,
     decode_formation,
     decode_global_position,
     encode_global_position,
+    fields_of,
     formation_message,
+    position_problem,
     relay_global_position,
     set_message_interval,
     setpoint_message,
@@ -87,6 +90,39 @@ def test_global_position_out_of_range_rejected(field, value):
     with pytest.raises(PacketError) as info:
         decode_global_position(FRAME, msg, max_speed_mps=30.0)
     assert info.value.reason == "bad_field"
+
+
+def test_each_field_problem_is_named_and_the_first_one_wins():
+    good = fields_of(encode_global_position(FRAME, 1, (0.0, 0.0), 10.0, (0.0, 0.0)))[0]
+    rows, want = [], []
+    for col, value, text in [(1, 900_000_001, "lat out of range"), (2, -1_800_000_001, "lon out of range"),
+                             (3, 99_000_000, "alt out of range"), (4, -(2**31), "relative_alt"),
+                             (0, -1, "relative_alt/time_boot_ms"), (6, 3001, "velocity above"),
+                             (1, 0, "more than 1000 km")]:
+        row = good.copy()
+        row[col] = value
+        rows.append(row)
+        want.append(text)
+    both = good.copy()
+    both[[1, 2]] = 0  # no fix ...
+    both[5] = 9000  # ... and too fast: the no-fix problem comes first
+    rows += [both, good]
+    problem, approx = check_positions(FRAME, np.array(rows), max_speed_mps=30.0)
+    assert [position_problem(int(c), r).startswith(w) for c, r, w in zip(problem, rows, want)] == [True] * 7
+    assert position_problem(int(problem[7]), rows[7]).startswith("lat = lon = 0")
+    assert problem[8] == 0 and np.all(np.abs(approx[8]) < 1.0)
+
+
+@settings(max_examples=200, deadline=None)
+@given(lat0=st.floats(-89.0, 89.0), lon0=st.floats(-180.0, 180.0), alt0=st.floats(-400.0, 5000.0),
+       dlat=st.floats(-2.0, 2.0), dlon=st.floats(-2.0, 2.0), dalt=st.floats(-500.0, 500.0))
+def test_to_ned_is_pymap3d_bit_for_bit(lat0, lon0, alt0, dlat, dlon, dalt):
+    import pymap3d
+
+    frame = LocalFrame(lat0, lon0, alt0)
+    lat, lon, alt = np.array([lat0 + dlat, lat0]), np.array([lon0 + dlon, lon0]), np.array([alt0 + dalt, alt0])
+    want = np.stack(pymap3d.geodetic2ned(lat, lon, alt, lat0, lon0, alt0), axis=-1)
+    assert np.array_equal(frame.to_ned(lat, lon, alt), want)
 
 
 def test_global_position_no_fix_and_garbage_rejected():
