@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pymap3d
@@ -55,7 +56,7 @@ class LocalFrame:
         x0, y0, z0, sin_lat0, cos_lat0, sin_lon0, cos_lon0 = _origin(self)
         u, v, w = x - x0, y - y0, z - z0
         t = cos_lon0 * u + sin_lon0 * v
-        out = np.empty(np.broadcast(t, w).shape + (3,))
+        out = np.empty((*np.broadcast(t, w).shape, 3))
         out[..., 0] = -sin_lat0 * t + cos_lat0 * w
         out[..., 1] = -sin_lon0 * u + cos_lon0 * v
         out[..., 2] = -(cos_lat0 * t + sin_lat0 * w)
@@ -73,7 +74,7 @@ _WGS84_A = 6378137.0
 _WGS84_B = 6356752.31424518  # pymap3d's WGS-84 semi-minor axis
 
 
-def _ecef(lat: FloatArray, lon: FloatArray, alt: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+def _ecef(lat: Any, lon: Any, alt: Any) -> tuple[Any, Any, Any]:
     """Geodetic [rad, rad, m] to ECEF [m], as pymap3d's ``geodetic2ecef``."""
     cos_lat = np.cos(lat)
     n = _WGS84_A**2 / np.hypot(_WGS84_A * cos_lat, _WGS84_B * np.sin(lat))

@@ -124,8 +124,6 @@ class DaemonConfig:
     """Physical maximum speed for plausibility checks; default 1.5 x the mission's largest Vmax + 5."""
     stats_period_s: float = 10.0
     """Period of the counters' log line [s]."""
-    swarm_poll_s: float | None = None
-    """Wall clock: the swarm link is read at least this often [s]; default half a control period."""
 
 
 def _max_vmax(resolved: ResolvedMission) -> float:
@@ -180,7 +178,8 @@ class Daemon:
         known_formations = {v.sysid: v.formation for v in resolved.vehicles}
         self.peers = PeerTable(resolved.frame, config.sysid, known_formations,
                                closed=mission.closed_swarm, n_formations=len(mission.formations),
-                               max_speed_mps=self.max_speed_mps, timeout_s=config.position_timeout_s)
+                               max_speed_mps=self.max_speed_mps, timeout_s=config.position_timeout_s,
+                               move_on=not config.lockstep)
         self._limits_by_sysid = np.full((256, 2), np.nan)
         """(Vmax, Amax) of every vehicle the mission lists, by sysid; NaN for the others."""
         for v in resolved.vehicles:
@@ -236,9 +235,6 @@ class Daemon:
         self._latency_cpu_s: collections.deque[float] = collections.deque(maxlen=_LATENCY_SAMPLES)
         """The CPU time this process spent over the same span [s]: the latency without pre-emption."""
         self._arrival_cpu_s = 0.0
-        self._swarm_poll_s = config.swarm_poll_s if config.swarm_poll_s is not None else 0.5 * self.dt_s
-        if not self._swarm_poll_s > 0:
-            raise ValueError("swarm_poll_s must be > 0")
 
     # ------------------------------------------------------------------ time
 
@@ -353,10 +349,12 @@ class Daemon:
                 self._latency_cpu_s.append(time.thread_time() - self._arrival_cpu_s)
         else:
             self._run_timers(tick=None)
-        # The peers are read after the tick, off the latency path: the tick uses the table as
-        # the last read left it (at most swarm_poll_s old), and every wake-up reads it.
+        # The peers are read after the tick, off the latency path, in the same wake-up: on this
+        # kind of machine a wake-up of its own costs more CPU than the reading. The tick uses
+        # the table as the last wake-up left it, each peer moved on to the tick's time
+        # (PeerTable.fresh), so the later reading costs the FCM no staleness.
         self._drain_swarm()
-        next_s = min(self._next_tick_s, self._next_second_s, self.now() + self._swarm_poll_s)
+        next_s = min(self._next_tick_s, self._next_second_s)
         if self._own_arrived:
             next_s = min(next_s, self._last_tick_s + 0.5 * self.dt_s)
         return max(0.0, next_s - self.now())
@@ -718,8 +716,8 @@ class Daemon:
         limits = np.insert(limits, r, (st.vmax_mps, st.amax_mps2), axis=0)
         targets = np.full((len(all_pos), 2), np.nan)
         targets[r] = target[0]
-        accel, escaped = compute_accelerations(all_pos, all_vel, formation, limits[:, 0], limits[:, 1], targets,
-                                               st.params, rows=[r])
+        accel, escaped = compute_accelerations(all_pos, all_vel, formation, limits[:, 0], limits[:, 1],
+                                               targets, st.params, rows=[r])
         if bool(escaped[0]):
             self.counters["escapes"] += 1
         _, vel_next = plant_step(pos, vel, accel, st.vmax_mps, self.dt_s)
@@ -786,8 +784,8 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
     if wake_fd is not None:
         sel.register(wake_fd, selectors.EVENT_READ, "wake")
     # Only the autopilot link (own state, SYSTEM_TIME) and the timers wake the loop. The swarm
-    # link is drained at every wake-up (after the tick, at least every swarm_poll_s), so peers
-    # are read in batches instead of one wake-up per datagram.
+    # link is drained at every wake-up (after the tick), so peers are read in batches instead
+    # of one wake-up per datagram.
     links = {"autopilot": daemon.autopilot.link}
     swarm_link = daemon.swarm.link
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -123,7 +124,8 @@ def _flat_origin(frame: LocalFrame) -> tuple[float, int, float]:
 @functools.lru_cache(maxsize=16)
 def _field_bounds(max_speed_mps: float | None) -> tuple[IntArray, IntArray]:
     """Per-column (low, high) of usable wire fields, columns as ``FIELDS``: problems 1, 2, 4, 5, 6."""
-    v = 2**62 if max_speed_mps is None else math.floor(max_speed_mps * 100.0)  # |v| > lim <=> |v| > floor(lim)
+    # integer fields: |v| > lim exactly when |v| > floor(lim)
+    v = 2**62 if max_speed_mps is None else math.floor(max_speed_mps * 100.0)
     lo = np.array([0, -900_000_000, -1_800_000_000, _MIN_ALT_MM, -_INT32_MAX, -v, -v, -v], dtype=np.int64)
     hi = np.array([2**62, 900_000_000, 1_800_000_000, _MAX_ALT_MM, _INT32_MAX, v, v, v], dtype=np.int64)
     return lo, hi
@@ -248,11 +250,14 @@ class Setpoint:
     yaw_rate: float = 0.0
 
 
+_F32 = struct.Struct("<f")
+
+
 def _f32(v: float) -> float:
     """Nearest float32, finite values clamped to the float32 range (struct would overflow)."""
     if math.isnan(v):
         return float("nan")
-    return float(np.float32(min(max(v, -_FLOAT32_MAX), _FLOAT32_MAX)))
+    return float(_F32.unpack(_F32.pack(min(max(v, -_FLOAT32_MAX), _FLOAT32_MAX)))[0])
 
 
 def setpoint_message(target_system: int, time_boot_ms: int, sp: Setpoint,

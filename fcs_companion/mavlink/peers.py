@@ -113,11 +113,14 @@ class PeerTable:
         timeout_s: entries older than this are not fresh [s].
         drop_after_s: entries older than this are forgotten [s] (default 10 x timeout).
         jump_slack_m: position noise allowed on top of max speed x elapsed time [m].
+        move_on: :meth:`fresh` moves each position on to the asked time by its
+            velocity (the wall clock); off where every state is read at the time
+            it holds for (lock-step).
     """
 
     def __init__(self, frame: LocalFrame, own_sysid: int, known_formations: Mapping[int, int],
                  closed: bool, n_formations: int, max_speed_mps: float, timeout_s: float = 1.0,
-                 drop_after_s: float | None = None, jump_slack_m: float = 5.0) -> None:
+                 drop_after_s: float | None = None, jump_slack_m: float = 5.0, move_on: bool = True) -> None:
         if not timeout_s > 0:
             raise ValueError("timeout_s must be > 0")
         self.frame = frame
@@ -129,6 +132,7 @@ class PeerTable:
         self.timeout_s = timeout_s
         self.drop_after_s = 10.0 * timeout_s if drop_after_s is None else drop_after_s
         self.jump_slack_m = jump_slack_m
+        self.move_on = move_on
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.accepted = 0
         self.dropped = 0
@@ -265,6 +269,11 @@ class PeerTable:
     def fresh(self, now_s: float) -> PeerArrays:
         """Fresh peers as FCM input rows: one vectorised geodetic conversion for all of them.
 
+        With ``move_on``, each position is moved on by its velocity over the time
+        since it was received (constant velocity, as the escape system predicts
+        the others, ALGORITHM.md section 7): the daemon reads the swarm link after
+        its tick, so a state waits up to a period in the table.
+
         A peer whose position does not convert to finite local numbers is left
         out (and counted as ``bad_field``): nothing non-finite reaches the FCM.
         """
@@ -276,6 +285,8 @@ class PeerTable:
                 self._reject("bad_field", int(s), "no finite local position")
             self._have[slot[~ok]] = False
             slot, pos, vel = slot[ok], pos[ok], vel[ok]
+        if self.move_on:
+            pos[:, :2] += vel[:, :2] * (now_s - self._rx_s[slot])[:, None]
         return PeerArrays(sysid=slot.astype(np.int64), pos_ne_m=pos[:, :2].copy(),
                           vel_ne_mps=vel[:, :2].copy(), formation=self._formation[slot])
 

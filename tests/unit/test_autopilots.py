@@ -247,7 +247,7 @@ def test_own_position_triggers_the_tick_even_just_after_a_timer_tick():
 
 def test_wall_clock_tick_runs_before_the_swarm_is_read():
     """On the wall clock the peers are read after the tick's setpoint is sent (off the latency
-    path), at every wake-up and at least every half period; the next tick uses them."""
+    path), in the same wake-up; the next tick uses them."""
     rig = Rig(PX4)
     try:
         _engage(rig)
@@ -258,7 +258,6 @@ def test_wall_clock_tick_runs_before_the_swarm_is_read():
         peer.send(encode_global_position(rig.frame, 500, (5.0, 0.0), 20.0, (0.0, 0.0)))
         assert len(rig.setpoints(rig.step(hb=False))) == 1
         assert seen == [0] and 2 in rig.daemon.peers.entries  # read after the setpoint left
-        assert rig.daemon.service() <= 0.05 + 1e-9  # the swarm is polled at least every half period
         rig.step(hb=False)
         assert seen == [0, 1]
     finally:

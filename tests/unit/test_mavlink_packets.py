@@ -108,7 +108,8 @@ def test_each_field_problem_is_named_and_the_first_one_wins():
     both[5] = 9000  # ... and too fast: the no-fix problem comes first
     rows += [both, good]
     problem, approx = check_positions(FRAME, np.array(rows), max_speed_mps=30.0)
-    assert [position_problem(int(c), r).startswith(w) for c, r, w in zip(problem, rows, want)] == [True] * 7
+    named = [position_problem(int(c), r) for c, r in zip(problem[:7], rows[:7], strict=True)]
+    assert [text.startswith(w) for text, w in zip(named, want, strict=True)] == [True] * 7
     assert position_problem(int(problem[7]), rows[7]).startswith("lat = lon = 0")
     assert problem[8] == 0 and np.all(np.abs(approx[8]) < 1.0)
 
@@ -120,7 +121,8 @@ def test_to_ned_is_pymap3d_bit_for_bit(lat0, lon0, alt0, dlat, dlon, dalt):
     import pymap3d
 
     frame = LocalFrame(lat0, lon0, alt0)
-    lat, lon, alt = np.array([lat0 + dlat, lat0]), np.array([lon0 + dlon, lon0]), np.array([alt0 + dalt, alt0])
+    lat, lon = np.array([lat0 + dlat, lat0]), np.array([lon0 + dlon, lon0])
+    alt = np.array([alt0 + dalt, alt0])
     want = np.stack(pymap3d.geodetic2ned(lat, lon, alt, lat0, lon0, alt0), axis=-1)
     assert np.array_equal(frame.to_ned(lat, lon, alt), want)
 

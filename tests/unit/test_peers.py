@@ -34,7 +34,12 @@ def test_fresh_then_stale_then_dropped():
     assert t.on_global_position(_gpi(2, 1000, (10.0, 5.0), (1.0, 0.0)), now_s=0.0)
     fresh = t.fresh(0.5)
     assert list(fresh.sysid) == [2] and fresh.formation[0] == 0
-    assert abs(fresh.pos_ne_m[0, 0] - 10.0) < 0.02 and fresh.vel_ne_mps[0, 0] == 1.0
+    # moved on by 1 m/s over the 0.5 s since it was received
+    assert abs(fresh.pos_ne_m[0, 0] - 10.5) < 0.02 and fresh.vel_ne_mps[0, 0] == 1.0
+    assert abs(fresh.pos_ne_m[0, 1] - 5.0) < 0.02
+    still = PeerTable(FRAME, OWN, {2: 0}, closed=True, n_formations=1, max_speed_mps=20.0, move_on=False)
+    still.on_global_position(_gpi(2, 1000, (10.0, 5.0), (1.0, 0.0)), now_s=0.0)
+    assert abs(still.fresh(0.5).pos_ne_m[0, 0] - 10.0) < 0.02  # lock-step: as it came
     assert len(t.fresh(1.01)) == 0  # stale: not used by the FCM ...
     assert 2 in t.entries  # ... but still held
     t.prune(9.9)
