@@ -246,7 +246,8 @@ def percentile_ms(values_s: list[float], q: float) -> float:
 # --------------------------------------------------------------------------- in-process costs
 
 
-def inprocess_costs(peers: int, ticks: int = 100, rate_hz: float = 10.0) -> dict[str, float]:
+def inprocess_costs(peers: int, ticks: int = 100, rate_hz: float = 10.0,
+                    sleep_s: float = 0.0) -> dict[str, float]:
     """The daemon's own work per peer message and per control tick, timed in this process.
 
     The real :class:`~fcs_companion.mavlink.daemon.Daemon` on in-memory links
@@ -254,8 +255,10 @@ def inprocess_costs(peers: int, ticks: int = 100, rate_hz: float = 10.0) -> dict
     tenth of them) and the own position are written, ``service()`` is timed
     once with the peers (parse + peer table) and once after the own position,
     which triggers the tick (own decode, relay, FCM row, encode, send). No OS
-    scheduling is in these figures, and the caches are warm: in the real
-    process, which sleeps between ticks, the same work takes a few times longer.
+    scheduling is in these figures. With ``sleep_s = 0`` the caches are warm;
+    with a sleep before each ``service()``, as the real daemon sleeps between
+    wake-ups, they are as cold as the machine leaves them (on a virtual machine
+    the same work can cost several times more).
     """
     from fcs_companion.mavlink.daemon import Daemon, DaemonConfig, ManualClock, Phase
     from fcs_companion.mavlink.link import Channel, memory_pair
@@ -293,15 +296,19 @@ def inprocess_costs(peers: int, ticks: int = 100, rate_hz: float = 10.0) -> dict
                         tb, FORMATION_NAME.encode("ascii"), 0).pack(form_enc[i]))
             if k % round(rate_hz) == 0:
                 ap_f.write(hb.pack(own_enc))
-            c0 = time.perf_counter()
+            if sleep_s:
+                time.sleep(sleep_s)
+            c0 = time.thread_time()
             daemon.service()
-            c1 = time.perf_counter()
+            c1 = time.thread_time()
             # The own position arrives last and triggers the tick at once, as on the wall clock.
             ap_f.write(encode_global_position(frame, tb, (n0, e0), ALTITUDE_M, vel).pack(own_enc))
             clock.set(t)
-            c2 = time.perf_counter()
+            if sleep_s:
+                time.sleep(sleep_s)
+            c2 = time.thread_time()
             daemon.service()
-            c3 = time.perf_counter()
+            c3 = time.thread_time()
             ap_f.read()
             sw_f.read()
             if k >= 20 and daemon.phase == Phase.NAVIGATE:  # after start-up and a warm cache
@@ -622,6 +629,7 @@ def run_cases(peer_counts: list[int], duration_s: float, warmup_s: float,
             row = run_case(p, duration_s, warmup_s, lockstep=mode)
             if not mode and inprocess:
                 row.update({f"inproc_{k}": v for k, v in inprocess_costs(p).items()})
+                row.update({f"inproc_cold_{k}": v for k, v in inprocess_costs(p, sleep_s=0.05).items()})
             rows.append(row)
     return rows
 
@@ -649,9 +657,11 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
         print(f"\nin-process (no OS scheduling): {'peers':>5} {'us/peer msg':>11} {'tick p50':>8} {'p99':>5} "
               f"{'max':>5} {'predicted CPU %':>15}", file=file)
         for r in inproc:
-            print(f"{'':>30} {r['peers']:>5} {r['inproc_peer_message_us']:>11.1f} "
-                  f"{r['inproc_tick_p50_ms']:>8.2f} {r['inproc_tick_p99_ms']:>5.2f} "
-                  f"{r['inproc_tick_max_ms']:>5.2f} {r['inproc_predicted_cpu_pct']:>15.2f}", file=file)
+            for label, key in (("warm", "inproc_"), ("cold", "inproc_cold_")):
+                if f"{key}tick_p50_ms" in r:
+                    print(f"{label:>30} {r['peers']:>5} {r[f'{key}peer_message_us']:>11.1f} "
+                          f"{r[f'{key}tick_p50_ms']:>8.2f} {r[f'{key}tick_p99_ms']:>5.2f} "
+                          f"{r[f'{key}tick_max_ms']:>5.2f} {r[f'{key}predicted_cpu_pct']:>15.2f}", file=file)
     print("CPU % of one core; latencies in ms. arr->sp: own GLOBAL_POSITION_INT sent -> next setpoint "
           "received (the own position triggers the tick); kernel: the same to the setpoint's kernel receive "
           "time (without this process's wake-up delay); daemon: inside the companion, from the wake-up that "

@@ -354,7 +354,9 @@ class Daemon:
         # the table as the last wake-up left it, each peer moved on to the tick's time
         # (PeerTable.fresh), so the later reading costs the FCM no staleness.
         self._drain_swarm()
-        next_s = min(self._next_tick_s, self._next_second_s)
+        # The once-a-second work (HEARTBEAT, FCS_FORM, ...) rides on the next tick's wake-up,
+        # at most 1.5 periods late, instead of a wake-up of its own (see the note above).
+        next_s = self._next_tick_s
         if self._own_arrived:
             next_s = min(next_s, self._last_tick_s + 0.5 * self.dt_s)
         return max(0.0, next_s - self.now())
