@@ -42,6 +42,7 @@ def test_short_run_gives_sane_figures() -> None:
     assert 0 < wall["daemon_latency_cpu_p50_ms"] <= wall["daemon_latency_p50_ms"] * 1.05 + 0.05
     assert 0 <= wall["tick_lateness_p50_ms"] <= wall["tick_lateness_max_ms"] < 100
     assert wall["inproc_tick_p50_ms"] > 0 and wall["inproc_peer_message_us"] > 0
+    assert wall["inproc_cold_tick_p50_ms"] > 0 and wall["inproc_cold_peer_message_us"] > 0
     out = io.StringIO()
     bench_daemon.print_table(rows, file=out)
     assert "lockstep" in out.getvalue() and "in-process" in out.getvalue()
