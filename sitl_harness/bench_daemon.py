@@ -36,7 +36,11 @@ Figures over the measurement window (after NAVIGATE and a warm-up):
 - with ``--lockstep`` also the same cases with the daemon in lock-step,
   driven by a SYSTEM_TIME right after each own position: there the tick *is*
   triggered by the arrival, and arrival -> setpoint is the true processing
-  latency (drain the swarm link, FCM row, encode, send, loopback).
+  latency (drain the swarm link, FCM row, encode, send, loopback);
+- with ``--floor`` also the same cases with :mod:`sitl_harness.io_floor` in
+  the companion's place: the same links, codec and traffic with no peer table
+  and no FCM, so this machine's charge for the traffic alone is measured in
+  the same run as the companion.
 
 MAVLink sysids stop at 250 in the mission format, so a case with P + 1 > 250
 vehicles runs with ``closed_swarm: false`` and the peers above 250 join the
@@ -194,6 +198,8 @@ def echo_round_trip(duration_s: float, period_s: float = 0.1) -> dict[str, float
                 rtt.append(time.monotonic() - t)
             next_s += period_s
         sock.sendto(b"", (LOOPBACK, port))
+        with contextlib.suppress(subprocess.TimeoutExpired):  # it ends on the empty datagram
+            child.wait(timeout=2.0)
     finally:
         sock.close()
         _stop(child)
@@ -443,8 +449,10 @@ def _final_counters(log_text: str) -> dict[str, int]:
 
 
 def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockstep: bool = False,
-             rate_hz: float = 10.0, startup_timeout_s: float = 30.0) -> dict[str, Any]:
+             rate_hz: float = 10.0, startup_timeout_s: float = 30.0, floor: bool = False) -> dict[str, Any]:
     """Run one companion with ``peers`` peers and measure it over ``duration_s`` after NAVIGATE + warm-up.
+
+    ``floor``: run :mod:`sitl_harness.io_floor` (the same traffic, no FCM) instead of the companion.
 
     Raises:
         RuntimeError: the companion or the fake swarm did not start, or never reached NAVIGATE.
@@ -479,11 +487,14 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
                                   "--rate", repr(rate_hz)], stdout=subprocess.PIPE, text=True)
         swarm_port = _read_port(swarm, 20.0)
         log_file = log_path.open("wb")
-        cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission_path),
-               "--sysid", "1", "--autopilot", f"udpout:{LOOPBACK}:{ap.getsockname()[1]}",
-               "--swarm", f"udpout:{LOOPBACK}:{swarm_port}", "--prestream", "0.5"]
-        daemon = subprocess.Popen(cmd + (["--lockstep"] if lockstep else []), stdout=subprocess.DEVNULL,
-                                  stderr=log_file)
+        links = ["--sysid", "1", "--autopilot", f"udpout:{LOOPBACK}:{ap.getsockname()[1]}",
+                 "--swarm", f"udpout:{LOOPBACK}:{swarm_port}"]
+        if floor:
+            cmd = [sys.executable, "-m", "sitl_harness.io_floor", *links]
+        else:
+            cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission_path), *links,
+                   "--prestream", "0.5", *(["--lockstep"] if lockstep else [])]
+        daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file)
         companion: tuple[str, int] | None = None
         custom_mode = PX4_POSCTL
         phase = -1
@@ -579,7 +590,7 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     dt_ms = round(dt * 1000.0)
     lateness: list[float] = []
     resets = 0
-    if not lockstep:
+    if not lockstep and not floor:
         all_late, _ = tick_lateness([tb for _, tb, _ in setpoints], dt_ms)
         lateness = [x for (t, _, _), x in zip(setpoints, all_late, strict=True) if w0 <= t < w1]
         resets = tick_lateness([tb for t, tb, _ in setpoints if w0 <= t < w1], dt_ms)[1]
@@ -587,7 +598,7 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     wall = w1 - w0
     rejected = sum(v for key, v in counters.items() if key.startswith("rejected_"))
     return {
-        "mode": "lockstep" if lockstep else "wall",
+        "mode": "floor" if floor else "lockstep" if lockstep else "wall",
         "peers": peers, "duration_s": wall, "cpu_s": cpu1 - cpu0,
         "cpu_pct_one_core": 100.0 * (cpu1 - cpu0) / wall,
         "setpoints": n_sp, "setpoint_rate_hz": n_sp / wall, "own_positions_sent": len(win_sends),
@@ -619,15 +630,16 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
 
 
 def run_cases(peer_counts: list[int], duration_s: float, warmup_s: float,
-              lockstep: bool, inprocess: bool = True) -> list[dict[str, Any]]:
-    """Every case in turn (wall clock, then lock-step if asked), one fresh companion each."""
+              lockstep: bool, inprocess: bool = True, floor: bool = False) -> list[dict[str, Any]]:
+    """Every case in turn (wall clock, then lock-step and the I/O floor if asked), one fresh process each."""
     rows = []
-    for mode in [False, True] if lockstep else [False]:
+    modes = ["wall"] + (["lockstep"] if lockstep else []) + (["floor"] if floor else [])
+    for mode in modes:
         for p in peer_counts:
-            print(f"running {'lock-step' if mode else 'wall clock'}, {p} peers: {warmup_s:g} s warm-up + "
-                  f"{duration_s:g} s ...", file=sys.stderr, flush=True)
-            row = run_case(p, duration_s, warmup_s, lockstep=mode)
-            if not mode and inprocess:
+            print(f"running {mode}, {p} peers: {warmup_s:g} s warm-up + {duration_s:g} s ...",
+                  file=sys.stderr, flush=True)
+            row = run_case(p, duration_s, warmup_s, lockstep=mode == "lockstep", floor=mode == "floor")
+            if mode == "wall" and inprocess:
                 row.update({f"inproc_{k}": v for k, v in inprocess_costs(p).items()})
                 row.update({f"inproc_cold_{k}": v for k, v in inprocess_costs(p, sleep_s=0.05).items()})
             rows.append(row)
@@ -689,7 +701,7 @@ def _cmd_bench_daemon(args: argparse.Namespace) -> int:
               "each ...", file=sys.stderr, flush=True)
         floor = wake_overshoot(args.calibrate)
         echo = echo_round_trip(args.calibrate)
-    rows = run_cases(args.peers, args.duration, args.warmup, args.lockstep)
+    rows = run_cases(args.peers, args.duration, args.warmup, args.lockstep, floor=args.floor)
     print_table(rows)
     if floor is not None:
         print(f"platform floor: an idle select(10 ms) here wakes late by p50 {floor['p50_ms']:.2f} ms, "
@@ -703,7 +715,8 @@ def _cmd_bench_daemon(args: argparse.Namespace) -> int:
         from sitl_harness.batch import versions, write_json
 
         settings = {"peers": args.peers, "duration_s": args.duration, "warmup_s": args.warmup,
-                    "lockstep": args.lockstep, "cpu_count": os.cpu_count(), "versions": versions()}
+                    "lockstep": args.lockstep, "floor": args.floor, "cpu_count": os.cpu_count(),
+                    "versions": versions()}
         write_json(Path(args.json), {"settings": settings, "wake_overshoot": floor, "echo_round_trip": echo,
                                      "results": rows})
     return 0
@@ -718,6 +731,8 @@ def register(sub: Any) -> None:
     p.add_argument("--warmup", type=float, default=3.0, help="wait after NAVIGATE before measuring [s]")
     p.add_argument("--lockstep", action="store_true",
                    help="also run every case in lock-step (tick triggered by the own position)")
+    p.add_argument("--floor", action="store_true",
+                   help="also run every case with sitl_harness.io_floor: the same traffic, no FCM")
     p.add_argument("--calibrate", type=float, default=5.0,
                    help="first measure this machine's idle wake-up latency for this long [s] (0: skip)")
     p.add_argument("--json", help="write the figures here")

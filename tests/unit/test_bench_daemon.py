@@ -48,6 +48,14 @@ def test_short_run_gives_sane_figures() -> None:
     assert "lockstep" in out.getvalue() and "in-process" in out.getvalue()
 
 
+def test_the_io_floor_answers_every_position() -> None:
+    (row,) = bench_daemon.run_cases([5], duration_s=2.0, warmup_s=0.5, lockstep=False, inprocess=False,
+                                    floor=True)[1:]
+    assert row["mode"] == "floor" and row["cpu_pct_one_core"] > 0
+    assert row["setpoint_rate_hz"] > 5 and row["latency_samples"] > 10
+    assert 0 < row["latency_p50_ms"] <= row["latency_p99_ms"]
+
+
 def test_echo_round_trip_measures_a_real_echo() -> None:
     echo = bench_daemon.echo_round_trip(1.0, period_s=0.05)
     assert 15 <= echo["samples"] <= 21
