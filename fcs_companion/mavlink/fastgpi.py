@@ -169,9 +169,17 @@ class PositionBatch:
 
 def position_batch(headers: list[tuple[int, int]], payloads: list[bytes]) -> PositionBatch:
     """One batch from each message's (sysid, compid) and 28-byte payload: one ``np.frombuffer`` for all."""
+    if not payloads:  # most reads of a quiet link: skip the array work
+        return _EMPTY
     rec = np.frombuffer(b"".join(payloads), dtype=PAYLOAD_DTYPE)
     head = np.array(headers, dtype=np.int64).reshape(-1, 2)
     fields = np.empty((len(rec), len(FIELDS)), dtype=np.int64)
     for k, name in enumerate(FIELDS):
         fields[:, k] = rec[name]
     return PositionBatch(head[:, 0], head[:, 1], fields)
+
+
+_EMPTY = PositionBatch(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+                       np.zeros((0, len(FIELDS)), dtype=np.int64))
+for _a in (_EMPTY.sysid, _EMPTY.compid, _EMPTY.fields):
+    _a.setflags(write=False)  # shared by every empty read

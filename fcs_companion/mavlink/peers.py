@@ -184,9 +184,9 @@ class PeerTable:
     def offer(self, batch: PositionBatch, now_s: float) -> NDArray[np.bool_]:
         """Offer a batch of peers' GLOBAL_POSITION_INTs (in arrival order); which were accepted."""
         m = len(batch)
-        code = np.zeros(m, dtype=np.int8)
         if m == 0:
-            return code == 0
+            return np.zeros(0, dtype=bool)
+        code = np.zeros(m, dtype=np.int8)
         sysid = batch.sysid
         valid = (sysid >= 1) & (sysid <= 255)
         slot = np.where(valid, sysid, 0)
