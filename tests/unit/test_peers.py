@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.fastgpi import PositionBatch
-from fcs_companion.mavlink.link import Channel, NullLink, mavlink
+from fcs_companion.mavlink.link import Channel, NullLink, mavlink, memory_pair
 from fcs_companion.mavlink.packets import encode_global_position, fields_of, formation_message
 from fcs_companion.mavlink.peers import REJECT_REASONS, UNKNOWN_FORMATION, PeerTable
 
@@ -145,7 +145,29 @@ def test_random_bytes_through_decoder_into_table_never_raise(data, prefix):
             t.on_global_position(msg, 0.0)
         elif msg.get_type() == "NAMED_VALUE_INT":
             t.on_formation(msg.get_srcSystem(), int(msg.value), 0.0)
-    assert sum(t.rejected.values()) + t.accepted >= 0
+    if not prefix:  # the good frames come first in the chunk: whatever follows cannot undo them
+        assert t.accepted >= 1 and t.entries[2].formation == 0
+
+
+@settings(max_examples=200, deadline=None)
+@given(datagrams=st.lists(st.binary(max_size=120), max_size=8))
+def test_hostile_datagrams_through_a_batch_read_never_raise(datagrams):
+    """Garbage datagrams around good ones, read as the daemon reads the swarm link: every
+    position in the batch is accepted or counted as rejected, nothing raises."""
+    a, b = memory_pair()
+    try:
+        t = _table()
+        good = bytes(_gpi(2, 1000).pack(mavlink.MAVLink(None, 2, 1)))
+        for d in [good, *datagrams, bytes(_gpi(3, 1000).pack(mavlink.MAVLink(None, 3, 1)))]:
+            a.write(d)
+        batch, others = Channel(b, OWN, 191).receive_batch()
+        accepted = t.offer(batch, 0.0)
+        assert accepted.sum() == t.accepted and t.accepted + sum(t.rejected.values()) == len(batch)
+        assert 2 in t.entries  # the good datagram before the garbage
+        assert np.all(np.isfinite(t.fresh(0.0).pos_ne_m))
+    finally:
+        a.close()
+        b.close()
 
 
 _offers = st.lists(st.tuples(st.sampled_from([1, 2, 3, 4, 77]), st.sampled_from([1, 1, 1, 191]),
