@@ -160,7 +160,7 @@ def test_hostile_datagrams_through_a_batch_read_never_raise(datagrams):
         good = bytes(_gpi(2, 1000).pack(mavlink.MAVLink(None, 2, 1)))
         for d in [good, *datagrams, bytes(_gpi(3, 1000).pack(mavlink.MAVLink(None, 3, 1)))]:
             a.write(d)
-        batch, others = Channel(b, OWN, 191).receive_batch()
+        batch, _others = Channel(b, OWN, 191).receive_batch()
         accepted = t.offer(batch, 0.0)
         assert accepted.sum() == t.accepted and t.accepted + sum(t.rejected.values()) == len(batch)
         assert 2 in t.entries  # the good datagram before the garbage
