@@ -3,7 +3,7 @@
 pymavlink's generic parser costs about 7 us per message (a Python state machine
 fed one frame at a time, a message object with a header object); with every
 peer sending GLOBAL_POSITION_INT at the control rate it was most of the
-companion's per-peer cost. :func:`split_frames` decodes those frames itself
+companion's per-peer cost. :func:`split_raw` splits those frames off itself
 (MAVLink 2 ``0xFD`` and MAVLink 1 ``0xFE``, CRC-16/MCRF4XX with crc_extra
 104, a MAVLink 2 payload with its trailing zeros cut padded back to 28 bytes)
 and hands every other byte range - other messages, signed or otherwise flagged
@@ -25,7 +25,7 @@ from fastcrc import crc16
 from numpy.typing import NDArray
 
 __all__ = ["FIELDS", "GLOBAL_POSITION_INT_ID", "PAYLOAD_DTYPE", "GlobalPositionInt", "PositionBatch",
-           "pack_payload", "position_batch", "split_frames", "split_raw"]
+           "pack_payload", "position_batch", "split_raw"]
 
 GLOBAL_POSITION_INT_ID = 33
 _CRC_EXTRA = bytes([104])  # crc_extra of GLOBAL_POSITION_INT in the common dialect
@@ -44,14 +44,18 @@ _V2_HEADER, _V1_HEADER = 10, 6
 _mcrf4xx = crc16.mcrf4xx
 
 
+Header = tuple[int, int, int]
+"""(sysid, compid, seq) of a frame."""
+
+
 class GlobalPositionInt:
     """A decoded GLOBAL_POSITION_INT with the part of pymavlink's message interface the daemon uses."""
 
     __slots__ = ("_compid", "_seq", "_sysid", "alt", "hdg", "lat", "lon", "relative_alt", "time_boot_ms",
                  "vx", "vy", "vz")
 
-    def __init__(self, sysid: int, compid: int, seq: int, payload: bytes) -> None:
-        self._sysid, self._compid, self._seq = sysid, compid, seq
+    def __init__(self, header: Header, payload: bytes) -> None:
+        self._sysid, self._compid, self._seq = header
         (self.time_boot_ms, self.lat, self.lon, self.alt, self.relative_alt, self.vx, self.vy, self.vz,
          self.hdg) = _PAYLOAD.unpack(payload)
 
@@ -73,10 +77,6 @@ class GlobalPositionInt:
     def __repr__(self) -> str:
         return (f"GLOBAL_POSITION_INT(sysid={self._sysid}, compid={self._compid}, "
                 f"time_boot_ms={self.time_boot_ms}, lat={self.lat}, lon={self.lon}, alt={self.alt})")
-
-
-Header = tuple[int, int, int]
-"""(sysid, compid, seq) of a frame."""
 
 
 def _frame_at(data: bytes, o: int) -> tuple[int, Header | None, bytes]:
@@ -136,16 +136,6 @@ def split_raw(data: bytes) -> Iterator[tuple[Header, bytes] | bytes]:
             return
         yield (head, payload) if head is not None else data[o:o + length]
         o += length
-
-
-def split_frames(data: bytes) -> Iterator[GlobalPositionInt | bytes]:
-    """:func:`split_raw` with every clean GLOBAL_POSITION_INT as a :class:`GlobalPositionInt`."""
-    for item in split_raw(data):
-        if isinstance(item, tuple):
-            (sysid, compid, seq), payload = item
-            yield GlobalPositionInt(sysid, compid, seq, payload)
-        else:
-            yield item
 
 
 def pack_payload(msg: Any) -> bytes:

@@ -623,8 +623,7 @@ class Channel:
 
     def parse(self, data: bytes) -> list[Any]:
         """Decode bytes into messages; garbage and rejected signatures only bump counters."""
-        return [GlobalPositionInt(item[0][0], item[0][1], item[0][2], item[1]) if isinstance(item, tuple)
-                else item for item in self._decode(data)]
+        return [GlobalPositionInt(*item) if isinstance(item, tuple) else item for item in self._decode(data)]
 
     def _decode(self, data: bytes) -> Iterator[tuple[Header, bytes] | Any]:
         """Clean GLOBAL_POSITION_INT frames as (header, payload), every other message decoded.

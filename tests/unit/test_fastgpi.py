@@ -12,7 +12,7 @@ import struct
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fcs_companion.mavlink.fastgpi import FIELDS, GlobalPositionInt, split_frames
+from fcs_companion.mavlink.fastgpi import FIELDS, GlobalPositionInt, split_raw
 from fcs_companion.mavlink.link import Channel, NullLink, mavlink, memory_pair
 
 _GPI_FIELDS = ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg")
@@ -165,7 +165,7 @@ def test_signed_frames_go_to_pymavlink():
     sender = Channel(NullLink(), 8, 1, signing_key=key)
     data = sender.pack(mavlink.MAVLink_global_position_int_message(1, 2, 3, 4, 5, 6, 7, 8, 9))
     assert data[2] & 0x01
-    assert [type(x) for x in split_frames(data)] == [bytes]
+    assert [type(x) for x in split_raw(data)] == [bytes]
     _assert_same([data])  # an unsigned channel: pymavlink accepts it, as before
     signed = Channel(NullLink(), 250, 1, signing_key=key)
     (m,) = signed.parse(data)
