@@ -157,8 +157,16 @@ def wake_overshoot(duration_s: float, sleep_s: float = 0.01) -> dict[str, float]
         t = time.monotonic()
         select.select([], [], [], sleep_s)
         over.append(time.monotonic() - t - sleep_s)
-    return {"samples": len(over), "p50_ms": percentile_ms(over, 50), "p99_ms": percentile_ms(over, 99),
-            "max_ms": max(over) * 1000.0, "over_5ms_pct": 100.0 * sum(o > 0.005 for o in over) / len(over)}
+    return delay_summary(over)
+
+
+def delay_summary(delays_s: list[float]) -> dict[str, float]:
+    """Count, p50, p99 and max [ms] of delays, and the share above 5 ms [%] (NaN without any)."""
+    if not delays_s:
+        return {"samples": 0, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan, "over_5ms_pct": math.nan}
+    return {"samples": len(delays_s), "p50_ms": percentile_ms(delays_s, 50),
+            "p99_ms": percentile_ms(delays_s, 99), "max_ms": max(delays_s) * 1000.0,
+            "over_5ms_pct": 100.0 * sum(d > 0.005 for d in delays_s) / len(delays_s)}
 
 
 def _echo_main() -> int:
@@ -203,9 +211,7 @@ def echo_round_trip(duration_s: float, period_s: float = 0.1) -> dict[str, float
     finally:
         sock.close()
         _stop(child)
-    return {"samples": len(rtt), "p50_ms": percentile_ms(rtt, 50), "p99_ms": percentile_ms(rtt, 99),
-            "max_ms": max(rtt) * 1000.0 if rtt else math.nan,
-            "over_5ms_pct": 100.0 * sum(r > 0.005 for r in rtt) / max(len(rtt), 1)}
+    return delay_summary(rtt)
 
 
 def tick_lateness(stamps_ms: list[int], dt_ms: int) -> tuple[list[float], int]:
