@@ -163,7 +163,7 @@ def wake_overshoot(duration_s: float, sleep_s: float = 0.01) -> dict[str, float]
 def delay_summary(delays_s: list[float]) -> dict[str, float]:
     """Count, p50, p99 and max [ms] of delays, and the share above 5 ms [%] (NaN without any)."""
     if not delays_s:
-        return {"samples": 0, "p50_ms": math.nan, "p99_ms": math.nan, "max_ms": math.nan, "over_5ms_pct": math.nan}
+        return {"samples": 0, **dict.fromkeys(("p50_ms", "p99_ms", "max_ms", "over_5ms_pct"), math.nan)}
     return {"samples": len(delays_s), "p50_ms": percentile_ms(delays_s, 50),
             "p99_ms": percentile_ms(delays_s, 99), "max_ms": max(delays_s) * 1000.0,
             "over_5ms_pct": 100.0 * sum(d > 0.005 for d in delays_s) / len(delays_s)}
