@@ -92,9 +92,13 @@ def _canonical(r: NDArray[np.integer], j: NDArray[np.integer], n: int, m: int) -
     key = np.sort(np.add(np.multiply(r, n, dtype=dtype), j, dtype=dtype))
     counts = np.bincount(r, minlength=m)
     row = np.repeat(np.arange(m, dtype=np.int64), counts)
+    return NeighbourPairs(row, key.astype(np.int64) - row * n, m, _runs(counts))
+
+
+def _runs(counts: IntArray) -> tuple[IntArray, IntArray]:
+    """:meth:`NeighbourPairs.segments` of canonically sorted pairs from each row's pair count."""
     present = np.flatnonzero(counts)
-    starts = (np.cumsum(counts) - counts)[present]
-    return NeighbourPairs(row, key.astype(np.int64) - row * n, m, (present, starts))
+    return present, (np.cumsum(counts) - counts)[present]
 
 
 _BRUTE_FORCE_PAIRS = 1 << 16
@@ -109,10 +113,8 @@ def _brute_force(pos_ne_m: NDArray[np.float64], rows: IntArray, search_r: float)
     near = dn * dn + de * de <= search_r * search_r
     near[np.arange(len(rows)), rows] = False
     r, j = np.nonzero(near)
-    counts = np.count_nonzero(near, axis=1)
-    present = np.flatnonzero(counts)
     return NeighbourPairs(r.astype(np.int64), j.astype(np.int64), len(rows),
-                          (present, (np.cumsum(counts) - counts)[present]))
+                          _runs(np.count_nonzero(near, axis=1)))
 
 
 def neighbour_pairs(pos_ne_m: NDArray[np.float64], rows: IntArray, radius_m: float,

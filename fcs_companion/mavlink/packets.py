@@ -160,7 +160,8 @@ def check_positions(frame: LocalFrame, fields: IntArray,
     # Few passes over the whole batch (the daemon runs them cold, once per drain): the first
     # problem of a row is the smallest code among its out-of-bounds fields, no fix and range.
     problem = np.where((fields < lo) | (fields > hi), _COLUMN_PROBLEM, _NO_PROBLEM).min(axis=1)
-    problem[(lat == 0) & (lon == 0)] = np.minimum(problem[(lat == 0) & (lon == 0)], 3)
+    no_fix = (lat == 0) & (lon == 0)
+    problem[no_fix] = np.minimum(problem[no_fix], 3)
     problem[(north * north + east * east > _MAX_RANGE_M * _MAX_RANGE_M) & (problem == _NO_PROBLEM)] = 7
     problem[problem == _NO_PROBLEM] = 0
     return problem, approx
