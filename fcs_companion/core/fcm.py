@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from fcs_companion.core.neighbours import NeighbourList, NeighbourPairs, neighbour_pairs
 from fcs_companion.core.params import FcsParams
-from fcs_companion.core.plant import plant_step
+from fcs_companion.core.plant import plant_rollout
 from fcs_companion.errors import ParameterError
 
 __all__ = ["compute_accelerations", "unit"]
@@ -196,7 +196,7 @@ def compute_accelerations(
 
     p = params
     speed_max = float(np.max(np.hypot(vel[:, 0], vel[:, 1]), initial=0.0))
-    reach = p.escape_radius_m + p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
+    reach = p.escape_radius_m + p.escape_steps * p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
     cut = max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m, reach)
     if full and neighbours is not None:
         pairs = neighbours.pairs(pos, cut)
@@ -249,37 +249,54 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
             close: NeighbourPairs, accel: FloatArray, p: FcsParams) -> tuple[FloatArray, BoolArray]:
     """The escape system (Eq. 15-17): replace commands that lead into a near miss.
 
-    Own next position by the plant model, the others' by constant velocity
-    (ALGORITHM.md section 7). ``close`` holds the pairs within one tick's
-    reach of Re: no farther vehicle can become the nearest predicted one.
+    Over the horizon H = ``p.escape_steps`` ticks, the own vehicle is predicted
+    by the plant model under its constant command and the others by constant
+    velocity; a row escapes when its closest predicted approach at any of those
+    ticks is below Re. ``close`` holds the pairs within the horizon's reach of
+    Re: no farther vehicle can come that close.
     """
     escaped = np.zeros(len(idx), dtype=bool)
     if len(close.row) == 0:
         return accel, escaped
-    own_next, _ = plant_step(pos[idx], vel[idx], accel, vmax[idx], p.dt_s)
-    others_next = pos[close.other] + vel[close.other] * p.dt_s
-    gap = own_next[close.row] - others_next
-    escaped = _row_min(close, np.hypot(gap[:, 0], gap[:, 1])) < p.escape_radius_m
+    steps = p.escape_steps
+    t = p.dt_s * np.arange(1, steps + 1)
+    own = plant_rollout(pos[idx], vel[idx], accel, vmax[idx], p.dt_s, steps)  # (M, S, 2)
+    # Cheap exact filter (triangle inequality): a pair can only come within Re if it is
+    # closer now than Re plus how far the row flies and the other drifts over the
+    # horizon; the micrometre keeps rounding from dropping a pair on the boundary.
+    fly = np.hypot(*np.moveaxis(own - pos[idx][:, None, :], -1, 0)).max(axis=1)
+    drift = np.hypot(vel[close.other, 0], vel[close.other, 1]) * t[-1]
+    rel = pos[idx][close.row] - pos[close.other]
+    near = close.select(np.hypot(rel[:, 0], rel[:, 1]) < p.escape_radius_m + fly[close.row] + drift + 1e-6)
+    if len(near.row):
+        gap = own[near.row] - _drifted(pos, vel, near.other, t)  # (P, S, 2)
+        closest = np.hypot(gap[..., 0], gap[..., 1]).min(axis=1)
+        escaped = _row_min(near, closest) < p.escape_radius_m
     if not escaped.any():
         return accel, escaped
-    # Eq. 17: K headings at full Amax; keep the one whose predicted nearest gap is largest.
+    # Eq. 17: K headings at full Amax; keep the one whose closest predicted gap is largest.
     theta = 2.0 * np.pi * np.arange(p.escape_headings) / p.escape_headings
     heading = np.stack([np.cos(theta), np.sin(theta)], axis=1)  # (K, 2)
     rows_e = np.flatnonzero(escaped)
     ve = idx[rows_e]
     cand_a = amax[ve, None, None] * heading[None]  # (E, K, 2)
     e_n, k_n = cand_a.shape[:2]
-    cand_p, _ = plant_step(np.repeat(pos[ve], k_n, axis=0), np.repeat(vel[ve], k_n, axis=0),
-                           cand_a.reshape(-1, 2), np.repeat(vmax[ve], k_n), p.dt_s)
-    cand_p = cand_p.reshape(e_n, k_n, 2)
+    cand_p = plant_rollout(np.repeat(pos[ve], k_n, axis=0), np.repeat(vel[ve], k_n, axis=0),
+                           cand_a.reshape(-1, 2), np.repeat(vmax[ve], k_n), p.dt_s, steps)
+    cand_p = cand_p.reshape(e_n, k_n, steps, 2)
     # Pairs of the escaping rows, renumbered 0..E-1 so _row_min can reduce them.
     slot = np.full(close.n_rows, -1, dtype=np.int64)
     slot[rows_e] = np.arange(e_n)
     sel = slot[close.row] >= 0
     esc_pairs = NeighbourPairs(slot[close.row[sel]], close.other[sel], e_n)
-    diff = cand_p[esc_pairs.row] - others_next[sel][:, None, :]  # (Pe, K, 2)
-    worst_gap = _row_min(esc_pairs, np.hypot(diff[..., 0], diff[..., 1]))  # (E, K)
+    diff = cand_p[esc_pairs.row] - _drifted(pos, vel, esc_pairs.other, t)[:, None]  # (Pe, K, S, 2)
+    worst_gap = _row_min(esc_pairs, np.hypot(diff[..., 0], diff[..., 1]).min(axis=2))  # (E, K)
     best = np.argmax(worst_gap, axis=1)  # first maximum: ties go to the smallest theta
     accel = accel.copy()
     accel[rows_e] = cand_a[np.arange(e_n), best]
     return accel, escaped
+
+
+def _drifted(pos: FloatArray, vel: FloatArray, who: IntArray, t: FloatArray) -> FloatArray:
+    """Constant-velocity predictions P_j + V_j * t of the vehicles ``who``, shape (len(who), S, 2)."""
+    return pos[who][:, None, :] + vel[who][:, None, :] * t[None, :, None]

@@ -15,6 +15,8 @@ from fcs_companion.errors import ParameterError
 
 __all__ = ["FcsParams"]
 
+_MAX_ESCAPE_STEPS = 100  # bounds the prediction's arrays: steps x headings x pairs
+
 
 @dataclass(frozen=True, slots=True)
 class FcsParams:
@@ -44,6 +46,9 @@ class FcsParams:
     """wc (Eq. 13)."""
     dt_s: float = 0.1
     """Control period; the paper's tick (10 Hz)."""
+    escape_horizon_s: float = 1.0
+    """H: how far ahead the escape system predicts, whole control periods (rounded);
+    ``dt_s`` is the one-tick reading of Eq. 16."""
     escape_headings: int = 72
     """K: number of evenly spaced candidate headings of the escape search (Eq. 17)."""
     linear_separation: bool = True
@@ -80,6 +85,15 @@ class FcsParams:
             raise ParameterError("escape_headings", self.escape_headings, "an integer in 4..3600")
         if self.dt_s > 1.0:
             raise ParameterError("dt_s", self.dt_s, "a control period <= 1 s")
+        if not self.dt_s * (1.0 - 1e-9) <= self.escape_horizon_s <= _MAX_ESCAPE_STEPS * self.dt_s:
+            raise ParameterError("escape_horizon_s", self.escape_horizon_s,
+                                 f"a horizon of 1 to {_MAX_ESCAPE_STEPS} control periods "
+                                 f"({self.dt_s:g} to {_MAX_ESCAPE_STEPS * self.dt_s:g} s)")
+
+    @property
+    def escape_steps(self) -> int:
+        """The escape horizon in control periods (at least one)."""
+        return max(1, round(self.escape_horizon_s / self.dt_s))
 
     @property
     def weight_sum(self) -> float:

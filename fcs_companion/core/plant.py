@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["hold_accelerations", "plant_step", "saturate", "velocity_disturbance"]
+__all__ = ["hold_accelerations", "plant_rollout", "plant_step", "saturate", "velocity_disturbance"]
 
 FloatArray = NDArray[np.float64]
 
@@ -57,6 +57,29 @@ def plant_step(
         vel = vel + np.asarray(disturbance_ne_mps, dtype=np.float64)
     pos = np.asarray(pos_ne_m, dtype=np.float64) + vel * dt_s
     return pos, vel
+
+
+def plant_rollout(
+    pos_ne_m: ArrayLike,
+    vel_ne_mps: ArrayLike,
+    accel_ne_mps2: ArrayLike,
+    vmax_mps: ArrayLike,
+    dt_s: float,
+    steps: int,
+) -> FloatArray:
+    """Positions after each of ``steps`` ticks of Eq. 2-3 under a constant command.
+
+    The escape system's own-vehicle prediction: the plant itself, stepped
+    tick by tick, so a prediction is exactly where the vehicle would fly.
+    Shapes as :func:`plant_step` with any leading axes; returns (..., steps, 2).
+    """
+    pos = np.asarray(pos_ne_m, dtype=np.float64)
+    vel = np.asarray(vel_ne_mps, dtype=np.float64)
+    out = np.empty((*pos.shape[:-1], steps, 2))
+    for k in range(steps):
+        pos, vel = plant_step(pos, vel, accel_ne_mps2, vmax_mps, dt_s)
+        out[..., k, :] = pos
+    return out
 
 
 def hold_accelerations(vel_ne_mps: ArrayLike, amax_mps2: ArrayLike, dt_s: float) -> FloatArray:

@@ -239,6 +239,9 @@ class FcsSection(_Model):
     w_guidance: NonNegative = Field(1.0, description="wg: guidance weight (Eq. 13)")
     w_alignment: NonNegative = Field(0.1, description="wa: alignment weight (Eq. 13)")
     w_cohesion: NonNegative = Field(0.1, description="wc: cohesion weight (Eq. 13); the four sum to > 0")
+    escape_horizon_s: Positive = Field(
+        1.0, description="H: how far ahead the escape system predicts [s], whole control periods "
+                         "(1 to 100 of them); one period (1 / rate_hz) is the one-tick reading")
     escape_headings: int = Field(72, ge=4, le=3600, description="K: candidate headings of the escape search")
     linear_separation: bool = Field(True, description="false: ablation without linear separation (a_i = 1)")
     escape: bool = Field(True, description="false: ablation without the escape system")

@@ -195,17 +195,29 @@ def test_combination_weights_normalisation_and_own_amax() -> None:
 # --------------------------------------------------------------------------- Eq. 15-17 escape
 
 
-def _gaps_by_hand(p_i, v_i, amax, vmax, dt, others_next, k=72):
-    """Predicted nearest gap for each of k headings, by Eq. 16-17 written out."""
+ONE_TICK = FcsParams(escape_horizon_s=0.1)
+"""The one-tick reading of Eq. 16 (horizon = dt), which the paper's text describes."""
+
+
+def _gaps_by_hand(p_i, v_i, amax, vmax, dt, others, steps=1, k=72):
+    """Closest predicted gap over ``steps`` ticks for each of k headings, Eq. 16-17 written out.
+
+    ``others``: (position, velocity) of each other vehicle, predicted at constant velocity.
+    """
     out = []
     for n in range(k):
         theta = 2.0 * math.pi * n / k
-        vx, vy = v_i[0] + amax * math.cos(theta) * dt, v_i[1] + amax * math.sin(theta) * dt
-        s = math.hypot(vx, vy)
-        if s > vmax:
-            vx, vy = vx * vmax / s, vy * vmax / s
-        px, py = p_i[0] + vx * dt, p_i[1] + vy * dt
-        out.append(min(math.hypot(px - ox, py - oy) for ox, oy in others_next))
+        (px, py), (vx, vy), closest = p_i, v_i, math.inf
+        for step in range(1, steps + 1):
+            vx, vy = vx + amax * math.cos(theta) * dt, vy + amax * math.sin(theta) * dt
+            s = math.hypot(vx, vy)
+            if s > vmax:
+                vx, vy = vx * vmax / s, vy * vmax / s
+            px, py = px + vx * dt, py + vy * dt
+            t = step * dt
+            closest = min(closest, *(math.hypot(px - (o[0] + ov[0] * t), py - (o[1] + ov[1] * t))
+                                     for o, ov in others))
+        out.append(closest)
     return np.array(out)
 
 
@@ -216,12 +228,12 @@ def test_escape_head_on_fires_and_picks_the_widest_heading() -> None:
     # 2 m < Re = 3, the escape fires.
     pos = [(0.0, 0.0), (3.0, 0.0)]
     vel = [(5.0, 0.0), (-5.0, 0.0)]
-    acc, esc = run(pos, vel, [0, 1], FcsParams(), amax=8.0, vmax=10.0, target=[(100, 0), (-100, 0)])
+    acc, esc = run(pos, vel, [0, 1], ONE_TICK, amax=8.0, vmax=10.0, target=[(100, 0), (-100, 0)])
     assert esc.tolist() == [True, True]
     # Candidates: P'(theta) = (0.5 + 0.08 cos theta, 0.08 sin theta) (5.8 m/s < Vmax, no
     # saturation); the gap to (2.5, 0) is largest for cos theta = -1, theta = 180 deg,
     # heading index 36: A = 8 * (cos pi, sin pi) = (-8, 0).
-    gaps = _gaps_by_hand(pos[0], vel[0], 8.0, 10.0, 0.1, [(2.5, 0.0)])
+    gaps = _gaps_by_hand(pos[0], vel[0], 8.0, 10.0, 0.1, [((3.0, 0.0), (-5.0, 0.0))])
     assert int(np.argmax(gaps)) == 36
     np.testing.assert_allclose(acc[0], [-8.0, 0.0], atol=1e-12)
     # Mirror image for vehicle 1: theta = 0, A = (8, 0).
@@ -236,11 +248,43 @@ def test_escape_tie_goes_to_smallest_theta() -> None:
     # of (+-2, 0) is farthest for cos theta = 0: theta = 90 deg (index 18) and 270 deg
     # (index 54) tie exactly; the smaller theta wins: A = 8 (cos 90, sin 90) = (0, 8).
     pos = [(0.0, 0.0), (2.0, 0.0), (-2.0, 0.0)]
-    acc, esc = run(pos, np.zeros((3, 2)), [0, 1, 2], FcsParams(), amax=8.0, vmax=10.0, rows=[0])
+    acc, esc = run(pos, np.zeros((3, 2)), [0, 1, 2], ONE_TICK, amax=8.0, vmax=10.0, rows=[0])
     assert esc[0]
-    gaps = _gaps_by_hand(pos[0], (0.0, 0.0), 8.0, 10.0, 0.1, [(2.0, 0.0), (-2.0, 0.0)])
+    gaps = _gaps_by_hand(pos[0], (0.0, 0.0), 8.0, 10.0, 0.1, [((2.0, 0.0), (0.0, 0.0)),
+                                                              ((-2.0, 0.0), (0.0, 0.0))])
     assert np.flatnonzero(gaps == gaps.max()).tolist() == [18, 54]
     np.testing.assert_allclose(acc[0], [0.0, 8.0], atol=1e-12)
+
+
+def test_escape_horizon_sees_a_head_on_approach_one_tick_misses() -> None:
+    # Guidance only (ws = 0: nothing else slows them). 12 m apart, closing at 5 + 5 m/s and
+    # accelerating at Amax 8 towards targets behind each other: one tick ahead each has
+    # flown 0.58 m, the gap is 10.84 m >= Re, no escape. Within 1 s (10 ticks) each flies
+    # 0.58 + 0.66 + ... + 1.0 m > 6 m, so the straight-on commands meet: both escape.
+    pos = [(0.0, 0.0), (12.0, 0.0)]
+    vel = [(5.0, 0.0), (-5.0, 0.0)]
+    tgt = [(100.0, 0.0), (-88.0, 0.0)]
+    _, esc = run(pos, vel, [0, 1], only("guidance", escape=True, escape_horizon_s=0.1),
+                 amax=8.0, vmax=10.0, target=tgt)
+    assert not esc.any()
+    acc, esc = run(pos, vel, [0, 1], only("guidance", escape=True), amax=8.0, vmax=10.0, target=tgt)
+    assert esc.tolist() == [True, True]
+    # The chosen heading is the first maximum of the closest gap over the 10 ticks,
+    # computed by hand: every candidate rolled out through Eq. 2-3, the other at constant V.
+    gaps = _gaps_by_hand(pos[0], vel[0], 8.0, 10.0, 0.1, [((12.0, 0.0), (-5.0, 0.0))], steps=10)
+    best = int(np.argmax(gaps))
+    assert gaps[best] > 3.0  # the escape can open the gap within the horizon
+    theta = 2.0 * math.pi * best / 72
+    np.testing.assert_allclose(acc[0], [8.0 * math.cos(theta), 8.0 * math.sin(theta)], atol=1e-12)
+
+
+def test_escape_horizon_of_one_tick_is_the_one_tick_reading() -> None:
+    # escape_horizon_s = dt predicts exactly one tick: the head-on case of the first test.
+    p = FcsParams(escape_horizon_s=0.1)
+    assert p.escape_steps == 1 and FcsParams().escape_steps == 10
+    pos, vel = [(0.0, 0.0), (3.0, 0.0)], [(5.0, 0.0), (-5.0, 0.0)]
+    acc, _ = run(pos, vel, [0, 1], p, amax=8.0, vmax=10.0, target=[(100, 0), (-100, 0)])
+    np.testing.assert_allclose(acc, [[-8.0, 0.0], [8.0, 0.0]], atol=1e-12)
 
 
 def test_escape_does_not_fire_when_the_predicted_gap_is_wide() -> None:
