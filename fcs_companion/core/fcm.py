@@ -259,7 +259,7 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
     if len(close.row) == 0:
         return accel, escaped
     steps = p.escape_steps
-    t = p.dt_s * np.arange(1, steps + 1)
+    t: FloatArray = p.dt_s * np.arange(1, steps + 1, dtype=np.float64)
     own = plant_rollout(pos[idx], vel[idx], accel, vmax[idx], p.dt_s, steps)  # (M, S, 2)
     # Cheap exact filter (triangle inequality): a pair can only come within Re if it is
     # closer now than Re plus how far the row flies and the other drifts over the
