@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Self
 
 import numpy as np
+import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from fcs_companion.errors import MissionError
@@ -215,6 +216,12 @@ class ExperimentDef(_Model):
         if "duration_s" in self.set or "sim.duration_s" in self.set:
             raise ValueError("give the run length as duration_s, not as an override")
         return self
+
+    def with_overrides(self, overrides: dict[str, Any]) -> ExperimentDef:
+        """This experiment with more overrides for every cell (they win over the definition's)."""
+        data = self.model_dump()
+        data["set"] = {**self.set, **overrides}
+        return ExperimentDef.model_validate(data)
 
     def quick_version(self) -> ExperimentDef:
         """The ``--quick`` experiment: the quick section applied over the full one."""
@@ -687,7 +694,7 @@ class ExperimentRun:
 
 def run_experiment(source: str | Path, out: str | Path, *, reps: int | None = None, workers: int = 1,
                    scheduler: str | None = None, quick: bool = False, command: str | None = None,
-                   progress: bool | None = None) -> ExperimentRun:
+                   progress: bool | None = None, overrides: dict[str, Any] | None = None) -> ExperimentRun:
     """Run (or resume) an experiment and write its table, results file and figures.
 
     Args:
@@ -697,6 +704,7 @@ def run_experiment(source: str | Path, out: str | Path, *, reps: int | None = No
         workers: local processes (1: serial in this process); ignored with ``scheduler``.
         scheduler: address of a Dask distributed scheduler to run the tasks on.
         quick: the definition's CI-sized version.
+        overrides: more mission fields by dotted path for every cell, over the definition's ``set``.
         command: the command line, written into the results and every figure.
         progress: force the progress bar on (True) or off (False); None: on a terminal only.
     """
@@ -706,6 +714,11 @@ def run_experiment(source: str | Path, out: str | Path, *, reps: int | None = No
     source = Path(source)
     out = Path(out)
     full = load_experiment(source)
+    if overrides:
+        try:
+            full = full.with_overrides(overrides)
+        except ValidationError as exc:
+            raise ExperimentError([f"--set: {e['msg']}" for e in exc.errors()]) from None
     defn = full.quick_version() if quick else full
     reps = defn.reps if reps is None else reps
     if reps < 1:
@@ -793,8 +806,11 @@ def _cmd_experiment(args: Any) -> int:
             parts.append(f"--reps {args.reps}")
         if args.quick:
             parts.append("--quick")
+        overrides = dict(args.set or [])
+        parts += [f"--set {k}={_yaml_scalar(v)}" for k, v in overrides.items()]
         result = run_experiment(source, out, reps=args.reps, workers=args.workers or _default_workers(),
-                                scheduler=args.scheduler, quick=args.quick, command=" ".join(parts))
+                                scheduler=args.scheduler, quick=args.quick, command=" ".join(parts),
+                                overrides=overrides)
     except MissionError as exc:
         for line in exc.problems:
             print(line, file=sys.stderr)
@@ -818,7 +834,26 @@ def register(sub: Any) -> None:
                    help="run on an existing Dask distributed cluster, e.g. tcp://10.0.0.5:8786")
     p.add_argument("--out", help="output directory (default: runs/experiments/NAME[-quick]); rerun to resume")
     p.add_argument("--quick", action="store_true", help="the CI-sized version: few sizes, 2 repetitions")
+    p.add_argument("--set", action="append", type=_override, metavar="FIELD=VALUE",
+                   help="override a mission field in every cell, by dotted path (repeatable), "
+                        "e.g. --set fcs.escape_horizon_s=0.1")
     p.set_defaults(func=_cmd_experiment)
+
+
+def _yaml_scalar(value: Any) -> str:
+    """``value`` as YAML on one line, as ``--set`` reads it back."""
+    return str(yaml.safe_dump(value, default_flow_style=True)).strip().removesuffix("...").strip()
+
+
+def _override(text: str) -> tuple[str, Any]:
+    """``FIELD=VALUE`` of ``--set``: the value read as YAML (numbers, true/false, null, lists)."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected FIELD=VALUE, got {text!r}")
+    try:
+        return key.strip(), yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise argparse.ArgumentTypeError(f"{key.strip()}: {value!r} is not a YAML value") from None
 
 
 def main(argv: Iterable[str] | None = None) -> int:
