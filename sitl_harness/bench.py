@@ -7,6 +7,10 @@ with a plain per-vehicle loop over the same core function (one
 ``compute_accelerations(rows=[i])`` call per vehicle), for a few ticks, so the
 speed-up is a ratio measured on the same machine in the same run.
 
+Every case runs at each escape horizon asked for (default: the FCM's 1 s and
+the one-tick reading, 0.1 s), so the cost of looking further ahead is a ratio
+of the same run too.
+
 Figures: vehicle-steps per second, real-time factor (simulated seconds per
 wall second at the mission rate) and peak resident memory.
 """
@@ -34,9 +38,11 @@ __all__ = ["lanes_mission", "register", "run_case"]
 LANE_SPACING_M = 500.0
 
 
-def lanes_mission(formations: int, per_formation: int = 100, length_m: float = 1000.0) -> Mission:
+def lanes_mission(formations: int, per_formation: int = 100, length_m: float = 1000.0,
+                  escape_horizon_s: float = 1.0) -> Mission:
     """``formations`` formations of ``per_formation`` vehicles on parallel lanes 500 m apart."""
     return Mission.model_validate({
+        "fcs": {"escape_horizon_s": escape_horizon_s},
         "name": f"lanes-{formations}x{per_formation}",
         "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
         "guide_paths": [{"name": f"lane{k}", "points_ne_m": [[0, LANE_SPACING_M * k],
@@ -70,10 +76,11 @@ def _time_ticks(engine: BatchEngine, ticks: int) -> float:
     return time.perf_counter() - t0
 
 
-def run_case(n: int, sim_s: float, loop_ticks: int, metrics: bool) -> dict[str, Any]:
+def run_case(n: int, sim_s: float, loop_ticks: int, metrics: bool,
+             escape_horizon_s: float = 1.0) -> dict[str, Any]:
     """Measure one size in this process (call it in a fresh process for peak memory)."""
     formations = max(1, n // 100)
-    mission = lanes_mission(formations, n // formations)
+    mission = lanes_mission(formations, n // formations, escape_horizon_s=escape_horizon_s)
     resolved = resolve(mission)
     engine = BatchEngine(resolved, metrics=metrics)
     dt = engine.dt
@@ -84,7 +91,8 @@ def run_case(n: int, sim_s: float, loop_ticks: int, metrics: bool) -> dict[str, 
     out: dict[str, Any] = {
         "n": n, "formations": formations, "ticks": ticks, "sim_s": ticks * dt, "wall_s": wall,
         "vehicle_steps_per_s": n * ticks / wall, "real_time_factor": ticks * dt / wall,
-        "peak_rss_mb": peak_mb, "metrics": metrics,
+        "peak_rss_mb": peak_mb, "metrics": metrics, "escape_horizon_s": escape_horizon_s,
+        "escapes": engine.acc.escapes if engine.acc is not None else None,
     }
     if loop_ticks > 0:
         base = _PerVehicleLoop(resolved, metrics=metrics)
@@ -119,27 +127,32 @@ def swarm_case(n: int, sim_s: float, personality: str = "ardupilot") -> dict[str
 
 
 def _print_table(rows: list[dict[str, Any]]) -> None:
-    print(f"{'N':>7} {'ticks':>6} {'veh-steps/s':>12} {'RTF':>8} {'peak MB':>8} "
+    print(f"{'N':>7} {'H s':>5} {'ticks':>6} {'veh-steps/s':>12} {'RTF':>8} {'peak MB':>8} "
           f"{'loop veh-steps/s':>17} {'loop RTF':>9} {'speed-up':>9}")
     for r in rows:
         loop = (f"{r['loop_vehicle_steps_per_s']:>17.0f} {r['loop_real_time_factor']:>9.3f} "
                 f"{r['speedup']:>8.1f}x") if "speedup" in r else f"{'-':>17} {'-':>9} {'-':>9}"
-        print(f"{r['n']:>7} {r['ticks']:>6} {r['vehicle_steps_per_s']:>12.0f} {r['real_time_factor']:>8.2f} "
+        print(f"{r['n']:>7} {r['escape_horizon_s']:>5g} {r['ticks']:>6} {r['vehicle_steps_per_s']:>12.0f} "
+              f"{r['real_time_factor']:>8.2f} "
               f"{r['peak_rss_mb']:>8.0f} {loop}")
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     sizes = [int(s) for s in args.sizes.split(",")]
+    horizons = [float(h) for h in args.escape_horizons.split(",")]
     rows = []
     for n in sizes:
-        loop_ticks = args.loop_ticks if n <= args.loop_max_n else 0
-        sim_s = args.duration if n < 10000 else min(args.duration, 10.0)
-        print(f"running N={n}: {sim_s:.0f} simulated s, per-vehicle loop {loop_ticks} ticks ...",
-              file=sys.stderr, flush=True)
-        cmd = [sys.executable, "-m", "sitl_harness.bench", "--case", str(n), "--duration", str(sim_s),
-               "--loop-ticks", str(loop_ticks)] + (["--no-metrics"] if args.no_metrics else [])
-        proc = subprocess.run(cmd, check=True, capture_output=True, text=True)
-        rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+        for k, horizon in enumerate(horizons):
+            # The per-vehicle baseline only once per size: it does not compare horizons.
+            loop_ticks = args.loop_ticks if n <= args.loop_max_n and k == 0 else 0
+            sim_s = args.duration if n < 10000 else min(args.duration, 10.0)
+            print(f"running N={n}, escape horizon {horizon:g} s: {sim_s:.0f} simulated s, "
+                  f"per-vehicle loop {loop_ticks} ticks ...", file=sys.stderr, flush=True)
+            cmd = [sys.executable, "-m", "sitl_harness.bench", "--case", str(n), "--duration", str(sim_s),
+                   "--loop-ticks", str(loop_ticks), "--escape-horizons", str(horizon)]
+            cmd += ["--no-metrics"] if args.no_metrics else []
+            proc = subprocess.run(cmd, check=True, capture_output=True, text=True)
+            rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
     _print_table(rows)
     swarm_rows = []
     for n in [int(x) for x in args.swarm_sizes.split(",") if x]:
@@ -168,6 +181,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loop-ticks", type=int, default=20, help="ticks of the per-vehicle-loop baseline")
     p.add_argument("--loop-max-n", type=int, default=1000, help="largest N that also runs the baseline")
     p.add_argument("--no-metrics", action="store_true", help="time the engine without the metrics")
+    p.add_argument("--escape-horizons", default="1.0,0.1",
+                   help="escape horizons to time each size at [s], comma-separated (0.1 = one tick)")
     p.add_argument("--swarm-sizes", default="", help="also time the lock-step MAVLink swarm, e.g. 10,25,50")
     p.add_argument("--swarm-duration", type=float, default=20.0, help="simulated seconds per swarm case")
     p.add_argument("--json", help="write the figures here")
@@ -187,4 +202,5 @@ if __name__ == "__main__":  # one case in a fresh process (used by `fcs-sitl ben
     _add_arguments(parser)
     a = parser.parse_args()
     keep_freed_memory()  # as every fcs-sitl command does
-    print(json.dumps(run_case(a.case, a.duration, a.loop_ticks, not a.no_metrics)))
+    print(json.dumps(run_case(a.case, a.duration, a.loop_ticks, not a.no_metrics,
+                              float(a.escape_horizons))))

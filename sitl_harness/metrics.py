@@ -379,6 +379,11 @@ class MetricsAccumulator:
         self._in_collision = 0
         self._series: dict[str, list[float]] = {k: [] for k in SERIES_KEYS}
 
+    @property
+    def escapes(self) -> int:
+        """Escape events counted so far."""
+        return self._escapes
+
     def add_tick(
         self,
         t_s: float,
