@@ -32,6 +32,7 @@ _FCS_FIELDS = {
     "FCS_RC": "cohesion_radius_m",
     "FCS_RTP": "trigger_radius_m",
     "FCS_RE": "escape_radius_m",
+    "FCS_EH": "escape_horizon_s",
     "FCS_WS": "w_separation",
     "FCS_WG": "w_guidance",
     "FCS_WA": "w_alignment",

@@ -260,6 +260,7 @@ class ParamsPatch(_Model):
     cohesion_radius_m: Positive | None = Field(None, description="New value [m]; see fcs")
     trigger_radius_m: Positive | None = Field(None, description="New value [m]; see fcs")
     escape_radius_m: Positive | None = Field(None, description="New value [m]; see fcs")
+    escape_horizon_s: Positive | None = Field(None, description="New value [s]; see fcs")
     w_separation: NonNegative | None = Field(None, description="New weight; see fcs")
     w_guidance: NonNegative | None = Field(None, description="New weight; see fcs")
     w_alignment: NonNegative | None = Field(None, description="New weight; see fcs")

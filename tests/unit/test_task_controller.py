@@ -43,10 +43,10 @@ def _set(name, value, sysid=7, comp=191):
 
 
 def test_names_and_list():
-    assert len(PARAM_NAMES) == 14 and all(len(n) <= 16 for n in PARAM_NAMES)
+    assert len(PARAM_NAMES) == 15 and all(len(n) <= 16 for n in PARAM_NAMES)
     out = _tc().handle(_msg("param_request_list", 7, 191))
     assert [m.param_id for m in out] == list(PARAM_NAMES)
-    assert [m.param_index for m in out] == list(range(14)) and {m.param_count for m in out} == {14}
+    assert [m.param_index for m in out] == list(range(15)) and {m.param_count for m in out} == {15}
     assert out[0].param_value == 50.0 and out[0].param_type == mavlink.MAV_PARAM_TYPE_REAL32
     assert _tc().handle(_msg("param_request_list", 7, 0))  # "all components" is answered too
 
@@ -55,7 +55,7 @@ def test_read_by_name_and_index():
     tc = _tc()
     (m,) = tc.handle(_msg("param_request_read", 7, 191, b"FCS_VMAX", -1))
     assert m.param_value == 8.0 and m.param_index == PARAM_NAMES.index("FCS_VMAX")
-    (m,) = tc.handle(_msg("param_request_read", 7, 191, b"", 12))
+    (m,) = tc.handle(_msg("param_request_read", 7, 191, b"", 13))
     assert m.param_id == "FCS_PATH"
     assert tc.handle(_msg("param_request_read", 7, 191, b"NOPE", -1)) == []
     assert tc.handle(_msg("param_request_read", 7, 191, b"", 99)) == []
@@ -88,6 +88,7 @@ def test_set_accepts_and_echoes_new_value():
     ("FCS_RA", 10.0), ("FCS_RE", 0.0), ("FCS_WS", -0.5), ("FCS_RC", math.nan), ("FCS_RTP", math.inf),
     ("FCS_VMAX", 0.0), ("FCS_AMAX", 1000.0), ("FCS_FORM", 2.0), ("FCS_FORM", 0.5), ("FCS_PATH", -1.0),
     ("FCS_PATH", 3.0), ("FCS_ENGAGE", 2.0),
+    ("FCS_EH", 0.0), ("FCS_EH", 0.05), ("FCS_EH", 10.5),  # 1 to 100 control periods of 0.1 s
 ])
 def test_bad_value_refused_with_old_value_echoed(name, value):
     changes: list = []
@@ -96,6 +97,17 @@ def test_bad_value_refused_with_old_value_echoed(name, value):
     (m,) = tc.handle(_set(name, value))
     assert m.param_id == name and m.param_value == pytest.approx(old)
     assert tc.value(name) == old and changes == [] and tc.refused == 1
+
+
+def test_escape_horizon_is_set_in_flight():
+    changes: list = []
+    tc = _tc(changes)
+    assert tc.value("FCS_EH") == 1.0
+    (m,) = tc.handle(_set("FCS_EH", 2.0))
+    assert m.param_id == "FCS_EH" and m.param_value == 2.0
+    assert tc.state.params.escape_horizon_s == 2.0 and tc.state.params.escape_steps == 20
+    (m,) = tc.handle(_set("FCS_EH", 0.1))  # the one-tick reading
+    assert tc.state.params.escape_steps == 1 and [c[2][0][0] for c in changes] == ["FCS_EH", "FCS_EH"]
 
 
 def test_all_weights_zero_refused():
