@@ -249,6 +249,10 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
             close: NeighbourPairs, accel: FloatArray, p: FcsParams) -> tuple[FloatArray, BoolArray]:
     """The escape system (Eq. 15-17): replace commands that lead into a near miss.
 
+    The replacement is the candidate heading with the widest closest predicted
+    gap, plus up to ``escape_right_preference * Re`` for headings to the right
+    of the own velocity.
+
     Over the horizon H = ``p.escape_steps`` ticks, the own vehicle is predicted
     by the plant model under its constant command and the others by constant
     velocity; a row escapes when its closest predicted approach at any of those
@@ -291,6 +295,14 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
     esc_pairs = NeighbourPairs(slot[close.row[sel]], close.other[sel], e_n)
     diff = cand_p[esc_pairs.row] - _drifted(pos, vel, esc_pairs.other, t)[:, None]  # (Pe, K, S, 2)
     worst_gap = _row_min(esc_pairs, np.hypot(diff[..., 0], diff[..., 1]).min(axis=2))  # (E, K)
+    if p.escape_right_preference > 0.0:
+        # Two vehicles that see each other alike (head-on, equal speeds) would pick the same
+        # heading, stay on a collision course and dance; preferring the right of the own
+        # velocity, as pilots and sailors do, makes them pass on opposite sides.
+        speed = np.hypot(vel[ve, 0], vel[ve, 1])
+        right = np.divide(np.stack([-vel[ve, 1], vel[ve, 0]], axis=1), speed[:, None],
+                          out=np.zeros((e_n, 2)), where=speed[:, None] > 0)
+        worst_gap = worst_gap + p.escape_right_preference * p.escape_radius_m * (right @ heading.T)
     best = np.argmax(worst_gap, axis=1)  # first maximum: ties go to the smallest theta
     accel = accel.copy()
     accel[rows_e] = cand_a[np.arange(e_n), best]

@@ -49,6 +49,9 @@ class FcsParams:
     escape_horizon_s: float = 1.0
     """H: how far ahead the escape system predicts, whole control periods (rounded);
     ``dt_s`` is the one-tick reading of Eq. 16."""
+    escape_right_preference: float = 0.1
+    """How much the escape search prefers headings right of the own velocity, in units of Re
+    (a heading straight to the right scores this much wider); 0 is the paper's pure maximin."""
     escape_headings: int = 72
     """K: number of evenly spaced candidate headings of the escape search (Eq. 17)."""
     linear_separation: bool = True
@@ -73,6 +76,8 @@ class FcsParams:
                      "trigger_radius_m", "escape_radius_m", "dt_s"):
             if getattr(self, name) <= 0:
                 raise ParameterError(name, getattr(self, name), "a number > 0")
+        if not 0.0 <= self.escape_right_preference <= 1.0:
+            raise ParameterError("escape_right_preference", self.escape_right_preference, "a number in 0..1")
         for name in ("w_separation", "w_guidance", "w_alignment", "w_cohesion"):
             if getattr(self, name) < 0:
                 raise ParameterError(name, getattr(self, name), "a number >= 0")

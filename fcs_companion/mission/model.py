@@ -242,6 +242,10 @@ class FcsSection(_Model):
     escape_horizon_s: Positive = Field(
         1.0, description="H: how far ahead the escape system predicts [s], whole control periods "
                          "(1 to 100 of them); one period (1 / rate_hz) is the one-tick reading")
+    escape_right_preference: float = Field(
+        0.1, ge=0, le=1, allow_inf_nan=False,
+        description="Preference of the escape search for headings right of the own velocity, in units "
+                    "of Re; it makes vehicles meeting head-on pass on opposite sides. 0: pure maximin")
     escape_headings: int = Field(72, ge=4, le=3600, description="K: candidate headings of the escape search")
     linear_separation: bool = Field(True, description="false: ablation without linear separation (a_i = 1)")
     escape: bool = Field(True, description="false: ablation without the escape system")

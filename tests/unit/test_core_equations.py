@@ -195,16 +195,19 @@ def test_combination_weights_normalisation_and_own_amax() -> None:
 # --------------------------------------------------------------------------- Eq. 15-17 escape
 
 
-ONE_TICK = FcsParams(escape_horizon_s=0.1)
-"""The one-tick reading of Eq. 16 (horizon = dt), which the paper's text describes."""
+ONE_TICK = FcsParams(escape_horizon_s=0.1, escape_right_preference=0.0)
+"""The paper's literal reading of Eq. 16-17: one tick ahead (horizon = dt), pure maximin."""
 
 
-def _gaps_by_hand(p_i, v_i, amax, vmax, dt, others, steps=1, k=72):
+def _gaps_by_hand(p_i, v_i, amax, vmax, dt, others, steps=1, k=72, right=0.0):
     """Closest predicted gap over ``steps`` ticks for each of k headings, Eq. 16-17 written out.
 
     ``others``: (position, velocity) of each other vehicle, predicted at constant velocity.
+    ``right``: the right-hand preference [m] added for a heading straight right of ``v_i``.
     """
     out = []
+    speed = math.hypot(*v_i)
+    rn, re_ = (-v_i[1] / speed, v_i[0] / speed) if speed > 0 else (0.0, 0.0)  # 90 deg clockwise
     for n in range(k):
         theta = 2.0 * math.pi * n / k
         (px, py), (vx, vy), closest = p_i, v_i, math.inf
@@ -217,7 +220,7 @@ def _gaps_by_hand(p_i, v_i, amax, vmax, dt, others, steps=1, k=72):
             t = step * dt
             closest = min(closest, *(math.hypot(px - (o[0] + ov[0] * t), py - (o[1] + ov[1] * t))
                                      for o, ov in others))
-        out.append(closest)
+        out.append(closest + right * (rn * math.cos(theta) + re_ * math.sin(theta)))
     return np.array(out)
 
 
@@ -269,18 +272,22 @@ def test_escape_horizon_sees_a_head_on_approach_one_tick_misses() -> None:
     assert not esc.any()
     acc, esc = run(pos, vel, [0, 1], only("guidance", escape=True), amax=8.0, vmax=10.0, target=tgt)
     assert esc.tolist() == [True, True]
-    # The chosen heading is the first maximum of the closest gap over the 10 ticks,
+    # The chosen heading is the first maximum of the closest gap over the 10 ticks plus the
+    # right-hand preference (0.1 Re = 0.3 m for a heading due east, right of northbound),
     # computed by hand: every candidate rolled out through Eq. 2-3, the other at constant V.
-    gaps = _gaps_by_hand(pos[0], vel[0], 8.0, 10.0, 0.1, [((12.0, 0.0), (-5.0, 0.0))], steps=10)
-    best = int(np.argmax(gaps))
+    other = [((12.0, 0.0), (-5.0, 0.0))]
+    gaps = _gaps_by_hand(pos[0], vel[0], 8.0, 10.0, 0.1, other, steps=10)
+    scores = _gaps_by_hand(pos[0], vel[0], 8.0, 10.0, 0.1, other, steps=10, right=0.3)
+    best = int(np.argmax(scores))
     assert gaps[best] > 3.0  # the escape can open the gap within the horizon
+    assert math.sin(2.0 * math.pi * best / 72) > 0.0  # it passes on its right (east)
     theta = 2.0 * math.pi * best / 72
     np.testing.assert_allclose(acc[0], [8.0 * math.cos(theta), 8.0 * math.sin(theta)], atol=1e-12)
 
 
 def test_escape_horizon_of_one_tick_is_the_one_tick_reading() -> None:
     # escape_horizon_s = dt predicts exactly one tick: the head-on case of the first test.
-    p = FcsParams(escape_horizon_s=0.1)
+    p = FcsParams(escape_horizon_s=0.1, escape_right_preference=0.0)
     assert p.escape_steps == 1 and FcsParams().escape_steps == 10
     pos, vel = [(0.0, 0.0), (3.0, 0.0)], [(5.0, 0.0), (-5.0, 0.0)]
     acc, _ = run(pos, vel, [0, 1], p, amax=8.0, vmax=10.0, target=[(100, 0), (-100, 0)])

@@ -1,0 +1,107 @@
+"""The escape system's guarantees, as properties over whole encounters.
+
+Vehicles fly the full FCM (Eq. 4-17) through the plant (Eq. 2-3), each guided
+at a target far beyond the meeting point, so without the escape system they
+would pass through each other. The envelopes are the ones docs/algorithm.md
+states: for a horizon of S = H / dt ticks,
+
+- two vehicles: (Amax_i + Amax_j) * H * (H + dt) / 2 >= 1.25 * (R_i + R_j),
+  starting farther apart than Re + H * (Vmax_i + Vmax_j), at any crossing
+  angle and closing speed up to Vmax_i + Vmax_j;
+- n <= 12 vehicles converging on one point: Amax >= Vmax / (2 H) each.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from fcs_companion.core import FcsParams, compute_accelerations, plant_step
+
+P = FcsParams()
+H = P.escape_horizon_s
+RADIUS_M = 1.0  # every vehicle's disc: contact below 2 m
+CONTACT_M = 2.0 * RADIUS_M
+
+
+def _fly(pos, vel, vmax, amax, target, seconds, params=P) -> tuple[float, float]:
+    """(closest approach of any two vehicles [m], largest commanded |A| / Amax) over the flight."""
+    pos, vel = np.array(pos, float), np.array(vel, float)
+    vmax, amax, target = np.asarray(vmax, float), np.asarray(amax, float), np.asarray(target, float)
+    n = len(pos)
+    closest, worst_a = math.inf, 0.0
+    for _ in range(int(seconds / params.dt_s)):
+        acc, _ = compute_accelerations(pos, vel, np.arange(n), vmax, amax, target, params)
+        worst_a = max(worst_a, float((np.hypot(acc[:, 0], acc[:, 1]) / amax).max()))
+        pos, vel = plant_step(pos, vel, acc, vmax, params.dt_s)
+        assert (np.hypot(vel[:, 0], vel[:, 1]) <= vmax * (1 + 1e-12)).all()
+        gap = pos[:, None, :] - pos[None, :, :]
+        d = np.hypot(gap[..., 0], gap[..., 1])
+        d[np.arange(n), np.arange(n)] = np.inf
+        closest = min(closest, float(d.min()))
+    return closest, worst_a
+
+
+def _pair(angle_deg, speeds, vmax, amax, extra_m, params=P) -> tuple[float, float]:
+    """Two vehicles on a collision course: both reach the origin at the same moment."""
+    phi = math.radians(angle_deg)
+    heading = np.array([[1.0, 0.0], [math.cos(phi), math.sin(phi)]])
+    vel = heading * np.asarray(speeds)[:, None]
+    closing = float(np.hypot(*(vel[0] - vel[1])))
+    start_m = params.escape_radius_m + H * sum(vmax) + extra_m
+    tau = start_m / closing
+    return _fly(-vel * tau, vel, vmax, amax, heading * 5000.0, tau + 5.0, params)
+
+
+def _in_pair_envelope(amax: tuple[float, float]) -> bool:
+    return sum(amax) * H * (H + P.dt_s) / 2.0 >= 1.25 * CONTACT_M
+
+
+limits = st.tuples(st.floats(1.0, 15.0), st.floats(1.0, 15.0))
+accels = st.tuples(st.floats(0.5, 10.0), st.floats(0.5, 10.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(angle=st.floats(0.0, 180.0), frac=st.tuples(st.floats(0.0, 1.0), st.floats(0.0, 1.0)),
+       vmax=limits, amax=accels, extra=st.floats(0.0, 30.0), alike=st.booleans())
+def test_two_vehicles_on_a_collision_course_never_touch(angle, frac, vmax, amax, extra, alike) -> None:
+    if alike:  # the symmetric encounters in which both see the same picture
+        frac, vmax, amax = (frac[0], frac[0]), (vmax[0], vmax[0]), (amax[0], amax[0])
+    speeds = (frac[0] * vmax[0], frac[1] * vmax[1])
+    vel_gap = math.hypot(speeds[0] - speeds[1] * math.cos(math.radians(angle)),
+                         speeds[1] * math.sin(math.radians(angle)))
+    if vel_gap < 0.5 or not _in_pair_envelope(amax):
+        return  # no collision course (same velocity), or outside the stated envelope
+    closest, worst_a = _pair(angle, speeds, vmax, amax, extra)
+    assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
+    assert worst_a <= 1.0 + 1e-12  # an escape never asks for more than Amax
+
+
+@pytest.mark.parametrize("angle", [90.0, 150.0, 180.0])
+def test_the_right_hand_preference_ends_the_symmetric_dance(angle: float) -> None:
+    # Two alike vehicles meeting head-on see mirror images of one picture. With a pure
+    # maximin both pick the same heading every tick and stay on a collision course;
+    # preferring the right makes them pass on opposite sides.
+    args = (angle, (8.0, 8.0), (8.0, 8.0), (2.0, 2.0), 1.0)
+    paper = FcsParams(escape_right_preference=0.0)
+    assert _pair(*args, params=paper)[0] < CONTACT_M
+    assert _pair(*args)[0] > CONTACT_M
+
+
+@settings(max_examples=25, deadline=None)
+@given(n=st.integers(3, 12), vmax=st.floats(1.0, 10.0), frac=st.floats(0.3, 1.0),
+       extra_amax=st.floats(0.0, 5.0), turn=st.floats(0.0, 2.0 * math.pi), jitter=st.floats(0.0, 0.3))
+def test_vehicles_converging_on_one_point_never_touch(n, vmax, frac, extra_amax, turn, jitter) -> None:
+    angle = turn + 2.0 * math.pi * np.arange(n) / n + jitter * np.sin(np.arange(n))
+    inward = -np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    start_m = P.escape_radius_m + 2.0 * H * vmax + 10.0
+    speed = frac * vmax
+    amax = vmax / (2.0 * H) + extra_amax
+    closest, worst_a = _fly(-inward * start_m, inward * speed, np.full(n, vmax), np.full(n, amax),
+                            inward * 5000.0, start_m / speed + 10.0)
+    assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
+    assert worst_a <= 1.0 + 1e-12
