@@ -111,10 +111,10 @@ def swarm_case(n: int, sim_s: float, personality: str = "ardupilot") -> dict[str
     from pathlib import Path
 
     from fcs_companion.mission import load_mission, with_count
+    from fcs_companion.shipped import shipped_dir
     from sitl_harness.swarm import SwarmOptions, run_swarm
 
-    mission = with_count(load_mission(Path(__file__).resolve().parents[1] / "mission_files" /
-                                      "exp1_straight.yaml"), n)
+    mission = with_count(load_mission(shipped_dir() / "exp1_straight.yaml"), n)
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         res = run_swarm(mission, Path(tmp), duration_s=sim_s, options=SwarmOptions(personality=personality),

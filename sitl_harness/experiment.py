@@ -1,6 +1,6 @@
 """``fcs-sitl experiment``: the paper's experiments as sweeps of batch runs, resumable and parallel.
 
-An *experiment definition* (``mission_files/experiments/<name>.yaml``, validated
+An *experiment definition* (``experiments/<name>.yaml`` among the shipped mission files, validated
 by :class:`ExperimentDef`) names mission files and the axes to sweep over them:
 ``n`` (vehicles per formation) and any mission field by dotted path
 (``sim.disturbance``, ``fcs.escape``, ``guide_paths.0.points_ne_m``). The cells
@@ -58,6 +58,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from fcs_companion.errors import MissionError
 from fcs_companion.mission import Mission, load_mission, with_count
 from fcs_companion.mission.loader import compose_yaml, format_problem, line_of
+from fcs_companion.shipped import experiments_dir
 from sitl_harness.batch import json_safe, run_batch, versions
 from sitl_harness.metrics import SERIES_KEYS
 
@@ -83,8 +84,8 @@ __all__ = [
     "with_formation_size",
 ]
 
-EXPERIMENTS_DIR = Path(__file__).resolve().parent.parent / "mission_files" / "experiments"
-"""Where ``fcs-sitl experiment NAME`` finds ``NAME.yaml``."""
+EXPERIMENTS_DIR = experiments_dir()
+"""Where ``fcs-sitl experiment NAME`` finds ``NAME.yaml``: the shipped definitions (package data)."""
 
 SETTLE_WINDOW_S = 10.0
 """Rolling window of the settling criterion [s]."""
@@ -162,7 +163,7 @@ class QuickSection(_Model):
 
 
 class ExperimentDef(_Model):
-    """An experiment definition file (``mission_files/experiments/*.yaml``)."""
+    """An experiment definition file (the shipped ones: ``experiments/*.yaml``)."""
 
     version: Literal[1] = Field(1, description="Format version")
     name: Name = Field(description="Experiment name (exp1 ... exp5, ablation)")

@@ -5,6 +5,7 @@
     fcs-mission plot FILE -o map.png      north-up map of paths, spawn discs, events
     fcs-mission schema [-o FILE]          the JSON Schema generated from the model
     fcs-mission export-plan FILE --path NAME -o F.plan   a guide path as a QGroundControl plan
+    fcs-mission examples [--out DIR [--force]]   list the shipped missions, or copy them into DIR
 
 The command functions (:func:`validate_files`, :func:`describe`, :func:`plot_map`,
 :func:`schema_text`, :func:`export_plan`) are what the tests call; :func:`main` only parses arguments
@@ -25,8 +26,10 @@ from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mission.loader import load_mission
 from fcs_companion.mission.model import Formation, Limit, Mission, MissionEvent, _id_ranges
 from fcs_companion.mission.resolve import ResolvedMission, build_path, resolve, with_count
+from fcs_companion.shipped import copy_shipped, shipped_dir, shipped_files
 
-__all__ = ["FIRMWARE_TYPES", "describe", "export_plan", "main", "plot_map", "schema_text", "validate_files"]
+__all__ = ["FIRMWARE_TYPES", "describe", "examples", "export_plan", "main", "plot_map", "schema_text",
+           "validate_files"]
 
 FIRMWARE_TYPES = {"px4": 12, "ardupilot": 3}
 """MAV_AUTOPILOT of a plan file's ``firmwareType``: PX4 12, ArduPilot (ArduPilotMega) 3."""
@@ -417,6 +420,18 @@ def schema_text() -> str:
     return json.dumps(Mission.model_json_schema(), indent=2, ensure_ascii=False) + "\n"
 
 
+def examples(out: str | None, force: bool = False) -> str:
+    """``fcs-mission examples``: the shipped files (``out`` None), or copy them into ``out``."""
+    if out is None:
+        names = "".join(f"  {f.as_posix()}\n" for f in shipped_files())
+        return (f"shipped mission files, experiment definitions and schema ({shipped_dir()}):\n{names}"
+                f"copy them out for editing: fcs-mission examples --out DIR\n")
+    written = copy_shipped(out, overwrite=force)
+    return (f"{out}: copied {_plural(len(written), 'file')}\n"
+            f"  fly one:                  fcs-sitl batch {Path(out) / 'example.yaml'}\n"
+            f"  run an edited experiment: fcs-sitl experiment {Path(out) / 'experiments' / 'exp1.yaml'}\n")
+
+
 def _load(path: str, n: int | None) -> Mission:
     mission = load_mission(path)
     return mission if n is None else with_count(mission, n)
@@ -444,6 +459,13 @@ def _parser() -> argparse.ArgumentParser:
                    help="waypoint altitude above home [m] (default: the altitude of a formation flying it)")
     s = sub.add_parser("schema", help="print or write the JSON Schema of mission files")
     s.add_argument("-o", "--output", metavar="FILE", help="write to FILE instead of stdout")
+    x = sub.add_parser("examples", help="list the shipped missions and experiment definitions, or copy them",
+                       description="The example and experiment missions, the experiment definitions and "
+                                   "the mission JSON Schema installed with the package. Without --out: "
+                                   "list them. With --out DIR: copy them into DIR, keeping the layout "
+                                   "(DIR/experiments/), so the copies can be edited and flown.")
+    x.add_argument("--out", metavar="DIR", help="copy the shipped files into DIR (created if missing)")
+    x.add_argument("--force", action="store_true", help="overwrite files that already exist in DIR")
     return p
 
 
@@ -468,6 +490,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             items = plan["mission"]["items"]
             print(f"{args.output}: written ({_plural(len(items), 'waypoint')} of guide path {args.path!r} "
                   f"at {items[0]['Altitude']:g} m, firmware {args.firmware})")
+        elif args.command == "examples":
+            sys.stdout.write(examples(args.out, args.force))
         elif args.command == "schema":
             if args.output:
                 Path(args.output).write_text(schema_text(), encoding="utf-8")
