@@ -13,7 +13,9 @@ parameter protocol) with a PX4 or ArduPilot Copter personality
 socket on 127.0.0.1, like PX4's multi-vehicle SITL: vehicle ``k`` (0-based)
 has sysid ``k + 1`` by default and talks to ``127.0.0.1:base_port + k`` (the
 offboard API port, where a companion or MAVSDK listens with ``udpin``) and to
-``127.0.0.1:gcs_port`` (the ground station). It can run on the wall clock
+``127.0.0.1:gcs_port`` (the ground station). Like ArduPilot's SITL, a vehicle can
+also serve its serial0 on TCP ``serial0_port + 10·k`` (a companion connects with
+``tcp:``); :data:`PORT_SCHEMES` holds both autopilots' conventions. It can run on the wall clock
 (:meth:`VehicleHost.run`, :meth:`VehicleHost.run_async`) or be stepped from
 outside in lock-step (:meth:`VehicleHost.pump` then :meth:`VehicleHost.step`).
 
@@ -60,11 +62,14 @@ from sitl_harness.personalities import (
 )
 
 __all__ = [
+    "PORT_SCHEMES",
+    "SERIAL0_STEP",
     "Clock",
     "EmulatedVehicle",
     "Endpoint",
     "LandedState",
     "ManualClock",
+    "PortScheme",
     "SpawnState",
     "VehicleConfig",
     "VehicleHost",
@@ -394,15 +399,25 @@ class EmulatedVehicle:
         self.stats.datagrams += 1
         # A fresh parser per datagram: UDP keeps packets whole, so a truncated
         # tail is garbage and must not glue onto the next datagram.
-        parser = mavlink2.MAVLink(None)
-        parser.robust_parsing = True
+        parser = _new_parser()
+        if self._handle_bytes(parser, data) and parser.buf_len() > 0:
+            self.stats.bad_packets += 1
+
+    def handle_stream(self, parser: mavlink2.MAVLink, data: bytes) -> None:
+        """Act on bytes read from a stream link (TCP serial0) with that link's own parser, which
+        keeps a packet split across reads until the rest arrives."""
+        if not self._handle_bytes(parser, data):
+            parser.buf = bytearray()  # start afresh after what broke the parser
+            parser.buf_index = 0
+            parser.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+    def _handle_bytes(self, parser: mavlink2.MAVLink, data: bytes) -> bool:
+        """Parse and act on ``data``; False if the parser gave up on it (counted)."""
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception:  # pymavlink raises more than MAVError on hostile input
             self.stats.bad_packets += 1
-            return
-        if parser.buf_len() > 0:
-            self.stats.bad_packets += 1
+            return False
         for msg in msgs:
             if isinstance(msg, mavlink2.MAVLink_bad_data):
                 self.stats.bad_packets += 1
@@ -412,6 +427,7 @@ class EmulatedVehicle:
             except Exception:  # a message that decodes but breaks a handler must not kill the host
                 self.stats.bad_packets += 1
                 self._log.exception("error handling %s", msg.get_type())
+        return True
 
     def handle_message(self, msg: mavlink2.MAVLink_message) -> None:
         """Act on one decoded message."""
@@ -928,6 +944,12 @@ class EmulatedVehicle:
     }
 
 
+def _new_parser() -> mavlink2.MAVLink:
+    parser = mavlink2.MAVLink(None)
+    parser.robust_parsing = True
+    return parser
+
+
 def _param_name(param_id: str | bytes) -> str:
     if isinstance(param_id, bytes):
         param_id = param_id.decode("ascii", errors="replace")
@@ -938,20 +960,158 @@ def _param_name(param_id: str | bytes) -> str:
 
 
 @dataclass(frozen=True, slots=True)
+class PortScheme:
+    """The ports of hosted vehicle k (0-based), after one autopilot's SITL conventions.
+
+    Attributes:
+        api: UDP offboard API port of vehicle 0; vehicle k sends to ``api + k`` (a companion listens
+            there with ``udpin``), or None for no such output.
+        gcs: UDP ground-station port of vehicle 0, or None.
+        gcs_step: vehicle k sends to ``gcs + gcs_step * k`` (0: all send to one ground station).
+        serial0: TCP port of vehicle 0's serial0 server; vehicle k listens on
+            ``serial0 + SERIAL0_STEP * k`` (a companion connects with ``tcp:``), or None.
+    """
+
+    api: int | None
+    gcs: int | None
+    gcs_step: int
+    serial0: int | None
+
+
+SERIAL0_STEP = 10
+"""ArduPilot SITL's instance offset: instance I serves serial0 on TCP 5760 + 10·I."""
+
+PORT_SCHEMES = {
+    # PX4 multi-vehicle SITL: offboard API on UDP 14540 + k, one ground station on UDP 14550.
+    "px4": PortScheme(api=14540, gcs=14550, gcs_step=0, serial0=None),
+    # ArduPilot SITL: serial0 on TCP 5760 + 10·I, and sim_vehicle.py's MAVProxy output to
+    # UDP 14550 + 10·I.
+    "ardupilot": PortScheme(api=None, gcs=14550, gcs_step=10, serial0=5760),
+}
+"""The port conventions ``fcs-sitl vehicles --ports`` offers."""
+
+
+@dataclass(frozen=True, slots=True)
 class Endpoint:
     """Where one hosted vehicle sends and receives.
 
     Attributes:
         sysid: the vehicle's MAVLink system id.
-        bound: the vehicle's own socket address (clients reply here).
-        api: the offboard API address it sends to (a companion listens there with udpin).
+        bound: the vehicle's own UDP socket address (clients reply here).
+        api: the offboard API address it sends to (a companion listens there with udpin), or None.
         gcs: the ground-station address it also sends to, or None.
+        serial0: the address of its TCP serial0 server (a companion connects with tcp:), or None.
     """
 
     sysid: int
     bound: tuple[str, int]
-    api: tuple[str, int]
+    api: tuple[str, int] | None
     gcs: tuple[str, int] | None
+    serial0: tuple[str, int] | None = None
+
+
+MAX_DATAGRAMS_PER_PUMP = 512
+MAX_DATAGRAM_BYTES = 65_535
+MAX_SERIAL0_CLIENTS = 8
+MAX_SERIAL0_BACKLOG = 256 * 1024
+"""Bytes kept for a TCP client that does not read; beyond them its backlog is dropped (a serial
+port that is not read loses bytes too, and the MAVLink parser on the far side resynchronises)."""
+
+
+@dataclass
+class _StreamClient:
+    sock: socket.socket
+    parser: mavlink2.MAVLink = field(default_factory=_new_parser)
+    backlog: bytearray = field(default_factory=bytearray)
+
+
+class _Serial0:
+    """A vehicle's serial0 as ArduPilot SITL serves it: a TCP server on 127.0.0.1. Every client
+    gets the whole outgoing stream and may send; each has its own parser (a stream splits packets)."""
+
+    def __init__(self, port: int) -> None:
+        self.address = (LOOPBACK, port)
+        self.listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        try:
+            self.listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.listener.bind(self.address)
+            self.listener.listen(MAX_SERIAL0_CLIENTS)
+            self.listener.setblocking(False)
+        except OSError:
+            self.listener.close()
+            raise
+        self.clients: list[_StreamClient] = []
+        self.dropped_bytes = 0
+
+    def sockets(self) -> list[socket.socket]:
+        return [self.listener, *(c.sock for c in self.clients)]
+
+    def accept(self) -> bool:
+        """Take every pending connection; True if the set of clients changed."""
+        changed = False
+        while True:
+            try:
+                sock, _ = self.listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return changed
+            except OSError:  # e.g. the client gave up before we accepted
+                return changed
+            changed = True
+            if len(self.clients) >= MAX_SERIAL0_CLIENTS:
+                sock.close()
+                continue
+            sock.setblocking(False)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)  # a packet goes out when sent
+            self.clients.append(_StreamClient(sock))
+
+    def read(self) -> tuple[list[tuple[_StreamClient, bytes]], bool]:
+        """Every chunk waiting from every client, and whether a client went away."""
+        chunks: list[tuple[_StreamClient, bytes]] = []
+        gone = []
+        for c in self.clients:
+            for _ in range(MAX_DATAGRAMS_PER_PUMP):
+                try:
+                    data = c.sock.recv(MAX_DATAGRAM_BYTES)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    data = b""
+                if not data:
+                    gone.append(c)
+                    break
+                chunks.append((c, data))
+        for c in gone:
+            self._drop(c)
+        return chunks, bool(gone)
+
+    def write(self, packet: bytes) -> bool:
+        """Send one packet to every client; True if a client went away."""
+        gone = []
+        for c in self.clients:
+            c.backlog += packet
+            try:
+                sent = c.sock.send(c.backlog)
+            except (BlockingIOError, InterruptedError):
+                sent = 0
+            except OSError:
+                gone.append(c)
+                continue
+            del c.backlog[:sent]
+            if len(c.backlog) > MAX_SERIAL0_BACKLOG:
+                self.dropped_bytes += len(c.backlog)
+                c.backlog.clear()
+        for c in gone:
+            self._drop(c)
+        return bool(gone)
+
+    def _drop(self, client: _StreamClient) -> None:
+        self.clients.remove(client)
+        client.sock.close()
+
+    def close(self) -> None:
+        for c in list(self.clients):
+            self._drop(c)
+        self.listener.close()
 
 
 @dataclass
@@ -963,10 +1123,7 @@ class _Slot:
     send_errors: int = 0
     sent: int = 0
     destinations: list[tuple[str, int]] = field(default_factory=list)
-
-
-MAX_DATAGRAMS_PER_PUMP = 512
-MAX_DATAGRAM_BYTES = 65_535
+    serial0: _Serial0 | None = None
 
 
 class VehicleHost:
@@ -974,8 +1131,12 @@ class VehicleHost:
 
     Args:
         vehicles: the vehicles, in port order: vehicle ``k`` sends to ``base_port + k``.
-        base_port: first offboard API port (PX4 SITL: 14540).
-        gcs_port: ground-station port every vehicle also sends to (14550), or None.
+        base_port: first offboard API port (PX4 SITL: 14540), or None for no offboard API output.
+        gcs_port: ground-station port (14550), or None.
+        gcs_port_step: vehicle ``k`` sends to ``gcs_port + gcs_port_step * k`` (0: one ground
+            station for all; ArduPilot SITL: 10).
+        serial0_port: vehicle ``k`` also serves its MAVLink stream on TCP
+            ``serial0_port + 10 * k`` (ArduPilot SITL: 5760), or None.
         rate_hz: tick rate of :meth:`run` / :meth:`run_async` [Hz].
         clock: wall-clock time source for :meth:`run` (the vehicles keep their own).
         tap: called with (vehicle index, outgoing?, datagram) for every datagram a
@@ -992,31 +1153,37 @@ class VehicleHost:
             states = host.states()
     """
 
-    def __init__(self, vehicles: Sequence[EmulatedVehicle], *, base_port: int = 14540,
-                 gcs_port: int | None = 14550, rate_hz: float = 10.0, clock: Clock = time.monotonic,
+    def __init__(self, vehicles: Sequence[EmulatedVehicle], *, base_port: int | None = 14540,
+                 gcs_port: int | None = 14550, gcs_port_step: int = 0, serial0_port: int | None = None,
+                 rate_hz: float = 10.0, clock: Clock = time.monotonic,
                  tap: Callable[[int, bool, bytes], None] | None = None) -> None:
         self._tap = tap
         if not vehicles:
             raise ParameterError("vehicles", len(vehicles), "at least one")
-        if not 1 <= base_port <= 65535 - len(vehicles) + 1:
-            raise ParameterError("base_port", base_port, f"1..{65536 - len(vehicles)}")
+        _check_ports("base_port", base_port, 1, len(vehicles))
+        _check_ports("gcs_port", gcs_port, gcs_port_step, len(vehicles))
+        _check_ports("serial0_port", serial0_port, SERIAL0_STEP, len(vehicles))
         if not 0 < rate_hz <= 100:
             raise ParameterError("rate_hz", rate_hz, "0 < rate <= 100")
         self.rate_hz = float(rate_hz)
         self._clock = clock
         self._slots: list[_Slot] = []
+        self._socket_changes = 0  # bumped when a TCP client comes or goes (the wall-clock loops re-watch)
         try:
             for k, vehicle in enumerate(vehicles):
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
                 sock.setblocking(False)
-                sock.bind((LOOPBACK, 0))
-                api = (LOOPBACK, base_port + k)
-                gcs = (LOOPBACK, gcs_port) if gcs_port else None
-                bound = sock.getsockname()
-                endpoint = Endpoint(vehicle.sysid, (bound[0], int(bound[1])), api, gcs)
-                slot = _Slot(vehicle, sock, endpoint, k)
-                slot.destinations = [api] + ([gcs] if gcs else [])
+                slot = _Slot(vehicle, sock, Endpoint(vehicle.sysid, (LOOPBACK, 0), None, None), k)
                 self._slots.append(slot)
+                sock.bind((LOOPBACK, 0))
+                api = (LOOPBACK, base_port + k) if base_port else None
+                gcs = (LOOPBACK, gcs_port + gcs_port_step * k) if gcs_port else None
+                if serial0_port:
+                    slot.serial0 = _Serial0(serial0_port + SERIAL0_STEP * k)
+                bound = sock.getsockname()
+                slot.endpoint = Endpoint(vehicle.sysid, (bound[0], int(bound[1])), api, gcs,
+                                         slot.serial0.address if slot.serial0 else None)
+                slot.destinations = [a for a in (api, gcs) if a is not None]
         except OSError:
             self.close()
             raise
@@ -1025,7 +1192,8 @@ class VehicleHost:
     def create(cls, count: int, personality: str | Personality, *, frame: LocalFrame,
                config: VehicleConfig | None = None, spawns: Sequence[SpawnState] | None = None,
                sysids: Sequence[int] | None = None, seed: int = 0, clock: Clock = time.monotonic,
-               base_port: int = 14540, gcs_port: int | None = 14550,
+               base_port: int | None = 14540, gcs_port: int | None = 14550, gcs_port_step: int = 0,
+               serial0_port: int | None = None,
                tap: Callable[[int, bool, bytes], None] | None = None) -> VehicleHost:
         """``count`` vehicles of one personality, sysids 1..count unless given, seeded from ``seed``."""
         if count < 1:
@@ -1042,8 +1210,8 @@ class VehicleHost:
                             frame, config=cfg, spawn=spawn, rng=np.random.default_rng(ss), clock=clock)
             for sysid, spawn, ss in zip(sysids, spawns, seeds, strict=True)
         ]
-        return cls(vehicles, base_port=base_port, gcs_port=gcs_port, rate_hz=cfg.rate_hz, clock=clock,
-                   tap=tap)
+        return cls(vehicles, base_port=base_port, gcs_port=gcs_port, gcs_port_step=gcs_port_step,
+                   serial0_port=serial0_port, rate_hz=cfg.rate_hz, clock=clock, tap=tap)
 
     # ------------------------------------------------------------------ access
     @property
@@ -1061,8 +1229,31 @@ class VehicleHost:
         return [s.vehicle.state() for s in self._slots]
 
     def sockets(self) -> list[socket.socket]:
-        """The vehicles' sockets (non-blocking), for an outside selector or event loop."""
+        """The vehicles' UDP sockets (non-blocking), for an outside selector or event loop."""
         return [s.sock for s in self._slots]
+
+    def _readable(self) -> dict[socket.socket, int]:
+        """Every socket to watch for input (UDP, TCP servers and their clients) -> vehicle index."""
+        out = {slot.sock: slot.index for slot in self._slots}
+        for slot in self._slots:
+            if slot.serial0 is not None:
+                out.update(dict.fromkeys(slot.serial0.sockets(), slot.index))
+        return out
+
+    def _rewatch(self, watched: dict[socket.socket, int], watch: Callable[[int, int], object],
+                 unwatch: Callable[[int], object]) -> None:
+        """Bring ``watched`` (socket -> its descriptor when watched) up to :meth:`_readable`.
+
+        Sockets are unwatched by the descriptor they were watched with: a closed socket no longer
+        knows its own, and its number may already belong to a new client.
+        """
+        want = self._readable()
+        for sock in [s for s in watched if s not in want]:
+            unwatch(watched.pop(sock))
+        for sock, index in want.items():
+            if sock not in watched:
+                watched[sock] = sock.fileno()
+                watch(watched[sock], index)
 
     # ------------------------------------------------------------------ I/O
     def pump(self) -> int:
@@ -1089,8 +1280,21 @@ class VehicleHost:
             if self._tap is not None:
                 self._tap(index, False, data)
             slot.vehicle.handle_datagram(data)
+        if slot.serial0 is not None:
+            count += self._pump_serial0(slot, slot.serial0)
         self._flush(slot)
         return count
+
+    def _pump_serial0(self, slot: _Slot, serial0: _Serial0) -> int:
+        changed = serial0.accept()
+        chunks, gone = serial0.read()
+        if changed or gone:
+            self._socket_changes += 1
+        for client, data in chunks:
+            if self._tap is not None:
+                self._tap(slot.index, False, data)
+            slot.vehicle.handle_stream(client.parser, data)
+        return len(chunks)
 
     def step(self, dt_s: float, frozen: Sequence[bool] | None = None) -> None:
         """Advance every vehicle by ``dt_s`` and send what they queued.
@@ -1120,6 +1324,8 @@ class VehicleHost:
                     slot.sent += 1
                 except OSError:
                     slot.send_errors += 1
+            if slot.serial0 is not None and slot.serial0.clients and slot.serial0.write(packet):
+                self._socket_changes += 1
 
     # ------------------------------------------------------------------ wall clock
     def run(self, stop: threading.Event | None = None, duration_s: float | None = None) -> None:
@@ -1131,10 +1337,14 @@ class VehicleHost:
         stop = stop or threading.Event()
         start = self._clock()
         next_tick = start
+        watched: dict[socket.socket, int] = {}
+        seen = -1
         with selectors.DefaultSelector() as sel:
-            for k, slot in enumerate(self._slots):
-                sel.register(slot.sock, selectors.EVENT_READ, k)
             while not stop.is_set():
+                if seen != self._socket_changes:
+                    seen = self._socket_changes
+                    self._rewatch(watched, lambda fd, k: sel.register(fd, selectors.EVENT_READ, k),
+                                  sel.unregister)
                 now = self._clock()
                 if duration_s is not None and now - start >= duration_s:
                     break
@@ -1152,11 +1362,24 @@ class VehicleHost:
         """:meth:`run` on an asyncio loop: readers on the sockets, a tick every 1/rate_hz s."""
         loop = asyncio.get_running_loop()
         dt = 1.0 / self.rate_hz
-        for k, slot in enumerate(self._slots):
-            loop.add_reader(slot.sock.fileno(), self.pump_vehicle, k)
+        watched: dict[socket.socket, int] = {}
+        seen = -1
+
+        def rewatch() -> None:  # when a TCP client came or went
+            nonlocal seen
+            if seen != self._socket_changes:
+                seen = self._socket_changes
+                self._rewatch(watched, lambda fd, k: loop.add_reader(fd, pump, k), loop.remove_reader)
+
+        def pump(index: int) -> None:
+            self.pump_vehicle(index)
+            rewatch()
+
+        rewatch()
         try:
             next_tick = self._clock()
             while stop is None or not stop.is_set():
+                rewatch()
                 now = self._clock()
                 if now < next_tick:
                     await asyncio.sleep(next_tick - now)
@@ -1166,19 +1389,31 @@ class VehicleHost:
                 if next_tick < now - 5 * dt:
                     next_tick = now + dt
         finally:
-            for slot in self._slots:
-                loop.remove_reader(slot.sock.fileno())
+            for fd in watched.values():
+                loop.remove_reader(fd)
 
     def close(self) -> None:
         """Close every socket (idempotent)."""
         for slot in self._slots:
             slot.sock.close()
+            if slot.serial0 is not None:
+                slot.serial0.close()
 
     def __enter__(self) -> VehicleHost:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _check_ports(name: str, first: int | None, step: int, count: int) -> None:
+    """``first + step * k`` for k < count must be ports (None: not used)."""
+    if first is None:
+        return
+    last = first + step * (count - 1)
+    if not 1 <= first <= 65535 or step < 0 or last > 65535:
+        raise ParameterError(name, first, f"a port such that {count} vehicles' ports "
+                                          f"({name} + {step}·k) lie in 1..65535")
 
 
 # ====================================================================== CLI
@@ -1202,8 +1437,18 @@ def register(subparsers: Any) -> None:
     p.add_argument("--home", type=_parse_home, default=LocalFrame(47.397742, 8.545594, 488.0),
                    help="LAT,LON,ALT of the frame origin (vehicle 1's home)")
     p.add_argument("--rate-hz", type=float, default=10.0, help="control/telemetry rate [Hz]")
-    p.add_argument("--base-port", type=int, default=14540, help="vehicle k sends to BASE_PORT+k")
-    p.add_argument("--gcs-port", type=int, default=14550, help="ground station port (0: none)")
+    p.add_argument("--ports", choices=sorted(PORT_SCHEMES), default="px4",
+                   help="port convention: px4 = vehicle k sends to UDP 14540+k and 14550; ardupilot = "
+                        "vehicle k serves serial0 on TCP 5760+10k and sends to UDP 14550+10k "
+                        "(default: px4, for either personality)")
+    p.add_argument("--base-port", type=int, default=None,
+                   help="vehicle k sends to UDP BASE_PORT+k, the offboard API port (0: none; "
+                        "default: 14540 with --ports px4, none with --ports ardupilot)")
+    p.add_argument("--gcs-port", type=int, default=None,
+                   help="ground station UDP port of vehicle 0 (0: none; default 14550)")
+    p.add_argument("--serial0-port", type=int, default=None,
+                   help="vehicle k serves serial0 on TCP SERIAL0_PORT+10k (0: none; "
+                        "default: 5760 with --ports ardupilot, none with --ports px4)")
     p.add_argument("--disturbance", type=float, default=0.0, help="velocity disturbance, fraction of Vmax")
     p.add_argument("--gps-noise", type=float, default=0.0, help="reported position noise std [m]")
     p.add_argument("--seed", type=int, default=0, help="random seed")
@@ -1215,6 +1460,10 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run_vehicles)
 
 
+def _address(addr: tuple[str, int] | None) -> str:
+    return f"{addr[0]}:{addr[1]}" if addr else "-"
+
+
 def run_vehicles(args: argparse.Namespace) -> int:
     """``fcs-sitl vehicles``: build the host from parsed arguments and run it until stopped."""
     try:
@@ -1222,9 +1471,15 @@ def run_vehicles(args: argparse.Namespace) -> int:
                                rate_hz=args.rate_hz, disturbance=args.disturbance,
                                gps_pos_noise_m=args.gps_noise)
         spawns = [SpawnState(pos_ne_m=(0.0, k * args.spacing)) for k in range(args.count)]
+        scheme = PORT_SCHEMES[args.ports]
+
+        def port(given: int | None, default: int | None) -> int | None:
+            return (given or None) if given is not None else default
+
         host = VehicleHost.create(args.count, args.personality, frame=args.home, config=config,
-                                  spawns=spawns, seed=args.seed, base_port=args.base_port,
-                                  gcs_port=args.gcs_port or None)
+                                  spawns=spawns, seed=args.seed, base_port=port(args.base_port, scheme.api),
+                                  gcs_port=port(args.gcs_port, scheme.gcs), gcs_port_step=scheme.gcs_step,
+                                  serial0_port=port(args.serial0_port, scheme.serial0))
     except (ParameterError, OSError) as exc:
         print(f"fcs-sitl vehicles: {exc}", file=sys.stderr)
         return 2
@@ -1237,9 +1492,9 @@ def run_vehicles(args: argparse.Namespace) -> int:
     try:
         with host:
             for ep in host.endpoints:
-                gcs = f"{ep.gcs[0]}:{ep.gcs[1]}" if ep.gcs else "-"
-                print(f"vehicle sysid={ep.sysid} personality={args.personality} "
-                      f"api={ep.api[0]}:{ep.api[1]} gcs={gcs} local={ep.bound[0]}:{ep.bound[1]}", flush=True)
+                serial0 = f" serial0=tcp:{_address(ep.serial0)}" if ep.serial0 else ""
+                print(f"vehicle sysid={ep.sysid} personality={args.personality} api={_address(ep.api)} "
+                      f"gcs={_address(ep.gcs)}{serial0} local={_address(ep.bound)}", flush=True)
             host.run(stop, duration_s=args.duration)
     finally:
         for s, handler in old.items():

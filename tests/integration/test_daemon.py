@@ -54,9 +54,10 @@ def mission_file(tmp_path: Path) -> Path:
     return p
 
 
-def _companion(mission: Path, ap_port: int, swarm_port: int, *extra: str) -> subprocess.Popen[str]:
+def _companion(mission: Path, ap_port: int, swarm_port: int, *extra: str,
+               autopilot: str = "udpin") -> subprocess.Popen[str]:
     cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission), "--sysid", "1",
-           "--autopilot", f"udpin:{LOOPBACK}:{ap_port}", "--swarm", f"udpout:{LOOPBACK}:{swarm_port}",
+           "--autopilot", f"{autopilot}:{LOOPBACK}:{ap_port}", "--swarm", f"udpout:{LOOPBACK}:{swarm_port}",
            "--log-format", "json", *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
@@ -411,26 +412,34 @@ def test_cli_errors_are_one_line(mission_file: Path, tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(90)
-def test_flies_the_emulated_px4_vehicle(mission_file: Path) -> None:
-    """The companion against the harness's emulated PX4 (sitl_harness.vehicle), on the wall clock."""
+@pytest.mark.parametrize(("personality", "engaged", "autopilot"), [
+    ("px4", "OFFBOARD", "udpin"),  # PX4 SITL: the companion listens on the offboard API port
+    ("ardupilot", "GUIDED", "tcp"),  # ArduPilot SITL: the companion connects to serial0 on TCP
+])
+def test_flies_the_emulated_vehicle(mission_file: Path, personality: str, engaged: str,
+                                    autopilot: str) -> None:
+    """The companion against the harness's emulated PX4 or ArduPilot (sitl_harness.vehicle), on the
+    wall clock, over each autopilot's own SITL link."""
     vehicle = pytest.importorskip("sitl_harness.vehicle")
+    ports = {"base_port": 34051, "gcs_port": None} if autopilot == "udpin" else {
+        "base_port": None, "gcs_port": None, "serial0_port": 34051}
     host = vehicle.VehicleHost.create(
-        1, "px4", frame=FRAME, config=vehicle.VehicleConfig(vmax_mps=8.0, amax_mps2=5.0),
-        spawns=[vehicle.SpawnState(airborne=True, alt_m=20.0)], base_port=34051, gcs_port=None)
+        1, personality, frame=FRAME, config=vehicle.VehicleConfig(vmax_mps=8.0, amax_mps2=5.0),
+        spawns=[vehicle.SpawnState(airborne=True, alt_m=20.0)], **ports)
     stop = threading.Event()
     thread = threading.Thread(target=host.run, args=(stop,), daemon=True)
     swarm = SwarmSink(34052)
-    proc = _companion(mission_file, 34051, 34052)
+    proc = _companion(mission_file, 34051, 34052, autopilot=autopilot)
     thread.start()
     try:
         deadline = time.monotonic() + 30
         state = host.states()[0]
         while time.monotonic() < deadline:
             state = host.states()[0]
-            if state.mode == "OFFBOARD" and state.pos_ne_m[0] > 10.0:
+            if state.mode == engaged and state.pos_ne_m[0] > 10.0:
                 break
             time.sleep(0.2)
-        assert state.mode == "OFFBOARD", state
+        assert state.mode == engaged, state
         assert state.pos_ne_m[0] > 10.0 and abs(state.alt_m - 20.0) < 2.0, state
         code, err = _stop(proc)
         assert code == 0, err[-2000:]

@@ -3,7 +3,8 @@
 Real ``fcs-sitl vehicles`` processes over loopback UDP: ArduPilot Copter in
 GUIDED (SET_MODE, arming, takeoff, velocity-only 0x0DC7 and accel-only 0x0C3F
 targets, the GUID_TIMEOUT brake, landing) and PX4 OFFBOARD (the >1 s
-pre-stream requirement and the COM_OF_LOSS_T fallback to AUTO.LOITER).
+pre-stream requirement and the COM_OF_LOSS_T fallback to AUTO.LOITER); and
+ArduPilot's own ports (``--ports ardupilot``: serial0 on TCP, UDP to the ground station).
 """
 
 from __future__ import annotations
@@ -57,8 +58,8 @@ def _stop(proc: subprocess.Popen[str]) -> str:
 class Gcs:
     """A minimal ground station on pymavlink, every wait bounded."""
 
-    def __init__(self, port: int) -> None:
-        self.conn: Any = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=245,
+    def __init__(self, port: int, conn: str = "udpin") -> None:
+        self.conn: Any = mavutil.mavlink_connection(f"{conn}:127.0.0.1:{port}", source_system=245,
                                                     source_component=190)
         self.last: dict[str, Any] = {}
         self.texts: list[tuple[float, str]] = []
@@ -154,6 +155,35 @@ def ardupilot() -> Iterator[Gcs]:
 @pytest.fixture
 def px4() -> Iterator[Gcs]:
     yield from _flying("px4", PX4_PORT)
+
+
+def test_ardupilot_ports_serial0_over_tcp_and_the_gcs_output() -> None:
+    """``--ports ardupilot``: vehicle k serves serial0 on TCP SERIAL0+10k (flown here over TCP:
+    GUIDED, arm, take-off) and sends to UDP GCS+10k."""
+    serial0, gcs_port = 24760, 24650
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl_harness.cli", "vehicles", "--count", "2", "--personality", "ardupilot",
+         "--ports", "ardupilot", "--serial0-port", str(serial0), "--gcs-port", str(gcs_port),
+         "--takeoff-alt", "5"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    ground, gcs = None, None
+    try:
+        ground = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port + 10}")
+        assert ground.wait_heartbeat(timeout=15).get_srcSystem() == 2
+        gcs = Gcs(serial0 + 10, conn="tcp")
+        assert gcs.sysid == 2
+        gcs.conn.mav.set_mode_send(gcs.sysid, 1, 4)
+        assert gcs.wait("COMMAND_ACK", lambda m: m.command == 11).result == 0
+        gcs.arm_and_take_off(5.0)
+    finally:
+        for link in (gcs, ground):
+            if link is not None:
+                link.close()
+        out = _stop(proc)
+    assert "Traceback" not in out, out
+    for k in range(2):
+        assert (f"vehicle sysid={k + 1} personality=ardupilot api=- gcs=127.0.0.1:{gcs_port + 10 * k} "
+                f"serial0=tcp:127.0.0.1:{serial0 + 10 * k} ") in out, out
 
 
 def test_ardupilot_guided_flight(ardupilot: Gcs) -> None:
