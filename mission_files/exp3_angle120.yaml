@@ -13,7 +13,7 @@
 #   at least 3 m apart, random headings, speeds 0..3 m/s; Vmax and Amax drawn per vehicle in
 #   [7, 10] m/s and m/s^2; trigger points every 10 m; Table 1 FCM parameters (no fcs section).
 # - Metric window: the first 20 s are dropped (the paper's warm-up) and the window ends when
-#   the first vehicle finishes its path (until_first_finish, ALGORITHM.md section 8). Both
+#   the first vehicle finishes its path (until_first_finish, docs/algorithm.md). Both
 #   formations are synchronised, so the encounter (around 40-70 % of the run) lies inside the
 #   window, while the tail, when finished vehicles leave and the formations thin out, would
 #   only inflate AMD. The runner's AMD/AWR-versus-time-phase curves (phase 0.2-0.8 of the

@@ -1,6 +1,6 @@
 """``fcs-sitl bench``: speed and memory of the batch engine, printed as figures.
 
-Cases (issue #2): N = 100 (one formation), 1,000 (10 formations of 100 on
+Cases: N = 100 (one formation), 1,000 (10 formations of 100 on
 parallel lanes 500 m apart) and 10,000 (100 such formations). Each case runs
 in a fresh process so its peak memory is its own. The same run is repeated
 with a plain per-vehicle loop over the same core function (one

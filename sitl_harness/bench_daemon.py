@@ -1,4 +1,4 @@
-"""``fcs-sitl bench-daemon``: one companion's CPU share and latency, printed as figures (issue 3, item 8).
+"""``fcs-sitl bench-daemon``: one companion's CPU share and latency, printed as figures.
 
 One real ``fcs-companion`` process runs on the wall clock against two fakes
 over loopback UDP:

@@ -1,4 +1,4 @@
-# Ablation (EXPERIMENTS.md): Experiment 5's setting, four systems switched by the core's flags.
+# Ablation (docs/experiments.md): Experiment 5's setting, four systems switched by the core's flags.
 # Noise level: 10 % of Vmax (sim.disturbance 0.10, parameters fixed), the middle of Experiment
 # 5's range: strong enough that separation, escape and local interaction all have work to do,
 # and the level at which the MAVLink swarm test flies Experiment 5.

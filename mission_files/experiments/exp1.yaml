@@ -1,4 +1,4 @@
-# Experiment 1 (EXPERIMENTS.md): three kinds of guide path, one formation, N = 10..100.
+# Experiment 1 (docs/experiments.md): three kinds of guide path, one formation, N = 10..100.
 # The paper's Table 4 is the calibration anchor (docs/experiments.md puts our numbers beside it).
 # Metrics drop the first 20 s and end when the first vehicle finishes (the missions' sim section).
 version: 1

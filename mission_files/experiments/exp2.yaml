@@ -1,4 +1,4 @@
-# Experiment 2 (EXPERIMENTS.md): convergence speed. Straight path, N = 10..100, the first 200 s.
+# Experiment 2 (docs/experiments.md): convergence speed. Straight path, N = 10..100, the first 200 s.
 # The straight mission of Experiment 1 with its path lengthened to 2500 m, so that no vehicle
 # reaches the end (and leaves the airspace) within the 200 s: every curve covers the whole
 # period. Metrics from t = 0 (no warm-up: the start-up transient is what is measured), window

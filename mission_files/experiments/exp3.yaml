@@ -1,4 +1,4 @@
-# Experiment 3 (EXPERIMENTS.md): two formations meeting. Guide paths crossing at mid-route at
+# Experiment 3 (docs/experiments.md): two formations meeting. Guide paths crossing at mid-route at
 # 0, 60, 90, 120 and 180 deg (one mission file per angle), N = 5..50 vehicles in EACH formation
 # (the n axis sets every formation's count). Metric window and geometry: the mission files.
 version: 1

@@ -1,4 +1,4 @@
-# Experiment 4 (EXPERIMENTS.md): separation and combination on a hexagon map, three formations
+# Experiment 4 (docs/experiments.md): separation and combination on a hexagon map, three formations
 # of N = 10..50 each (the n axis sets every formation that starts with vehicles; the formations
 # that start empty and are filled by the splits stay empty). Splits and merges are mission
 # events (exp4_hexagon.yaml) decided per vehicle from the task seed.

@@ -1,4 +1,4 @@
-# Experiment 5 (EXPERIMENTS.md): robustness to disturbance on the closed circular track.
+# Experiment 5 (docs/experiments.md): robustness to disturbance on the closed circular track.
 # Velocity disturbance maxima 0, 5, 10 and 15 % of Vmax (sim.disturbance), crossed with the two
 # variants: PF, parameters fixed; PU, every vehicle's Vmax/Amax redrawn within its range every
 # 30 s (sim.param_update_period_s, delivered as a task-controller update). The period is our
