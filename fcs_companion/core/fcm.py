@@ -240,61 +240,106 @@ def compute_accelerations(
     accel = amax[idx, None] * terms / p.weight_sum
     escaped = np.zeros(m, dtype=bool)
     if p.escape:
-        close = seg.pairs.select(d2 <= reach * reach)
-        accel, escaped = _escape(pos, vel, vmax, amax, idx, close, accel, p)
+        accel, escaped = _escape(pos, vel, vmax, amax, idx, seg, d2, accel, p)
     return accel, escaped
 
 
 def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray, idx: IntArray,
-            close: NeighbourPairs, accel: FloatArray, p: FcsParams) -> tuple[FloatArray, BoolArray]:
+            seg: _Segments, d2: FloatArray, accel: FloatArray, p: FcsParams) -> tuple[FloatArray, BoolArray]:
     """The escape system (Eq. 15-17): replace commands that lead into a near miss.
-
-    The replacement is the candidate heading with the widest closest predicted
-    gap, plus up to ``escape_right_preference * Re`` for headings to the right
-    of the own velocity.
 
     Over the horizon H = ``p.escape_steps`` ticks, the own vehicle is predicted
     by the plant model under its constant command and the others by constant
     velocity; a row escapes when its closest predicted approach at any of those
-    ticks is below Re. ``close`` holds the pairs within the horizon's reach of
-    Re: no farther vehicle can come that close.
+    ticks is below Re. ``seg`` holds every pair within the FCM's search radius,
+    which covers the horizon's reach (docs/algorithm.md), and ``d2`` their
+    squared distances.
+
+    The replacement is the candidate heading with the widest closest predicted
+    gap, plus up to ``escape_right_preference * Re`` for headings to the right
+    of the own velocity.
     """
     escaped = np.zeros(len(idx), dtype=bool)
-    if len(close.row) == 0:
+    if len(seg.pairs.row) == 0:
         return accel, escaped
     steps = p.escape_steps
     t: FloatArray = p.dt_s * np.arange(1, steps + 1, dtype=np.float64)
+    speed = np.hypot(vel[:, 0], vel[:, 1])
     own = plant_rollout(pos[idx], vel[idx], accel, vmax[idx], p.dt_s, steps)  # (M, S, 2)
-    # Cheap exact filter (triangle inequality): a pair can only come within Re if it is
-    # closer now than Re plus how far the row flies and the other drifts over the
-    # horizon; the micrometre keeps rounding from dropping a pair on the boundary.
-    fly = np.hypot(*np.moveaxis(own - pos[idx][:, None, :], -1, 0)).max(axis=1)
-    drift = np.hypot(vel[close.other, 0], vel[close.other, 1]) * t[-1]
-    rel = pos[idx][close.row] - pos[close.other]
-    near = close.select(np.hypot(rel[:, 0], rel[:, 1]) < p.escape_radius_m + fly[close.row] + drift + 1e-6)
+    fly = _flown(own, pos[idx])
+    near, _ = _could_reach(seg, d2, np.full(len(idx), p.escape_radius_m) + fly, speed * t[-1])
     if len(near.row):
         gap = own[near.row] - _drifted(pos, vel, near.other, t)  # (P, S, 2)
-        closest = np.hypot(gap[..., 0], gap[..., 1]).min(axis=1)
-        escaped = _row_min(near, closest) < p.escape_radius_m
+        escaped = _row_min(near, np.hypot(gap[..., 0], gap[..., 1]).min(axis=1)) < p.escape_radius_m
     if not escaped.any():
         return accel, escaped
-    # Eq. 17: K headings at full Amax; keep the one whose closest predicted gap is largest.
+    accel = accel.copy()
+    accel[escaped] = _escape_commands(pos, vel, vmax, amax, idx, escaped, seg, d2, speed * t[-1], t, p)
+    return accel, escaped
+
+
+def _flown(path: FloatArray, start: FloatArray) -> FloatArray:
+    """How far each row's predicted ``path`` (rows, any axes, ticks, 2) gets from ``start``."""
+    flown = path - start.reshape(len(start), *([1] * (path.ndim - 2)), 2)
+    return np.hypot(flown[..., 0], flown[..., 1]).reshape(len(start), -1).max(axis=1)
+
+
+def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray,
+                 drift_m: FloatArray) -> tuple[NeighbourPairs, FloatArray]:
+    """The pairs (and their distances) whose gap can come below their row's ``within_m``.
+
+    Exact, by the triangle inequality: only a pair closer now than ``within_m``
+    (which includes how far the row's own prediction flies) plus how far the
+    other drifts (``drift_m``, per vehicle) can. A first pass on squared
+    distances with the largest drift keeps the full pass to few pairs; the
+    micrometre keeps rounding from dropping a pair on the boundary.
+    """
+    coarse = seg.spread(within_m + float(drift_m.max(initial=0.0)) + 1e-6)
+    mask = d2 <= coarse * coarse
+    at = np.flatnonzero(mask)
+    pairs = seg.pairs.take(at, mask)
+    d = np.sqrt(d2[at])
+    keep = d < within_m[pairs.row] + drift_m[pairs.other] + 1e-6
+    return pairs.select(keep), d[keep]
+
+
+_CHUNK_ELEMENTS = 1 << 20  # pairs x headings x ticks per pass: bounds the candidates' memory
+
+
+def _escape_commands(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray, idx: IntArray,
+                     escaped: BoolArray, seg: _Segments, d2: FloatArray, drift_m: FloatArray,
+                     t: FloatArray, p: FcsParams) -> FloatArray:
+    """Eq. 17: of K headings at full Amax, the one whose closest predicted gap is widest."""
+    steps = len(t)
+    ve = idx[escaped]
     theta = 2.0 * np.pi * np.arange(p.escape_headings) / p.escape_headings
     heading = np.stack([np.cos(theta), np.sin(theta)], axis=1)  # (K, 2)
-    rows_e = np.flatnonzero(escaped)
-    ve = idx[rows_e]
     cand_a = amax[ve, None, None] * heading[None]  # (E, K, 2)
     e_n, k_n = cand_a.shape[:2]
     cand_p = plant_rollout(np.repeat(pos[ve], k_n, axis=0), np.repeat(vel[ve], k_n, axis=0),
                            cand_a.reshape(-1, 2), np.repeat(vmax[ve], k_n), p.dt_s, steps)
     cand_p = cand_p.reshape(e_n, k_n, steps, 2)
-    # Pairs of the escaping rows, renumbered 0..E-1 so _row_min can reduce them.
-    slot = np.full(close.n_rows, -1, dtype=np.int64)
-    slot[rows_e] = np.arange(e_n)
-    sel = slot[close.row] >= 0
-    esc_pairs = NeighbourPairs(slot[close.row[sel]], close.other[sel], e_n)
-    diff = cand_p[esc_pairs.row] - _drifted(pos, vel, esc_pairs.other, t)[:, None]  # (Pe, K, S, 2)
-    worst_gap = _row_min(esc_pairs, np.hypot(diff[..., 0], diff[..., 1]).min(axis=2))  # (E, K)
+    # Every heading's closest gap is at most the nearest pair's farthest reach U; a pair
+    # that cannot come closer than U is the minimum for no heading and changes nothing.
+    fly = np.zeros(len(idx))
+    fly[escaped] = _flown(cand_p, pos[ve])
+    farthest = np.full(len(idx), np.inf)
+    rows = seg.pairs.row
+    mine = escaped[rows]
+    d_mine = np.sqrt(d2[mine])
+    np.minimum.at(farthest, rows[mine], d_mine + drift_m[seg.pairs.other[mine]] + fly[rows[mine]])
+    within = np.where(escaped, farthest + fly, -np.inf)
+    pairs, _ = _could_reach(seg, d2, within, drift_m)
+    # Renumber the escaping rows 0..E-1 so _row_min can reduce them.
+    slot = np.cumsum(escaped) - 1
+    esc_pairs = NeighbourPairs(slot[pairs.row], pairs.other, e_n)
+    gap_of_pair = np.empty((len(esc_pairs.row), k_n))
+    chunk = max(1, _CHUNK_ELEMENTS // (k_n * steps))
+    for a in range(0, len(esc_pairs.row), chunk):
+        rows_c, others = esc_pairs.row[a:a + chunk], esc_pairs.other[a:a + chunk]
+        diff = cand_p[rows_c] - _drifted(pos, vel, others, t)[:, None]  # (chunk, K, S, 2)
+        gap_of_pair[a:a + chunk] = np.hypot(diff[..., 0], diff[..., 1]).min(axis=2)
+    score = _row_min(esc_pairs, gap_of_pair)  # (E, K)
     if p.escape_right_preference > 0.0:
         # Two vehicles that see each other alike (head-on, equal speeds) would pick the same
         # heading, stay on a collision course and dance; preferring the right of the own
@@ -302,11 +347,9 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
         speed = np.hypot(vel[ve, 0], vel[ve, 1])
         right = np.divide(np.stack([-vel[ve, 1], vel[ve, 0]], axis=1), speed[:, None],
                           out=np.zeros((e_n, 2)), where=speed[:, None] > 0)
-        worst_gap = worst_gap + p.escape_right_preference * p.escape_radius_m * (right @ heading.T)
-    best = np.argmax(worst_gap, axis=1)  # first maximum: ties go to the smallest theta
-    accel = accel.copy()
-    accel[rows_e] = cand_a[np.arange(e_n), best]
-    return accel, escaped
+        score = score + p.escape_right_preference * p.escape_radius_m * (right @ heading.T)
+    best = np.argmax(score, axis=1)  # first maximum: ties go to the smallest theta
+    return cand_a[np.arange(e_n), best]
 
 
 def _drifted(pos: FloatArray, vel: FloatArray, who: IntArray, t: FloatArray) -> FloatArray:
