@@ -5,9 +5,11 @@ at a target far beyond the meeting point, so without the escape system they
 would pass through each other. The envelopes are the ones docs/algorithm.md
 states: for a horizon of S = H / dt ticks,
 
-- two vehicles: (Amax_i + Amax_j) * H * (H + dt) / 2 >= 1.25 * (R_i + R_j),
-  starting farther apart than Re + H * (Vmax_i + Vmax_j), at any crossing
-  angle and closing speed up to Vmax_i + Vmax_j;
+- two vehicles: side_i + side_j >= 1.25 * (R_i + R_j), where
+  side = min(Amax * H * (H + dt) / 2, Vmax * H) is how far a vehicle can move
+  sideways within the horizon, starting farther apart than
+  Re + H * (Vmax_i + Vmax_j), at any crossing angle and closing speed up to
+  Vmax_i + Vmax_j;
 - n <= 12 vehicles converging on one point: Amax >= Vmax / (2 H) each.
 """
 
@@ -57,8 +59,9 @@ def _pair(angle_deg, speeds, vmax, amax, extra_m, params=P) -> tuple[float, floa
     return _fly(-vel * tau, vel, vmax, amax, heading * 5000.0, tau + 5.0, params)
 
 
-def _in_pair_envelope(amax: tuple[float, float]) -> bool:
-    return sum(amax) * H * (H + P.dt_s) / 2.0 >= 1.25 * CONTACT_M
+def _in_pair_envelope(vmax: tuple[float, float], amax: tuple[float, float]) -> bool:
+    side = [min(a * H * (H + P.dt_s) / 2.0, v * H) for v, a in zip(vmax, amax, strict=True)]
+    return sum(side) >= 1.25 * CONTACT_M
 
 
 limits = st.tuples(st.floats(1.0, 15.0), st.floats(1.0, 15.0))
@@ -74,7 +77,7 @@ def test_two_vehicles_on_a_collision_course_never_touch(angle, frac, vmax, amax,
     speeds = (frac[0] * vmax[0], frac[1] * vmax[1])
     vel_gap = math.hypot(speeds[0] - speeds[1] * math.cos(math.radians(angle)),
                          speeds[1] * math.sin(math.radians(angle)))
-    if vel_gap < 0.5 or not _in_pair_envelope(amax):
+    if vel_gap < 0.5 or not _in_pair_envelope(vmax, amax):
         return  # no collision course (same velocity), or outside the stated envelope
     closest, worst_a = _pair(angle, speeds, vmax, amax, extra)
     assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
