@@ -4,9 +4,10 @@ A :class:`Link` moves opaque chunks of bytes (one UDP datagram, or whatever a
 serial read returned) without blocking and exposes a file descriptor for the
 event loop. Implementations:
 
-- :class:`PymavlinkLink` - a pymavlink connection (``udpin:``, ``udpout:``,
-  ``udp:``, ``mcast:``, ``tcp:``, ``serial:/dev/..:baud``); pymavlink only
-  moves the bytes, parsing is ours (:class:`Channel`).
+- :class:`PymavlinkLink` - a pymavlink connection (UDP listening or sending,
+  multicast, TCP server or client, serial; the strings are read by
+  :mod:`~fcs_companion.mavlink.connection`); pymavlink only moves the bytes,
+  parsing is ours (:class:`Channel`).
 - :class:`BroadcastLink` - ``udpbcast:ADDR:PORT`` for a swarm: every member
   binds the port and broadcasts to it (pymavlink's own ``udpbcast:`` locks on
   to the first address that answers, which suits a ground station finding one
@@ -45,6 +46,7 @@ import contextlib
 from pymavlink.dialects.v20 import common as mavlink
 
 from fcs_companion.errors import LinkError
+from fcs_companion.mavlink.connection import Connection, parse_connection
 from fcs_companion.mavlink.fastgpi import (
     GlobalPositionInt,
     Header,
@@ -112,65 +114,38 @@ class Link(Protocol):
         ...
 
 
-def _host_port(conn: str, rest: str) -> tuple[str, int]:
-    host, sep, port_s = rest.rpartition(":")
-    if not sep or not host:
-        raise LinkError(conn, "expected HOST:PORT")
-    try:
-        port = int(port_s)
-    except ValueError:
-        raise LinkError(conn, f"port {port_s!r} is not a number") from None
-    if not 0 < port < 65536:
-        raise LinkError(conn, f"port {port} is not in 1..65535")
-    return host, port
-
-
 class PymavlinkLink:
     """A pymavlink ``mavfile`` used as a byte transport (its own parser is not used).
 
     Args:
-        conn: connection string, see :func:`open_link`.
+        conn: connection string (any form of :data:`~fcs_companion.mavlink.connection.FORMS`
+            but ``udpbcast:``) or a parsed :class:`Connection`.
     """
 
-    def __init__(self, conn: str) -> None:
+    def __init__(self, conn: str | Connection) -> None:
         from pymavlink import mavutil  # after MAVLINK20 is set
 
-        self.name = conn
-        kind, _, rest = conn.partition(":")
+        c = conn if isinstance(conn, Connection) else parse_connection(conn)
+        self.name = c.text or str(c)
+        if c.kind == "udpbcast":
+            raise LinkError(self.name, "udpbcast: is a BroadcastLink (use open_link)")
         try:
-            if kind == "serial":
-                device, sep, baud_s = rest.rpartition(":")
-                if not sep:
-                    device, baud_s = rest, "57600"
-                if not device.startswith("/") and not device.upper().startswith("COM"):
-                    raise LinkError(conn, "expected serial:/dev/DEVICE:BAUD")
-                try:
-                    baud = int(baud_s)
-                except ValueError:
-                    raise LinkError(conn, f"baud rate {baud_s!r} is not a number") from None
-                self._file: Any = mavutil.mavlink_connection(device, baud=baud, autoreconnect=True)
-            elif kind in ("udpin", "udpout", "udp", "tcp"):
-                _host_port(conn, rest)
-                self._file = mavutil.mavlink_connection(conn, autoreconnect=kind == "tcp", retries=1,
+            if c.kind == "serial":
+                self._file: Any = mavutil.mavlink_connection(c.device, baud=c.baud, autoreconnect=True)
+            elif c.kind == "tcpout":
+                self._file = mavutil.mavlink_connection(c.pymavlink(), autoreconnect=True, retries=1,
                                                         reconnect_delay=0.5)
-            elif kind == "mcast":
-                if rest:
-                    if ":" in rest:
-                        _host_port(conn, rest)
-                    elif not rest.isdigit():
-                        raise LinkError(conn, "expected mcast:[GROUP:]PORT")
-                self._file = mavutil.mavlink_connection(conn)
             else:
-                raise LinkError(conn, f"unknown connection type {kind!r}")
-        except LinkError:
-            raise
+                self._file = mavutil.mavlink_connection(c.pymavlink())
         except ImportError as exc:
-            raise LinkError(conn, f"missing support module: {exc.name} (pip install pyserial?)") from None
+            raise LinkError(self.name, f"missing support module: {exc.name} (pip install pyserial?)"
+                            ) from None
         except (OSError, ValueError) as exc:
-            raise LinkError(conn, str(exc) or type(exc).__name__) from None
+            raise LinkError(self.name, str(exc) or type(exc).__name__) from None
         except Exception as exc:  # pyserial's SerialException and friends
-            raise LinkError(conn, f"{type(exc).__name__}: {exc}") from None
-        self._serial = kind == "serial"
+            raise LinkError(self.name, f"{type(exc).__name__}: {exc}") from None
+        self._serial = c.kind == "serial"
+        self._tcp_server = c.kind == "tcpin"
         sock = getattr(self._file, "port", None)
         if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
             # A swarm link is drained once per control tick: room for a tick of every peer.
@@ -194,9 +169,32 @@ class PymavlinkLink:
                 log.warning("%s: read failed: %s", self.name, exc)
                 break
             if not data:
+                if self._tcp_server:
+                    self._drop_closed_client()
                 break
             out.append(bytes(data))
         return out
+
+    def _drop_closed_client(self) -> None:
+        """Close a TCP client that has hung up, so the server accepts the next one.
+
+        pymavlink's ``tcpin:`` reads a closed client as "no data" and keeps its
+        socket, which a selector then reports readable forever.
+        """
+        client = getattr(self._file, "port", None)
+        if client is None:
+            return
+        try:
+            if client.recv(1, socket.MSG_PEEK):
+                return
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            pass
+        client.close()
+        self._file.port = None
+        self._file.fd = self._file.listen.fileno()
+        log.info("%s: TCP client gone; waiting for the next", self.name)
 
     def write(self, data: bytes) -> None:
         try:
@@ -236,9 +234,12 @@ class BroadcastLink:
     dropped (as pymavlink's ``mcast:`` does).
     """
 
-    def __init__(self, conn: str) -> None:
-        self.name = conn
-        host, port = _host_port(conn, conn.partition(":")[2])
+    def __init__(self, conn: str | Connection) -> None:
+        c = conn if isinstance(conn, Connection) else parse_connection(conn)
+        if c.kind != "udpbcast":
+            raise LinkError(c.text or str(c), "a BroadcastLink needs udpbcast:ADDR:PORT")
+        self.name = c.text or str(c)
+        host, port = c.host, c.port
         try:
             self._rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             self._rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -254,7 +255,7 @@ class BroadcastLink:
             self._tx.bind(("", 0))
             self._tx.setblocking(False)
         except OSError as exc:
-            raise LinkError(conn, str(exc)) from None
+            raise LinkError(self.name, str(exc)) from None
         self._dest = (host, port)
         self._own_port = self._tx.getsockname()[1]
         self._own_addrs = _local_addresses(host)
@@ -361,21 +362,21 @@ def memory_pair(name_a: str = "mem-a", name_b: str = "mem-b") -> tuple[MemoryLin
     return MemoryLink(a, name_a), MemoryLink(b, name_b)
 
 
-def open_link(conn: str) -> Link:
-    """A link from a pymavlink-style connection string.
+def open_link(conn: str | Connection) -> Link:
+    """A link from a connection string in any pymavlink, MAVProxy or MAVSDK form, or a parsed one.
 
-    Accepted: ``udpin:HOST:PORT`` (listen; replies go to whoever sent last),
-    ``udpout:HOST:PORT``, ``udp:HOST:PORT`` (= udpin), ``mcast:[GROUP:]PORT``,
-    ``udpbcast:ADDR:PORT``, ``tcp:HOST:PORT``, ``serial:/dev/DEVICE:BAUD``.
+    The forms are those of :data:`~fcs_companion.mavlink.connection.FORMS`: UDP
+    listening (replies go to whoever sent), UDP sending, ``udpbcast:`` (a
+    :class:`BroadcastLink`), multicast, TCP server and client, serial.
 
     Raises:
-        LinkError: malformed string or the transport cannot be opened.
+        LinkError: malformed string (the message lists the accepted forms) or
+            the transport cannot be opened.
     """
-    if not isinstance(conn, str) or not conn:
-        raise LinkError(str(conn), "empty connection string")
-    if conn.startswith("udpbcast:"):
-        return BroadcastLink(conn)
-    return PymavlinkLink(conn)
+    c = conn if isinstance(conn, Connection) else parse_connection(conn)
+    if c.kind == "udpbcast":
+        return BroadcastLink(c)
+    return PymavlinkLink(c)
 
 
 # --------------------------------------------------------------------------- faults
