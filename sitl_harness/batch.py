@@ -27,6 +27,17 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion import __version__
+from fcs_companion.cli_args import (
+    STDOUT,
+    add_json,
+    add_out,
+    formation_size,
+    out_dir,
+    positive_float,
+    positive_int,
+    report_stream,
+    seed,
+)
 from fcs_companion.core import (
     FcsParams,
     GuidePathSet,
@@ -38,11 +49,12 @@ from fcs_companion.core import (
 from fcs_companion.mission import ResolvedMission, load_mission, resolve, with_count
 from fcs_companion.mission.model import Mission
 from sitl_harness.events import MissionEvents, TaskUpdate, advance_tasks
-from sitl_harness.metrics import Metrics, MetricsAccumulator
+from sitl_harness.metrics import GLOSSARY, Metrics, MetricsAccumulator, format_value, glossary_lines
 from sitl_harness.observation import ExactObservation, Observation, WireObservation
 
-__all__ = ["BatchEngine", "RunResult", "Trajectory", "format_table", "json_safe", "path_deviation",
-           "register", "run_batch", "summarise", "write_json"]
+__all__ = ["BatchEngine", "RunResult", "Trajectory", "add_run_options", "format_table", "json_safe",
+           "path_deviation", "register", "run_batch", "summarise", "warn_if_unscored",
+           "write_json"]
 
 log = logging.getLogger(__name__)
 
@@ -312,15 +324,29 @@ def summarise(results: list[RunResult]) -> dict[str, Any]:
 
 
 def format_table(summary: dict[str, Any], reps: int) -> str:
-    """The metric table printed by ``fcs-sitl batch``."""
-    rows = [("AMD", "m", "{:.2f}"), ("AVIR", "", "{:.4f}"), ("AVCR", "", "{:.4f}"), ("AWR", "", "{:.5f}"),
-            ("ACR", "", "{:.5f}"), ("AESR", "", "{:.4f}"), ("ART_s_per_km", "s/km", "{:.1f}"),
-            ("collisions", "", "{:.1f}"), ("escapes", "", "{:.1f}"), ("max_path_deviation_m", "m", "{:.2f}")]
-    lines = [f"{'metric':<22}{'mean':>12}{'std':>12}   (over {reps} rep{'s' if reps != 1 else ''})"]
-    for key, unit, fmt in rows:
-        name = f"{key} [{unit}]" if unit else key
-        lines.append(f"{name:<22}{fmt.format(summary[key]):>12}{fmt.format(summary['std'][key]):>12}")
+    """The metric table of ``fcs-sitl batch`` and ``swarm``: mean and spread of every metric, then
+    what each one means, and why a value is nan when it is."""
+    over = f"(over {reps} rep{'s' if reps != 1 else ''})"
+    lines = [f"{'metric':<16}{'unit':<9}{'mean':>12}{'std':>12}   {over}"]
+    for d in GLOSSARY:
+        mean, std = (format_value(v, d.decimals) for v in (summary[d.key], summary["std"][d.key]))
+        lines.append(f"{d.name:<16}{d.unit:<9}{mean:>12}{std:>12}")
+    lines += ["", *glossary_lines()]
+    if not summary.get("samples"):
+        lines.append("The means are nan because no tick was scored: the run ended before the mission's "
+                     "warm-up (sim.warmup_s) was over.")
+    elif not np.isfinite(summary["ART_s_per_km"]):
+        lines.append("ART is nan because no formation reached the end of its guide path within the run "
+                     "(a longer --duration lets them finish).")
     return "\n".join(lines)
+
+
+def warn_if_unscored(prog: str, duration_s: float, warmup_s: float) -> None:
+    """Say so before a run whose every tick falls in the warm-up, which no metric scores."""
+    if duration_s <= warmup_s:
+        print(f"{prog}: warning: --duration {duration_s:g} s is not longer than the mission's warm-up "
+              f"({warmup_s:g} s, sim.warmup_s): no tick will be scored and every mean will be nan",
+              file=sys.stderr)
 
 
 def json_safe(obj: Any) -> Any:
@@ -334,10 +360,17 @@ def json_safe(obj: Any) -> Any:
     return obj
 
 
-def write_json(path: Path, payload: dict[str, Any]) -> None:
-    """Write a result file (NaN as null, so any JSON reader takes it)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(json_safe(payload), indent=2) + "\n", encoding="utf-8")
+def write_json(path: Path | str, payload: dict[str, Any]) -> None:
+    """Write a result file, or standard output for ``-`` (NaN as null, so any JSON reader takes it)."""
+    text = json.dumps(json_safe(payload), indent=2) + "\n"
+    if str(path) == STDOUT:
+        sys.stdout.write(text)
+        sys.stdout.flush()
+        return
+    target = Path(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(text, encoding="utf-8")
+
 
 
 def _cmd_batch(args: Any) -> int:
@@ -354,6 +387,8 @@ def _cmd_batch(args: Any) -> int:
         return 1
     seed0 = mission.sim.seed if args.seed is None else args.seed
     duration = mission.sim.duration_s if args.duration is None else args.duration
+    warn_if_unscored("fcs-sitl batch", duration, mission.sim.warmup_s)
+    report = report_stream(args.json)
     results = []
     with progress_bar(total=args.reps * duration, unit="sim-s", desc=mission.name) as bar:
         for rep in range(args.reps):
@@ -368,32 +403,43 @@ def _cmd_batch(args: Any) -> int:
             bar.update(duration - done[0])
             results.append(res)
     summary = summarise(results)
-    print(format_table(summary, args.reps))
+    print(format_table(summary, args.reps), file=report)
     settings = {**results[0].settings, "mission_file": str(args.mission), "seeds":
                 [seed0 + k for k in range(args.reps)], "reps": args.reps, "versions": versions()}
     payload = {"settings": settings, "metrics": summary}
     if args.json:
-        write_json(Path(args.json), payload)
+        write_json(args.json, payload)
     if args.out:
         from sitl_harness.plots import save_run
 
         written = save_run(Path(args.out), results[0], mission, payload)
         for p in written:
-            print(f"wrote {p}")
+            print(f"wrote {p}", file=report)
     return 0
+
+
+def add_run_options(p: Any) -> None:
+    """The options ``fcs-sitl batch`` and ``fcs-sitl swarm`` share: mission and size."""
+    p.add_argument("mission", help="mission YAML file")
+    p.add_argument("--n", type=formation_size, metavar="N",
+                   help="vehicles in every formation that gives a count (default: the mission's counts)")
 
 
 def register(sub: Any) -> None:
     """Add ``fcs-sitl batch``."""
     p = sub.add_parser("batch", help="fly a mission in-process with the batch engine",
-                       description="Fly a mission with the batch engine and print the paper's metrics.")
-    p.add_argument("mission", help="mission YAML file")
-    p.add_argument("--n", type=int, help="vehicles per formation (every formation that gives a count)")
-    p.add_argument("--seed", type=int, help="seed of the first repetition (default: the mission's)")
-    p.add_argument("--duration", type=float, help="simulated seconds (default: the mission's)")
-    p.add_argument("--reps", type=int, default=1, help="repetitions, seeds seed..seed+reps-1")
+                       description="Fly a mission with the batch engine and print the paper's metrics.",
+                       epilog="metrics:\n  " + "\n  ".join(glossary_lines()))
+    add_run_options(p)
+    p.add_argument("--seed", type=seed, metavar="S",
+                   help="seed of the first repetition (default: the mission's sim.seed)")
+    p.add_argument("--duration", type=positive_float, metavar="S",
+                   help="simulated seconds (default: the mission's sim.duration_s)")
+    p.add_argument("--reps", type=positive_int, default=1, metavar="R",
+                   help="repetitions, with seeds S, S+1, ..., S+R-1")
     p.add_argument("--wire", action="store_true",
                    help="wire-faithful observation: GLOBAL_POSITION_INT quantisation, float32 setpoints")
-    p.add_argument("--json", help="write settings and metrics (means and per repetition) here")
-    p.add_argument("--out", help="directory for the trajectory (npz) and plots of the first repetition")
+    add_json(p, "the settings and metrics (means and per repetition)")
+    add_out(p, "directory for the trajectory (npz) and plots of the first repetition (default: none)",
+            metavar="DIR", type=out_dir)
     p.set_defaults(func=_cmd_batch)

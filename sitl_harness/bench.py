@@ -23,15 +23,23 @@ import resource
 import subprocess
 import sys
 import time
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 
+from fcs_companion.cli_args import (
+    add_json,
+    nonneg_int,
+    positive_float,
+    positive_float_list,
+    positive_int_list,
+    report_stream,
+)
 from fcs_companion.core import compute_accelerations
 from fcs_companion.mission import resolve
 from fcs_companion.mission.model import Mission
 from sitl_harness.allocator import keep_freed_memory
-from sitl_harness.batch import BatchEngine, versions
+from sitl_harness.batch import BatchEngine, versions, write_json
 
 __all__ = ["lanes_mission", "register", "run_case"]
 
@@ -126,23 +134,22 @@ def swarm_case(n: int, sim_s: float, personality: str = "ardupilot") -> dict[str
             "missed_setpoints": res.settings["missed_setpoints"]}
 
 
-def _print_table(rows: list[dict[str, Any]]) -> None:
+def _print_table(rows: list[dict[str, Any]], file: TextIO) -> None:
     print(f"{'N':>7} {'H s':>5} {'ticks':>6} {'veh-steps/s':>12} {'RTF':>8} {'peak MB':>8} "
-          f"{'loop veh-steps/s':>17} {'loop RTF':>9} {'speed-up':>9}")
+          f"{'loop veh-steps/s':>17} {'loop RTF':>9} {'speed-up':>9}", file=file)
     for r in rows:
         loop = (f"{r['loop_vehicle_steps_per_s']:>17.0f} {r['loop_real_time_factor']:>9.3f} "
                 f"{r['speedup']:>8.1f}x") if "speedup" in r else f"{'-':>17} {'-':>9} {'-':>9}"
         print(f"{r['n']:>7} {r['escape_horizon_s']:>5g} {r['ticks']:>6} {r['vehicle_steps_per_s']:>12.0f} "
               f"{r['real_time_factor']:>8.2f} "
-              f"{r['peak_rss_mb']:>8.0f} {loop}")
+              f"{r['peak_rss_mb']:>8.0f} {loop}", file=file)
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
-    sizes = [int(s) for s in args.sizes.split(",")]
-    horizons = [float(h) for h in args.escape_horizons.split(",")]
+    report = report_stream(args.json)
     rows = []
-    for n in sizes:
-        for k, horizon in enumerate(horizons):
+    for n in args.sizes:
+        for k, horizon in enumerate(args.escape_horizons):
             # The per-vehicle baseline only once per size: it does not compare horizons.
             loop_ticks = args.loop_ticks if n <= args.loop_max_n and k == 0 else 0
             sim_s = args.duration if n < 10000 else min(args.duration, 10.0)
@@ -153,45 +160,52 @@ def _cmd_bench(args: argparse.Namespace) -> int:
             cmd += ["--no-metrics"] if args.no_metrics else []
             proc = subprocess.run(cmd, check=True, capture_output=True, text=True)
             rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
-    _print_table(rows)
+    _print_table(rows, report)
     swarm_rows = []
-    for n in [int(x) for x in args.swarm_sizes.split(",") if x]:
+    for n in args.swarm_sizes:
         print(f"running the lock-step MAVLink swarm, N={n}: {args.swarm_duration:.0f} simulated s ...",
               file=sys.stderr, flush=True)
         swarm_rows.append(swarm_case(n, args.swarm_duration))
     if swarm_rows:
-        print(f"\n{'swarm N':>7} {'sim s':>6} {'wall s':>7} {'RTF':>6} {'missed setpoints':>17}")
+        print(f"\n{'swarm N':>7} {'sim s':>6} {'wall s':>7} {'RTF':>6} {'missed setpoints':>17}", file=report)
         for r in swarm_rows:
             print(f"{r['n']:>7} {r['sim_s'] + r['startup_sim_s']:>6.1f} {r['wall_s']:>7.1f} "
-                  f"{r['real_time_factor']:>6.2f} {r['missed_setpoints']:>17}")
+                  f"{r['real_time_factor']:>6.2f} {r['missed_setpoints']:>17}", file=report)
     if args.json:
-        from pathlib import Path
-
-        from sitl_harness.batch import write_json
-
-        write_json(Path(args.json), {"settings": vars(args) | {"func": None, "versions": versions()},
-                                     "results": rows, "swarm": swarm_rows})
+        write_json(args.json, {"settings": vars(args) | {"func": None, "versions": versions()},
+                               "results": rows, "swarm": swarm_rows})
     return 0
 
 
+def _swarm_sizes(text: str) -> list[int]:
+    return positive_int_list(text) if text.strip() else []
+
+
 def _add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--sizes", default="100,1000,10000", help="comma-separated vehicle counts")
-    p.add_argument("--duration", type=float, default=30.0,
+    p.add_argument("--sizes", type=positive_int_list, default=[100, 1000, 10000], metavar="N,N,...",
+                   help="comma-separated vehicle counts")
+    p.add_argument("--duration", type=positive_float, default=30.0, metavar="S",
                    help="simulated seconds per case (10,000 vehicles: at most 10)")
-    p.add_argument("--loop-ticks", type=int, default=20, help="ticks of the per-vehicle-loop baseline")
-    p.add_argument("--loop-max-n", type=int, default=1000, help="largest N that also runs the baseline")
+    p.add_argument("--loop-ticks", type=nonneg_int, default=20, metavar="T",
+                   help="ticks of the per-vehicle-loop baseline")
+    p.add_argument("--loop-max-n", type=nonneg_int, default=1000, metavar="N",
+                   help="largest N that also runs the baseline")
     p.add_argument("--no-metrics", action="store_true", help="time the engine without the metrics")
-    p.add_argument("--escape-horizons", default="1.0,0.1",
+    p.add_argument("--escape-horizons", type=positive_float_list, default=[1.0, 0.1], metavar="H,H,...",
                    help="escape horizons to time each size at [s], comma-separated (0.1 = one tick)")
-    p.add_argument("--swarm-sizes", default="", help="also time the lock-step MAVLink swarm, e.g. 10,25,50")
-    p.add_argument("--swarm-duration", type=float, default=20.0, help="simulated seconds per swarm case")
-    p.add_argument("--json", help="write the figures here")
+    p.add_argument("--swarm-sizes", type=_swarm_sizes, default=[], metavar="N,N,...",
+                   help="also time the lock-step MAVLink swarm at these sizes, e.g. 10,25,50 (default: none)")
+    p.add_argument("--swarm-duration", type=positive_float, default=20.0, metavar="S",
+                   help="simulated seconds per swarm case")
+    add_json(p, "the figures")
 
 
 def register(sub: Any) -> None:
     """Add ``fcs-sitl bench``."""
     p = sub.add_parser("bench", help="batch-engine speed and memory for N = 100, 1,000, 10,000",
-                       description=__doc__.splitlines()[0])
+                       description="Measure the batch engine's speed (vehicle-steps per second, real-time "
+                                   "factor) and peak memory, each size in a fresh process, against a plain "
+                                   "per-vehicle loop over the same code.")
     _add_arguments(p)
     p.set_defaults(func=_cmd_bench)
 
@@ -202,5 +216,4 @@ if __name__ == "__main__":  # one case in a fresh process (used by `fcs-sitl ben
     _add_arguments(parser)
     a = parser.parse_args()
     keep_freed_memory()  # as every fcs-sitl command does
-    print(json.dumps(run_case(a.case, a.duration, a.loop_ticks, not a.no_metrics,
-                              float(a.escape_horizons))))
+    print(json.dumps(run_case(a.case, a.duration, a.loop_ticks, not a.no_metrics, a.escape_horizons[0])))

@@ -70,6 +70,7 @@ from typing import IO, Any
 import numpy as np
 import yaml
 
+from fcs_companion.cli_args import add_json, nonneg_float, positive_float, positive_int_list, report_stream
 from fcs_companion.geodesy import LocalFrame, encode_gpi
 from fcs_companion.mavlink.link import mavlink
 from fcs_companion.mavlink.packets import COMPANION_COMPID, FORMATION_NAME, encode_global_position
@@ -689,16 +690,6 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
           "companion's table at exit; host %: all CPUs busy over the window.", file=file)
 
 
-def _peer_list(text: str) -> list[int]:
-    try:
-        out = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of whole numbers") from None
-    if not out or any(p < 1 for p in out):
-        raise argparse.ArgumentTypeError("peer counts must be >= 1")
-    return out
-
-
 def _cmd_bench_daemon(args: argparse.Namespace) -> int:
     floor: dict[str, float] | None = None
     echo: dict[str, float] | None = None
@@ -708,40 +699,45 @@ def _cmd_bench_daemon(args: argparse.Namespace) -> int:
         floor = wake_overshoot(args.calibrate)
         echo = echo_round_trip(args.calibrate)
     rows = run_cases(args.peers, args.duration, args.warmup, args.lockstep, floor=args.floor)
-    print_table(rows)
+    report = report_stream(args.json)
+    print_table(rows, report)
     if floor is not None:
         print(f"platform floor: an idle select(10 ms) here wakes late by p50 {floor['p50_ms']:.2f} ms, "
               f"p99 {floor['p99_ms']:.2f} ms, max {floor['max_ms']:.1f} ms ({floor['over_5ms_pct']:.1f} % of "
-              f"wake-ups > 5 ms late)")
+              f"wake-ups > 5 ms late)", file=report)
     if echo is not None:
         print(f"platform floor: a datagram echoed by a process that does nothing else returns in p50 "
               f"{echo['p50_ms']:.2f} ms, p99 {echo['p99_ms']:.2f} ms, max {echo['max_ms']:.1f} ms "
-              f"({echo['over_5ms_pct']:.1f} % > 5 ms)")
+              f"({echo['over_5ms_pct']:.1f} % > 5 ms)", file=report)
     if args.json:
         from sitl_harness.batch import versions, write_json
 
         settings = {"peers": args.peers, "duration_s": args.duration, "warmup_s": args.warmup,
                     "lockstep": args.lockstep, "floor": args.floor, "cpu_count": os.cpu_count(),
                     "versions": versions()}
-        write_json(Path(args.json), {"settings": settings, "wake_overshoot": floor, "echo_round_trip": echo,
-                                     "results": rows})
+        write_json(args.json, {"settings": settings, "wake_overshoot": floor, "echo_round_trip": echo,
+                               "results": rows})
     return 0
 
 
 def register(sub: Any) -> None:
     """Add ``fcs-sitl bench-daemon``."""
     p = sub.add_parser("bench-daemon", help="one companion's CPU share and latency with 10, 100, 250 peers",
-                       description=__doc__.splitlines()[0])
-    p.add_argument("--peers", type=_peer_list, default=[10, 100, 250], help="comma-separated peer counts")
-    p.add_argument("--duration", type=float, default=20.0, help="measurement window per case [s]")
-    p.add_argument("--warmup", type=float, default=3.0, help="wait after NAVIGATE before measuring [s]")
+                       description="Measure one real fcs-companion's CPU share and setpoint latency on the "
+                                   "wall clock, against a fake autopilot and a fake swarm of P peers.")
+    p.add_argument("--peers", type=positive_int_list, default=[10, 100, 250], metavar="P,P,...",
+                   help="comma-separated peer counts")
+    p.add_argument("--duration", type=positive_float, default=20.0, metavar="S",
+                   help="measurement window per case [s]")
+    p.add_argument("--warmup", type=nonneg_float, default=3.0, metavar="S",
+                   help="wait after NAVIGATE before measuring [s]")
     p.add_argument("--lockstep", action="store_true",
                    help="also run every case in lock-step (tick triggered by the own position)")
     p.add_argument("--floor", action="store_true",
                    help="also run every case with sitl_harness.io_floor: the same traffic, no FCM")
-    p.add_argument("--calibrate", type=float, default=5.0,
+    p.add_argument("--calibrate", type=nonneg_float, default=5.0, metavar="S",
                    help="first measure this machine's idle wake-up latency for this long [s] (0: skip)")
-    p.add_argument("--json", help="write the figures here")
+    add_json(p, "the figures")
     p.set_defaults(func=_cmd_bench_daemon)
 
 

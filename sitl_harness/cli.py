@@ -1,4 +1,4 @@
-"""``fcs-sitl``: the harness's command line (thin: parse, set up logging, call a function).
+"""``fcs-sitl``: the harness's command line.
 
 Each subcommand lives in the module that implements it, which exposes
 ``register(subparsers)``; the parser built there sets ``func`` to a callable
@@ -13,10 +13,14 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from fcs_companion import __version__
+from fcs_companion.cli_args import Parser, add_verbose, add_version
 from sitl_harness.allocator import keep_freed_memory
 
 __all__ = ["build_parser", "main"]
+
+_DESCRIPTION = ("Simulate swarms without hardware: fly missions with the in-process batch engine or with "
+                "one real fcs-companion per emulated autopilot, run the paper's experiments and the "
+                "benchmarks, or serve emulated PX4/ArduPilot vehicles for your own MAVLink tools.")
 
 # Subcommand modules, in the order `fcs-sitl --help` lists them.
 _COMMAND_MODULES = (
@@ -31,10 +35,10 @@ _COMMAND_MODULES = (
 
 def build_parser() -> argparse.ArgumentParser:
     """The full ``fcs-sitl`` parser with every available subcommand."""
-    parser = argparse.ArgumentParser(prog="fcs-sitl", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"fcs-sitl {__version__}")
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = Parser(prog="fcs-sitl", description=_DESCRIPTION)
+    add_version(parser, "fcs-sitl")
+    add_verbose(parser)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in _COMMAND_MODULES:
         try:
             module = importlib.import_module(name)
@@ -43,6 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
                 raise
             continue
         module.register(sub)
+    for command in sub.choices.values():  # -v also after the subcommand
+        add_verbose(command, in_subcommand=True)
     return parser
 
 

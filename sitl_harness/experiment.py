@@ -55,12 +55,13 @@ import numpy as np
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from fcs_companion.cli_args import Parser, add_out, out_dir, positive_int
 from fcs_companion.errors import MissionError
 from fcs_companion.mission import Mission, load_mission, with_count
 from fcs_companion.mission.loader import compose_yaml, format_problem, line_of
 from fcs_companion.shipped import experiments_dir
 from sitl_harness.batch import json_safe, run_batch, versions
-from sitl_harness.metrics import SERIES_KEYS
+from sitl_harness.metrics import GLOSSARY, SERIES_KEYS, format_value
 
 __all__ = [
     "EXPERIMENTS_DIR",
@@ -624,16 +625,16 @@ def summarise_cell(cell: Cell, records: list[dict[str, Any]]) -> dict[str, Any]:
             "metrics": {k: _stats([p[k] for p in per_rep]) for k in keys}}
 
 
-_FORMATS = {"AMD": "{:.2f}", "AVIR": "{:.4f}", "AVCR": "{:.4f}", "AWR": "{:.5f}", "ACR": "{:.5f}",
-            "AESR": "{:.4f}", "ART_s_per_km": "{:.1f}", "collisions": "{:.1f}", "escapes": "{:.1f}",
-            "max_path_deviation_m": "{:.1f}", "run_time_s": "{:.1f}"}
+# Table decimals: the metrics' own (sitl_harness.metrics.GLOSSARY), run times and settling times 0.1 s.
+_DECIMALS = {d.key: d.decimals for d in GLOSSARY} | {"run_time_s": 1}
 
 
 def _fmt(key: str, value: float) -> str:
     if not math.isfinite(value):
         return "–"
-    text = _FORMATS.get(key, "{:.1f}" if key.startswith("settle_") else "{:.4g}").format(value)
-    return text.removeprefix("-") if float(text) == 0 else text  # no "-0.0000"
+    if key in _DECIMALS or key.startswith("settle_"):
+        return format_value(value, _DECIMALS.get(key, 1))
+    return f"{value:.4g}"
 
 
 def table_rows(summaries: list[dict[str, Any]], metrics: Sequence[str]) -> tuple[list[str], list[list[str]]]:
@@ -829,11 +830,15 @@ def register(sub: Any) -> None:
                        description="Run every (cell, repetition) of an experiment with the batch engine, "
                                    "resumably, and write its table, results.json and figures.")
     p.add_argument("experiment", help=f"experiment name ({names}) or definition file")
-    p.add_argument("--reps", type=int, help="repetitions per cell (default: the definition's)")
-    p.add_argument("--workers", type=int, help="local worker processes (default: all cores; 1 = serial)")
+    p.add_argument("--reps", type=positive_int, metavar="R",
+                   help="repetitions per cell (default: the definition's)")
+    p.add_argument("--workers", type=positive_int, metavar="W",
+                   help="local worker processes; 1 runs them one after another (default: all cores)")
     p.add_argument("--scheduler", metavar="ADDRESS",
-                   help="run on an existing Dask distributed cluster, e.g. tcp://10.0.0.5:8786")
-    p.add_argument("--out", help="output directory (default: runs/experiments/NAME[-quick]); rerun to resume")
+                   help="run on an existing Dask distributed cluster, e.g. tcp://10.0.0.5:8786 "
+                        "(default: local workers)")
+    add_out(p, "output directory; run again with the same one to resume "
+               "(default: runs/experiments/NAME, or NAME-quick with --quick)", metavar="DIR", type=out_dir)
     p.add_argument("--quick", action="store_true", help="the CI-sized version: few sizes, 2 repetitions")
     p.add_argument("--set", action="append", type=_override, metavar="FIELD=VALUE",
                    help="override a mission field in every cell, by dotted path (repeatable), "
@@ -859,7 +864,7 @@ def _override(text: str) -> tuple[str, Any]:
 
 def main(argv: Iterable[str] | None = None) -> int:
     """``fcs-sitl experiment ...`` without the rest of ``fcs-sitl`` (tests, ``python -m``)."""
-    parser = argparse.ArgumentParser(prog="fcs-sitl")
+    parser = Parser(prog="fcs-sitl")
     register(parser.add_subparsers(dest="command", required=True))
     args = parser.parse_args(["experiment", *(argv if argv is not None else sys.argv[1:])])
     return int(args.func(args))

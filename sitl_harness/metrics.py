@@ -40,7 +40,9 @@ from scipy.spatial import cKDTree
 from fcs_companion.core.neighbours import position_tree
 
 __all__ = [
+    "GLOSSARY",
     "SERIES_KEYS",
+    "MetricDefinition",
     "Metrics",
     "MetricsAccumulator",
     "aesr",
@@ -48,6 +50,8 @@ __all__ = [
     "compute_metrics",
     "contact_pairs",
     "escape_phase_histogram",
+    "format_value",
+    "glossary_lines",
     "nearest_distances",
 ]
 
@@ -62,6 +66,74 @@ SERIES_KEYS: tuple[str, ...] = ("t_s", "AMD", "AVCR", "AVIR", "AWR")
 # pad makes sure no pair that the exact test below would accept is lost to a
 # rounding difference between the tree's distance and ours.
 _TREE_PAD = 1e-9
+
+
+# --------------------------------------------------------------------------- glossary
+
+
+@dataclass(frozen=True, slots=True)
+class MetricDefinition:
+    """What one reported metric is, for people: the tables, ``--help`` and the README use these."""
+
+    key: str
+    """Key in :meth:`Metrics.as_dict` and in result files."""
+    name: str
+    """Short name printed in tables."""
+    meaning: str
+    """What it measures, in words."""
+    unit: str
+    """Unit or range (``m``, ``s/km``, ``0..1``, ``per run``)."""
+    decimals: int
+    """Decimals printed in tables."""
+
+
+GLOSSARY: tuple[MetricDefinition, ...] = (
+    MetricDefinition("AMD", "AMD", "average minimum distance: each vehicle's distance to its nearest "
+                     "neighbour, averaged over vehicles and scored ticks", "m", 2),
+    MetricDefinition("AVIR", "AVIR", "average velocity idle rate: mean of 1 - |V| / Vmax; 0 means every "
+                     "vehicle flies at its top speed", "0..1", 4),
+    MetricDefinition("AVCR", "AVCR", "average velocity change rate: mean of |V(t) - V(t-1)| / (Amax dt); "
+                     "1 means accelerating or braking at the limit", "0..1", 4),
+    MetricDefinition("AWR", "AWR", "average warning rate: share of vehicle-ticks with another vehicle "
+                     "within the escape radius Re", "0..1", 5),
+    MetricDefinition("ACR", "ACR", "average collision rate: share of vehicle-ticks in contact with the "
+                     "nearest vehicle (closer than the sum of their radii)", "0..1", 5),
+    MetricDefinition("AESR", "AESR", "average escape success rate: 1 - ACR / AWR, the share of warnings "
+                     "that did not end in contact; 1 when there was no warning", "0..1", 4),
+    MetricDefinition("ART_s_per_km", "ART", "average run time: seconds per km of guide path, over the "
+                     "formations that reached the end of their path; nan when none did", "s/km", 1),
+    MetricDefinition("collisions", "collisions", "pairs of vehicles coming into contact, over the whole "
+                     "run", "per run", 1),
+    MetricDefinition("escapes", "escapes", "escape manoeuvres started, over the whole run", "per run", 1),
+    MetricDefinition("max_path_deviation_m", "max path dev.", "largest distance of any vehicle from its "
+                     "guide path", "m", 2),
+)
+"""Every metric a run reports, in table order (Table 2 of the paper plus the event counts)."""
+
+_SCIENTIFIC_BELOW = 1e-3
+# Smaller magnitudes are floating-point rounding of a zero (1 - |V| / Vmax at full speed gives
+# about 1e-17), not a measured value: they print as zero.
+_ROUNDING_NOISE = 1e-12
+
+
+def format_value(value: float, decimals: int) -> str:
+    """A number for a table: fixed decimals, or scientific notation for a small non-zero value
+    that fixed decimals would print as zeros or nearly so; never ``-0.00``."""
+    if not math.isfinite(value):
+        return "nan" if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    if abs(value) < _ROUNDING_NOISE:
+        value = 0.0
+    if value != 0.0 and (abs(value) < _SCIENTIFIC_BELOW or round(value, decimals) == 0.0):
+        return f"{value:.2e}"
+    text = f"{value:.{decimals}f}"
+    return text.removeprefix("-") if float(text) == 0.0 else text
+
+
+def glossary_lines() -> list[str]:
+    """One line per metric: name, meaning and unit."""
+    width = max(len(d.name) for d in GLOSSARY)
+    return [f"{d.name:<{width}}  {d.meaning} [{d.unit}]" for d in GLOSSARY]
+
 
 
 # --------------------------------------------------------------------------- geometry

@@ -47,6 +47,16 @@ from typing import IO, Any
 import numpy as np
 import yaml
 
+from fcs_companion.cli_args import (
+    add_json,
+    add_out,
+    fraction,
+    nonneg_float,
+    out_dir,
+    positive_float,
+    report_stream,
+    seed,
+)
 from fcs_companion.core import GuidePathSet
 from fcs_companion.errors import FcsError, MissionError
 from fcs_companion.mavlink.link import mavlink
@@ -55,14 +65,16 @@ from fcs_companion.mission import Mission, ResolvedMission, load_mission, resolv
 from sitl_harness.batch import (
     RunResult,
     Trajectory,
+    add_run_options,
     format_table,
     path_deviation,
     summarise,
     versions,
+    warn_if_unscored,
     write_json,
 )
 from sitl_harness.events import MissionEvents, TaskUpdate, advance_tasks
-from sitl_harness.metrics import MetricsAccumulator
+from sitl_harness.metrics import MetricsAccumulator, glossary_lines
 from sitl_harness.netem import NetemConfig, SwarmNetwork
 from sitl_harness.observation import WireObservation
 from sitl_harness.vehicle import ManualClock, SpawnState, VehicleConfig, VehicleHost
@@ -575,7 +587,9 @@ def _cmd_swarm(args: Any) -> int:
     options = SwarmOptions(personality=args.personality, realtime=args.realtime, speed=args.speed,
                            from_ground=args.from_ground, netem=netem)
     duration = mission.sim.duration_s if args.duration is None else args.duration
+    warn_if_unscored("fcs-sitl swarm", duration, mission.sim.warmup_s)
     out = Path(args.out) if args.out else Path("runs") / f"swarm-{mission.name}"
+    report = report_stream(args.json)
     try:
         with _sigterm_as_interrupt(), progress_bar(total=duration, unit="sim-s", desc=mission.name) as bar:
             done = [0.0]
@@ -590,35 +604,42 @@ def _cmd_swarm(args: Any) -> int:
         print(f"fcs-sitl swarm: {exc}", file=sys.stderr)
         return 1
     summary = summarise([result])
-    print(format_table(summary, 1))
+    print(format_table(summary, 1), file=report)
     settings = {**result.settings, "mission_file": str(args.mission), "versions": versions()}
     payload = {"settings": settings, "metrics": summary}
     if args.json:
-        write_json(Path(args.json), payload)
+        write_json(args.json, payload)
     for path in save_run(out, result, mission, payload):
-        print(f"wrote {path}")
-    print(f"wrote {out / 'tlogs'} ({len(result.sysid)} telemetry logs), companion logs in {out / 'logs'}")
+        print(f"wrote {path}", file=report)
+    print(f"wrote {out / 'tlogs'} ({len(result.sysid)} telemetry logs), companion logs in {out / 'logs'}",
+          file=report)
     return 0
 
 
 def register(sub: Any) -> None:
     """Add ``fcs-sitl swarm``."""
     p = sub.add_parser("swarm", help="fly a mission with one real fcs-companion process per vehicle",
-                       description=__doc__.splitlines()[0])
-    p.add_argument("mission", help="mission YAML file")
-    p.add_argument("--n", type=int, help="vehicles per formation (every formation that gives a count)")
-    p.add_argument("--seed", type=int, help="seed (default: the mission's)")
-    p.add_argument("--duration", type=float, help="simulated seconds after start-up (default: the mission's)")
+                       description="Fly a mission with one real fcs-companion process per vehicle, against "
+                                   "emulated autopilots and an emulated swarm radio, and print the paper's "
+                                   "metrics.",
+                       epilog="metrics:\n  " + "\n  ".join(glossary_lines()))
+    add_run_options(p)
+    p.add_argument("--seed", type=seed, metavar="S", help="seed (default: the mission's sim.seed)")
+    p.add_argument("--duration", type=positive_float, metavar="S",
+                   help="simulated seconds after start-up (default: the mission's sim.duration_s)")
     p.add_argument("--personality", choices=sorted(_CONTROLLED_MODE), default="px4",
                    help="emulated autopilot")
     p.add_argument("--realtime", action="store_true", help="wall-clock pacing instead of lock-step")
-    p.add_argument("--speed", type=float, default=1.0, help="with --realtime: simulated s per wall s")
+    p.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
+                   help="with --realtime: simulated seconds per wall-clock second")
     p.add_argument("--from-ground", action="store_true",
                    help="arm, take off and engage instead of starting airborne")
-    p.add_argument("--range", type=float, default=None, help="swarm radio range [m] (default unlimited)")
-    p.add_argument("--loss", type=float, default=0.0, help="swarm radio loss probability")
-    p.add_argument("--latency", type=float, default=0.0, help="swarm radio latency [s]")
-    p.add_argument("--jitter", type=float, default=0.0, help="swarm radio jitter [s]")
-    p.add_argument("--json", help="write settings and metrics here")
-    p.add_argument("--out", help="directory for trajectories, plots, tlogs and companion logs")
+    p.add_argument("--range", type=positive_float, default=None, metavar="M",
+                   help="swarm radio range [m] (default: unlimited)")
+    p.add_argument("--loss", type=fraction, default=0.0, metavar="P", help="swarm radio loss probability")
+    p.add_argument("--latency", type=nonneg_float, default=0.0, metavar="S", help="swarm radio latency [s]")
+    p.add_argument("--jitter", type=nonneg_float, default=0.0, metavar="S", help="swarm radio jitter [s]")
+    add_json(p, "the settings and metrics")
+    add_out(p, "directory for trajectories, plots, tlogs and companion logs "
+               "(default: runs/swarm-MISSION)", metavar="DIR", type=out_dir)
     p.set_defaults(func=_cmd_swarm)

@@ -48,6 +48,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pymavlink.dialects.v20 import common as mavlink2
 
+from fcs_companion.cli_args import fraction, int_in, nonneg_float, positive_float, seed
 from fcs_companion.clock import ManualClock
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 from fcs_companion.errors import ParameterError
@@ -1432,31 +1433,36 @@ def register(subparsers: Any) -> None:
     p = subparsers.add_parser("vehicles", help="run emulated PX4 / ArduPilot vehicles on loopback UDP",
                               description="Run N emulated autopilots (MAVLink 2 over UDP on 127.0.0.1), "
                               "like PX4's multi-vehicle SITL, until Ctrl-C.")
-    p.add_argument("--count", type=int, default=1, help="number of vehicles (sysids 1..N)")
+    p.add_argument("--count", type=int_in(1, 250), default=1, help="number of vehicles (sysids 1..N)")
     p.add_argument("--personality", choices=("px4", "ardupilot"), default="px4", help="firmware to emulate")
     p.add_argument("--home", type=_parse_home, default=LocalFrame(47.397742, 8.545594, 488.0),
-                   help="LAT,LON,ALT of the frame origin (vehicle 1's home)")
-    p.add_argument("--rate-hz", type=float, default=10.0, help="control/telemetry rate [Hz]")
+                   metavar="LAT,LON,ALT",
+                   help="frame origin, vehicle 1's home [deg, deg, m AMSL] (default: 47.397742,8.545594,488, "
+                        "PX4 SITL's home)")
+    p.add_argument("--rate-hz", type=positive_float, default=10.0, help="control/telemetry rate [Hz]")
     p.add_argument("--ports", choices=sorted(PORT_SCHEMES), default="px4",
                    help="port convention: px4 = vehicle k sends to UDP 14540+k and 14550; ardupilot = "
                         "vehicle k serves serial0 on TCP 5760+10k and sends to UDP 14550+10k "
                         "(default: px4, for either personality)")
-    p.add_argument("--base-port", type=int, default=None,
+    p.add_argument("--base-port", type=int_in(0, 65535), default=None,
                    help="vehicle k sends to UDP BASE_PORT+k, the offboard API port (0: none; "
                         "default: 14540 with --ports px4, none with --ports ardupilot)")
-    p.add_argument("--gcs-port", type=int, default=None,
+    p.add_argument("--gcs-port", type=int_in(0, 65535), default=None,
                    help="ground station UDP port of vehicle 0 (0: none; default 14550)")
-    p.add_argument("--serial0-port", type=int, default=None,
+    p.add_argument("--serial0-port", type=int_in(0, 65535), default=None,
                    help="vehicle k serves serial0 on TCP SERIAL0_PORT+10k (0: none; "
                         "default: 5760 with --ports ardupilot, none with --ports px4)")
-    p.add_argument("--disturbance", type=float, default=0.0, help="velocity disturbance, fraction of Vmax")
-    p.add_argument("--gps-noise", type=float, default=0.0, help="reported position noise std [m]")
-    p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--spacing", type=float, default=3.0, help="vehicles spawn this far apart eastwards [m]")
-    p.add_argument("--vmax", type=float, default=10.0, help="horizontal speed limit [m/s]")
-    p.add_argument("--amax", type=float, default=5.0, help="horizontal acceleration limit [m/s^2]")
-    p.add_argument("--takeoff-alt", type=float, default=5.0, help="default takeoff altitude [m]")
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--disturbance", type=fraction, default=0.0, help="velocity disturbance, fraction of Vmax")
+    p.add_argument("--gps-noise", type=nonneg_float, default=0.0, help="reported position noise std [m]")
+    p.add_argument("--seed", type=seed, default=0, help="random seed")
+    p.add_argument("--spacing", type=nonneg_float, default=3.0,
+                   help="vehicles spawn this far apart eastwards [m]")
+    p.add_argument("--vmax", type=positive_float, default=10.0, help="horizontal speed limit [m/s]")
+    p.add_argument("--amax", type=positive_float, default=5.0, help="horizontal acceleration limit [m/s^2]")
+    p.add_argument("--takeoff-alt", type=positive_float, default=5.0,
+                   help="takeoff altitude when a takeoff command gives none [m]")
+    p.add_argument("--duration", type=positive_float, default=None,
+                   help="stop after this many seconds (default: run until Ctrl-C)")
     p.set_defaults(func=run_vehicles)
 
 

@@ -1,4 +1,4 @@
-"""``fcs-companion``: the companion daemon's command line (thin: parse, set up logging, run).
+"""``fcs-companion``: the companion daemon's command line: parse, set up logging, run.
 
 Usage::
 
@@ -15,46 +15,47 @@ import contextlib
 import gc
 import json
 import logging
-import math
 import signal
 import socket
 import sys
 import time
-from collections.abc import Callable, Sequence
-from typing import Any, NoReturn
+from collections.abc import Sequence
+from typing import Any
 
 from fcs_companion import __version__
+from fcs_companion.cli_args import OneLineParser, add_verbose, add_version, int_in, positive_float, seed
 from fcs_companion.errors import FcsError, LinkError, MissionError
+from fcs_companion.mavlink.connection import connection_arg
 
 __all__ = ["build_parser", "main", "run", "setup_logging"]
 
 _PROG = "fcs-companion"
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse that reports a bad argument as one line (plus exit 2), without the usage block."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see --help)\n")
-
-
 def build_parser() -> argparse.ArgumentParser:
     """The ``fcs-companion`` argument parser."""
-    p = _Parser(prog=_PROG, description="MAVLink companion daemon running the formation control module "
-                                        "for one vehicle of a swarm (docs/mavlink.md).")
-    p.add_argument("--version", action="version", version=f"{_PROG} {__version__}")
+    p = OneLineParser(prog=_PROG, description="MAVLink companion daemon running the formation control module "
+                                              "for one vehicle of a swarm (docs/mavlink.md).",
+               epilog="CONN is a connection string as pymavlink, MAVProxy or MAVSDK take it: "
+                      "udpin:0.0.0.0:14540 or udp://:14540 (listen), udpout:HOST:PORT (send), "
+                      "tcpin:0.0.0.0:5760 (TCP server), tcp:HOST:5760 or tcpout://HOST:5760 (TCP client), "
+                      "/dev/ttyUSB0,921600 or serial:///dev/ttyAMA0:921600 (serial), "
+                      "udpbcast:ADDR:PORT (swarm broadcast), mcast:[GROUP:]PORT (multicast). "
+                      "docs/mavlink.md lists every form.")
+    add_version(p, _PROG)
     p.add_argument("--mission", required=True, metavar="FILE", help="mission YAML file")
-    p.add_argument("--sysid", required=True, type=_sysid, metavar="S",
+    p.add_argument("--sysid", required=True, type=int_in(1, 250), metavar="S",
                    help="the vehicle's MAVLink system id (1..250, as in the mission)")
-    p.add_argument("--autopilot", required=True, metavar="CONN",
-                   help="autopilot link: serial:/dev/ttyAMA0:921600, udpin:0.0.0.0:14540, tcp:HOST:PORT, ...")
-    p.add_argument("--swarm", required=True, metavar="CONN",
-                   help="swarm link: mcast:239.255.145.50:14550, udpbcast:192.168.1.255:14560, udpout:...")
+    p.add_argument("--autopilot", required=True, type=connection_arg, metavar="CONN",
+                   help="link to the autopilot, e.g. serial:/dev/ttyAMA0:921600 or udpin:0.0.0.0:14540")
+    p.add_argument("--swarm", required=True, type=connection_arg, metavar="CONN",
+                   help="link to the other vehicles, e.g. mcast:239.255.145.50:14550 or "
+                        "udpbcast:192.168.1.255:14560")
     p.add_argument("--signing-key", metavar="FILE",
                    help="32-byte MAVLink 2 signing key (raw or 64 hex digits); the swarm link then signs "
-                        "everything and rejects unsigned or wrongly signed traffic")
+                        "everything and rejects unsigned or wrongly signed traffic (default: unsigned)")
     p.add_argument("--log-format", choices=("plain", "json"), default="plain", help="log record format")
-    p.add_argument("--seed", type=_nonneg_int, default=None,
+    p.add_argument("--seed", type=seed, default=None, metavar="S",
                    help="seed for the per-vehicle draws (default: the mission's sim.seed)")
     p.add_argument("--lockstep", action="store_true",
                    help="simulated time from SYSTEM_TIME on the autopilot link (SITL harness)")
@@ -62,38 +63,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="never request OFFBOARD/GUIDED; wait for the operator to switch (FCS_ENGAGE=0)")
     p.add_argument("--ardupilot-setpoint", choices=("accel", "velocity-accel"), default="accel",
                    help="ArduPilot setpoint layout: accel-only 0x0C3F (4.2+) or velocity+accel 0x0C07")
-    p.add_argument("--position-timeout", type=_positive, default=1.0, metavar="S",
-                   help="own/peer positions older than this are stale [s] (default 1)")
-    p.add_argument("--heartbeat-timeout", type=_positive, default=3.0, metavar="S",
-                   help="autopilot heartbeat older than this: stop commanding [s] (default 3)")
-    p.add_argument("--prestream", type=_positive, default=1.5, metavar="S",
-                   help="setpoints streamed this long before the mode is requested [s] (default 1.5)")
-    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    p.add_argument("--position-timeout", type=positive_float, default=1.0, metavar="S",
+                   help="own/peer positions older than this are stale [s]")
+    p.add_argument("--heartbeat-timeout", type=positive_float, default=3.0, metavar="S",
+                   help="autopilot heartbeat older than this: stop commanding [s]")
+    p.add_argument("--prestream", type=positive_float, default=1.5, metavar="S",
+                   help="setpoints streamed this long before the mode is requested [s]")
+    add_verbose(p)
     return p
-
-
-def _number(text: str, kind: type[int] | type[float], ok: Callable[[float], bool], allowed: str) -> Any:
-    """Parse one command-line number; argparse prints the error and exits 2."""
-    try:
-        v = kind(text)
-    except ValueError:
-        what = "a whole number" if kind is int else "a number"
-        raise argparse.ArgumentTypeError(f"{text!r} is not {what}") from None
-    if not (math.isfinite(v) and ok(v)):
-        raise argparse.ArgumentTypeError(f"{text} is not {allowed}")
-    return v
-
-
-def _sysid(text: str) -> int:
-    return int(_number(text, int, lambda v: 1 <= v <= 250, "in 1..250"))
-
-
-def _nonneg_int(text: str) -> int:
-    return int(_number(text, int, lambda v: v >= 0, "a whole number >= 0"))
-
-
-def _positive(text: str) -> float:
-    return float(_number(text, float, lambda v: v > 0, "a positive number"))
 
 
 class _SysidFilter(logging.Filter):

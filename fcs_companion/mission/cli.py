@@ -7,6 +7,8 @@
     fcs-mission export-plan FILE --path NAME -o F.plan   a guide path as a QGroundControl plan
     fcs-mission examples [--out DIR [--force]]   list the shipped missions, or copy them into DIR
 
+``-o`` is short for ``--out``; ``--output`` means the same.
+
 The command functions (:func:`validate_files`, :func:`describe`, :func:`plot_map`,
 :func:`schema_text`, :func:`export_plan`) are what the tests call; :func:`main` only parses arguments
 and turns :class:`MissionError` into lines on stderr and exit code 1.
@@ -21,6 +23,18 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TextIO
 
+from fcs_companion.cli_args import (
+    STDOUT,
+    Parser,
+    add_out,
+    add_version,
+    formation_size,
+    json_target,
+    out_dir,
+    out_file,
+    positive_float,
+    seed,
+)
 from fcs_companion.errors import MissionError
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mission.loader import load_mission
@@ -438,33 +452,42 @@ def _load(path: str, n: int | None) -> Mission:
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="fcs-mission", description="Check, describe and map mission files.")
+    p = Parser(prog="fcs-mission", description="Check, describe and map mission files, print their JSON "
+                                               "Schema, and export guide paths for QGroundControl.")
+    add_version(p, "fcs-mission")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    v = sub.add_parser("validate", help="check mission files; one line per problem")
+    v = sub.add_parser("validate", help="check mission files; one line per problem",
+                       description="Check mission files: FILE: ok, or one line per problem (exit 1).")
     v.add_argument("files", nargs="+", metavar="FILE")
     for name, text in (("show", "describe a mission"), ("plot", "draw a north-up PNG map")):
-        c = sub.add_parser(name, help=text)
+        c = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".")
         c.add_argument("file", metavar="FILE")
-        c.add_argument("--n", type=int, default=None, help="resize the single formation to N vehicles")
-        c.add_argument("--seed", type=int, default=None, help="seed of the draws (default: sim.seed)")
+        c.add_argument("--n", type=formation_size, default=None, metavar="N",
+                       help="vehicles in every formation that gives a count (default: the mission's counts)")
+        c.add_argument("--seed", type=seed, default=None, metavar="S",
+                       help="seed of the draws (default: the mission's sim.seed)")
         if name == "plot":
-            c.add_argument("-o", "--output", required=True, metavar="PNG", help="output PNG file")
-    e = sub.add_parser("export-plan", help="write a guide path as a QGroundControl plan file")
+            add_out(c, "output PNG file", metavar="PNG", type=out_file, required=True, aliases=["--output"])
+    e = sub.add_parser("export-plan", help="write a guide path as a QGroundControl plan file",
+                       description="Write a guide path as a QGroundControl plan file (.plan).")
     e.add_argument("file", metavar="FILE")
     e.add_argument("--path", required=True, metavar="NAME", help="the guide path to export")
-    e.add_argument("-o", "--output", required=True, metavar="PLAN", help="output .plan file")
+    add_out(e, "output .plan file", metavar="PLAN", type=out_file, required=True, aliases=["--output"])
     e.add_argument("--firmware", choices=sorted(FIRMWARE_TYPES), default="px4",
-                   help="firmwareType of the plan (default: px4)")
-    e.add_argument("--alt", type=float, default=None, metavar="M",
+                   help="firmwareType of the plan")
+    e.add_argument("--alt", type=positive_float, default=None, metavar="M",
                    help="waypoint altitude above home [m] (default: the altitude of a formation flying it)")
-    s = sub.add_parser("schema", help="print or write the JSON Schema of mission files")
-    s.add_argument("-o", "--output", metavar="FILE", help="write to FILE instead of stdout")
+    s = sub.add_parser("schema", help="print or write the JSON Schema of mission files",
+                       description="Print or write the JSON Schema of mission files.")
+    add_out(s, "write to FILE (default: standard output)", metavar="FILE", type=json_target,
+            aliases=["--output"])
     x = sub.add_parser("examples", help="list the shipped missions and experiment definitions, or copy them",
                        description="The example and experiment missions, the experiment definitions and "
                                    "the mission JSON Schema installed with the package. Without --out: "
                                    "list them. With --out DIR: copy them into DIR, keeping the layout "
                                    "(DIR/experiments/), so the copies can be edited and flown.")
-    x.add_argument("--out", metavar="DIR", help="copy the shipped files into DIR (created if missing)")
+    add_out(x, "copy the shipped files into DIR, created if missing (default: only list them)",
+            metavar="DIR", type=out_dir)
     x.add_argument("--force", action="store_true", help="overwrite files that already exist in DIR")
     return p
 
@@ -481,20 +504,20 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "show":
             sys.stdout.write(describe(_load(args.file, args.n), args.seed))
         elif args.command == "plot":
-            plot_map(_load(args.file, args.n), args.output, args.seed)
-            print(f"{args.output}: written")
+            plot_map(_load(args.file, args.n), args.out, args.seed)
+            print(f"{args.out}: written")
         elif args.command == "export-plan":
             plan = export_plan(load_mission(args.file), args.path, firmware=args.firmware, alt_m=args.alt,
                                source=args.file)
-            Path(args.output).write_text(json.dumps(plan, indent=4) + "\n", encoding="utf-8")
+            Path(args.out).write_text(json.dumps(plan, indent=4) + "\n", encoding="utf-8")
             items = plan["mission"]["items"]
-            print(f"{args.output}: written ({_plural(len(items), 'waypoint')} of guide path {args.path!r} "
+            print(f"{args.out}: written ({_plural(len(items), 'waypoint')} of guide path {args.path!r} "
                   f"at {items[0]['Altitude']:g} m, firmware {args.firmware})")
         elif args.command == "examples":
             sys.stdout.write(examples(args.out, args.force))
         elif args.command == "schema":
-            if args.output:
-                Path(args.output).write_text(schema_text(), encoding="utf-8")
+            if args.out and args.out != STDOUT:
+                Path(args.out).write_text(schema_text(), encoding="utf-8")
             else:
                 sys.stdout.write(schema_text())
     except MissionError as exc:

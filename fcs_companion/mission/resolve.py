@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import ValidationError
 
 from fcs_companion.core import FcsParams, GuidePath
 from fcs_companion.errors import MissionError
@@ -175,5 +176,12 @@ def with_count(mission: Mission, n: int) -> Mission:
             form["vehicles"]["count"] = n
     try:
         return Mission.model_validate(data)
-    except ValueError as exc:
-        raise MissionError([f"--n {n}: {exc}"]) from exc
+    except ValidationError as exc:
+        raise MissionError([_n_problem(n, e) for e in exc.errors(include_url=False)]) from None
+
+
+def _n_problem(n: int, err: Any) -> str:
+    """One pydantic error of a resized mission as a line: ``--n N: field.path: what is wrong``."""
+    where = ".".join(map(str, err["loc"]))
+    msg = str(err["msg"]).removeprefix("Value error, ")
+    return f"--n {n}: {where}: {msg}" if where else f"--n {n}: {msg}"
