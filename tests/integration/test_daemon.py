@@ -397,7 +397,10 @@ def test_cli_errors_are_one_line(mission_file: Path, tmp_path: Path) -> None:
     cases = [
         (["--mission", str(mission_file), "--sysid", "0", *ok], 2),
         (["--mission", str(mission_file), *ok], 2),
-        (["--mission", str(mission_file), "--sysid", "1", "--autopilot", "udpin:x", "--swarm", "y"], 1),
+        # a malformed connection string is a usage error; a well-formed one that cannot open is not
+        (["--mission", str(mission_file), "--sysid", "1", "--autopilot", "udpin:x", "--swarm", "y"], 2),
+        (["--mission", str(mission_file), "--sysid", "1", "--autopilot", "udpin:192.0.2.1:34041",
+          "--swarm", "udpout:127.0.0.1:34042"], 1),
         (["--mission", str(mission_file), "--sysid", "9", *ok], 1),
         (["--mission", str(bad_mission), "--sysid", "1", *ok], 1),
         (["--mission", str(tmp_path / "missing.yaml"), "--sysid", "1", *ok], 1),
@@ -409,6 +412,8 @@ def test_cli_errors_are_one_line(mission_file: Path, tmp_path: Path) -> None:
         assert "Traceback" not in r.stderr, r.stderr
         lines = [ln for ln in r.stderr.splitlines() if ln.startswith("fcs-companion")]
         assert lines, r.stderr
+        if "udpin:x" in args:
+            assert "argument --autopilot: udpin:x:" in r.stderr and "accepted forms are" in r.stderr
 
 
 @pytest.mark.timeout(90)
