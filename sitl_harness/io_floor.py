@@ -20,6 +20,7 @@ import signal
 import sys
 import time
 
+from fcs_companion.mavlink.connection import connection_arg
 from fcs_companion.mavlink.link import Channel, open_link
 from fcs_companion.mavlink.packets import (
     AUTOPILOT_COMPID,
@@ -39,8 +40,8 @@ _SETPOINT = Setpoint(type_mask=0x0D23, z=-20.0, vx=3.0)  # PX4 velocity + accele
 def main(argv: list[str] | None = None) -> int:
     """Serve until SIGTERM; returns the exit code."""
     ap = argparse.ArgumentParser(prog="python -m sitl_harness.io_floor", description=__doc__.splitlines()[0])
-    ap.add_argument("--autopilot", required=True, help="pymavlink connection string")
-    ap.add_argument("--swarm", required=True, help="pymavlink connection string")
+    ap.add_argument("--autopilot", required=True, type=connection_arg, help="autopilot connection string")
+    ap.add_argument("--swarm", required=True, type=connection_arg, help="swarm connection string")
     ap.add_argument("--sysid", type=int, default=1)
     args = ap.parse_args(argv)
     autopilot = Channel(open_link(args.autopilot), args.sysid, COMPANION_COMPID)

@@ -90,10 +90,10 @@ class MetricDefinition:
 GLOSSARY: tuple[MetricDefinition, ...] = (
     MetricDefinition("AMD", "AMD", "average minimum distance: each vehicle's distance to its nearest "
                      "neighbour, averaged over vehicles and scored ticks", "m", 2),
-    MetricDefinition("AVIR", "AVIR", "average velocity idle rate: mean of 1 - |V| / Vmax; 0 means every "
-                     "vehicle flies at its top speed", "0..1", 4),
-    MetricDefinition("AVCR", "AVCR", "average velocity change rate: mean of |V(t) - V(t-1)| / (Amax dt); "
-                     "1 means accelerating or braking at the limit", "0..1", 4),
+    MetricDefinition("AVIR", "AVIR", "average velocity idle rate: mean of 1 - speed / Vmax; 0 means "
+                     "every vehicle flies at its top speed", "0..1", 4),
+    MetricDefinition("AVCR", "AVCR", "average velocity change rate: mean change of velocity per tick over "
+                     "Amax dt; 1 means accelerating or braking at the limit", "0..1", 4),
     MetricDefinition("AWR", "AWR", "average warning rate: share of vehicle-ticks with another vehicle "
                      "within the escape radius Re", "0..1", 5),
     MetricDefinition("ACR", "ACR", "average collision rate: share of vehicle-ticks in contact with the "

@@ -210,3 +210,38 @@ def test_cli_refuses_n_for_explicit_sysids(tmp_path: Path, capsys: pytest.Captur
     path.write_text(yaml.safe_dump(mission(formations=forms).model_dump(mode="json")))
     assert sitl_main(["batch", str(path), "--n", "5"]) == 1
     assert "sysids" in capsys.readouterr().err
+
+
+def test_cli_warns_when_the_run_ends_inside_the_warm_up(capsys: pytest.CaptureFixture[str]) -> None:
+    warmup = load_mission(EXAMPLE).sim.warmup_s
+    assert sitl_main(["batch", str(EXAMPLE), "--n", "4", "--duration", str(warmup / 2)]) == 0
+    out, err = capsys.readouterr()
+    assert f"warning: --duration {warmup / 2:g} s is not longer than the mission's warm-up" in err
+    assert "The means are nan because no tick was scored" in out
+    assert "average minimum distance" in out  # the glossary under the table
+
+
+def test_cli_table_explains_art_nan_and_prints_small_values_readably(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    js = tmp_path / "r.json"
+    # 60 s of a 1 km path: nobody finishes, so ART is nan
+    assert sitl_main(["batch", str(EXAMPLE), "--n", "6", "--duration", "60", "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    metrics = json.loads(js.read_text())["metrics"]
+    assert metrics["ART_s_per_km"] is None
+    assert "ART is nan because no formation reached the end of its guide path" in out
+    rows = {line.split()[0]: line.split() for line in out.splitlines()[1:11]}
+    assert rows["AMD"][1:3] == ["m", f"{metrics['AMD']:.2f}"]
+    assert rows["ART"][2] == "nan"
+
+
+def test_table_prints_small_values_in_scientific_notation() -> None:
+    from sitl_harness.batch import format_table
+    from sitl_harness.metrics import GLOSSARY
+
+    values = {d.key: 1.0 for d in GLOSSARY} | {"ACR": 0.00012, "AWR": 0.0, "samples": 100}
+    summary = {**values, "std": {d.key: 0.0 for d in GLOSSARY} | {"ACR": 0.00003}}
+    rows = {line.split()[0]: line.split() for line in format_table(summary, 2).splitlines()[1:11]}
+    assert rows["ACR"][2:4] == ["1.20e-04", "3.00e-05"]
+    assert rows["AWR"][2:4] == ["0.00000", "0.00000"]
+    assert rows["AMD"][2] == "1.00"

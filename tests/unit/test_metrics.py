@@ -16,13 +16,17 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from sitl_harness.metrics import (
+    GLOSSARY,
     SERIES_KEYS,
+    Metrics,
     MetricsAccumulator,
     aesr,
     art_s_per_km,
     compute_metrics,
     contact_pairs,
     escape_phase_histogram,
+    format_value,
+    glossary_lines,
     nearest_distances,
 )
 
@@ -414,3 +418,45 @@ def test_nearest_search_radius_is_only_a_speed_hint(within_m: float) -> None:
     np.fill_diagonal(d, np.inf)
     np.testing.assert_allclose(md[rows], d.min(axis=1), rtol=1e-12)
     np.testing.assert_array_equal(nearest[rows], rows[d.argmin(axis=1)])
+
+
+# --------------------------------------------------------------------------- glossary and formatting
+
+
+@pytest.mark.parametrize(("value", "decimals", "text"), [
+    (12.345, 2, "12.35"),
+    (0.5, 4, "0.5000"),
+    (0.0, 5, "0.00000"),
+    (-0.0, 2, "0.00"),
+    (-0.00001, 1, "-1.00e-05"),  # a real value, not rounding: kept with its sign
+    (0.00012, 5, "1.20e-04"),  # ACR of a rare contact: 0.00012 would read as a rounded 0.0001
+    (0.000999, 4, "9.99e-04"),
+    (0.001, 4, "0.0010"),
+    (0.004, 2, "4.00e-03"),  # fixed decimals would print 0.00
+    (1e-17, 4, "0.0000"),  # floating-point rounding of a zero
+    (-9.78e-18, 4, "0.0000"),
+    (float("nan"), 2, "nan"),
+    (float("inf"), 2, "inf"),
+])
+def test_format_value(value: float, decimals: int, text: str) -> None:
+    assert format_value(value, decimals) == text
+
+
+def test_glossary_covers_every_reported_metric_once() -> None:
+    keys = [d.key for d in GLOSSARY]
+    reported = set(Metrics(*([0.0] * 7), 0, 0, 0.0, 0).as_dict()) - {"samples"}
+    assert sorted(keys) == sorted(reported)
+    for d in GLOSSARY:
+        assert d.meaning and d.unit and d.decimals >= 0
+        assert "|" not in d.meaning + d.unit  # they go into Markdown tables
+    lines = glossary_lines()
+    assert len(lines) == len(GLOSSARY)
+    assert lines[0].startswith("AMD ") and "average minimum distance" in lines[0] and lines[0].endswith("[m]")
+
+
+def test_readme_spells_out_every_metric_as_the_glossary_does() -> None:
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text(encoding="utf-8")
+    for d in GLOSSARY:
+        assert f"| {d.name} | {d.meaning} | {d.unit} |" in readme, d.name
