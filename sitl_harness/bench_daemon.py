@@ -730,11 +730,12 @@ def register(sub: Any) -> None:
     p.add_argument("--duration", type=positive_float, default=20.0, metavar="S",
                    help="measurement window per case [s]")
     p.add_argument("--warmup", type=nonneg_float, default=3.0, metavar="S",
-                   help="wait after NAVIGATE before measuring [s]")
+                   help="wait after the companion starts navigating before measuring [s]")
     p.add_argument("--lockstep", action="store_true",
                    help="also run every case in lock-step (tick triggered by the own position)")
     p.add_argument("--floor", action="store_true",
-                   help="also run every case with sitl_harness.io_floor: the same traffic, no FCM")
+                   help="also run every case against a bare relay in place of the companion: the same "
+                        "links and traffic without the FCM, what the I/O alone costs")
     p.add_argument("--calibrate", type=nonneg_float, default=5.0, metavar="S",
                    help="first measure this machine's idle wake-up latency for this long [s] (0: skip)")
     add_json(p, "the figures")
