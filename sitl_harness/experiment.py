@@ -842,7 +842,8 @@ def register(sub: Any) -> None:
     p.add_argument("--quick", action="store_true", help="the CI-sized version: few sizes, 2 repetitions")
     p.add_argument("--set", action="append", type=_override, metavar="FIELD=VALUE",
                    help="override a mission field in every cell, by dotted path (repeatable), "
-                        "e.g. --set fcs.escape_horizon_s=0.1")
+                        "e.g. --set fcs.escape_horizon_s=0.1 (default: the definition's missions as "
+                        "they are)")
     p.set_defaults(func=_cmd_experiment)
 
 
