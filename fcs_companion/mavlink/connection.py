@@ -189,9 +189,6 @@ def _prefixed(text: str, prefix: str, rest: str) -> Connection:
         return _serial(text, rest)
     if prefix == "mcast":
         return _mcast(text, rest)
-    if prefix == "udpbcast":
-        host, port = _address(text, rest, listen=False)
-        return Connection("udpbcast", host=host, port=port, text=text)
     kind = {"udp": "udpin", "tcp": "tcpout"}.get(prefix, prefix)
     return _network(text, kind, rest)  # type: ignore[arg-type]
 
