@@ -30,7 +30,6 @@ from fcs_companion.cli_args import (
     add_version,
     formation_size,
     json_target,
-    out_dir,
     out_file,
     positive_float,
     seed,
@@ -487,7 +486,7 @@ def _parser() -> argparse.ArgumentParser:
                                    "list them. With --out DIR: copy them into DIR, keeping the layout "
                                    "(DIR/experiments/), so the copies can be edited and flown.")
     add_out(x, "copy the shipped files into DIR, created if missing (default: only list them)",
-            metavar="DIR", type=out_dir)
+            metavar="DIR", type=str)
     x.add_argument("--force", action="store_true", help="overwrite files that already exist in DIR")
     return p
 

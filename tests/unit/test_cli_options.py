@@ -85,7 +85,8 @@ def test_json_pointing_at_a_directory_is_refused(tmp_path: Path, capsys: pytest.
     (["bench", "--sizes", "100,x"], "argument --sizes: 'x' is not a whole number"),
     (["bench-daemon", "--duration", "nan"], "argument --duration: nan is not a positive number"),
     (["vehicles", "--count", "0"], "argument --count: 0 is not in 1..250"),
-    (["vehicles", "--base-port", "70000"], "argument --base-port: 70000 is not in 1..65535"),
+    (["vehicles", "--base-port", "70000"], "argument --base-port: 70000 is not in 0..65535"),
+    (["vehicles", "--serial0-port", "-1"], "argument --serial0-port: -1 is not in 0..65535"),
 ])
 def test_other_subcommands_refuse_bad_values(argv: list[str], message: str,
                                              capsys: pytest.CaptureFixture[str]) -> None:
