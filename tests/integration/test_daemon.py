@@ -311,7 +311,7 @@ def test_param_refusal_garbage_and_sigterm(mission_file: Path) -> None:
         gcs = mavlink.MAVLink(None, 255, 190)
         ap.send_raw(mavlink.MAVLink_param_set_message(1, 191, b"FCS_RS", -5.0, 9).pack(gcs))
         pv = ap.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FCS_RS", 5, "PARAM_VALUE")
-        assert pv.msg.param_value == 50.0 and pv.msg.param_count == 14
+        assert pv.msg.param_value == 50.0 and pv.msg.param_count == 15
         ap.send_raw(mavlink.MAVLink_param_set_message(1, 191, b"FCS_VMAX", 7.5, 9).pack(gcs))
         ap.wait_for(lambda m: m.get_type() == "PARAM_VALUE" and m.param_id == "FCS_VMAX"
                     and m.param_value == 7.5, 5, "FCS_VMAX accepted")
