@@ -10,7 +10,8 @@ states: for a horizon of S = H / dt ticks,
   sideways within the horizon, starting farther apart than
   Re + H * (Vmax_i + Vmax_j), at any crossing angle and closing speed up to
   Vmax_i + Vmax_j;
-- n <= 12 vehicles converging on one point: Amax >= Vmax / (2 H) each.
+- n <= 12 alike vehicles converging on one point: the pair envelope, and
+  Amax >= Vmax / (2 H) each.
 """
 
 from __future__ import annotations
@@ -96,14 +97,17 @@ def test_the_right_hand_preference_ends_the_symmetric_dance(angle: float) -> Non
 
 
 @settings(max_examples=25, deadline=None)
-@given(n=st.integers(3, 12), vmax=st.floats(1.0, 10.0), frac=st.floats(0.3, 1.0),
+@given(n=st.integers(3, 12), vmax=st.floats(1.25 / H, 10.0), frac=st.floats(0.3, 1.0),
        extra_amax=st.floats(0.0, 5.0), turn=st.floats(0.0, 2.0 * math.pi), jitter=st.floats(0.0, 0.3))
 def test_vehicles_converging_on_one_point_never_touch(n, vmax, frac, extra_amax, turn, jitter) -> None:
     angle = turn + 2.0 * math.pi * np.arange(n) / n + jitter * np.sin(np.arange(n))
     inward = -np.stack([np.cos(angle), np.sin(angle)], axis=1)
     start_m = P.escape_radius_m + 2.0 * H * vmax + 10.0
     speed = frac * vmax
-    amax = vmax / (2.0 * H) + extra_amax
+    # The least Amax of the pair envelope for alike vehicles (each moves half the margin
+    # sideways), or Vmax / 2H where more vehicles share the space around the point.
+    amax = max(vmax / (2.0 * H), 1.25 * CONTACT_M / (H * (H + P.dt_s))) + extra_amax
+    assert _in_pair_envelope((vmax, vmax), (amax, amax))
     closest, worst_a = _fly(-inward * start_m, inward * speed, np.full(n, vmax), np.full(n, amax),
                             inward * 5000.0, start_m / speed + 10.0)
     assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
