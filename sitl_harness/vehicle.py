@@ -53,6 +53,7 @@ from fcs_companion.clock import ManualClock
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 from fcs_companion.errors import ParameterError
 from fcs_companion.geodesy import LocalFrame, encode_gpi
+from fcs_companion.mavlink.packets import PacketError, decode_escape_count
 from sitl_harness.personalities import (
     Behaviour,
     ParamSpec,
@@ -247,6 +248,7 @@ class VehicleStats:
     commands: int = 0
     setpoints: int = 0
     rejected_setpoints: int = 0  # wrong frame, unsupported mask, non-finite, wrong mode
+    rejected_telemetry: int = 0  # the own companion's FCS_ESC with an unusable value
 
 
 @dataclass(slots=True)
@@ -301,6 +303,8 @@ class EmulatedVehicle:
         self.stats = VehicleStats()
         self.companion_phase: int | None = None
         """custom_mode of the last HEARTBEAT from this vehicle's own companion (its phase)."""
+        self.companion_escapes: int | None = None
+        """The last FCS_ESC from this vehicle's own companion: its escape events so far (None: none heard)."""
         self.last_setpoint_boot_ms: int | None = None
         """time_boot_ms of the last SET_POSITION_TARGET_LOCAL_NED received."""
 
@@ -473,6 +477,19 @@ class EmulatedVehicle:
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPANION_COMPID:
             self.companion_phase = int(msg.custom_mode)
 
+    def _on_named_value_int(self, msg: Any) -> None:
+        # An autopilot just routes its companion's telemetry; the emulator also keeps the
+        # escape count, which the swarm orchestrator scores.
+        if msg.get_srcSystem() != self.sysid or msg.get_srcComponent() != COMPANION_COMPID:
+            return
+        try:
+            count = decode_escape_count(msg)
+        except PacketError:
+            self.stats.rejected_telemetry += 1
+            return
+        if count is not None:
+            self.companion_escapes = count
+
     def _on_setpoint(self, msg: Any) -> None:
         if not self._for_me(msg.target_system, msg.target_component):
             return
@@ -542,6 +559,7 @@ class EmulatedVehicle:
         "SET_MODE": _on_set_mode,
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,
         "HEARTBEAT": _on_heartbeat,
+        "NAMED_VALUE_INT": _on_named_value_int,
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,

@@ -49,6 +49,7 @@ from fcs_companion.mavlink.packets import (
     companion_heartbeat,
     decode_formation,
     decode_global_position,
+    escape_count_message,
     formation_message,
     relay_global_position,
     set_message_interval,
@@ -124,6 +125,8 @@ class DaemonConfig:
     """Physical maximum speed for plausibility checks; default 1.5 x the mission's largest Vmax + 5."""
     stats_period_s: float = 10.0
     """Period of the counters' log line [s]."""
+    escape_status_period_s: float = 5.0
+    """Shortest time between two escape STATUSTEXTs (FCS_ESC reports every escape) [s]."""
 
 
 def _max_vmax(resolved: ResolvedMission) -> float:
@@ -222,6 +225,7 @@ class Daemon:
         self._next_second_s = clock.monotonic()
         self._next_stats_s = clock.monotonic() + config.stats_period_s
         self._next_wall_hb_s = -math.inf
+        self._next_escape_status_s = -math.inf
         self.counters: dict[str, int] = {
             "ticks": 0, "setpoints": 0, "escapes": 0, "relays": 0, "mode_requests": 0,
             "autopilot_rejected": 0, "autopilot_foreign": 0, "unknown_autopilot": 0, "tick_errors": 0,
@@ -293,6 +297,21 @@ class Daemon:
     def _send_formation(self) -> None:
         self.swarm.send(formation_message(self.boot_ms(), self.tc.state.formation), COMPANION_COMPID)
 
+    def _send_escapes(self) -> None:
+        # On the autopilot link, which a ground station hears through the autopilot (and the SITL
+        # harness's emulated vehicle reads); the swarm link carries only what the peers use.
+        self.autopilot.send(escape_count_message(self.boot_ms(), self.counters["escapes"]), COMPANION_COMPID)
+
+    def _on_escape(self, now: float) -> None:
+        """The escape system replaced this tick's acceleration: count it and report the count at once
+        (before the tick's setpoint), and say so in a STATUSTEXT at most every escape_status_period_s."""
+        self.counters["escapes"] += 1
+        self._send_escapes()
+        if now >= self._next_escape_status_s:
+            self._next_escape_status_s = now + self.config.escape_status_period_s
+            log.info("escape: %d since start", self.counters["escapes"])
+            self._status(f"FCS escape: {self.counters['escapes']} since start", mavlink.MAV_SEVERITY_WARNING)
+
     def _send_setpoint(self, sp: Setpoint) -> None:
         self.autopilot.send(setpoint_message(self.sysid, self.boot_ms(), sp), COMPANION_COMPID)
         self.counters["setpoints"] += 1
@@ -309,6 +328,7 @@ class Daemon:
         self._status(f"FCS {self.phase.name}: companion up")
         self._send_heartbeat()
         self._send_formation()
+        self._send_escapes()
         self._next_wall_hb_s = self.wall_clock.monotonic() + 1.0
 
     def service(self) -> float | None:
@@ -571,6 +591,7 @@ class Daemon:
     def _second(self, now: float) -> None:
         self._send_heartbeat()
         self._send_formation()
+        self._send_escapes()
         self._request_interval(now)
         self.peers.prune(now)
 
@@ -721,7 +742,7 @@ class Daemon:
         accel, escaped = compute_accelerations(all_pos, all_vel, formation, limits[:, 0], limits[:, 1],
                                                targets, st.params, rows=[r])
         if bool(escaped[0]):
-            self.counters["escapes"] += 1
+            self._on_escape(now)
         _, vel_next = plant_step(pos, vel, accel, st.vmax_mps, self.dt_s)
         self._v_est = vel_next[0]
         return self.strategy.setpoint(alt_target_m=self.altitude_target_m, alt_m=self.own.alt_m,

@@ -28,6 +28,7 @@ IntArray = NDArray[np.int64]
 __all__ = [
     "AUTOPILOT_COMPID",
     "COMPANION_COMPID",
+    "ESCAPES_NAME",
     "FORMATION_NAME",
     "PacketError",
     "RawPosition",
@@ -36,10 +37,12 @@ __all__ = [
     "check_positions",
     "command_long",
     "companion_heartbeat",
+    "decode_escape_count",
     "decode_fields",
     "decode_formation",
     "decode_global_position",
     "encode_global_position",
+    "escape_count_message",
     "fields_of",
     "formation_message",
     "param_value",
@@ -55,6 +58,8 @@ AUTOPILOT_COMPID = mavlink.MAV_COMP_ID_AUTOPILOT1  # 1
 COMPANION_COMPID = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER  # 191
 FORMATION_NAME = "FCS_FORM"
 """NAMED_VALUE_INT name carrying a vehicle's formation index (into the mission's formations)."""
+ESCAPES_NAME = "FCS_ESC"
+"""NAMED_VALUE_INT name carrying the companion's escape events since it started (Eq. 15-17)."""
 
 _INT32_MAX = 2**31 - 1
 _UINT16_MAX = 65535
@@ -283,21 +288,45 @@ def text_of(value: Any) -> str:
     return str(value).split("\x00", 1)[0]
 
 
+def escape_count_message(time_boot_ms: int, escapes: int) -> Any:
+    """NAMED_VALUE_INT ``FCS_ESC`` = the escape events the companion counted since it started."""
+    return mavlink.MAVLink_named_value_int_message(int(time_boot_ms) & 0xFFFFFFFF,
+                                                   ESCAPES_NAME.encode("ascii"), int(escapes))
+
+
+def _named_count(msg: Any, name: str) -> int | None:
+    """The value of a NAMED_VALUE_INT called ``name`` (a non-negative integer), None for any other name.
+
+    Raises:
+        PacketError: ``bad_field`` for a negative or unreadable value.
+    """
+    if text_of(getattr(msg, "name", "")) != name:
+        return None
+    try:
+        value = int(msg.value)
+    except (TypeError, ValueError, AttributeError):
+        raise PacketError("bad_field", f"{name} value unreadable") from None
+    if value < 0:
+        raise PacketError("bad_field", f"{name} value {value} < 0")
+    return value
+
+
 def decode_formation(msg: Any) -> int | None:
     """The formation index of an ``FCS_FORM`` NAMED_VALUE_INT, None for any other name.
 
     Raises:
         PacketError: ``bad_field`` for a negative or unreadable value.
     """
-    if text_of(getattr(msg, "name", "")) != FORMATION_NAME:
-        return None
-    try:
-        value = int(msg.value)
-    except (TypeError, ValueError, AttributeError):
-        raise PacketError("bad_field", "FCS_FORM value unreadable") from None
-    if value < 0:
-        raise PacketError("bad_field", f"FCS_FORM value {value} < 0")
-    return value
+    return _named_count(msg, FORMATION_NAME)
+
+
+def decode_escape_count(msg: Any) -> int | None:
+    """The escape count of an ``FCS_ESC`` NAMED_VALUE_INT, None for any other name.
+
+    Raises:
+        PacketError: ``bad_field`` for a negative or unreadable value.
+    """
+    return _named_count(msg, ESCAPES_NAME)
 
 
 def statustext(text: str, severity: int = mavlink.MAV_SEVERITY_NOTICE) -> Any:

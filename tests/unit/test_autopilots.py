@@ -292,6 +292,42 @@ def test_no_engage_waits_for_the_operator():
         rig.close()
 
 
+def _escape_counts(msgs):
+    return [m.value for m in msgs if m.get_type() == "NAMED_VALUE_INT" and m.name == "FCS_ESC"]
+
+
+def test_escapes_are_reported_to_the_autopilot_count_before_setpoint_statustext_rate_limited():
+    rig = Rig(PX4)
+    try:
+        quiet = _engage(rig)
+        counts = _escape_counts(quiet)
+        assert len(counts) >= 2 and set(counts) == {0}  # 1 Hz while nothing happens: a measured 0
+        peer = Channel(rig.sw_b, 2, 1)
+        msgs = []
+        for k in range(60):  # a peer 0.3 m away for 6 s: too close under any escape horizon
+            peer.send(encode_global_position(rig.frame, 1000 + 100 * k, (0.3, 0.0), 20.0, (0.0, 0.0)))
+            msgs += rig.step(hb=k % 10 == 0)
+        escapes = rig.daemon.counters["escapes"]
+        assert escapes >= 50
+        # Every escape tick reports the new count at once, before that tick's setpoint.
+        for n in range(1, escapes + 1):
+            i = next(i for i, m in enumerate(msgs) if m.get_type() == "NAMED_VALUE_INT" and m.value == n)
+            after = [m.get_type() for m in msgs[i + 1:] if m.get_type() != "STATUSTEXT"]
+            assert after[0] == "SET_POSITION_TARGET_LOCAL_NED"
+        assert _escape_counts(msgs)[-1] == escapes
+        # A ground station is told in words too, at most every 5 s: at the first escape and 5 s (one
+        # escape a tick, 50 escapes) later.
+        texts = [m for m in msgs if m.get_type() == "STATUSTEXT" and "escape" in m.text]
+        numbers = [int(t.text.removeprefix("FCS escape: ").removesuffix(" since start")) for t in texts]
+        assert len(numbers) == 2 and numbers[0] == 1 and 50 <= numbers[1] - numbers[0] <= 51
+        assert all(t.severity == mavlink.MAV_SEVERITY_WARNING for t in texts)
+        # The swarm link carries the words, not the count: peers have no use for it.
+        assert _escape_counts(rig.sw_rx) == []
+        assert any(m.get_type() == "STATUSTEXT" and "escape" in m.text for m in rig.sw_rx)
+    finally:
+        rig.close()
+
+
 def test_heartbeat_loss_stops_commanding_and_return_never_reengages():
     rig = Rig(PX4)
     try:

@@ -28,9 +28,11 @@ from fcs_companion.mavlink.packets import (
     Setpoint,
     check_positions,
     companion_heartbeat,
+    decode_escape_count,
     decode_formation,
     decode_global_position,
     encode_global_position,
+    escape_count_message,
     fields_of,
     formation_message,
     position_problem,
@@ -161,6 +163,15 @@ def test_formation_round_trip_and_other_names():
     assert decode_formation(other) is None
     with pytest.raises(PacketError):
         decode_formation(_wire(mavlink.MAVLink_named_value_int_message(1, b"FCS_FORM", -1)))
+
+
+def test_escape_count_round_trip_and_other_names():
+    m = _wire(escape_count_message(20, 12), sysid=4, compid=COMPANION_COMPID)
+    assert (m.name, m.value, m.time_boot_ms) == ("FCS_ESC", 12, 20)
+    assert decode_escape_count(m) == 12 and decode_formation(m) is None
+    assert decode_escape_count(_wire(formation_message(10, 2))) is None
+    with pytest.raises(PacketError, match="FCS_ESC value -3 < 0"):
+        decode_escape_count(_wire(mavlink.MAVLink_named_value_int_message(1, b"FCS_ESC", -3)))
 
 
 def test_statustext_heartbeat_and_interval():

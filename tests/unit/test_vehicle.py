@@ -650,3 +650,20 @@ def test_serial0_on_the_wall_clock(loop: str) -> None:
             results = asyncio.run(main())
     for hb, ack in results:
         assert hb.get_srcSystem() == 1 and ack.command == 400 and ack.result == ACCEPTED
+
+
+def test_the_own_companions_escape_count_is_kept_and_bad_ones_counted() -> None:
+    b = Bench()
+    assert b.v.companion_escapes is None  # nothing heard: not measured
+    own = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    other = mavlink2.MAVLink(None, srcSystem=2, srcComponent=191)
+
+    def named(mav: Any, name: bytes, value: int) -> None:
+        b.v.handle_datagram(bytes(mavlink2.MAVLink_named_value_int_message(5, name, value).pack(mav)))
+
+    named(own, b"FCS_ESC", 4)
+    named(other, b"FCS_ESC", 9)  # another vehicle's companion
+    named(own, b"FCS_FORM", 2)  # another name
+    assert b.v.companion_escapes == 4
+    named(own, b"FCS_ESC", -1)
+    assert b.v.companion_escapes == 4 and b.v.stats.rejected_telemetry == 1
