@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import platform
 import sys
 import time
@@ -74,12 +75,24 @@ class Trajectory:
     vel_ne_mps: list[NDArray[np.float32]] = field(default_factory=list)
     active: list[BoolArray] = field(default_factory=list)
     guide_path: list[NDArray[np.int16]] = field(default_factory=list)
+    formation: list[NDArray[np.int16]] = field(default_factory=list)
+    """Each vehicle's formation index while it flew to this tick's state (splits and merges change it)."""
+
+    def add(self, t_s: float, pos_ne_m: FloatArray, vel_ne_mps: FloatArray, active: BoolArray,
+            guide_path: IntArray, formation: IntArray) -> None:
+        """Record one tick (copies, so the engine may go on changing its arrays)."""
+        self.t_s.append(t_s)
+        self.pos_ne_m.append(pos_ne_m.astype(np.float32))
+        self.vel_ne_mps.append(vel_ne_mps.astype(np.float32))
+        self.active.append(active.copy())
+        self.guide_path.append(guide_path.astype(np.int16))
+        self.formation.append(formation.astype(np.int16))
 
     def arrays(self) -> dict[str, NDArray[Any]]:
-        """Stacked arrays: t (T,), pos/vel (T, N, 2), active (T, N), guide_path (T, N)."""
+        """Stacked arrays: t (T,), pos/vel (T, N, 2), active, guide_path and formation (T, N)."""
         return {"t_s": np.asarray(self.t_s), "pos_ne_m": np.stack(self.pos_ne_m),
                 "vel_ne_mps": np.stack(self.vel_ne_mps), "active": np.stack(self.active),
-                "guide_path": np.stack(self.guide_path)}
+                "guide_path": np.stack(self.guide_path), "formation": np.stack(self.formation)}
 
 
 @dataclass
@@ -236,12 +249,7 @@ class BatchEngine:
                 self.max_dev = max(self.max_dev, path_deviation(self.path_set, self.pos, self.path,
                                                                 self.active & ~self.finished))
         if self.record is not None:
-            rec = self.record
-            rec.t_s.append(self.t)
-            rec.pos_ne_m.append(self.pos.astype(np.float32))
-            rec.vel_ne_mps.append(self.vel.astype(np.float32))
-            rec.active.append(self.active.copy())
-            rec.guide_path.append(self.path.astype(np.int16))
+            self.record.add(self.t, self.pos, self.vel, self.active, self.path, self.formation)
 
     def done(self) -> bool:
         """Duration reached, or every vehicle has joined and finished (``sim.stop_when_finished``)."""
@@ -279,7 +287,7 @@ class BatchEngine:
     def settings(self) -> dict[str, Any]:
         """Everything needed to reproduce this run."""
         return {"mission": self.mission.name, "seed": self.r.seed, "n_vehicles": self.n,
-                "duration_s": self.duration_s, "dt_s": self.dt, "wire": self.wire,
+                "duration_s": self.duration_s, "dt_s": self.dt, "engine": "batch", "wire": self.wire,
                 "params": dataclasses.asdict(self.params), "sim": self.mission.sim.model_dump()}
 
 
@@ -309,17 +317,28 @@ def versions() -> dict[str, str]:
             "scipy": scipy.__version__, "platform": platform.platform()}
 
 
+_COUNTS = ("collisions", "escapes", "samples")
+
+
+def _mean_std(values: list[Any], count: bool) -> tuple[float | None, float | None]:
+    """Mean and spread over repetitions. None when a repetition did not measure the metric; a
+    count's over every repetition, any other metric's over those where it is defined (nan if none)."""
+    if any(v is None for v in values):
+        return None, None
+    arr = np.asarray(values, dtype=np.float64)
+    if count:
+        return float(arr.mean()), float(arr.std())
+    if not np.isfinite(arr).any():
+        return math.nan, math.nan
+    return float(np.nanmean(arr)), float(np.nanstd(arr))
+
+
 def summarise(results: list[RunResult]) -> dict[str, Any]:
     """Means over repetitions of every metric, their spread, and the per-repetition values."""
     per_rep = [r.metrics.as_dict() for r in results]
-    keys = per_rep[0].keys()
-    mean = {k: float(np.nanmean([p[k] for p in per_rep])) if any(np.isfinite(p[k]) for p in per_rep)
-            else float("nan") for k in keys}
-    for k in ("collisions", "escapes", "samples"):
-        if k in mean:
-            mean[k] = float(np.mean([p[k] for p in per_rep]))
-    std = {k: float(np.nanstd([p[k] for p in per_rep])) if any(np.isfinite(p[k]) for p in per_rep)
-           else float("nan") for k in keys}
+    both = {k: _mean_std([p[k] for p in per_rep], k in _COUNTS) for k in per_rep[0]}
+    mean = {k: m for k, (m, _) in both.items()}
+    std = {k: sd for k, (_, sd) in both.items()}
     return {**mean, "std": std, "per_rep": per_rep}
 
 
@@ -329,6 +348,9 @@ def format_table(summary: dict[str, Any], reps: int) -> str:
     over = f"(over {reps} rep{'s' if reps != 1 else ''})"
     lines = [f"{'metric':<16}{'unit':<9}{'mean':>12}{'std':>12}   {over}"]
     for d in GLOSSARY:
+        if summary[d.key] is None:  # never a number nobody measured
+            lines.append(f"{d.name:<16}{d.unit:<9}{'not measured':>12}")
+            continue
         mean, std = (format_value(v, d.decimals) for v in (summary[d.key], summary["std"][d.key]))
         lines.append(f"{d.name:<16}{d.unit:<9}{mean:>12}{std:>12}")
     lines += ["", *glossary_lines()]

@@ -20,7 +20,9 @@ Per tick ``t`` and vehicle ``i`` (ALGORITHM.md section 8, "Table 2"):
 AMD, AVCR, AVIR, AWR and ACR are means over all (i, t) in the analysed window;
 ``AESR = 1 - ACR / AWR``, and 1 when AWR = 0 (**Decision**: the printed
 ``(1 - ACR) / AWR`` contradicts the paper's own tables). Collision and escape
-*events* are counted over the whole run, inside the window or not.
+*events* are counted over the whole run, inside the window or not. Escapes are
+the engine's to report: a run in which some tick came without them has no
+escape count (``None``, "not measured"), never a 0 that nobody measured.
 
 Nearest distances and contacts come from a k-d tree (never a dense N x N
 matrix); pairs are identified by int64 keys ``i * N + j`` with ``i < j``.
@@ -372,7 +374,8 @@ class Metrics:
         ART_s_per_km: mean run time per km over formations that finished; nan if none.
         collisions: collision events over the whole run (a pair entering contact
             counts once until it separates).
-        escapes: escape events over the whole run.
+        escapes: escape events over the whole run; None when they were not measured
+            (some tick came without them).
         max_path_deviation_m: largest distance of any vehicle from its guide path
             (measured by the engine, passed through) [m].
         samples: number of (i, t) in the window.
@@ -389,14 +392,15 @@ class Metrics:
     AESR: float
     ART_s_per_km: float
     collisions: int
-    escapes: int
+    escapes: int | None
     max_path_deviation_m: float
     samples: int
     series: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in SERIES_KEYS})
     escape_times_s: list[float] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
-        """Scalar metrics as plain Python floats/ints (nan stays ``float('nan')``)."""
+        """Scalar metrics as plain Python floats/ints (nan stays ``float('nan')``, escapes not measured
+        are None)."""
         return {
             "AMD": float(self.AMD),
             "AVIR": float(self.AVIR),
@@ -406,7 +410,7 @@ class Metrics:
             "AESR": float(self.AESR),
             "ART_s_per_km": float(self.ART_s_per_km),
             "collisions": int(self.collisions),
-            "escapes": int(self.escapes),
+            "escapes": None if self.escapes is None else int(self.escapes),
             "max_path_deviation_m": float(self.max_path_deviation_m),
             "samples": int(self.samples),
         }
@@ -442,6 +446,8 @@ class MetricsAccumulator:
         self._collisions = 0
         self._escapes = 0
         self._escape_times: list[float] = []
+        self._escape_ticks = 0  # ticks that came with their escape events
+        self._ticks = 0
         self._samples = 0
         self._md_samples = 0
         self._md_sum = 0.0
@@ -479,7 +485,8 @@ class MetricsAccumulator:
             vmax_mps, amax_mps2, radius_m: ``Vmax_i``, ``Amax_i``, ``R_i``; scalar or (N,).
             active: (N,) bool mask of vehicles in the scenario, or None for all.
             in_window: whether this tick is in the analysed window.
-            escaped: optional (N,) escape events this tick (bool or count per vehicle).
+            escaped: (N,) escape events this tick (bool or count per vehicle); None: not
+                measured, and the run then has no escape count.
 
         Collision and escape events are counted on every tick; the per-(i, t)
         means only on ticks in the window.
@@ -500,7 +507,9 @@ class MetricsAccumulator:
         self._collisions += int(np.count_nonzero(~np.isin(contacts, self._contacts, assume_unique=True)))
         self._contacts = contacts
 
+        self._ticks += 1
         if escaped is not None:
+            self._escape_ticks += 1
             k = int(np.sum(np.asarray(escaped, dtype=np.int64)))
             if k:
                 self._escapes += k
@@ -577,7 +586,7 @@ class MetricsAccumulator:
             AESR=aesr(acr, awr),
             ART_s_per_km=art_s_per_km(run_time_s, path_length_m),
             collisions=self._collisions,
-            escapes=self._escapes,
+            escapes=self._escapes if self._ticks and self._escape_ticks == self._ticks else None,
             max_path_deviation_m=float(max_path_deviation_m),
             samples=m,
             series={k: list(v) for k, v in self._series.items()},
@@ -616,7 +625,8 @@ def compute_metrics(
         radius: ``R_i`` [m]; scalar or (N,).
         escape_radius_m: ``Re`` [m]; dt_s: tick [s].
         window: (T,) bool, ticks in the analysed window.
-        active: optional (T, N) bool; escaped: optional (T, N) escape events.
+        active: optional (T, N) bool; escaped: optional (T, N) escape events (without
+            them the result has no escape count).
         v0: ``V_i(t-1)`` for the first tick, (N, 2); defaults to ``vel[0]``
             (so the first tick's VCR is 0).
     """

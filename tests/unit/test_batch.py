@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from fcs_companion.mission import Mission, load_mission, resolve, with_count
-from sitl_harness.batch import BatchEngine, run_batch
+from sitl_harness.batch import BatchEngine, format_table, run_batch, summarise
 from sitl_harness.cli import main as sitl_main
+from sitl_harness.metrics import compute_metrics
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "mission_files" / "example.yaml"
@@ -100,6 +101,55 @@ def test_a_timed_event_changes_formation_and_path_of_the_selected_vehicles() -> 
     eng.step()
     assert list(eng.formation[:2]) == [1, 1] and list(eng.path[:2]) == [1, 1]
     assert list(eng.formation[2:6]) == [0] * 4
+
+
+def test_the_trajectory_records_each_ticks_formation_and_path() -> None:
+    ev = {"at_s": 10, "select": {"sysids": [1, 2]}, "set": {"formation": "B", "guide_path": "q"}}
+    res = BatchEngine(resolve(mission(events=[ev])), duration_s=15.0, record=True).run()
+    assert res.trajectory is not None
+    arr = res.trajectory.arrays()
+    assert arr["formation"].shape == arr["guide_path"].shape == (150, 10)
+    # The event at t = 10 s applies to the step from 10.0 to 10.1 s: the tick at 10.1 s is the first
+    # flown in the new formation.
+    switch = int(np.flatnonzero(np.isclose(arr["t_s"], 10.1))[0])
+    assert (arr["formation"][:switch, :2] == 0).all() and (arr["formation"][switch:, :2] == 1).all()
+    assert (arr["guide_path"][switch:, :2] == 1).all() and (arr["formation"][:, 2:6] == 0).all()
+
+
+def test_avir_uses_the_vmax_in_force_at_each_tick() -> None:
+    ev = {"at_s": 10, "select": {"formation": "A"}, "set": {"vmax_mps": 5.0}}
+    eng = BatchEngine(resolve(mission(events=[ev])), duration_s=20.0, record=True)
+    res = eng.run()
+    assert res.trajectory is not None
+    arr = res.trajectory.arrays()
+    vehicles = sorted(eng.r.vehicles, key=lambda v: v.sysid)
+    vmax0 = np.array([v.vmax_mps for v in vehicles])
+    # The same trajectory scored with Vmax per tick: the old limits up to 10.0 s, A's 5 m/s from the
+    # tick flown with it (10.1 s) on.
+    vmax_t = np.tile(vmax0, (len(arr["t_s"]), 1))
+    vmax_t[arr["t_s"] > 10.05, :6] = 5.0
+    ref = compute_metrics(arr["t_s"], arr["pos_ne_m"], arr["vel_ne_mps"], vmax_t, eng.amax, eng.radius,
+                          eng.params.escape_radius_m, eng.dt, arr["t_s"] >= 5.0 - 1e-9, active=arr["active"],
+                          v0=np.array([v.spawn_vel_ne_mps for v in vehicles]))
+    avir = res.metrics.AVIR
+    assert avir == pytest.approx(ref.AVIR, rel=1e-5)  # the reference is scored from float32 states
+    assert res.metrics.series["AVIR"] == pytest.approx(ref.series["AVIR"], rel=1e-4, abs=1e-6)
+    assert np.abs(arr["vel_ne_mps"][arr["t_s"] > 10.05, :6]).max() <= 5.0 + 1e-4
+
+
+def test_a_count_never_measured_prints_not_measured() -> None:
+    import dataclasses
+
+    res = run_batch(mission(), duration_s=5.0)
+    assert res.metrics.escapes is not None  # the batch engine measures every tick
+    blind = dataclasses.replace(res, metrics=dataclasses.replace(res.metrics, escapes=None))
+    summary = summarise([res, blind])
+    assert summary["escapes"] is None and summary["std"]["escapes"] is None
+    assert summary["collisions"] == res.metrics.collisions
+    line = next(x for x in format_table(summary, 2).splitlines() if x.startswith("escapes"))
+    assert line.split() == ["escapes", "not", "measured"]
+    line = next(x for x in format_table(summarise([res]), 1).splitlines() if x.startswith("escapes"))
+    assert line.split()[1] == f"{res.metrics.escapes:.1f}"
 
 
 def test_trigger_events_fire_per_vehicle_with_seeded_probability() -> None:

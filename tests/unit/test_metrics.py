@@ -330,6 +330,23 @@ def test_escapes_counted_with_times_and_phase_histogram() -> None:
         escape_phase_histogram([1.0], run_time_s=0.0)
 
 
+def test_escapes_not_measured_are_none_never_zero() -> None:
+    far = on_north_axis(0.0, 50.0)
+    # No tick at all, or one tick that came without its escape events: no count.
+    assert MetricsAccumulator(2, RE, DT).result().escapes is None
+    acc = MetricsAccumulator(2, RE, DT)
+    tick(acc, far, escaped=np.array([1, 0]))
+    tick(acc, far)  # not measured this tick
+    tick(acc, far, escaped=np.array([0, 1]))
+    m = acc.result()
+    assert m.escapes is None and m.as_dict()["escapes"] is None
+    json.dumps(m.as_dict())
+    # Measured on every tick, nothing fired: a real 0.
+    acc = MetricsAccumulator(2, RE, DT)
+    tick(acc, far, escaped=np.zeros(2, dtype=bool))
+    assert acc.result().escapes == 0
+
+
 # --------------------------------------------------------------------------- ART and result
 
 
