@@ -18,6 +18,10 @@ of machine load. Per tick, at simulated boot time T:
    row and answers with a setpoint stamped T;
 4. once every setpoint is in (or the deadline passed), the vehicles step.
 
+Escapes are the companions' own: each reports its escape count (NAMED_VALUE_INT
+``FCS_ESC``) to its autopilot, before the setpoint of the tick the escape fired
+in, and the referee scores the increase with the tick that setpoint is flown to.
+
 ``--realtime`` runs the same protocol paced by the wall clock, without
 waiting for anybody.
 
@@ -39,13 +43,14 @@ import struct
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
 import yaml
+from numpy.typing import NDArray
 
 from fcs_companion.cli_args import (
     add_json,
@@ -79,7 +84,7 @@ from sitl_harness.netem import NetemConfig, SwarmNetwork
 from sitl_harness.observation import WireObservation
 from sitl_harness.vehicle import ManualClock, SpawnState, VehicleConfig, VehicleHost
 
-__all__ = ["SwarmError", "SwarmOptions", "SwarmRun", "register", "run_swarm"]
+__all__ = ["EscapeTally", "SwarmError", "SwarmOptions", "SwarmRun", "register", "run_swarm"]
 
 log = logging.getLogger(__name__)
 
@@ -113,6 +118,24 @@ class SwarmOptions:
     """Wall seconds a lock-step tick waits for relays and setpoints before going on without them."""
     startup_timeout_s: float = 120.0
     """Wall seconds for every companion to come up and start navigating."""
+
+
+class EscapeTally:
+    """Escape events per tick from the companions' FCS_ESC reports (each one's count since it started)."""
+
+    def __init__(self, n: int) -> None:
+        self._last = np.zeros(n, dtype=np.int64)
+
+    def take(self, reports: Sequence[int | None]) -> NDArray[np.int64] | None:
+        """Each companion's escape events since the last call; None while one of them has never
+        reported (the run's escapes are then not measured)."""
+        if any(r is None for r in reports):
+            return None
+        now = np.asarray(reports, dtype=np.int64)
+        # A count below the last one: that companion restarted and counts from 0 again.
+        new = np.where(now >= self._last, now - self._last, now)
+        self._last = now
+        return new
 
 
 @dataclass
@@ -239,6 +262,7 @@ class SwarmRun:
         self.join_s = np.array([v.join_s for v in vs])
         self.joined = self.join_s <= 1e-9
         self.updates_sent = 0
+        self.escapes = EscapeTally(n)
         # What an operator's ground station sends (take-off, task-controller updates) comes from here.
         self._gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         self.net = SwarmNetwork(n, options.netem, np.random.default_rng([resolved.seed, 6]), self.clock,
@@ -364,6 +388,10 @@ class SwarmRun:
         """Each companion's phase, from its last HEARTBEAT."""
         return [v.companion_phase for v in self.host.vehicles]
 
+    def escape_reports(self) -> list[int | None]:
+        """Each companion's escape count, from its last FCS_ESC (None: none heard)."""
+        return [v.companion_escapes for v in self.host.vehicles]
+
     def start_up(self) -> float:
         """Bring every companion to NAVIGATE with the vehicles frozen at their spawn states.
 
@@ -381,6 +409,9 @@ class SwarmRun:
                          if ph != PHASE_NAVIGATE}
                 raise SwarmError(f"companions not navigating after {self.options.startup_timeout_s:g} s "
                                  f"(sysid: phase) {stuck}; see {self.out / 'logs'}")
+            # Escapes of the frozen start-up do not count; those of the barrier that ends it
+            # do: the first tick is flown with its setpoints.
+            self.escapes.take(self.escape_reports())
             self._barrier(0.5)
             if all(ph == PHASE_NAVIGATE for ph in self.phases()) and \
                     all(v.last_setpoint_boot_ms == self._boot_ms for v in self.host.vehicles):
@@ -476,29 +507,28 @@ class SwarmRun:
             states = self.host.states()
             pos = np.array([s.pos_ne_m for s in states])
             vel = np.array([s.vel_ne_mps for s in states])
-            flew = self.joined.copy()
+            # The tick is scored and recorded with the task data (limits, membership, path) the
+            # vehicles flew it with, before the referee's updates at t, which apply from the next
+            # step on: the batch engine's order.
+            active = self.joined & np.isnan(finish_t)  # a finished vehicle has left the formation flight
+            in_window = t >= self.mission.sim.warmup_s - 1e-9 and (
+                self.mission.sim.window == "all" or not np.isfinite(first_finish))
+            acc.add_tick(t, pos, vel, prev_vel, self.vmax, self.amax, radius, active, in_window,
+                         self.escapes.take(self.escape_reports()))
+            if in_window:
+                max_dev = max(max_dev, path_deviation(self.path_set, pos, self.path, active))
+            prev_vel = vel
+            if rec is not None:
+                rec.add(t, pos, vel, active, self.path, self.formation)
+            if progress is not None and ticks % max(1, round(10.0 / self.dt)) == 0:
+                progress(t)
+            if self.mission.sim.stop_when_finished and np.all(~np.isnan(finish_t)):
+                break
             self.joined = self.join_s <= t + 1e-9  # newcomers are on the air from this tick on
             done = self._referee(t, pos, vel, self.joined & np.isnan(finish_t)) & np.isnan(finish_t)
             finish_t[done] = t
             if done.any() and not np.isfinite(first_finish):
                 first_finish = t
-            active = flew & np.isnan(finish_t)  # a finished vehicle has left the formation flight
-            in_window = t >= self.mission.sim.warmup_s - 1e-9 and (
-                self.mission.sim.window == "all" or not np.isfinite(first_finish))
-            acc.add_tick(t, pos, vel, prev_vel, self.vmax, self.amax, radius, active, in_window)
-            if in_window:
-                max_dev = max(max_dev, path_deviation(self.path_set, pos, self.path, active))
-            prev_vel = vel
-            if rec is not None:
-                rec.t_s.append(t)
-                rec.pos_ne_m.append(pos.astype(np.float32))
-                rec.vel_ne_mps.append(vel.astype(np.float32))
-                rec.active.append(active.copy())
-                rec.guide_path.append(self.path.astype(np.int16))
-            if progress is not None and ticks % max(1, round(10.0 / self.dt)) == 0:
-                progress(t)
-            if self.mission.sim.stop_when_finished and np.all(~np.isnan(finish_t)):
-                break
             if self.options.realtime:
                 self._pace(realtime0, t)
             else:
@@ -512,6 +542,10 @@ class SwarmRun:
             finish[f.name] = float(ft.max()) if len(ft) and np.all(np.isfinite(ft)) else float("nan")
             lengths[f.name] = self.resolved.paths[self.mission.path_index(f.guide_path)].length_m
         metrics = acc.result(run_time_s=finish, path_length_m=lengths, max_path_deviation_m=max_dev)
+        if metrics.escapes is None:
+            silent = [int(s) for s, c in zip(self.sysid, self.escape_reports(), strict=True) if c is None]
+            log.warning("escapes not measured: some ticks came without every companion's FCS_ESC "
+                        "(never heard from sysids %s)", silent)
         settings = {"mission": self.mission.name, "seed": self.resolved.seed, "n_vehicles": n,
                     "duration_s": duration_s, "dt_s": self.dt, "engine": "swarm",
                     "lockstep": not self.options.realtime, "personality": self.options.personality,
@@ -521,7 +555,7 @@ class SwarmRun:
                     "params": dataclasses.asdict(p), "sim": self.mission.sim.model_dump()}
         return RunResult(metrics=metrics, settings=settings, finish_time_s=finish, ticks=ticks,
                          wall_s=time.perf_counter() - wall0, trajectory=rec, sysid=self.sysid,
-                         formation=np.array([v.formation for v in self.vehicles], dtype=np.int64))
+                         formation=self.formation.copy())
 
     def _pace(self, wall0: float, t: float) -> None:
         """Realtime: keep serving datagrams until the wall clock reaches simulated time t."""

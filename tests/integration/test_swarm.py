@@ -1,7 +1,8 @@
 """``fcs-sitl swarm``: real companion processes, emulated vehicles and the network emulator.
 
-The central check (issue 3, item 7): a seeded lock-step swarm run matches the
-batch engine's wire-faithful mode to within 1 cm at every tick.
+The central check: a seeded lock-step swarm run matches the batch engine's
+wire-faithful mode to within 1 cm at every tick, and scores the same metrics
+(escapes included, as the companions report them).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 
 from fcs_companion.mission import Mission, load_mission, resolve, with_count
-from sitl_harness.batch import BatchEngine
+from sitl_harness.batch import BatchEngine, RunResult
 from sitl_harness.swarm import SwarmOptions, run_swarm
 
 pytestmark = [pytest.mark.integration]
@@ -27,11 +28,16 @@ ROOT = Path(__file__).resolve().parents[2]
 STRAIGHT = ROOT / "mission_files" / "exp1_straight.yaml"
 
 
-def _batch_wire(mission: Mission, seed: int, duration_s: float) -> dict[str, np.ndarray]:
-    engine = BatchEngine(resolve(mission, seed), duration_s=duration_s, record=True, wire=True)
-    result = engine.run()
+def _batch_wire_run(mission: Mission, seed: int, duration_s: float) -> RunResult:
+    result = BatchEngine(resolve(mission, seed), duration_s=duration_s, record=True, wire=True).run()
     assert result.trajectory is not None
-    return result.trajectory.arrays()
+    return result
+
+
+def _batch_wire(mission: Mission, seed: int, duration_s: float) -> dict[str, np.ndarray]:
+    trajectory = _batch_wire_run(mission, seed, duration_s).trajectory
+    assert trajectory is not None
+    return trajectory.arrays()
 
 
 def _companions_of(out: Path) -> list[int]:
@@ -57,7 +63,9 @@ def test_lockstep_swarm_matches_batch_wire_mode_within_1_cm(tmp_path: Path) -> N
     res = run_swarm(mission, tmp_path, seed=7, duration_s=60.0, options=SwarmOptions(personality="ardupilot"))
     assert res.trajectory is not None
     swarm = res.trajectory.arrays()
-    batch = _batch_wire(mission, 7, 60.0)
+    batch_run = _batch_wire_run(mission, 7, 60.0)
+    assert batch_run.trajectory is not None
+    batch = batch_run.trajectory.arrays()
     assert swarm["pos_ne_m"].shape == batch["pos_ne_m"].shape == (600, 10, 2)
     np.testing.assert_array_equal(swarm["t_s"], batch["t_s"])
     gap = np.abs(swarm["pos_ne_m"].astype(float) - batch["pos_ne_m"].astype(float)).max(axis=(1, 2))
@@ -66,6 +74,9 @@ def test_lockstep_swarm_matches_batch_wire_mode_within_1_cm(tmp_path: Path) -> N
     assert swarm["pos_ne_m"][-1, :, 0].mean() > 300.0
     assert res.settings["missed_relays"] == 0 and res.settings["missed_setpoints"] == 0
     assert res.metrics.collisions == 0
+    # Every metric the same, the escape count (from the companions' FCS_ESC) included.
+    np.testing.assert_equal(res.metrics.as_dict(), batch_run.metrics.as_dict())
+    np.testing.assert_array_equal(swarm["formation"], batch["formation"])
 
 
 @pytest.mark.timeout(300)
@@ -91,11 +102,76 @@ def test_events_reach_the_companions_as_task_controller_updates(tmp_path: Path) 
     # Two vehicles moved (FCS_FORM + FCS_PATH each); the trigger event picked some of B (FCS_WS, FCS_VMAX).
     assert res.settings["task_updates_sent"] >= 6
     assert res.trajectory is not None
-    gap = np.abs(res.trajectory.arrays()["pos_ne_m"].astype(float)
-                 - _batch_wire(mission, 5, 30.0)["pos_ne_m"].astype(float)).max()
+    batch = _batch_wire_run(mission, 5, 30.0)
+    assert batch.trajectory is not None
+    swarm_arr, batch_arr = res.trajectory.arrays(), batch.trajectory.arrays()
+    gap = np.abs(swarm_arr["pos_ne_m"].astype(float) - batch_arr["pos_ne_m"].astype(float)).max()
     assert gap < 0.01
+    # Scored with the task data in force at each tick: after FCS_VMAX, AVIR uses the new Vmax from
+    # the tick the vehicle flew with it, in both engines; membership and paths recorded alike.
+    np.testing.assert_equal(res.metrics.as_dict(), batch.metrics.as_dict())
+    assert res.metrics.series == batch.metrics.series
+    for key in ("formation", "guide_path", "active"):
+        np.testing.assert_array_equal(swarm_arr[key], batch_arr[key], err_msg=key)
     log = (tmp_path / "logs" / "companion_001.log").read_text()
     assert "FCS_FORM" in log and "FCS_PATH" in log
+
+
+def _head_on() -> Mission:
+    """Two formations of 3 meeting head-on about 12 s in: the escape system fires (seed 3)."""
+    return Mission.model_validate({
+        "name": "head-on",
+        "origin": {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0},
+        "guide_paths": [{"name": "north", "points_ne_m": [[0, 0], [600, 0]]},
+                        {"name": "south", "points_ne_m": [[200, 0], [-400, 0]]}],
+        "formations": [
+            {"name": "A", "altitude_m": 30, "guide_path": "north", "vehicles": {"count": 3},
+             "spawn": {"radius_m": 15}},
+            {"name": "B", "altitude_m": 30, "guide_path": "south", "vehicles": {"count": 3},
+             "spawn": {"center_ne_m": [200, 0], "radius_m": 15}}],
+        "sim": {"duration_s": 25, "warmup_s": 5, "seed": 3},
+    })
+
+
+def _telemetry(tlog: Path) -> list[object]:
+    from pymavlink import mavutil
+
+    log = mavutil.mavlink_connection(str(tlog), dialect="common")
+    out = []
+    while (msg := log.recv_match(type=["NAMED_VALUE_INT", "STATUSTEXT"])) is not None:
+        out.append(msg)
+    log.close()
+    return out
+
+
+@pytest.mark.timeout(300)
+def test_the_swarm_measures_the_escapes_batch_wire_counts(tmp_path: Path) -> None:
+    mission = _head_on()
+    batch = _batch_wire_run(mission, 3, 25.0)
+    assert batch.metrics.escapes is not None and batch.metrics.escapes > 0  # the encounter needs them
+    res = run_swarm(mission, tmp_path, options=SwarmOptions(personality="ardupilot"))
+    assert res.metrics.escapes == batch.metrics.escapes
+    assert res.metrics.escape_times_s == batch.metrics.escape_times_s
+    # The same flight; the float64 states may differ in their last bits (a full-Amax escape command
+    # passes through float32 and the vehicle's own Amax limit), so float metrics agree to 1e-9.
+    assert res.trajectory is not None and batch.trajectory is not None
+    gap = np.abs(res.trajectory.arrays()["pos_ne_m"].astype(float)
+                 - batch.trajectory.arrays()["pos_ne_m"].astype(float)).max()
+    assert gap < 0.01
+    got, want = res.metrics.as_dict(), batch.metrics.as_dict()
+    for key in ("collisions", "escapes", "samples"):
+        assert got[key] == want[key], key
+    assert got == pytest.approx(want, rel=1e-9, nan_ok=True)
+    # What the companions said on the wire, as a ground station behind the autopilot hears it.
+    reported = 0
+    for tlog in sorted((tmp_path / "tlogs").glob("*.tlog")):
+        msgs = _telemetry(tlog)
+        counts = [m.value for m in msgs if m.get_type() == "NAMED_VALUE_INT" and m.name == "FCS_ESC"]
+        assert counts and counts == sorted(counts)  # reported from the start, never going back
+        reported += counts[-1]
+        texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT" and "escape" in m.text]
+        assert bool(texts) == (counts[-1] > 0)
+    assert reported == batch.metrics.escapes
 
 
 @pytest.mark.timeout(300)
