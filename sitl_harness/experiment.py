@@ -495,7 +495,7 @@ def run_task(task: Task) -> dict[str, Any]:
             "pos_ne_m": np.round(arr["pos_ne_m"][idx].astype(np.float64), 1).tolist(),
             "active": arr["active"][idx].astype(np.int8).tolist(),
             "guide_path": arr["guide_path"][idx].tolist(),
-            "formation": res.formation.tolist(),
+            "formation": arr["formation"][idx].tolist(),
         }
     return record
 

@@ -28,6 +28,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
 from fcs_companion.mission import Mission
@@ -84,6 +85,11 @@ def _save(fig: Figure, path: Path, caption: str) -> Path:
     return path
 
 
+def _count_axis(ax: Axes) -> None:
+    """A count axis from 0; with nothing counted, up to 1 (not matplotlib's -0.05..0.05 about 0)."""
+    ax.set_ylim(0.0, max(1.0, ax.get_ylim()[1]))
+
+
 def _mean_curve(records: Sequence[dict[str, Any]], key: str) -> tuple[np.ndarray, np.ndarray]:
     """The mean over repetitions of a stored curve, aligned on the bin times."""
     sums: dict[float, list[float]] = {}
@@ -125,9 +131,11 @@ def _trajectories(cells: Sequence[CellData], out: Path, caption: str,
             continue
         title = f"{c.label}: trajectories of repetition 0 (seed {c.records[0]['seed']})\n{caption}"
         active = np.asarray(traj["active"], dtype=bool)
+        # Membership per stored sample (T, N); a record with one formation per vehicle is drawn with it.
+        # Experiment tasks fly with the batch engine (run_task).
         written.append(plot_trajectories(out / f"trajectories_{c.id}.png", c.mission, np.asarray(traj["t_s"]),
                                          pos, active, np.asarray(traj["guide_path"]),
-                                         np.asarray(traj["formation"]), title))
+                                         np.asarray(traj["formation"]), title, "batch"))
     return written
 
 
@@ -188,6 +196,7 @@ def _escape_phases(cells: Sequence[CellData], out: Path, caption: str) -> list[P
         ax.set_xlabel("time phase (t / run time)")
         ax.set_ylabel("escape triggers per run")
         ax.set_xlim(0, 1)
+        _count_axis(ax)
         ax.grid(True, axis="y", alpha=0.3)
         ax.legend(fontsize=7)
         ax.set_title(f"{group}: escape triggers per time phase (mean per repetition)", fontsize=10)
@@ -209,6 +218,7 @@ def _size(cells: Sequence[CellData], out: Path, caption: str) -> list[Path]:
             ax.errorbar(xs, mean, yerr=std, marker="o", ms=3, capsize=2, lw=1.0, label=group)
     axes[0].set_ylabel("run time [s] (last vehicle finished)")
     axes[1].set_ylabel("collisions per run")
+    _count_axis(axes[1])
     for ax in axes:
         ax.set_xlabel("vehicles per formation N" if line == "n" else "cell")
         ax.grid(True, alpha=0.3)
