@@ -458,9 +458,9 @@ class MetricsAccumulator:
         self._series: dict[str, list[float]] = {k: [] for k in SERIES_KEYS}
 
     @property
-    def escapes(self) -> int:
-        """Escape events counted so far."""
-        return self._escapes
+    def escapes(self) -> int | None:
+        """Escape events counted so far; None unless every tick so far came with them (not measured)."""
+        return self._escapes if self._ticks and self._escape_ticks == self._ticks else None
 
     def add_tick(
         self,
@@ -586,7 +586,7 @@ class MetricsAccumulator:
             AESR=aesr(acr, awr),
             ART_s_per_km=art_s_per_km(run_time_s, path_length_m),
             collisions=self._collisions,
-            escapes=self._escapes if self._ticks and self._escape_ticks == self._ticks else None,
+            escapes=self.escapes,
             max_path_deviation_m=float(max_path_deviation_m),
             samples=m,
             series={k: list(v) for k, v in self._series.items()},
