@@ -106,7 +106,9 @@ GLOSSARY: tuple[MetricDefinition, ...] = (
                      "formations that reached the end of their path; nan when none did", "s/km", 1),
     MetricDefinition("collisions", "collisions", "pairs of vehicles coming into contact, over the whole "
                      "run", "per run", 1),
-    MetricDefinition("escapes", "escapes", "escape manoeuvres started, over the whole run", "per run", 1),
+    MetricDefinition("escapes", "escapes", "escape events: vehicle-ticks on which the escape system "
+                     "replaced the command, over the whole run (in a swarm run as the companions report "
+                     "them; not measured if one never did)", "per run", 1),
     MetricDefinition("max_path_deviation_m", "max path dev.", "largest distance of any vehicle from its "
                      "guide path", "m", 2),
 )

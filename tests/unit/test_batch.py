@@ -12,7 +12,7 @@ import pytest
 from fcs_companion.mission import Mission, load_mission, resolve, with_count
 from sitl_harness.batch import BatchEngine, format_table, run_batch, summarise
 from sitl_harness.cli import main as sitl_main
-from sitl_harness.metrics import compute_metrics
+from sitl_harness.metrics import compute_metrics, format_value
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "mission_files" / "example.yaml"
@@ -147,9 +147,9 @@ def test_a_count_never_measured_prints_not_measured() -> None:
     assert summary["escapes"] is None and summary["std"]["escapes"] is None
     assert summary["collisions"] == res.metrics.collisions
     line = next(x for x in format_table(summary, 2).splitlines() if x.startswith("escapes"))
-    assert line.split() == ["escapes", "not", "measured"]
+    assert line.split() == ["escapes", "per", "run", "not", "measured"]
     line = next(x for x in format_table(summarise([res]), 1).splitlines() if x.startswith("escapes"))
-    assert line.split()[1] == f"{res.metrics.escapes:.1f}"
+    assert line.split()[3] == format_value(float(res.metrics.escapes), 1)
 
 
 def test_trigger_events_fire_per_vehicle_with_seeded_probability() -> None:
