@@ -392,6 +392,13 @@ class SwarmRun:
         """Each companion's escape count, from its last FCS_ESC (None: none heard)."""
         return [v.companion_escapes for v in self.host.vehicles]
 
+    def _flown_escapes(self, active: np.ndarray) -> NDArray[np.int64] | None:
+        """The escapes the companions reported since the last tick, of the vehicles that flew it (None:
+        not measured). A vehicle waiting to join runs its companion, which reads the peers and may
+        escape, but its row is not flown: the batch engine computes none for it."""
+        new = self.escapes.take(self.escape_reports())
+        return None if new is None else np.where(active, new, 0)
+
     def start_up(self) -> float:
         """Bring every companion to NAVIGATE with the vehicles frozen at their spawn states.
 
@@ -514,7 +521,7 @@ class SwarmRun:
             in_window = t >= self.mission.sim.warmup_s - 1e-9 and (
                 self.mission.sim.window == "all" or not np.isfinite(first_finish))
             acc.add_tick(t, pos, vel, prev_vel, self.vmax, self.amax, radius, active, in_window,
-                         self.escapes.take(self.escape_reports()))
+                         self._flown_escapes(active))
             if in_window:
                 max_dev = max(max_dev, path_deviation(self.path_set, pos, self.path, active))
             prev_vel = vel

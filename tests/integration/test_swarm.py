@@ -175,6 +175,29 @@ def test_the_swarm_measures_the_escapes_batch_wire_counts(tmp_path: Path) -> Non
 
 
 @pytest.mark.timeout(300)
+def test_the_escapes_of_a_vehicle_waiting_to_join_are_not_scored(tmp_path: Path) -> None:
+    # Formation C waits at (100, 0) to join later, off the swarm link, where A and B meet; its
+    # companions run, read the peers and escape, but the batch engine flies no row for them.
+    data = _head_on().model_dump(mode="python")
+    data["guide_paths"].append({"name": "east", "points_ne_m": [[100, 0], [100, 600]]})
+    data["formations"].append({"name": "C", "altitude_m": 30, "guide_path": "east", "vehicles": {"count": 5},
+                               "spawn": {"center_ne_m": [100, 0], "radius_m": 8, "min_spacing_m": 3,
+                                         "join_interval_s": 30}})
+    mission = Mission.model_validate(data)
+    waiting = [v.sysid for v in resolve(mission, 3).vehicles if v.join_s > 25.0]
+    assert len(waiting) == 4
+    batch = _batch_wire_run(mission, 3, 25.0)
+    res = run_swarm(mission, tmp_path, options=SwarmOptions(personality="ardupilot"))
+    assert res.metrics.escapes == batch.metrics.escapes
+    assert res.metrics.escape_times_s == batch.metrics.escape_times_s
+    unflown = 0
+    for sysid in waiting:
+        msgs = _telemetry(tmp_path / "tlogs" / f"vehicle_{sysid:03d}.tlog")
+        unflown += [m.value for m in msgs if m.get_type() == "NAMED_VALUE_INT" and m.name == "FCS_ESC"][-1]
+    assert unflown > 0  # the waiting companions did escape: the scenario tests what it says
+
+
+@pytest.mark.timeout(300)
 def test_tlogs_are_read_by_mavlogdump(tmp_path: Path) -> None:
     mission = with_count(load_mission(STRAIGHT), 3)
     run_swarm(mission, tmp_path, duration_s=5.0, options=SwarmOptions(personality="px4"))
