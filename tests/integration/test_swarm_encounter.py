@@ -66,5 +66,6 @@ def test_crossing_formations_never_collide_over_mavlink(case: str, tmp_path: Pat
     pos = res.trajectory.arrays()["pos_ne_m"].astype(float)
     closest, across = _closest_pair_m(pos)
     assert res.metrics.collisions == 0
+    assert res.metrics.escapes is not None and res.metrics.escapes > 0  # measured on the companions
     assert closest > 2.0, f"two vehicles came within {closest:.2f} m (contact: 2 m)"
     assert across < 10.0, f"the formations never met (closest {across:.1f} m): no encounter was flown"
