@@ -267,7 +267,7 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
     speed = np.hypot(vel[:, 0], vel[:, 1])
     own = plant_rollout(pos[idx], vel[idx], accel, vmax[idx], p.dt_s, steps)  # (M, S, 2)
     fly = _flown(own, pos[idx])
-    near, _ = _could_reach(seg, d2, np.full(len(idx), p.escape_radius_m) + fly, speed * t[-1])
+    near = _could_reach(seg, d2, np.full(len(idx), p.escape_radius_m) + fly, speed * t[-1])
     if len(near.row):
         gap = own[near.row] - _drifted(pos, vel, near.other, t)  # (P, S, 2)
         escaped = _row_min(near, np.hypot(gap[..., 0], gap[..., 1]).min(axis=1)) < p.escape_radius_m
@@ -284,9 +284,8 @@ def _flown(path: FloatArray, start: FloatArray) -> FloatArray:
     return np.hypot(flown[..., 0], flown[..., 1]).reshape(len(start), -1).max(axis=1)
 
 
-def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray,
-                 drift_m: FloatArray) -> tuple[NeighbourPairs, FloatArray]:
-    """The pairs (and their distances) whose gap can come below their row's ``within_m``.
+def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, drift_m: FloatArray) -> NeighbourPairs:
+    """The pairs whose gap can come below their row's ``within_m``.
 
     Exact, by the triangle inequality: only a pair closer now than ``within_m``
     (which includes how far the row's own prediction flies) plus how far the
@@ -299,8 +298,7 @@ def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray,
     at = np.flatnonzero(mask)
     pairs = seg.pairs.take(at, mask)
     d = np.sqrt(d2[at])
-    keep = d < within_m[pairs.row] + drift_m[pairs.other] + 1e-6
-    return pairs.select(keep), d[keep]
+    return pairs.select(d < within_m[pairs.row] + drift_m[pairs.other] + 1e-6)
 
 
 _CHUNK_ELEMENTS = 1 << 20  # pairs x headings x ticks per pass: bounds the candidates' memory
@@ -329,7 +327,7 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: F
     d_mine = np.sqrt(d2[mine])
     np.minimum.at(farthest, rows[mine], d_mine + drift_m[seg.pairs.other[mine]] + fly[rows[mine]])
     within = np.where(escaped, farthest + fly, -np.inf)
-    pairs, _ = _could_reach(seg, d2, within, drift_m)
+    pairs = _could_reach(seg, d2, within, drift_m)
     # Renumber the escaping rows 0..E-1 so _row_min can reduce them.
     slot = np.cumsum(escaped) - 1
     esc_pairs = NeighbourPairs(slot[pairs.row], pairs.other, e_n)
