@@ -293,7 +293,8 @@ def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, drift_m: 
     distances with the largest drift keeps the full pass to few pairs; the
     micrometre keeps rounding from dropping a pair on the boundary.
     """
-    coarse = seg.spread(within_m + float(drift_m.max(initial=0.0)) + 1e-6)
+    # A row may opt out with -inf; its bound must stay -inf, not square to +inf.
+    coarse = np.maximum(seg.spread(within_m + float(drift_m.max(initial=0.0)) + 1e-6), 0.0)
     mask = d2 <= coarse * coarse
     at = np.flatnonzero(mask)
     pairs = seg.pairs.take(at, mask)
