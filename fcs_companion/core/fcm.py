@@ -269,13 +269,39 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
     fly = _flown(own, pos[idx])
     near = _could_reach(seg, d2, np.full(len(idx), p.escape_radius_m) + fly, speed * t[-1])
     if len(near.row):
+        # Relative to flying on at constant velocity, the own prediction strays by at most
+        # ``stray``: a pair whose straight-line closest approach is farther than Re + stray
+        # cannot come within Re (exact; the continuous minimum is at most the ticks').
+        stray = _strayed(own, pos[idx], vel[idx], t)
+        rel = pos[idx][near.row] - pos[near.other]
+        closing = vel[idx][near.row] - vel[near.other]
+        near = near.select(_segment_closest(rel, closing, t[0], t[-1])
+                           < p.escape_radius_m + stray[near.row] + 1e-6)
+    if len(near.row):
         gap = own[near.row] - _drifted(pos, vel, near.other, t)  # (P, S, 2)
         escaped = _row_min(near, np.hypot(gap[..., 0], gap[..., 1]).min(axis=1)) < p.escape_radius_m
     if not escaped.any():
         return accel, escaped
     accel = accel.copy()
-    accel[escaped] = _escape_commands(pos, vel, vmax, amax, idx, escaped, seg, d2, speed * t[-1], t, p)
+    accel[escaped] = _escape_commands(pos, vel, vmax, amax, idx, escaped, seg, t, p)
     return accel, escaped
+
+
+def _strayed(path: FloatArray, start: FloatArray, vel: FloatArray, t: FloatArray) -> FloatArray:
+    """How far each row's predicted ``path`` (rows, any axes, ticks, 2) strays from
+    ``start + vel * t``, flying on at its current velocity."""
+    lead = [1] * (path.ndim - 3)
+    straight = start.reshape(len(start), *lead, 1, 2) + vel.reshape(len(vel), *lead, 1, 2) * t[:, None]
+    off = path - straight
+    return np.hypot(off[..., 0], off[..., 1]).reshape(len(start), -1).max(axis=1)
+
+
+def _segment_closest(rel: FloatArray, closing: FloatArray, t0: float, t1: float) -> FloatArray:
+    """min over t in [t0, t1] of |rel + closing * t|, per row of (P, 2) arrays."""
+    ww = closing[:, 0] * closing[:, 0] + closing[:, 1] * closing[:, 1]
+    rw = rel[:, 0] * closing[:, 0] + rel[:, 1] * closing[:, 1]
+    tc = np.clip(np.divide(-rw, ww, out=np.zeros_like(ww), where=ww > 0.0), t0, t1)
+    return np.hypot(rel[:, 0] + closing[:, 0] * tc, rel[:, 1] + closing[:, 1] * tc)
 
 
 def _flown(path: FloatArray, start: FloatArray) -> FloatArray:
@@ -306,8 +332,7 @@ _CHUNK_ELEMENTS = 1 << 20  # pairs x headings x ticks per pass: bounds the candi
 
 
 def _escape_commands(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray, idx: IntArray,
-                     escaped: BoolArray, seg: _Segments, d2: FloatArray, drift_m: FloatArray,
-                     t: FloatArray, p: FcsParams) -> FloatArray:
+                     escaped: BoolArray, seg: _Segments, t: FloatArray, p: FcsParams) -> FloatArray:
     """Eq. 17: of K headings at full Amax, the one whose closest predicted gap is widest."""
     steps = len(t)
     ve = idx[escaped]
@@ -318,17 +343,19 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: F
     cand_p = plant_rollout(np.repeat(pos[ve], k_n, axis=0), np.repeat(vel[ve], k_n, axis=0),
                            cand_a.reshape(-1, 2), np.repeat(vmax[ve], k_n), p.dt_s, steps)
     cand_p = cand_p.reshape(e_n, k_n, steps, 2)
-    # Every heading's closest gap is at most the nearest pair's farthest reach U; a pair
-    # that cannot come closer than U is the minimum for no heading and changes nothing.
-    fly = np.zeros(len(idx))
-    fly[escaped] = _flown(cand_p, pos[ve])
-    farthest = np.full(len(idx), np.inf)
-    rows = seg.pairs.row
-    mine = escaped[rows]
-    d_mine = np.sqrt(d2[mine])
-    np.minimum.at(farthest, rows[mine], d_mine + drift_m[seg.pairs.other[mine]] + fly[rows[mine]])
-    within = np.where(escaped, farthest + fly, -np.inf)
-    pairs = _could_reach(seg, d2, within, drift_m)
+    # Relative to flying on at constant velocity, every candidate strays by at most E. With
+    # M_j the closest approach of the straight-line relative motion at the ticks, a heading's
+    # closest gap to j lies within M_j +- E: every heading's gap is at most U = min_j M_j + E,
+    # and a pair with M_j - E >= U is the nearest for no heading, so it changes nothing.
+    stray = np.zeros(len(idx))
+    stray[escaped] = _strayed(cand_p, pos[ve], vel[ve], t)
+    mine = seg.pairs.select(escaped[seg.pairs.row])
+    rel = (pos[idx][mine.row] - pos[mine.other])[:, None, :]
+    closing = (vel[idx][mine.row] - vel[mine.other])[:, None, :]
+    straight = rel + closing * t[None, :, None]
+    m_pair = np.hypot(straight[..., 0], straight[..., 1]).min(axis=1)
+    bound = _row_min(mine, m_pair) + 2.0 * stray + 1e-6
+    pairs = mine.select(m_pair < bound[mine.row])
     # Renumber the escaping rows 0..E-1 so _row_min can reduce them.
     slot = np.cumsum(escaped) - 1
     esc_pairs = NeighbourPairs(slot[pairs.row], pairs.other, e_n)
