@@ -264,21 +264,30 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
         return accel, escaped
     steps = p.escape_steps
     t: FloatArray = p.dt_s * np.arange(1, steps + 1, dtype=np.float64)
+    horizon = float(t[-1])
     speed = np.hypot(vel[:, 0], vel[:, 1])
-    own = plant_rollout(pos[idx], vel[idx], accel, vmax[idx], p.dt_s, steps)  # (M, S, 2)
-    fly = _flown(own, pos[idx])
-    near = _could_reach(seg, d2, np.full(len(idx), p.escape_radius_m) + fly, speed * t[-1])
+    # How far each row's prediction can stray from flying on at constant velocity, without
+    # predicting it: the saturation of Eq. 2 is a projection onto the Vmax disc, so from a
+    # velocity inside it k ticks of A change the velocity by at most k |A| dt, and the
+    # position by at most |A| H (H + dt) / 2. Outside the disc (a disturbance), by at most
+    # (Vmax + |V|) H.
+    own_speed = speed[idx]
+    pushed = np.hypot(accel[:, 0], accel[:, 1]) * horizon * (horizon + p.dt_s) / 2.0
+    stray = np.where(own_speed <= vmax[idx], pushed, (vmax[idx] + own_speed) * horizon)
+    # A pair can only come within Re if its straight-line relative motion does within Re +
+    # stray: first a cheap pass on distances (the closing speed is at most |V_i| + |V_j|),
+    # then the straight-line closest approach (the continuous minimum is at most the ticks').
+    near = _could_reach(seg, d2, p.escape_radius_m + stray + own_speed * horizon, speed * horizon)
+    rel = pos[idx][near.row] - pos[near.other]
+    closing = vel[idx][near.row] - vel[near.other]
+    straight = _segment_closest(rel, closing, t[0], horizon)
+    near = near.select(straight < p.escape_radius_m + stray[near.row] + 1e-6)
     if len(near.row):
-        # Relative to flying on at constant velocity, the own prediction strays by at most
-        # ``stray``: a pair whose straight-line closest approach is farther than Re + stray
-        # cannot come within Re (exact; the continuous minimum is at most the ticks').
-        stray = _strayed(own, pos[idx], vel[idx], t)
-        rel = pos[idx][near.row] - pos[near.other]
-        closing = vel[idx][near.row] - vel[near.other]
-        near = near.select(_segment_closest(rel, closing, t[0], t[-1])
-                           < p.escape_radius_m + stray[near.row] + 1e-6)
-    if len(near.row):
-        gap = own[near.row] - _drifted(pos, vel, near.other, t)  # (P, S, 2)
+        # Only rows with a pair left are predicted, through the plant tick by tick.
+        rows, first = np.unique(near.row, return_index=True)
+        own = plant_rollout(pos[idx[rows]], vel[idx[rows]], accel[rows], vmax[idx[rows]], p.dt_s, steps)
+        slot = np.repeat(np.arange(len(rows)), np.diff(np.append(first, len(near.row))))
+        gap = own[slot] - _drifted(pos, vel, near.other, t)  # (P, S, 2)
         escaped = _row_min(near, np.hypot(gap[..., 0], gap[..., 1]).min(axis=1)) < p.escape_radius_m
     if not escaped.any():
         return accel, escaped
