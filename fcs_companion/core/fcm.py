@@ -319,6 +319,17 @@ def _flown(path: FloatArray, start: FloatArray) -> FloatArray:
     return np.hypot(flown[..., 0], flown[..., 1]).reshape(len(start), -1).max(axis=1)
 
 
+def _pairs_of(seg: _Segments, rows: IntArray) -> NeighbourPairs:
+    """The pairs of the ascending ``rows``, cut from their runs (no pass over every pair)."""
+    k = np.searchsorted(seg.present, rows)
+    k = k[k < len(seg.present)]
+    k = k[np.isin(seg.present[k], rows)]
+    counts = seg.counts[k]
+    firsts = np.cumsum(counts) - counts
+    at = np.arange(int(counts.sum())) + np.repeat(seg.starts[k] - firsts, counts)
+    return NeighbourPairs(seg.pairs.row[at], seg.pairs.other[at], seg.n_rows, (seg.present[k], firsts))
+
+
 def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, drift_m: FloatArray) -> NeighbourPairs:
     """The pairs whose gap can come below their row's ``within_m``.
 
@@ -358,7 +369,7 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: F
     # and a pair with M_j - E >= U is the nearest for no heading, so it changes nothing.
     stray = np.zeros(len(idx))
     stray[escaped] = _strayed(cand_p, pos[ve], vel[ve], t)
-    mine = seg.pairs.select(escaped[seg.pairs.row])
+    mine = _pairs_of(seg, np.flatnonzero(escaped))
     rel = (pos[idx][mine.row] - pos[mine.other])[:, None, :]
     closing = (vel[idx][mine.row] - vel[mine.other])[:, None, :]
     straight = rel + closing * t[None, :, None]
