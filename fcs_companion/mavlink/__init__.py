@@ -6,8 +6,10 @@ Layout (docs/mavlink.md describes the wire protocol):
   connection strings, an in-memory pair, a seeded fault wrapper) and the
   :class:`~fcs_companion.mavlink.link.Channel` that joins a MAVLink 2 codec
   (with optional signing) to a link.
-- :mod:`~fcs_companion.mavlink.fastgpi` - a struct-based decoder for clean
-  GLOBAL_POSITION_INT frames, used by the channel before pymavlink.
+- :mod:`~fcs_companion.mavlink.signing` - MAVLink 2 signing: key files, the
+  signature check before any stream state, the bounded stream table.
+- :mod:`~fcs_companion.mavlink.fastgpi` - the channel's frame splitter (every
+  frame delimited and CRC-checked) with a struct-based GLOBAL_POSITION_INT decoder.
 - :mod:`~fcs_companion.mavlink.packets` - pure encode/decode of every message
   the companion sends or reads.
 - :mod:`~fcs_companion.mavlink.autopilots` - PX4 OFFBOARD and ArduPilot GUIDED

@@ -1,22 +1,24 @@
-"""A struct-based decoder for GLOBAL_POSITION_INT frames, the bulk of the swarm link's traffic.
+"""The frame splitter of the MAVLink channels, with a struct-based GLOBAL_POSITION_INT decoder.
 
 pymavlink's generic parser costs about 7 us per message (a Python state machine
-fed one frame at a time, a message object with a header object); with every
-peer sending GLOBAL_POSITION_INT at the control rate it was most of the
-companion's per-peer cost. :func:`split_raw` splits those frames off itself
-(MAVLink 2 ``0xFD`` and MAVLink 1 ``0xFE``, CRC-16/MCRF4XX with crc_extra
-104, a MAVLink 2 payload with its trailing zeros cut padded back to 28 bytes)
-and hands every other byte range - other messages, signed or otherwise flagged
-frames, bad CRCs, garbage, incomplete frames - to pymavlink unchanged, so
-pymavlink still decides, counts and reports everything that is not a clean
-GLOBAL_POSITION_INT. The result is field for field what pymavlink returns
-(tests/unit/test_fastgpi.py compares the two).
+fed one frame at a time, a message object with a header object) and walks
+garbage byte by byte; with every peer sending GLOBAL_POSITION_INT at the control
+rate it was most of the companion's per-peer cost, and a flood of junk
+datagrams could keep it busy for seconds. :func:`split_raw` delimits every frame
+itself (MAVLink 2 ``0xFD`` and MAVLink 1 ``0xFE``), checks its CRC-16/MCRF4XX
+with the message's CRC extra, decodes clean GLOBAL_POSITION_INT payloads with
+``struct`` (a MAVLink 2 payload with its trailing zeros cut padded back to 28
+bytes) and hands only whole frames with a good CRC of other messages (and the
+signed frames, whose signature the channel checks) to pymavlink. Messages,
+drops and counters are what pymavlink alone gives (tests/unit/test_fastgpi.py
+compares the two).
 """
 
 from __future__ import annotations
 
+import re
 import struct
-from collections.abc import Iterator
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,11 +26,11 @@ import numpy as np
 from fastcrc import crc16
 from numpy.typing import NDArray
 
-__all__ = ["FIELDS", "GLOBAL_POSITION_INT_ID", "PAYLOAD_DTYPE", "GlobalPositionInt", "PositionBatch",
-           "pack_payload", "position_batch", "split_raw"]
+__all__ = ["BAD_CRC", "BAD_FLAGS", "BAD_PREFIX", "FIELDS", "GLOBAL_POSITION_INT_ID", "PAYLOAD_DTYPE",
+           "UNKNOWN_ID", "GlobalPositionInt", "Item", "PositionBatch", "pack_payload", "position_batch",
+           "signed_position", "split_raw"]
 
 GLOBAL_POSITION_INT_ID = 33
-_CRC_EXTRA = bytes([104])  # crc_extra of GLOBAL_POSITION_INT in the common dialect
 _PAYLOAD = struct.Struct("<IiiiihhhH")  # wire order: fields sorted by size, as pymavlink packs them
 _PAYLOAD_LEN = _PAYLOAD.size  # 28
 PAYLOAD_DTYPE = np.dtype([("time_boot_ms", "<u4"), ("lat", "<i4"), ("lon", "<i4"), ("alt", "<i4"),
@@ -79,63 +81,91 @@ class GlobalPositionInt:
                 f"time_boot_ms={self.time_boot_ms}, lat={self.lat}, lon={self.lon}, alt={self.alt})")
 
 
-def _frame_at(data: bytes, o: int) -> tuple[int, Header | None, bytes]:
-    """(length, header, 28-byte payload) of the frame starting at ``o``: header None when it is not
-    a clean, unsigned GLOBAL_POSITION_INT; length 0 when no whole frame can be delimited there."""
-    n = len(data)
-    magic = data[o]
-    if magic == _V2:
-        if o + _V2_HEADER > n:
-            return 0, None, b""
-        plen, flags = data[o + 1], data[o + 2]
-        length = _V2_HEADER + plen + 2 + (13 if flags & 0x01 else 0)
-        if o + length > n:
-            return 0, None, b""
-        msgid = data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16
-        if msgid != GLOBAL_POSITION_INT_ID or flags != 0 or plen > _PAYLOAD_LEN:
-            return length, None, b""
-        header = _V2_HEADER
-    elif magic == _V1:
-        if o + _V1_HEADER > n:
-            return 0, None, b""
-        plen = data[o + 1]
-        length = _V1_HEADER + plen + 2
-        if o + length > n:
-            return 0, None, b""
-        if data[o + 5] != GLOBAL_POSITION_INT_ID or plen != _PAYLOAD_LEN:
-            return length, None, b""
-        header = _V1_HEADER
-    else:
-        return 0, None, b""
-    end = o + header + plen
-    if _mcrf4xx(_CRC_EXTRA, _mcrf4xx(data[o + 1:end])) != _CRC.unpack_from(data, end)[0]:
-        return length, None, b""  # pymavlink reports the bad CRC
-    payload = data[o + header:end]
-    if plen < _PAYLOAD_LEN:  # MAVLink 2 cuts trailing zero bytes
-        payload += _ZEROS[plen:]
-    if magic == _V2:
-        head = (data[o + 5], data[o + 6], data[o + 4])
-    else:
-        head = (data[o + 3], data[o + 4], data[o + 2])
-    return length, head, payload
+BAD_PREFIX, BAD_CRC, BAD_FLAGS, UNKNOWN_ID = 1, 2, 3, 4
+"""What :func:`split_raw` yields, as an int, for bytes that are no valid frame: a run of bytes
+before the next start marker, a frame whose CRC is wrong, a MAVLink 2 frame with an unknown
+incompatibility flag, a frame of a message id the dialect does not have."""
+_MAGIC = re.compile(rb"[\xfd\xfe]")
+
+Item = tuple[Header, bytes] | bytes | int
+"""One thing :func:`split_raw` found: a clean GLOBAL_POSITION_INT as (header, 28-byte payload),
+any other whole frame with a good CRC (signed ones included) as its bytes, or a drop code."""
 
 
-def split_raw(data: bytes) -> Iterator[tuple[Header, bytes] | bytes]:
-    """The frames of one chunk that starts on a frame boundary, in order.
+def split_raw(data: bytes, crc_extras: Mapping[int, bytes]) -> tuple[list[Item], int]:
+    """The frames of ``data`` (starting on a frame boundary, or garbage), in order.
 
-    Yields ``(header, payload)`` for every clean GLOBAL_POSITION_INT and, for
-    everything else, the bytes for pymavlink: one whole frame at a time while
-    frames can be delimited, then the rest of the chunk in one piece (garbage,
-    a frame cut off at the end of the chunk).
+    Every frame is delimited and its CRC checked here (``crc_extras``: message id ->
+    its one-byte CRC extra), so garbage costs a regular-expression search and a
+    CRC, never a pass through pymavlink's byte-by-byte parser; pymavlink decodes
+    only whole frames with a good CRC. A frame with a bad CRC is skipped whole, as
+    pymavlink skips it.
+
+    Returns:
+        the items (see :data:`Item`) and the offset of an incomplete frame at the
+        end of ``data`` (``len(data)`` when there is none).
     """
+    out: list[Item] = []
     o, n = 0, len(data)
     while o < n:
-        length, head, payload = _frame_at(data, o)
-        if length == 0:
-            yield data[o:]
-            return
-        yield (head, payload) if head is not None else data[o:o + length]
+        magic = data[o]
+        if magic == _V2:
+            if o + _V2_HEADER > n:
+                break
+            plen, flags = data[o + 1], data[o + 2]
+            length = _V2_HEADER + plen + 2 + (13 if flags & 0x01 else 0)
+            if o + length > n:
+                break
+            if flags & ~0x01:
+                out.append(BAD_FLAGS)
+                o += length
+                continue
+            msgid = data[o + 7] | data[o + 8] << 8 | data[o + 9] << 16
+            header = _V2_HEADER
+        elif magic == _V1:
+            if o + _V1_HEADER > n:
+                break
+            plen, flags = data[o + 1], 0
+            length = _V1_HEADER + plen + 2
+            if o + length > n:
+                break
+            msgid = data[o + 5]
+            header = _V1_HEADER
+        else:
+            m = _MAGIC.search(data, o)
+            out.append(BAD_PREFIX)
+            o = m.start() if m is not None else n
+            continue
+        extra = crc_extras.get(msgid)
+        end = o + header + plen
+        if extra is None:
+            out.append(UNKNOWN_ID)
+        elif _mcrf4xx(extra, _mcrf4xx(data[o + 1:end])) != _CRC.unpack_from(data, end)[0]:
+            out.append(BAD_CRC)
+        elif msgid == GLOBAL_POSITION_INT_ID and flags == 0 and (
+                plen <= _PAYLOAD_LEN if magic == _V2 else plen == _PAYLOAD_LEN):
+            payload = data[o + header:end]
+            if plen < _PAYLOAD_LEN:  # MAVLink 2 cuts trailing zero bytes
+                payload += _ZEROS[plen:]
+            head = (data[o + 5], data[o + 6], data[o + 4]) if magic == _V2 else (data[o + 3], data[o + 4],
+                                                                                data[o + 2])
+            out.append((head, payload))
+        else:
+            out.append(data[o:o + length])
         o += length
+    return out, o
+
+
+def signed_position(frame: bytes) -> tuple[Header, bytes] | None:
+    """(header, 28-byte payload) of a whole signed MAVLink 2 GLOBAL_POSITION_INT frame whose
+    signature was checked; None for any other message (or an oversized payload)."""
+    plen = frame[1]
+    if frame[7] != GLOBAL_POSITION_INT_ID or frame[8] or frame[9] or plen > _PAYLOAD_LEN:
+        return None
+    payload = frame[_V2_HEADER:_V2_HEADER + plen]
+    if plen < _PAYLOAD_LEN:
+        payload += _ZEROS[plen:]
+    return (frame[5], frame[6], frame[4]), payload
 
 
 def pack_payload(msg: Any) -> bytes:

@@ -34,7 +34,6 @@ import socket
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -48,13 +47,17 @@ from pymavlink.dialects.v20 import common as mavlink
 from fcs_companion.errors import LinkError
 from fcs_companion.mavlink.connection import Connection, parse_connection
 from fcs_companion.mavlink.fastgpi import (
+    UNKNOWN_ID,
     GlobalPositionInt,
     Header,
     PositionBatch,
     pack_payload,
     position_batch,
+    signed_position,
     split_raw,
 )
+from fcs_companion.mavlink.signing import SignatureCheck, load_signing_key
+from fcs_companion.mavlink.signing import signing_timestamp as signing_now
 
 __all__ = [
     "BroadcastLink",
@@ -76,8 +79,6 @@ log = logging.getLogger(__name__)
 _UDP_MAX = 65535
 _MAX_CHUNKS_PER_READ = 4096  # bound one drain so a flood cannot starve the other link
 _UDP_RCVBUF = 4 * 1024 * 1024  # asked for; the kernel caps it at net.core.rmem_max
-# MAVLink 2 signing timestamps count 10 us units since 2015-01-01 (MAVLink spec).
-_SIGNING_EPOCH_S = 1420070400
 _GPI = "GLOBAL_POSITION_INT"
 
 
@@ -524,30 +525,7 @@ class FaultyLink:
 # --------------------------------------------------------------------------- channel
 
 
-def load_signing_key(path: str | Path) -> bytes:
-    """A MAVLink 2 signing key: a file of exactly 32 raw bytes, or 64 hex digits (whitespace ignored).
-
-    Raises:
-        LinkError: unreadable file or wrong size/format.
-    """
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except OSError as exc:
-        raise LinkError(str(p), f"cannot read signing key: {exc.strerror or exc}") from None
-    if len(raw) == 32:
-        return raw
-    text = raw.decode("ascii", errors="replace").strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    raise LinkError(str(p), f"a signing key must be 32 raw bytes or 64 hex digits (got {len(raw)} bytes)")
-
-
-def _reject_unsigned(_mav: object, _msg_id: int) -> bool:
-    return False
+_CRC_EXTRAS = {msgid: bytes([cls.crc_extra]) for msgid, cls in mavlink.mavlink_map.items()}
 
 
 @dataclass
@@ -560,6 +538,14 @@ class ChannelStats:
     """Bytes that did not form a valid packet (garbage, CRC errors), counted per parser event."""
     unsigned_rejected: int = 0
     bad_signature: int = 0
+    """Signed with another key (or altered): never touches the signing state."""
+    old_timestamp: int = 0
+    """Genuine signature, but a replay: not newer than the stream's last, or a new stream more
+    than the window behind our clock."""
+    future_timestamp: int = 0
+    """Genuine signature, timestamp more than the window ahead of our clock."""
+    streams_full: int = 0
+    """Genuine signature from a new stream while the stream table is full."""
     unknown_message: int = 0
     by_type: dict[str, int] = field(default_factory=dict)
 
@@ -572,33 +558,36 @@ class Channel:
         src_system: our system id (the vehicle's sysid).
         src_component: default source component of what we send.
         signing_key: 32-byte MAVLink 2 key; when given, everything sent is
-            signed and every unsigned or wrongly signed packet received is
-            rejected (counted, never returned).
+            signed and every unsigned, wrongly signed or replayed packet received
+            is rejected (counted, never returned; see :mod:`.signing`).
         link_id: MAVLink 2 signing link id.
         signing_timestamp: initial signing timestamp [10 us since 2015-01-01];
-            default from the wall clock (peers reject streams more than a
-            minute older than theirs).
+            what is sent never carries one older than the wall clock's.
+        wall_time: the wall clock [s since 1970] of the signing timestamps.
     """
 
     def __init__(self, link: Link, src_system: int, src_component: int,
                  signing_key: bytes | None = None, link_id: int = 0,
-                 signing_timestamp: int | None = None) -> None:
+                 signing_timestamp: int | None = None, wall_time: Callable[[], float] = time.time) -> None:
         self.link = link
         self.mav = mavlink.MAVLink(None, src_system, src_component)
-        self.mav.robust_parsing = True
+        """Packs (and signs) what we send."""
+        self._rx = mavlink.MAVLink(None, src_system, src_component)
+        """Decodes the whole frames the splitter hands on; it never checks signatures (we do)."""
+        self._rx.robust_parsing = True
+        self._partial = b""
+        """The start of a frame that the next chunk of a byte stream completes."""
+        self._wall = wall_time
         self.stats = ChannelStats()
         self.signed = signing_key is not None
+        self._signature: SignatureCheck | None = None
         if signing_key is not None:
-            if len(signing_key) != 32:
-                raise LinkError(link.name, "signing key must be 32 bytes")
+            self._signature = SignatureCheck(signing_key, link.name, now=wall_time)
             s = self.mav.signing
             s.secret_key = bytes(signing_key)
             s.sign_outgoing = True
-            s.allow_unsigned_callback = _reject_unsigned
             s.link_id = link_id
-            if signing_timestamp is None:
-                signing_timestamp = int(max(time.time() - _SIGNING_EPOCH_S, 0.0) * 100_000)
-            s.timestamp = signing_timestamp
+            s.timestamp = signing_timestamp if signing_timestamp is not None else signing_now(wall_time())
 
     @property
     def name(self) -> str:
@@ -607,6 +596,8 @@ class Channel:
     def pack(self, msg: Any, src_component: int | None = None) -> bytes:
         """Encode (and sign) one message with our sysid and the given component."""
         mav = self.mav
+        if self.signed:  # pymavlink only counts up from the first timestamp
+            mav.signing.timestamp = max(mav.signing.timestamp, signing_now(self._wall()))
         saved = mav.srcComponent
         if src_component is not None:
             mav.srcComponent = src_component
@@ -629,48 +620,74 @@ class Channel:
     def _decode(self, data: bytes) -> Iterator[tuple[Header, bytes] | Any]:
         """Clean GLOBAL_POSITION_INT frames as (header, payload), every other message decoded.
 
-        Those frames are split off by :mod:`~fcs_companion.mavlink.fastgpi`, everything else
-        goes to pymavlink. Signed channels (pymavlink checks every signature and rejects
-        unsigned frames) and chunks that continue a frame pymavlink holds part of go to
-        pymavlink whole.
+        :func:`~fcs_companion.mavlink.fastgpi.split_raw` delimits and CRC-checks every
+        frame; pymavlink decodes the whole frames of other messages. On a signed
+        channel every frame must carry a signature that :class:`SignatureCheck`
+        accepts; its GLOBAL_POSITION_INTs are then decoded by ``struct`` as well.
         """
-        if self.signed or self.mav.buf_len() > 0:
-            yield from self._parse_pymavlink(data)
-            return
+        if self._partial:
+            data, self._partial = self._partial + data, b""
         try:
-            for item in split_raw(data):
-                if isinstance(item, tuple):
-                    self._count(_GPI)
-                    yield item
-                else:
-                    yield from self._parse_pymavlink(item)
+            items, end = split_raw(data, _CRC_EXTRAS)
         except Exception as exc:  # a decoder bug must not take the daemon down
-            log.debug("%s: fast decoder error %s; rest of the chunk dropped", self.name, exc)
+            log.debug("%s: splitter error %s; chunk dropped", self.name, exc)
             self.stats.bad_data += 1
+            return
+        if end < len(data):
+            self._partial = data[end:]
+        stats = self.stats
+        for item in items:
+            if type(item) is tuple:
+                if self.signed:
+                    stats.unsigned_rejected += 1
+                    continue
+                self._count(_GPI)
+                yield item
+            elif type(item) is int:
+                if item == UNKNOWN_ID:
+                    stats.unknown_message += 1
+                else:
+                    stats.bad_data += 1
+            elif self._signature is None:
+                yield from self._parse_pymavlink(item)  # type: ignore[arg-type]
+            else:
+                yield from self._signed_frame(item)  # type: ignore[arg-type]
+
+    def _signed_frame(self, frame: bytes) -> Iterator[tuple[Header, bytes] | Any]:
+        """One whole frame with a good CRC on a signed channel: checked, then decoded."""
+        assert self._signature is not None
+        stats = self.stats
+        if frame[0] != 0xFD or not frame[2] & 0x01:
+            stats.unsigned_rejected += 1
+            return
+        reason = self._signature.check(frame)
+        if reason is not None:
+            setattr(stats, reason, getattr(stats, reason) + 1)
+            return
+        position = signed_position(frame)
+        if position is not None:
+            self._count(_GPI)
+            yield position
+        else:
+            yield from self._parse_pymavlink(frame)
 
     def _parse_pymavlink(self, data: bytes) -> list[Any]:
-        sig = self.mav.signing
-        bad_before, rej_before = sig.badsig_count, sig.reject_count
+        """pymavlink's decoding of ``data`` (it keeps a partial frame for the next call)."""
+        rx = self._rx
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            msgs = rx.parse_buffer(data) or []
         except Exception as exc:  # a decoder bug must not take the daemon down
             log.debug("%s: parser error %s; buffer reset", self.name, exc)
-            self.mav.buf = bytearray()
-            self.mav.buf_index = 0
-            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            rx.buf = bytearray()
+            rx.buf_index = 0
+            rx.expected_length = mavlink.HEADER_LEN_V1 + 2
             self.stats.bad_data += 1
             return []
-        bad_sig = sig.badsig_count - bad_before
-        unsigned = (sig.reject_count - rej_before) - bad_sig
-        self.stats.bad_signature += bad_sig
-        self.stats.unsigned_rejected += max(unsigned, 0)
         out = []
         for m in msgs:
             mtype = m.get_type()
             if mtype == "BAD_DATA":
-                reason = str(getattr(m, "reason", ""))
-                if "signature" not in reason:
-                    self.stats.bad_data += 1
+                self.stats.bad_data += 1
                 continue
             if mtype == "UNKNOWN" or mtype.startswith("UNKNOWN_"):
                 self.stats.unknown_message += 1

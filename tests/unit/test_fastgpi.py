@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fcs_companion.mavlink.fastgpi import FIELDS, GlobalPositionInt, split_raw
-from fcs_companion.mavlink.link import Channel, NullLink, mavlink, memory_pair
+from fcs_companion.mavlink.link import _CRC_EXTRAS, Channel, NullLink, mavlink, memory_pair
 
 _GPI_FIELDS = ("time_boot_ms", "lat", "lon", "alt", "relative_alt", "vx", "vy", "vz", "hdg")
 _I32 = st.integers(-(2**31), 2**31 - 1)
@@ -160,18 +160,24 @@ def test_frames_split_across_chunks(gpis, cuts):
     assert len(got) == len(gpis) + 1
 
 
-def test_signed_frames_go_to_pymavlink():
+def test_signed_frames_are_checked_then_decoded_as_pymavlink_does():
     key = bytes(range(32))
     sender = Channel(NullLink(), 8, 1, signing_key=key)
-    data = sender.pack(mavlink.MAVLink_global_position_int_message(1, 2, 3, 4, 5, 6, 7, 8, 9))
+    msg = mavlink.MAVLink_global_position_int_message(1, 2, 3, 4, 5, 6, 7, 8, 9)
+    data = sender.pack(msg)
     assert data[2] & 0x01
-    assert [type(x) for x in split_raw(data)] == [bytes]
+    items, end = split_raw(data, _CRC_EXTRAS)
+    assert [type(x) for x in items] == [bytes] and end == len(data)  # whole, for the signature check
     _assert_same([data])  # an unsigned channel: pymavlink accepts it, as before
     signed = Channel(NullLink(), 250, 1, signing_key=key)
     (m,) = signed.parse(data)
-    assert not isinstance(m, GlobalPositionInt) and m.lat == 2
+    assert isinstance(m, GlobalPositionInt) and [getattr(m, f) for f in _GPI_FIELDS] == list(range(1, 10))
+    assert (m.get_srcSystem(), m.get_srcComponent()) == (8, 1)
     unsigned_gpi = _pack(mavlink.MAVLink_global_position_int_message(1, 2, 3, 4, 5, 6, 7, 8, 9))
     assert signed.parse(unsigned_gpi) == [] and signed.stats.unsigned_rejected == 1
+    other = sender.pack(_OTHERS[0], 191)
+    (f,) = signed.parse(other)
+    assert _view([f]) == _view(Channel(NullLink(), 250, 1).parse(other))
 
 
 def test_the_decoded_message_serves_the_peer_table_and_the_relay():

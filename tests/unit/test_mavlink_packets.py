@@ -228,9 +228,11 @@ def test_signing_key_file(tmp_path):
     raw.write_bytes(bytes(range(32)))
     hexf = tmp_path / "hex.key"
     hexf.write_text(bytes(range(32)).hex() + "\n")
+    raw.chmod(0o600), hexf.chmod(0o400)
     assert load_signing_key(raw) == load_signing_key(hexf) == bytes(range(32))
     bad = tmp_path / "bad.key"
     bad.write_bytes(b"short")
+    bad.chmod(0o600)
     with pytest.raises(LinkError):
         load_signing_key(bad)
     with pytest.raises(LinkError):
