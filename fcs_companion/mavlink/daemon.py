@@ -39,6 +39,7 @@ from fcs_companion.clock import Clock, ManualClock, WallClock
 from fcs_companion.core import compute_accelerations, hold_accelerations, plant_step
 from fcs_companion.errors import MissionError
 from fcs_companion.mavlink.autopilots import AutopilotStrategy, detect
+from fcs_companion.mavlink.limits import SourceBuckets
 from fcs_companion.mavlink.link import Channel, mavlink
 from fcs_companion.mavlink.packets import (
     AUTOPILOT_COMPID,
@@ -93,6 +94,17 @@ class Phase(enum.IntEnum):
 
 
 _LATENCY_SAMPLES = 10_000  # the last ~17 minutes of own-position-triggered ticks at 10 Hz
+# One read of the swarm link takes at most this many bytes and this share of a control period,
+# so a flood of swarm traffic cannot hold up the next own position and setpoint.
+_SWARM_READ_BYTES = 1 << 20
+_SWARM_READ_SHARE = 0.25
+# Per peer sysid: positions (a peer sends one per period) and other messages handled
+# (FCS_FORM, parameters: a few a second), each with a second's burst.
+_POSITIONS_PER_PERIOD = 4.0
+_OTHERS_PER_S = 20.0
+_CHANNEL_COUNTERS = ("bad_data", "bad_prefix", "bad_crc", "bad_flags", "truncated", "unknown_message",
+                     "read_cut", "shed", "unsigned_rejected", "bad_signature", "old_timestamp",
+                     "future_timestamp", "streams_full")
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -182,7 +194,10 @@ class Daemon:
         self.peers = PeerTable(resolved.frame, config.sysid, known_formations,
                                closed=mission.closed_swarm, n_formations=len(mission.formations),
                                max_speed_mps=self.max_speed_mps, timeout_s=config.position_timeout_s,
-                               move_on=not config.lockstep)
+                               move_on=not config.lockstep,
+                               buckets=SourceBuckets(_POSITIONS_PER_PERIOD / self.dt_s,
+                                                     _POSITIONS_PER_PERIOD / self.dt_s))
+        self._other_buckets = SourceBuckets(_OTHERS_PER_S, _OTHERS_PER_S)
         self._limits_by_sysid = np.full((256, 2), np.nan)
         """(Vmax, Amax) of every vehicle the mission lists, by sysid; NaN for the others."""
         for v in resolved.vehicles:
@@ -229,7 +244,7 @@ class Daemon:
         self.counters: dict[str, int] = {
             "ticks": 0, "setpoints": 0, "escapes": 0, "relays": 0, "mode_requests": 0,
             "autopilot_rejected": 0, "autopilot_foreign": 0, "unknown_autopilot": 0, "tick_errors": 0,
-            "handler_errors": 0, "lockstep_time_backwards": 0, "param_replies": 0,
+            "handler_errors": 0, "lockstep_time_backwards": 0, "param_replies": 0, "swarm_rate_limited": 0,
         }
         self.statustexts: list[str] = []
         """Every phase/status text sent (for tests and the final log line)."""
@@ -400,7 +415,7 @@ class Daemon:
                 log.exception("error handling %s from the autopilot link", msg.get_type())
 
     def _drain_swarm(self) -> None:
-        positions, others = self.swarm.receive_batch()
+        positions, others = self.swarm.receive_batch(_SWARM_READ_BYTES, _SWARM_READ_SHARE * self.dt_s)
         for msg in others:
             try:
                 self._on_swarm(msg)
@@ -436,7 +451,12 @@ class Daemon:
 
     def _on_swarm(self, msg: Any) -> None:
         mtype = msg.get_type()
+        if mtype not in ("NAMED_VALUE_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+            return
         now = self.now()
+        if not self._other_buckets.take_one(int(msg.get_srcSystem()), now):
+            self.counters["swarm_rate_limited"] += 1
+            return
         if mtype == "NAMED_VALUE_INT":
             try:
                 form = decode_formation(msg)
@@ -757,9 +777,8 @@ class Daemon:
         out.update(self.peers.counters())
         for tag, ch in (("autopilot", self.autopilot), ("swarm", self.swarm)):
             s = ch.stats
-            out.update({f"{tag}_rx": s.rx_packets, f"{tag}_tx": s.tx_packets,
-                        f"{tag}_bad_data": s.bad_data, f"{tag}_unsigned_rejected": s.unsigned_rejected,
-                        f"{tag}_bad_signature": s.bad_signature})
+            out.update({f"{tag}_rx": s.rx_packets, f"{tag}_tx": s.tx_packets})
+            out.update({f"{tag}_{name}": getattr(s, name) for name in _CHANNEL_COUNTERS})
         out["tc_refused"] = self.tc.refused
         out["tc_accepted"] = self.tc.accepted
         for key, samples in (("latency", self._latency_s), ("latency_cpu", self._latency_cpu_s)):

@@ -29,6 +29,7 @@ from __future__ import annotations
 import errno
 import heapq
 import logging
+import math
 import os
 import socket
 import time
@@ -47,6 +48,8 @@ from pymavlink.dialects.v20 import common as mavlink
 from fcs_companion.errors import LinkError
 from fcs_companion.mavlink.connection import Connection, parse_connection
 from fcs_companion.mavlink.fastgpi import (
+    BAD_CRC,
+    BAD_PREFIX,
     UNKNOWN_ID,
     GlobalPositionInt,
     Header,
@@ -78,6 +81,8 @@ log = logging.getLogger(__name__)
 
 _UDP_MAX = 65535
 _MAX_CHUNKS_PER_READ = 4096  # bound one drain so a flood cannot starve the other link
+_UNBOUNDED = 1 << 62
+_READ_STEP = 64 * 1024  # a bounded swarm read takes the kernel's queue in pieces this size
 _UDP_RCVBUF = 4 * 1024 * 1024  # asked for; the kernel caps it at net.core.rmem_max
 _GPI = "GLOBAL_POSITION_INT"
 
@@ -93,13 +98,17 @@ class Link(Protocol):
     """
 
     name: str
+    datagrams: bool
+    """Each chunk is one datagram that holds whole frames (UDP): a frame cut off at its end
+    is dropped, never completed by the next chunk. False: a byte stream (serial, TCP)."""
 
     def fileno(self) -> int | None:
         """Descriptor that becomes readable when data arrives (None: poll)."""
         ...
 
-    def read(self) -> list[bytes]:
-        """Every chunk waiting, in arrival order."""
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
+        """Every chunk waiting, in arrival order; with ``max_bytes``, it stops once that many
+        bytes are read (the rest stays in the kernel for the next read)."""
         ...
 
     def write(self, data: bytes) -> None:
@@ -147,6 +156,7 @@ class PymavlinkLink:
             raise LinkError(self.name, f"{type(exc).__name__}: {exc}") from None
         self._serial = c.kind == "serial"
         self._tcp_server = c.kind == "tcpin"
+        self.datagrams = c.kind in ("udpin", "udpout", "mcast")
         sock = getattr(self._file, "port", None)
         if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
             # A swarm link is drained once per control tick: room for a tick of every peer.
@@ -157,9 +167,12 @@ class PymavlinkLink:
         fd = getattr(self._file, "fd", None)
         return fd if isinstance(fd, int) and fd >= 0 else None
 
-    def read(self) -> list[bytes]:
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         out: list[bytes] = []
+        left = _UNBOUNDED if max_bytes is None else max_bytes
         for _ in range(_MAX_CHUNKS_PER_READ):
+            if left <= 0:
+                break
             try:
                 data = self._file.recv(_UDP_MAX if not self._serial else 4096)
             except OSError as exc:
@@ -174,6 +187,7 @@ class PymavlinkLink:
                     self._drop_closed_client()
                 break
             out.append(bytes(data))
+            left -= len(data)
         return out
 
     def _drop_closed_client(self) -> None:
@@ -264,9 +278,14 @@ class BroadcastLink:
     def fileno(self) -> int | None:
         return self._rx.fileno()
 
-    def read(self) -> list[bytes]:
+    datagrams = True
+
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         out: list[bytes] = []
+        left = _UNBOUNDED if max_bytes is None else max_bytes
         for _ in range(_MAX_CHUNKS_PER_READ):
+            if left <= 0:
+                break
             try:
                 data, addr = self._rx.recvfrom(_UDP_MAX)
             except (BlockingIOError, InterruptedError):
@@ -277,6 +296,7 @@ class BroadcastLink:
             if addr[1] == self._own_port and addr[0] in self._own_addrs:
                 continue
             out.append(data)
+            left -= len(data)
         return out
 
     def write(self, data: bytes) -> None:
@@ -306,15 +326,22 @@ class MemoryLink:
     def fileno(self) -> int | None:
         return self._sock.fileno()
 
-    def read(self) -> list[bytes]:
+    datagrams = True
+
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         out: list[bytes] = []
+        left = _UNBOUNDED if max_bytes is None else max_bytes
         for _ in range(_MAX_CHUNKS_PER_READ):
+            if left <= 0:
+                break
             try:
-                out.append(self._sock.recv(_UDP_MAX))
+                data = self._sock.recv(_UDP_MAX)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 break
+            out.append(data)
+            left -= len(data)
         return out
 
     def write(self, data: bytes) -> None:
@@ -337,11 +364,12 @@ class NullLink:
     (decoding recorded bytes, tests)."""
 
     name = "null"
+    datagrams = False
 
     def fileno(self) -> int | None:
         return None
 
-    def read(self) -> list[bytes]:
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         return []
 
     def write(self, data: bytes) -> None:
@@ -437,6 +465,7 @@ class FaultyLink:
                  tx: FaultSpec | None = None, rx: FaultSpec | None = None) -> None:
         self.inner = inner
         self.name = f"faulty({inner.name})"
+        self.datagrams = inner.datagrams
         self._rng = rng
         self._now = now
         self.tx = tx or FaultSpec()
@@ -492,10 +521,10 @@ class FaultyLink:
     def fileno(self) -> int | None:
         return self.inner.fileno()
 
-    def read(self) -> list[bytes]:
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         self.flush()
         immediate: list[bytes] = []
-        for data in self.inner.read():
+        for data in self.inner.read(max_bytes):
             for due, chunk in self._apply(data, self.rx, self.rx_counters):
                 if due == 0.0 and not self._rx_held:
                     immediate.append(chunk)
@@ -535,7 +564,22 @@ class ChannelStats:
     rx_packets: int = 0
     tx_packets: int = 0
     bad_data: int = 0
-    """Bytes that did not form a valid packet (garbage, CRC errors), counted per parser event."""
+    """Bytes that did not form a valid packet, counted per parser event: the sum of the four
+    counters below and of decoder errors."""
+    bad_prefix: int = 0
+    """Runs of bytes before the next start marker (garbage)."""
+    bad_crc: int = 0
+    """Frames whose CRC is wrong (skipped whole, as every MAVLink parser skips them)."""
+    bad_flags: int = 0
+    """MAVLink 2 frames with an incompatibility flag other than "signed"."""
+    truncated: int = 0
+    """Datagrams that end inside a frame: the partial frame is dropped, the next datagram
+    starts afresh."""
+    read_cut: int = 0
+    """Bounded reads that stopped at their byte or time budget with data still waiting."""
+    shed: int = 0
+    """Whole frames of messages other than GLOBAL_POSITION_INT left undecoded because the
+    read's time budget was spent (pymavlink costs ~10-30 us a frame; positions still pass)."""
     unsigned_rejected: int = 0
     bad_signature: int = 0
     """Signed with another key (or altered): never touches the signing state."""
@@ -577,6 +621,9 @@ class Channel:
         self._rx.robust_parsing = True
         self._partial = b""
         """The start of a frame that the next chunk of a byte stream completes."""
+        self._datagrams = bool(getattr(link, "datagrams", False))
+        self._deadline = math.inf
+        """perf_counter time after which a bounded read decodes no more frames with pymavlink."""
         self._wall = wall_time
         self.stats = ChannelStats()
         self.signed = signing_key is not None
@@ -633,9 +680,13 @@ class Channel:
             log.debug("%s: splitter error %s; chunk dropped", self.name, exc)
             self.stats.bad_data += 1
             return
-        if end < len(data):
-            self._partial = data[end:]
         stats = self.stats
+        if end < len(data):
+            if self._datagrams:  # a datagram holds whole frames: no frame goes on in the next one
+                stats.truncated += 1
+                stats.bad_data += 1
+            else:
+                self._partial = data[end:]
         for item in items:
             if type(item) is tuple:
                 if self.signed:
@@ -648,8 +699,14 @@ class Channel:
                     stats.unknown_message += 1
                 else:
                     stats.bad_data += 1
+                    if item == BAD_PREFIX:
+                        stats.bad_prefix += 1
+                    elif item == BAD_CRC:
+                        stats.bad_crc += 1
+                    else:
+                        stats.bad_flags += 1
             elif self._signature is None:
-                yield from self._parse_pymavlink(item)  # type: ignore[arg-type]
+                yield from self._parse_frame(item)  # type: ignore[arg-type]
             else:
                 yield from self._signed_frame(item)  # type: ignore[arg-type]
 
@@ -669,7 +726,14 @@ class Channel:
             self._count(_GPI)
             yield position
         else:
-            yield from self._parse_pymavlink(frame)
+            yield from self._parse_frame(frame)
+
+    def _parse_frame(self, frame: bytes) -> list[Any]:
+        """One whole frame through pymavlink, unless the read's time budget is spent."""
+        if self._deadline != math.inf and time.perf_counter() > self._deadline:
+            self.stats.shed += 1
+            return []
+        return self._parse_pymavlink(frame)
 
     def _parse_pymavlink(self, data: bytes) -> list[Any]:
         """pymavlink's decoding of ``data`` (it keeps a partial frame for the next call)."""
@@ -708,22 +772,43 @@ class Channel:
             out.extend(self.parse(chunk))
         return out
 
-    def receive_batch(self) -> tuple[PositionBatch, list[Any]]:
+    def receive_batch(self, max_bytes: int | None = None,
+                      budget_s: float | None = None) -> tuple[PositionBatch, list[Any]]:
         """:meth:`receive` with every GLOBAL_POSITION_INT in one :class:`PositionBatch` (a swarm
-        link's bulk, decoded with one ``np.frombuffer``), the other messages in order."""
+        link's bulk, decoded with one ``np.frombuffer``), the other messages in order.
+
+        Args:
+            max_bytes: read at most about this many bytes (the rest waits in the kernel).
+            budget_s: stop reading once this much time is spent [s].
+        """
         headers: list[tuple[int, int]] = []
         payloads: list[bytes] = []
         others: list[Any] = []
-        for chunk in self.link.read():
-            for item in self._decode(chunk):
-                if isinstance(item, tuple):
-                    headers.append(item[0][:2])
-                    payloads.append(item[1])
-                elif item.get_type() == _GPI:  # from pymavlink: signed, or split across chunks
-                    headers.append((item.get_srcSystem(), item.get_srcComponent()))
-                    payloads.append(pack_payload(item))
-                else:
-                    others.append(item)
+        bounded = max_bytes is not None or budget_s is not None
+        left = _UNBOUNDED if max_bytes is None else max_bytes
+        deadline = math.inf if budget_s is None else time.perf_counter() + budget_s
+        self._deadline = deadline
+        while True:
+            step = min(left, _READ_STEP) if bounded else None
+            got = 0
+            for chunk in self.link.read(step):
+                got += len(chunk)
+                for item in self._decode(chunk):
+                    if isinstance(item, tuple):
+                        headers.append(item[0][:2])
+                        payloads.append(item[1])
+                    elif item.get_type() == _GPI:  # from pymavlink: a payload struct does not take
+                        headers.append((item.get_srcSystem(), item.get_srcComponent()))
+                        payloads.append(pack_payload(item))
+                    else:
+                        others.append(item)
+            left -= got
+            if step is None or got < step:  # the link is drained
+                break
+            if left <= 0 or time.perf_counter() >= deadline:
+                self.stats.read_cut += 1
+                break
+        self._deadline = math.inf
         return position_batch(headers, payloads), others
 
     def close(self) -> None:

@@ -15,6 +15,7 @@ rejected with a per-reason counter and never raises (MAVLINK.md "Peer table"):
 ``duplicate``      ``time_boot_ms`` equal to the one already held
 ``bad_component``  a GLOBAL_POSITION_INT not from the autopilot component (1)
 ``bad_formation``  an FCS_FORM index the mission does not have
+``rate_limited``   more positions from one sysid than its token bucket allows
 =================  ==============================================================
 """
 
@@ -30,6 +31,7 @@ from numpy.typing import NDArray
 
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.fastgpi import PositionBatch
+from fcs_companion.mavlink.limits import SourceBuckets
 from fcs_companion.mavlink.packets import (
     AUTOPILOT_COMPID,
     PacketError,
@@ -45,7 +47,7 @@ __all__ = ["REJECT_REASONS", "PeerArrays", "PeerEntry", "PeerTable"]
 log = logging.getLogger(__name__)
 
 REJECT_REASONS = ("bad_field", "jump", "unknown_sysid", "own_sysid", "out_of_order", "duplicate",
-                  "bad_component", "bad_formation")
+                  "bad_component", "bad_formation", "rate_limited")
 _CODE = {reason: k + 1 for k, reason in enumerate(REJECT_REASONS)}  # 0: not rejected
 _SLOTS = 256  # a MAVLink sysid indexes its own slot
 
@@ -116,11 +118,14 @@ class PeerTable:
         move_on: :meth:`fresh` moves each position on to the asked time by its
             velocity (the wall clock); off where every state is read at the time
             it holds for (lock-step).
+        buckets: per-sysid rate limit of positions (judged after the sysid checks,
+            before the fields); None: no limit.
     """
 
     def __init__(self, frame: LocalFrame, own_sysid: int, known_formations: Mapping[int, int],
                  closed: bool, n_formations: int, max_speed_mps: float, timeout_s: float = 1.0,
-                 drop_after_s: float | None = None, jump_slack_m: float = 5.0, move_on: bool = True) -> None:
+                 drop_after_s: float | None = None, jump_slack_m: float = 5.0, move_on: bool = True,
+                 buckets: SourceBuckets | None = None) -> None:
         if not timeout_s > 0:
             raise ValueError("timeout_s must be > 0")
         self.frame = frame
@@ -133,6 +138,7 @@ class PeerTable:
         self.drop_after_s = 10.0 * timeout_s if drop_after_s is None else drop_after_s
         self.jump_slack_m = jump_slack_m
         self.move_on = move_on
+        self.buckets = buckets
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.accepted = 0
         self.dropped = 0
@@ -196,6 +202,9 @@ class PeerTable:
                             ("unknown_sysid", ~valid | (self.closed & ~self._known[slot])),
                             ("own_sysid", sysid == self.own_sysid)):
             code[bad] = _CODE[reason]
+        if self.buckets is not None:
+            heard = np.flatnonzero(valid & (~self.closed | self._known[slot]) & (sysid != self.own_sysid))
+            code[heard[~self.buckets.take(slot[heard], now_s)]] = _CODE["rate_limited"]
         rest = np.flatnonzero(code == 0)
         for rows in _repeat_passes(rest, slot[rest]):
             code[rows] = self._store(rows, slot[rows], batch.fields, approx, now_s)

@@ -338,6 +338,73 @@ def test_param_refusal_garbage_and_sigterm(mission_file: Path) -> None:
         assert "stopped (SIGTERM)" in err
 
 
+_FLOODER = """
+import os, random, socket, sys, time
+os.environ["MAVLINK20"] = "1"
+from pymavlink.dialects.v20 import common as mavlink
+host, port, seconds = sys.argv[1], int(sys.argv[2]), float(sys.argv[3])
+rnd = random.Random(5)
+frames = []
+for sysid in range(2, 250):
+    mav = mavlink.MAVLink(None, sysid, 191)
+    frames.append(bytes(mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3).pack(mav)))
+    frames.append(bytes(mavlink.MAVLink_named_value_int_message(1, b"FCS_FORM", 0).pack(mav)))
+grams = []
+for _ in range(32):  # 10-65 KB of valid frames each (cheap to forge, costly to decode)
+    size, out = rnd.randint(10_000, 65_000), bytearray()
+    while len(out) + 40 < size:
+        out += rnd.choice(frames)
+    grams.append(bytes(out))
+sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 1 << 22)
+end, k, t = time.monotonic() + seconds, 0, time.monotonic()
+while time.monotonic() < end:
+    for _ in range(10):  # 1,000 datagrams a second
+        try:
+            sock.sendto(grams[k % 32], (host, port))
+        except OSError:
+            pass
+        k += 1
+    t += 0.01
+    time.sleep(max(0.0, t - time.monotonic()))
+print(k)
+"""
+
+
+@pytest.mark.timeout(90)
+def test_a_swarm_flood_does_not_starve_the_control_loop(mission_file: Path) -> None:
+    """1,000 datagrams a second of 10-65 KB of valid frames on the swarm link, from another
+    process: setpoints keep flowing at the control rate and the companion stays in NAVIGATE."""
+    ap = FakeAutopilot(34061).start()
+    swarm = SwarmSink(34062)
+    proc = _companion(mission_file, 34061, 34062)
+    with _cleanup(proc, ap, swarm):
+        _engaged(ap, 15)
+        swarm.read(0.5)  # learn the companion's swarm address
+        assert swarm.peer_addr is not None
+        flood = subprocess.Popen([sys.executable, "-c", _FLOODER, swarm.peer_addr[0], str(swarm.peer_addr[1]),
+                                  "5"], stdout=subprocess.PIPE, text=True)
+        try:
+            time.sleep(1.0)
+            t0 = time.monotonic()
+            time.sleep(3.0)
+            window = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t0)
+            sent = int(flood.communicate(timeout=30)[0])
+        finally:
+            if flood.poll() is None:
+                flood.kill()
+                flood.communicate()
+        assert sent > 3000  # the flood really ran
+        gaps = [b.t - a.t for a, b in itertools.pairwise(window)]
+        assert len(window) >= 24 and max(gaps) < 0.5, (len(window), max(gaps, default=None))
+        texts = ap.statustexts()
+        assert not any("OVERRIDDEN" in t or "LOST" in t for t in texts), texts
+        code, err = _stop(proc)
+        assert code == 0 and "Traceback" not in err, err[-3000:]
+        final = [ln for ln in err.splitlines() if '"final:' in ln or "final: " in ln]
+        assert final and "swarm_read_cut=" in final[-1], err[-2000:]
+
+
 @pytest.mark.timeout(60)
 def test_lockstep_over_udp(mission_file: Path) -> None:
     """The harness's lock-step protocol: GPI(t) -> relay -> SYSTEM_TIME(t) -> setpoint(t)."""
