@@ -499,8 +499,9 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
         if floor:
             cmd = [sys.executable, "-m", "sitl_harness.io_floor", *links]
         else:
+            # The fake swarm sends bare frames: the figures are those of the unsigned fast path.
             cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission_path), *links,
-                   "--prestream", "0.5", *(["--lockstep"] if lockstep else [])]
+                   "--unsigned", "--prestream", "0.5", *(["--lockstep"] if lockstep else [])]
         daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file)
         companion: tuple[str, int] | None = None
         custom_mode = PX4_POSCTL

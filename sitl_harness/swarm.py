@@ -35,6 +35,7 @@ import contextlib
 import ctypes
 import dataclasses
 import logging
+import os
 import random
 import selectors
 import signal
@@ -182,6 +183,16 @@ def _free_port_range(n: int) -> int:
     raise SwarmError(f"no {n} consecutive free UDP ports on 127.0.0.1")
 
 
+def _write_swarm_key(path: Path) -> Path:
+    """A fresh random MAVLink 2 key in a file only its owner can read (what the companions demand)."""
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()  # a key of an earlier run in the same folder, whatever its mode
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(os.urandom(32))
+    return path
+
+
 class _TlogWriter:
     """One .tlog per vehicle: every datagram in and out, stamped with a microsecond time (big-endian)."""
 
@@ -291,14 +302,16 @@ class SwarmRun:
         self.close()
 
     def start_companions(self) -> None:
-        """Start one ``fcs-companion`` process per vehicle, logs in ``out/logs``."""
+        """Start one ``fcs-companion`` process per vehicle, logs in ``out/logs``; the swarm link is
+        signed with a key made for this run (``out/swarm.key``, mode 0600)."""
         logs = self.out / "logs"
         logs.mkdir(parents=True, exist_ok=True)
+        key_file = _write_swarm_key(self.out / "swarm.key")
         for k, spec in enumerate(self.vehicles):
             cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(self._mission_file),
                    "--sysid", str(spec.sysid), "--autopilot", f"udpin:127.0.0.1:{self._base_port + k}",
                    "--swarm", f"udpout:127.0.0.1:{self.net.ports[k]}", "--seed", str(self.resolved.seed),
-                   "--lockstep", "--log-format", "json"]
+                   "--signing-key", str(key_file), "--lockstep", "--log-format", "json"]
             f = (logs / f"companion_{spec.sysid:03d}.log").open("wb")
             self._logs.append(f)
             self._procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f,

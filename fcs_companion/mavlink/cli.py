@@ -3,7 +3,8 @@
 Usage::
 
     fcs-companion --mission FILE --sysid S --autopilot CONN --swarm CONN
-                  [--signing-key FILE] [--log-format plain|json] [--seed S] [--lockstep]
+                  (--signing-key FILE | --unsigned) [--gcs-sysid S[,S...]]
+                  [--log-format plain|json] [--seed S] [--lockstep]
 
 Exit codes: 0 clean stop (SIGTERM/SIGINT), 1 unusable mission or link, 2 bad arguments.
 """
@@ -51,9 +52,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--swarm", required=True, type=connection_arg, metavar="CONN",
                    help="link to the other vehicles, e.g. mcast:239.255.145.50:14550 or "
                         "udpbcast:192.168.1.255:14560")
-    p.add_argument("--signing-key", metavar="FILE",
-                   help="32-byte MAVLink 2 signing key (raw or 64 hex digits); the swarm link then signs "
-                        "everything and rejects unsigned or wrongly signed traffic (default: unsigned)")
+    signing = p.add_mutually_exclusive_group(required=True)
+    signing.add_argument("--signing-key", metavar="FILE",
+                         help="32-byte MAVLink 2 signing key (raw or 64 hex digits, a file of mode 0600): "
+                              "the swarm link signs everything and rejects unsigned, wrongly signed and "
+                              "replayed traffic")
+    signing.add_argument("--unsigned", action="store_true",
+                         help="run the swarm link unsigned: anyone who can send on it can feed false peers "
+                              "(warned at every start)")
+    p.add_argument("--gcs-sysid", type=_gcs_sysids, default=(255,), metavar="S[,S...]",
+                   help="ground-station sysids whose parameter messages the task controller obeys "
+                        "(default 255, QGroundControl's and MAVProxy's)")
     p.add_argument("--log-format", choices=("plain", "json"), default="plain", help="log record format")
     p.add_argument("--seed", type=seed, default=None, metavar="S",
                    help="seed for the per-vehicle draws (default: the mission's sim.seed)")
@@ -71,6 +80,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="setpoints streamed this long before the mode is requested [s]")
     add_verbose(p)
     return p
+
+
+def _gcs_sysids(text: str) -> tuple[int, ...]:
+    """``--gcs-sysid``: comma-separated sysids 1..255, at least one."""
+    parts = [t.strip() for t in text.split(",") if t.strip()]
+    if not parts:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of sysids")
+    return tuple(sorted({int_in(1, 255)(t) for t in parts}))
 
 
 class _SysidFilter(logging.Filter):
@@ -131,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
     config = DaemonConfig(sysid=args.sysid, lockstep=args.lockstep, engage=not args.no_engage,
                           position_timeout_s=args.position_timeout,
                           heartbeat_timeout_s=args.heartbeat_timeout,
-                          prestream_s=args.prestream, ardupilot_layout=args.ardupilot_setpoint)
+                          prestream_s=args.prestream, ardupilot_layout=args.ardupilot_setpoint,
+                          gcs_sysids=args.gcs_sysid)
     autopilot_link = open_link(args.autopilot)
     try:
         swarm_link = open_link(args.swarm)
@@ -156,8 +174,12 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, _on_signal)
     signal.signal(signal.SIGINT, _on_signal)
-    log.info("%s %s: mission %s (seed %d), autopilot %s, swarm %s%s", _PROG, __version__, mission.name,
-             resolved.seed, args.autopilot, args.swarm, ", signed" if key else "")
+    log.info("%s %s: mission %s (seed %d), autopilot %s, swarm %s%s, ground stations %s", _PROG,
+             __version__, mission.name, resolved.seed, args.autopilot, args.swarm, ", signed" if key else "",
+             ",".join(map(str, args.gcs_sysid)))
+    if key is None:
+        log.warning("swarm link %s is UNSIGNED (--unsigned): anyone who can send on it can feed this "
+                    "vehicle false peers; give --signing-key FILE to sign it", args.swarm)
     t0 = time.monotonic()
     # Everything loaded so far (numpy, scipy, pydantic, the mission) lives as long as the
     # daemon: take it out of the cyclic collector so collections stay small and short.

@@ -139,6 +139,8 @@ class DaemonConfig:
     """Period of the counters' log line [s]."""
     escape_status_period_s: float = 5.0
     """Shortest time between two escape STATUSTEXTs (FCS_ESC reports every escape) [s]."""
+    gcs_sysids: tuple[int, ...] = (255,)
+    """The ground stations whose PARAM_* the task controller obeys."""
 
 
 def _max_vmax(resolved: ResolvedMission) -> float:
@@ -189,7 +191,8 @@ class Daemon:
             config.sysid,
             TaskState(params=resolved.params, vmax_mps=self.spec.vmax_mps, amax_mps2=self.spec.amax_mps2,
                       formation=self.spec.formation, guide_path=self.spec.guide_path, engage=config.engage),
-            n_formations=len(mission.formations), n_paths=len(resolved.paths), on_change=self._on_task_change)
+            n_formations=len(mission.formations), n_paths=len(resolved.paths), on_change=self._on_task_change,
+            gcs_sysids=config.gcs_sysids)
         known_formations = {v.sysid: v.formation for v in resolved.vehicles}
         self.peers = PeerTable(resolved.frame, config.sysid, known_formations,
                                closed=mission.closed_swarm, n_formations=len(mission.formations),
@@ -469,7 +472,7 @@ class Daemon:
             self._on_param(msg, self.swarm)
 
     def _on_param(self, msg: Any, channel: Channel) -> None:
-        for reply in self.tc.handle(msg):
+        for reply in self.tc.handle(msg, self.now()):
             channel.send(reply, COMPANION_COMPID)
             self.counters["param_replies"] += 1
 
@@ -719,13 +722,18 @@ class Daemon:
             self._send_setpoint(self._hold_setpoint(now))
 
     def _hold_setpoint(self, now: float) -> Setpoint:
-        """Brake towards hover as fast as Amax allows; velocity = the plant model's next one."""
+        """Brake towards hover as fast as Amax allows; velocity = the plant model's next one.
+
+        Amax is the larger of the task controller's and the mission's: a hold (the end action,
+        a failsafe) brakes as the vehicle can, whatever FCS_AMAX a ground station tuned down."""
         assert self.strategy is not None
         st = self.tc.state
         fresh = self._position_fresh(now) and self.own is not None
         vel = np.asarray(self.own.vel_ne_mps if fresh and self.own else self._v_est, dtype=np.float64)
-        accel = hold_accelerations(vel[None, :], st.amax_mps2, self.dt_s)
-        _, vel_next = plant_step(np.zeros((1, 2)), vel[None, :], accel, st.vmax_mps, self.dt_s)
+        amax = max(st.amax_mps2, self.spec.amax_mps2)
+        accel = hold_accelerations(vel[None, :], amax, self.dt_s)
+        _, vel_next = plant_step(np.zeros((1, 2)), vel[None, :], accel, max(st.vmax_mps, self.spec.vmax_mps),
+                                 self.dt_s)
         self._v_est = vel_next[0]
         return self.strategy.setpoint(alt_target_m=self.altitude_target_m,
                                       alt_m=self.own.alt_m if fresh and self.own else None,
@@ -781,6 +789,8 @@ class Daemon:
             out.update({f"{tag}_{name}": getattr(s, name) for name in _CHANNEL_COUNTERS})
         out["tc_refused"] = self.tc.refused
         out["tc_accepted"] = self.tc.accepted
+        out["tc_foreign"] = self.tc.foreign
+        out["tc_list_limited"] = self.tc.list_limited
         for key, samples in (("latency", self._latency_s), ("latency_cpu", self._latency_cpu_s)):
             if samples:
                 lat_us = np.asarray(samples) * 1e6

@@ -623,7 +623,7 @@ class Channel:
         """The start of a frame that the next chunk of a byte stream completes."""
         self._datagrams = bool(getattr(link, "datagrams", False))
         self._deadline = math.inf
-        """perf_counter time after which a bounded read decodes no more frames with pymavlink."""
+        """Thread CPU time after which a bounded read decodes no more frames with pymavlink."""
         self._wall = wall_time
         self.stats = ChannelStats()
         self.signed = signing_key is not None
@@ -730,7 +730,7 @@ class Channel:
 
     def _parse_frame(self, frame: bytes) -> list[Any]:
         """One whole frame through pymavlink, unless the read's time budget is spent."""
-        if self._deadline != math.inf and time.perf_counter() > self._deadline:
+        if self._deadline != math.inf and time.thread_time() > self._deadline:
             self.stats.shed += 1
             return []
         return self._parse_pymavlink(frame)
@@ -779,14 +779,16 @@ class Channel:
 
         Args:
             max_bytes: read at most about this many bytes (the rest waits in the kernel).
-            budget_s: stop reading once this much time is spent [s].
+            budget_s: stop reading once this much CPU time is spent [s].
         """
         headers: list[tuple[int, int]] = []
         payloads: list[bytes] = []
         others: list[Any] = []
         bounded = max_bytes is not None or budget_s is not None
         left = _UNBOUNDED if max_bytes is None else max_bytes
-        deadline = math.inf if budget_s is None else time.perf_counter() + budget_s
+        # CPU time, not wall time: a read pre-empted by the scheduler (a busy machine, a lock-step
+        # swarm of many processes on few cores) is not cut short and reads the same as ever.
+        deadline = math.inf if budget_s is None else time.thread_time() + budget_s
         self._deadline = deadline
         while True:
             step = min(left, _READ_STEP) if bounded else None
@@ -805,7 +807,7 @@ class Channel:
             left -= got
             if step is None or got < step:  # the link is drained
                 break
-            if left <= 0 or time.perf_counter() >= deadline:
+            if left <= 0 or time.thread_time() >= deadline:
                 self.stats.read_cut += 1
                 break
         self._deadline = math.inf

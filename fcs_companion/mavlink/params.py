@@ -2,11 +2,14 @@
 
 The companion component (compid 191) answers PARAM_REQUEST_LIST,
 PARAM_REQUEST_READ and PARAM_SET with PARAM_VALUE, so QGroundControl, MAVProxy
-or the harness can tune a live swarm (MAVLINK.md "Task controller"). Every
-value is validated - the FCM parameters through :class:`FcsParams` itself - and
-a refused value is answered with the *old* value, which is how the parameter
-protocol says "no". All parameters are MAV_PARAM_TYPE_REAL32; the integer ones
-(FCS_FORM, FCS_PATH, FCS_ENGAGE) must hold whole numbers.
+or the harness can tune a live swarm. Only the listed ground-station sysids are
+obeyed; everything from any other sysid is ignored and counted. Every value is
+validated against its physical bounds (:data:`BOUNDS`) and then, for the FCM
+parameters, by :class:`FcsParams` itself; a refused value is answered with the
+*old* value, which is how the parameter protocol says "no". All parameters are
+MAV_PARAM_TYPE_REAL32 (a PARAM_SET of another type is refused); the integer ones
+(FCS_FORM, FCS_PATH, FCS_ENGAGE) must hold whole numbers. PARAM_REQUEST_LIST is
+answered at most once a second (each answer is one PARAM_VALUE per parameter).
 """
 
 from __future__ import annotations
@@ -14,7 +17,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from typing import Any
 
@@ -22,7 +25,7 @@ from fcs_companion.core import FcsParams
 from fcs_companion.errors import ParameterError
 from fcs_companion.mavlink.packets import COMPANION_COMPID, param_value, text_of
 
-__all__ = ["FIELD_PARAMS", "PARAM_NAMES", "TaskController", "TaskState"]
+__all__ = ["BOUNDS", "FIELD_PARAMS", "MAV_PARAM_TYPE_REAL32", "PARAM_NAMES", "TaskController", "TaskState"]
 
 log = logging.getLogger(__name__)
 
@@ -43,9 +46,24 @@ PARAM_NAMES: tuple[str, ...] = (*_FCS_FIELDS, "FCS_VMAX", "FCS_AMAX", "FCS_FORM"
 FIELD_PARAMS: dict[str, str] = {field: name for name, field in _FCS_FIELDS.items()}
 """FcsParams field name -> task-controller parameter name (what a ground station sets)."""
 
-_MAX_RADIUS_M = 10_000.0
-_MAX_WEIGHT = 1_000.0
-_MAX_LIMIT = 100.0  # m/s and m/s^2: far above any multirotor, still catches unit slips
+BOUNDS: dict[str, tuple[float, float]] = {
+    "FCS_RS": (0.5, 1000.0),
+    "FCS_RA": (0.5, 2000.0),
+    "FCS_RC": (0.5, 2000.0),
+    "FCS_RTP": (0.5, 500.0),
+    "FCS_RE": (0.1, 100.0),
+    "FCS_WS": (0.0, 100.0),
+    "FCS_WG": (0.0, 100.0),
+    "FCS_WA": (0.0, 100.0),
+    "FCS_WC": (0.0, 100.0),
+    "FCS_VMAX": (0.5, 50.0),
+    "FCS_AMAX": (0.5, 50.0),
+}
+"""Physical [lower, upper] bounds of the real-valued parameters, both included (m, m/s, m/s^2,
+weights): a multirotor that brakes at less than 0.5 m/s^2 or a trigger radius that swallows
+a whole guide path is a typo or an attack, not a tuning."""
+MAV_PARAM_TYPE_REAL32 = 9
+_LIST_INTERVAL_S = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,11 +93,19 @@ class TaskController:
         state: the initial values (from the mission).
         n_formations, n_paths: index ranges of FCS_FORM and FCS_PATH.
         on_change: called with the accepted changes of one PARAM_SET.
+        gcs_sysids: the ground stations obeyed (None: any sender, for tests of the protocol alone).
     """
 
     def __init__(self, sysid: int, state: TaskState, n_formations: int, n_paths: int,
-                 on_change: Callable[[TaskState, TaskState, list[Change]], None] | None = None) -> None:
+                 on_change: Callable[[TaskState, TaskState, list[Change]], None] | None = None,
+                 gcs_sysids: Collection[int] | None = None) -> None:
         self.sysid = sysid
+        self.gcs_sysids = None if gcs_sysids is None else frozenset(gcs_sysids)
+        self.foreign = 0
+        """PARAM_* messages from a sysid that is not a listed ground station."""
+        self.list_limited = 0
+        """PARAM_REQUEST_LIST not answered: less than a second after the last answer."""
+        self._next_list_s = -math.inf
         self.state = state
         self.n_formations = n_formations
         self.n_paths = n_paths
@@ -109,12 +135,26 @@ class TaskController:
         except (AttributeError, TypeError, ValueError):
             return False
 
-    def handle(self, msg: Any) -> list[Any]:
-        """Answer one PARAM_* message; returns the PARAM_VALUE replies (none if not for us)."""
+    def handle(self, msg: Any, now_s: float | None = None) -> list[Any]:
+        """Answer one PARAM_* message; returns the PARAM_VALUE replies (none if not for us).
+
+        Args:
+            msg: the message.
+            now_s: the caller's clock [s], for the PARAM_REQUEST_LIST rate (None: no limit).
+        """
         mtype = msg.get_type()
         if mtype not in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET") or not self._for_us(msg):
             return []
+        if self.gcs_sysids is not None and msg.get_srcSystem() not in self.gcs_sysids:
+            self.foreign += 1
+            log.debug("%s from sysid %s ignored: not a listed ground station", mtype, msg.get_srcSystem())
+            return []
         if mtype == "PARAM_REQUEST_LIST":
+            if now_s is not None:
+                if now_s < self._next_list_s:
+                    self.list_limited += 1
+                    return []
+                self._next_list_s = now_s + _LIST_INTERVAL_S
             return self.all_values()
         if mtype == "PARAM_REQUEST_READ":
             try:
@@ -131,9 +171,15 @@ class TaskController:
             return []
         try:
             value = float(msg.param_value)
+            ptype = int(msg.param_type)
         except (AttributeError, TypeError, ValueError):
-            value = math.nan
-        self.set(name, value)
+            value, ptype = math.nan, MAV_PARAM_TYPE_REAL32
+        if ptype != MAV_PARAM_TYPE_REAL32:
+            self.refused += 1
+            log.warning("task controller: %s refused: param_type %d, every parameter is REAL32 (9)",
+                        name, ptype)
+        else:
+            self.set(name, value)
         return [self.param_value(name)]
 
     def set(self, name: str, value: float) -> bool:
@@ -159,17 +205,15 @@ class TaskController:
         s = self.state
         if not math.isfinite(value):
             raise ParameterError(name, value, "a finite number")
+        if name in BOUNDS:
+            low, high = BOUNDS[name]
+            if not low <= value <= high:
+                raise ParameterError(name, value, f"a number in [{low:g}, {high:g}]")
         if name in _FCS_FIELDS:
-            field = _FCS_FIELDS[name]
-            limit = _MAX_RADIUS_M if field.endswith("_m") else _MAX_WEIGHT
-            if abs(value) > limit:
-                raise ParameterError(name, value, f"at most {limit:g}")
-            # FcsParams validates ranges and consistency (Ra >= Rs, weights' sum > 0).
-            kw: dict[str, Any] = {field: value}
+            # FcsParams validates consistency (Ra >= Rs, weights' sum > 0).
+            kw: dict[str, Any] = {_FCS_FIELDS[name]: value}
             return dataclasses.replace(s, params=dataclasses.replace(s.params, **kw))
         if name in ("FCS_VMAX", "FCS_AMAX"):
-            if not 0.0 < value <= _MAX_LIMIT:
-                raise ParameterError(name, value, f"a number in (0, {_MAX_LIMIT:g}]")
             if name == "FCS_VMAX":
                 return dataclasses.replace(s, vmax_mps=value)
             return dataclasses.replace(s, amax_mps2=value)

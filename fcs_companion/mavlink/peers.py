@@ -16,6 +16,8 @@ rejected with a per-reason counter and never raises (MAVLINK.md "Peer table"):
 ``bad_component``  a GLOBAL_POSITION_INT not from the autopilot component (1)
 ``bad_formation``  an FCS_FORM index the mission does not have
 ``rate_limited``   more positions from one sysid than its token bucket allows
+``time_ahead``     ``time_boot_ms`` further ahead of the one held than our own clock moved
+                   since (plus a second): a forger cannot take a peer's slot with a later time
 =================  ==============================================================
 """
 
@@ -47,9 +49,10 @@ __all__ = ["REJECT_REASONS", "PeerArrays", "PeerEntry", "PeerTable"]
 log = logging.getLogger(__name__)
 
 REJECT_REASONS = ("bad_field", "jump", "unknown_sysid", "own_sysid", "out_of_order", "duplicate",
-                  "bad_component", "bad_formation", "rate_limited")
+                  "bad_component", "bad_formation", "rate_limited", "time_ahead")
 _CODE = {reason: k + 1 for k, reason in enumerate(REJECT_REASONS)}  # 0: not rejected
 _SLOTS = 256  # a MAVLink sysid indexes its own slot
+_TIME_SLACK_MS = 1000.0  # network jitter: a late report and the next on time arrive together
 
 UNKNOWN_FORMATION = -1
 """Formation of a peer whose membership is not known (only separation applies to it)."""
@@ -218,10 +221,12 @@ class PeerTable:
         # restarts) or flown far while unheard, so a fresh start is accepted.
         ref = self._have[slot] & (now_s - self._rx_s[slot] <= self.timeout_s)
         dt_ms = fields[rows, 0] - self._fields[slot, 0]
+        ahead = dt_ms > (now_s - self._rx_s[slot]) * 1000.0 + _TIME_SLACK_MS
         gap = approx[rows] - self._approx[slot]
         too_far = np.hypot(gap[:, 0], gap[:, 1]) > self.max_speed_mps * dt_ms / 1000.0 + self.jump_slack_m
         code = np.zeros(len(rows), dtype=np.int8)
         code[ref & too_far] = _CODE["jump"]
+        code[ref & ahead] = _CODE["time_ahead"]
         code[ref & (dt_ms < 0)] = _CODE["out_of_order"]
         code[ref & (dt_ms == 0)] = _CODE["duplicate"]
         ok = code == 0

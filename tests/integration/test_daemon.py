@@ -56,9 +56,11 @@ def mission_file(tmp_path: Path) -> Path:
 
 def _companion(mission: Path, ap_port: int, swarm_port: int, *extra: str,
                autopilot: str = "udpin") -> subprocess.Popen[str]:
+    """A companion, its swarm link unsigned (these tests inject bare frames) unless ``extra`` gives a key."""
+    signing = [] if "--signing-key" in extra else ["--unsigned"]
     cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission), "--sysid", "1",
            "--autopilot", f"{autopilot}:{LOOPBACK}:{ap_port}", "--swarm", f"udpout:{LOOPBACK}:{swarm_port}",
-           "--log-format", "json", *extra]
+           "--log-format", "json", *signing, *extra]
     return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -458,20 +460,28 @@ def test_lockstep_over_udp(mission_file: Path) -> None:
 @pytest.mark.timeout(60)
 def test_cli_errors_are_one_line(mission_file: Path, tmp_path: Path) -> None:
     base = [sys.executable, "-m", "fcs_companion.mavlink.cli"]
-    ok = ["--autopilot", "udpin:127.0.0.1:34041", "--swarm", "udpout:127.0.0.1:34042"]
+    ok = ["--autopilot", "udpin:127.0.0.1:34041", "--swarm", "udpout:127.0.0.1:34042", "--unsigned"]
+    links = ok[:4]
+    open_key = tmp_path / "open.key"
+    open_key.write_bytes(os.urandom(32))
+    open_key.chmod(0o644)
     bad_mission = tmp_path / "bad.yaml"
     bad_mission.write_text("version: 1\nname: x\norigin: {lat_deg: 100, lon_deg: 0}\n")
     cases = [
         (["--mission", str(mission_file), "--sysid", "0", *ok], 2),
         (["--mission", str(mission_file), *ok], 2),
         # a malformed connection string is a usage error; a well-formed one that cannot open is not
-        (["--mission", str(mission_file), "--sysid", "1", "--autopilot", "udpin:x", "--swarm", "y"], 2),
+        (["--mission", str(mission_file), "--sysid", "1", "--autopilot", "udpin:x", "--swarm", "y",
+          "--unsigned"], 2),
         (["--mission", str(mission_file), "--sysid", "1", "--autopilot", "udpin:192.0.2.1:34041",
-          "--swarm", "udpout:127.0.0.1:34042"], 1),
+          "--swarm", "udpout:127.0.0.1:34042", "--unsigned"], 1),
         (["--mission", str(mission_file), "--sysid", "9", *ok], 1),
         (["--mission", str(bad_mission), "--sysid", "1", *ok], 1),
         (["--mission", str(tmp_path / "missing.yaml"), "--sysid", "1", *ok], 1),
-        (["--mission", str(mission_file), "--sysid", "1", "--signing-key", str(tmp_path / "nokey"), *ok], 1),
+        (["--mission", str(mission_file), "--sysid", "1", "--signing-key", str(tmp_path / "no"), *links], 1),
+        (["--mission", str(mission_file), "--sysid", "1", *links], 2),  # signed by default: key or --unsigned
+        (["--mission", str(mission_file), "--sysid", "1", "--signing-key", str(open_key), *links], 1),
+        (["--mission", str(mission_file), "--sysid", "1", "--gcs-sysid", "0", *ok], 2),
     ]
     for args, code in cases:
         r = subprocess.run(base + args, capture_output=True, text=True, timeout=30)
@@ -481,6 +491,52 @@ def test_cli_errors_are_one_line(mission_file: Path, tmp_path: Path) -> None:
         assert lines, r.stderr
         if "udpin:x" in args:
             assert "argument --autopilot: udpin:x:" in r.stderr and "accepted forms are" in r.stderr
+
+
+@pytest.mark.timeout(60)
+def test_signed_swarm_takes_only_genuine_peers(mission_file: Path, tmp_path: Path) -> None:
+    """Signed by default: a fake peer with a mission sysid (unsigned, or signed with another key)
+    never reaches the peer table; a genuine peer does. Unsigned only with --unsigned, warned."""
+    key = os.urandom(32)
+    key_file = tmp_path / "swarm.key"
+    key_file.write_bytes(key)
+    key_file.chmod(0o600)
+    ap = FakeAutopilot(34071).start()
+    swarm = SwarmSink(34072)
+    proc = _companion(mission_file, 34071, 34072, "--signing-key", str(key_file))
+    with _cleanup(proc, ap, swarm):
+        _engaged(ap, 15)
+        relays = [m for m in swarm.read(0.5) if m.get_type() == "GLOBAL_POSITION_INT"]
+        assert relays and all(m.get_msgbuf()[2] & 0x01 for m in relays)  # what it sends is signed
+
+        def peer(sysid: int, with_key: bytes | None) -> mavlink.MAVLink:
+            mav = mavlink.MAVLink(None, sysid, 1)
+            if with_key is not None:
+                mav.signing.secret_key, mav.signing.sign_outgoing, mav.signing.link_id = with_key, True, 1
+                mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+            return mav
+
+        fakes = [peer(2, None), peer(3, os.urandom(32))]
+        genuine = peer(3, key)
+        for k in range(10):
+            ahead = encode_global_position(FRAME, 1000 + k, (5.0, 0.0), 20.0, (0.0, 0.0))
+            for mav in fakes:  # 5 m ahead of the vehicle: they would push it away
+                swarm.send_raw(ahead.pack(mav))
+            near = encode_global_position(FRAME, 1000 + k, (50.0, 30.0), 20.0, (0.0, 0.0))
+            swarm.send_raw(near.pack(genuine))
+            time.sleep(0.05)
+        time.sleep(0.3)
+        code, err = _stop(proc)
+        assert code == 0, err[-2000:]
+        final = [ln for ln in err.splitlines() if "final: " in ln][-1]
+        assert "swarm_unsigned_rejected=10" in final and "swarm_bad_signature=10" in final, final
+        assert " accepted=10" in final, final
+        assert "UNSIGNED" not in err
+    proc = _companion(mission_file, 34073, 34074)
+    with _cleanup(proc):
+        time.sleep(1.5)
+        code, err = _stop(proc)
+        assert code == 0 and "is UNSIGNED (--unsigned)" in err, err[-2000:]
 
 
 @pytest.mark.timeout(90)

@@ -199,3 +199,13 @@ def test_a_batch_is_judged_as_its_messages_one_at_a_time(first, second):
         assert many.counters() == one.counters()
         assert many.entries == one.entries
     assert np.array_equal(many.fresh(0.6).pos_ne_m, one.fresh(0.6).pos_ne_m)
+
+
+def test_a_forged_later_time_boot_ms_does_not_take_a_peers_slot():
+    t = _table()
+    assert t.on_global_position(_gpi(2, 10_000, (0.0, 0.0)), now_s=0.0)
+    # a forger claims sysid 2 with a time far ahead and a position 74 m away
+    assert not t.on_global_position(_gpi(2, 10_000_000, (74.0, 0.0)), now_s=0.05)
+    assert t.rejected["time_ahead"] == 1
+    assert t.on_global_position(_gpi(2, 10_100, (0.5, 0.0)), now_s=0.1)  # the genuine peer goes on
+    assert abs(t.entries[2].state.approx_ne_m[0] - 0.5) < 0.1

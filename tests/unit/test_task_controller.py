@@ -12,7 +12,7 @@ from fcs_companion.core import FcsParams
 from fcs_companion.mavlink.daemon import Daemon, DaemonConfig, ManualClock, Phase
 from fcs_companion.mavlink.link import Channel, mavlink, memory_pair
 from fcs_companion.mavlink.packets import encode_global_position
-from fcs_companion.mavlink.params import PARAM_NAMES, TaskController, TaskState
+from fcs_companion.mavlink.params import BOUNDS, PARAM_NAMES, TaskController, TaskState
 from fcs_companion.mission import parse_mission, resolve
 
 MISSION = """
@@ -136,6 +136,7 @@ class _Rig:
         self.ap = Channel(ap_b, 1, 1)
         self.gcs = Channel(ap_b, 255, 190)
         self.net = Channel(sw_b, 250, 1)
+        self.net_gcs = Channel(sw_b, 255, 190)  # a ground station on the swarm link
         self.custom = 3 << 16
         self.pos = (0.0, 0.0)
         self.tb = 0
@@ -172,21 +173,24 @@ def test_daemon_fcs_path_resets_trigger_state_and_form_is_announced():
         echoes = [m for m in out if m.get_type() == "PARAM_VALUE"]
         assert echoes and echoes[0].param_value == 1.0
         assert rig.daemon.trigger_index == 0  # reset; the east path's points are all > Rtp away
-        rig.net.send(_set("FCS_PATH", 0.0, sysid=1))
+        rig.net.send(_set("FCS_PATH", 0.0, sysid=1))  # from a peer (sysid 250), not a ground station
+        rig.step(n=2)
+        assert rig.daemon.tc.state.guide_path == 1 and rig.daemon.tc.foreign == 1
+        rig.net_gcs.send(_set("FCS_PATH", 0.0, sysid=1))
         rig.step(n=2)  # the swarm link is read after the tick: the second tick is the first on path 0
         before = rig.daemon.trigger_index
         assert before >= 20
-        rig.net.send(_set("FCS_PATH", 0.0, sysid=1))  # same value again (a retry): no reset
+        rig.net_gcs.send(_set("FCS_PATH", 0.0, sysid=1))  # same value again (a retry): no reset
         rig.step()
         assert rig.daemon.trigger_index >= before
         rig.net.receive()
-        rig.net.send(_set("FCS_FORM", 1.0, sysid=1))
+        rig.net_gcs.send(_set("FCS_FORM", 1.0, sysid=1))
         sps = [m for m in rig.step(n=2) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
         assert sps[-1].z == -35.0  # beta's altitude
         forms = [m for m in rig.net.receive() if m.get_type() == "NAMED_VALUE_INT"]
         assert forms and forms[0].name == "FCS_FORM" and forms[0].value == 1
         bad = _set("FCS_RS", -5.0, sysid=1)
-        rig.net.send(bad)
+        rig.net_gcs.send(bad)
         rig.step()
         replies = [m for m in rig.net.receive() if m.get_type() == "PARAM_VALUE"]
         assert replies[0].param_value == 50.0  # refused, old value echoed on the link it came from
@@ -208,5 +212,93 @@ def test_daemon_fcs_engage_rearms_after_override():
         out = rig.step(n=25)
         assert rig.daemon.phase == Phase.ENGAGE
         assert [m for m in out if m.get_type() == "COMMAND_LONG" and m.command == 176]
+    finally:
+        rig.close()
+
+
+# ------------------------------------------------------------------ who is obeyed, and what
+
+
+def _from(sysid, msg):
+    """``msg`` as received from ``sysid`` (packed and parsed, so it carries a real header)."""
+    return mavlink.MAVLink(None, 1, 1).parse_buffer(msg.pack(mavlink.MAVLink(None, sysid, 190)))[0]
+
+
+def test_only_listed_ground_stations_are_obeyed():
+    state = TaskState(params=FcsParams(), vmax_mps=8.0, amax_mps2=5.0, formation=0, guide_path=0, engage=True)
+    tc = TaskController(7, state, n_formations=2, n_paths=3, gcs_sysids=[255, 245])
+    for peer in (1, 8, 250):
+        assert tc.handle(_from(peer, _set("FCS_VMAX", 9.0))) == []
+        assert tc.handle(_from(peer, _msg("param_request_list", 7, 191))) == []
+    assert tc.state.vmax_mps == 8.0 and tc.foreign == 6
+    (m,) = tc.handle(_from(245, _set("FCS_VMAX", 9.0)))
+    assert m.param_value == 9.0 and tc.state.vmax_mps == 9.0
+
+
+_EDGES = [(name, low, high) for name, (low, high) in BOUNDS.items()]
+
+
+@pytest.mark.parametrize("name,low,high", _EDGES)
+def test_every_real_parameter_has_physical_bounds(name, low, high):
+    state = TaskState(params=FcsParams(separation_radius_m=0.5, alignment_radius_m=2000.0,
+                                       cohesion_radius_m=90.0), vmax_mps=8.0, amax_mps2=5.0, formation=0,
+                      guide_path=0, engage=True)
+    tc = TaskController(7, state, n_formations=2, n_paths=3)
+    assert not tc.set(name, low - max(low, 1.0) * 1e-3) and not tc.set(name, high * 1.001)
+    assert tc.set(name, high) and tc.set(name, low)
+
+
+def test_the_reported_absurd_values_are_refused():
+    tc = _tc()
+    assert not tc.set("FCS_AMAX", 1e-45) and not tc.set("FCS_RTP", 10000.0) and not tc.set("FCS_VMAX", 1e-45)
+    assert tc.state.amax_mps2 == 5.0 and tc.state.params.trigger_radius_m == 50.0
+
+
+def test_param_type_must_be_real32():
+    tc = _tc()
+    msg = _msg("param_set", 7, 191, b"FCS_VMAX", 9.0, mavlink.MAV_PARAM_TYPE_INT32)
+    (m,) = tc.handle(msg)
+    assert m.param_value == 8.0 and tc.state.vmax_mps == 8.0 and tc.refused == 1
+
+
+def test_param_request_list_is_answered_at_most_once_a_second():
+    tc = _tc()
+    req = _msg("param_request_list", 7, 191)
+    assert len(tc.handle(req, now_s=10.0)) == 14
+    assert tc.handle(req, now_s=10.3) == [] and tc.handle(req, now_s=10.99) == []
+    assert tc.list_limited == 2
+    assert len(tc.handle(req, now_s=11.0)) == 14
+
+
+def test_finished_brakes_as_the_vehicle_can_whatever_amax_was_tuned_to():
+    """FINISHED(hold) means hold setpoints that stop the vehicle: with FCS_AMAX tuned down to its
+    lowest bound (0.5 m/s^2) the hold still brakes with the vehicle's own Amax (the mission's 5)."""
+    rig = _Rig()
+    vel = [0.0, 0.0]
+
+    def fly(n):
+        speeds = []
+        for _ in range(n):
+            rig.tb += 100
+            rig.ap.send(mavlink.MAVLink_heartbeat_message(2, 12, 129, rig.custom, 4, 3))
+            rig.ap.send(encode_global_position(rig.resolved.frame, rig.tb, rig.pos, 20.0, tuple(vel)))
+            rig.clock.advance(0.1)
+            rig.daemon.service()
+            for m in rig.ap.receive():
+                if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED":  # a vehicle that follows its setpoints
+                    vel[:] = [m.vx, m.vy]
+                    rig.pos = (rig.pos[0] + m.vx * 0.1, rig.pos[1] + m.vy * 0.1)
+                    speeds.append(math.hypot(m.vx, m.vy))
+        return speeds
+
+    try:
+        fly(25)
+        rig.custom = 6 << 16
+        assert fly(30)[-1] > 5.0 and rig.daemon.phase == Phase.NAVIGATE
+        rig.gcs.send(_set("FCS_AMAX", 0.5, sysid=1))
+        rig.gcs.send(_set("FCS_RTP", 500.0, sysid=1))  # every trigger point is now within Rtp
+        speeds = fly(20)
+        assert rig.daemon.phase == Phase.FINISHED and rig.daemon.tc.state.amax_mps2 == 0.5
+        assert speeds[15] < 0.05, speeds  # stopped within 1.5 s (5 m/s^2 from ~6 m/s), not 12 s
     finally:
         rig.close()
