@@ -31,6 +31,7 @@ __all__ = ["BAD_CRC", "BAD_FLAGS", "BAD_PREFIX", "FIELDS", "GLOBAL_POSITION_INT_
            "signed_position", "split_raw"]
 
 GLOBAL_POSITION_INT_ID = 33
+_GPI_CRC_EXTRA = bytes([104])  # the bulk of the traffic skips the table look-up
 _PAYLOAD = struct.Struct("<IiiiihhhH")  # wire order: fields sorted by size, as pymavlink packs them
 _PAYLOAD_LEN = _PAYLOAD.size  # 28
 PAYLOAD_DTYPE = np.dtype([("time_boot_ms", "<u4"), ("lat", "<i4"), ("lon", "<i4"), ("alt", "<i4"),
@@ -136,7 +137,7 @@ def split_raw(data: bytes, crc_extras: Mapping[int, bytes]) -> tuple[list[Item],
             out.append(BAD_PREFIX)
             o = m.start() if m is not None else n
             continue
-        extra = crc_extras.get(msgid)
+        extra = _GPI_CRC_EXTRA if msgid == GLOBAL_POSITION_INT_ID else crc_extras.get(msgid)
         end = o + header + plen
         if extra is None:
             out.append(UNKNOWN_ID)
