@@ -264,10 +264,10 @@ def test_param_type_must_be_real32():
 def test_param_request_list_is_answered_at_most_once_a_second():
     tc = _tc()
     req = _msg("param_request_list", 7, 191)
-    assert len(tc.handle(req, now_s=10.0)) == 14
+    assert len(tc.handle(req, now_s=10.0)) == len(PARAM_NAMES)
     assert tc.handle(req, now_s=10.3) == [] and tc.handle(req, now_s=10.99) == []
     assert tc.list_limited == 2
-    assert len(tc.handle(req, now_s=11.0)) == 14
+    assert len(tc.handle(req, now_s=11.0)) == len(PARAM_NAMES)
 
 
 def test_finished_brakes_as_the_vehicle_can_whatever_amax_was_tuned_to():
