@@ -532,9 +532,10 @@ def test_signed_swarm_takes_only_genuine_peers(mission_file: Path, tmp_path: Pat
         assert "swarm_unsigned_rejected=10" in final and "swarm_bad_signature=10" in final, final
         assert " accepted=10" in final, final
         assert "UNSIGNED" not in err
+    ap = FakeAutopilot(34073).start()
     proc = _companion(mission_file, 34073, 34074)
-    with _cleanup(proc):
-        time.sleep(1.5)
+    with _cleanup(proc, ap):
+        ap.wait_for(lambda m: m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 191, 30, "companion HB")
         code, err = _stop(proc)
         assert code == 0 and "is UNSIGNED (--unsigned)" in err, err[-2000:]
 
