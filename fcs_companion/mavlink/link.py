@@ -29,12 +29,12 @@ from __future__ import annotations
 import errno
 import heapq
 import logging
+import math
 import os
 import socket
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -48,13 +48,19 @@ from pymavlink.dialects.v20 import common as mavlink
 from fcs_companion.errors import LinkError
 from fcs_companion.mavlink.connection import Connection, parse_connection
 from fcs_companion.mavlink.fastgpi import (
+    BAD_CRC,
+    BAD_PREFIX,
+    UNKNOWN_ID,
     GlobalPositionInt,
     Header,
     PositionBatch,
     pack_payload,
     position_batch,
+    signed_position,
     split_raw,
 )
+from fcs_companion.mavlink.signing import SignatureCheck, load_signing_key
+from fcs_companion.mavlink.signing import signing_timestamp as signing_now
 
 __all__ = [
     "BroadcastLink",
@@ -75,9 +81,9 @@ log = logging.getLogger(__name__)
 
 _UDP_MAX = 65535
 _MAX_CHUNKS_PER_READ = 4096  # bound one drain so a flood cannot starve the other link
+_UNBOUNDED = 1 << 62
+_READ_STEP = 64 * 1024  # a bounded swarm read takes the kernel's queue in pieces this size
 _UDP_RCVBUF = 4 * 1024 * 1024  # asked for; the kernel caps it at net.core.rmem_max
-# MAVLink 2 signing timestamps count 10 us units since 2015-01-01 (MAVLink spec).
-_SIGNING_EPOCH_S = 1420070400
 _GPI = "GLOBAL_POSITION_INT"
 
 
@@ -92,13 +98,17 @@ class Link(Protocol):
     """
 
     name: str
+    datagrams: bool
+    """Each chunk is one datagram that holds whole frames (UDP): a frame cut off at its end
+    is dropped, never completed by the next chunk. False: a byte stream (serial, TCP)."""
 
     def fileno(self) -> int | None:
         """Descriptor that becomes readable when data arrives (None: poll)."""
         ...
 
-    def read(self) -> list[bytes]:
-        """Every chunk waiting, in arrival order."""
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
+        """Every chunk waiting, in arrival order; with ``max_bytes``, it stops once that many
+        bytes are read (the rest stays in the kernel for the next read)."""
         ...
 
     def write(self, data: bytes) -> None:
@@ -146,6 +156,7 @@ class PymavlinkLink:
             raise LinkError(self.name, f"{type(exc).__name__}: {exc}") from None
         self._serial = c.kind == "serial"
         self._tcp_server = c.kind == "tcpin"
+        self.datagrams = c.kind in ("udpin", "udpout", "mcast")
         sock = getattr(self._file, "port", None)
         if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
             # A swarm link is drained once per control tick: room for a tick of every peer.
@@ -156,9 +167,12 @@ class PymavlinkLink:
         fd = getattr(self._file, "fd", None)
         return fd if isinstance(fd, int) and fd >= 0 else None
 
-    def read(self) -> list[bytes]:
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         out: list[bytes] = []
+        left = _UNBOUNDED if max_bytes is None else max_bytes
         for _ in range(_MAX_CHUNKS_PER_READ):
+            if left <= 0:
+                break
             try:
                 data = self._file.recv(_UDP_MAX if not self._serial else 4096)
             except OSError as exc:
@@ -173,6 +187,7 @@ class PymavlinkLink:
                     self._drop_closed_client()
                 break
             out.append(bytes(data))
+            left -= len(data)
         return out
 
     def _drop_closed_client(self) -> None:
@@ -263,9 +278,14 @@ class BroadcastLink:
     def fileno(self) -> int | None:
         return self._rx.fileno()
 
-    def read(self) -> list[bytes]:
+    datagrams = True
+
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         out: list[bytes] = []
+        left = _UNBOUNDED if max_bytes is None else max_bytes
         for _ in range(_MAX_CHUNKS_PER_READ):
+            if left <= 0:
+                break
             try:
                 data, addr = self._rx.recvfrom(_UDP_MAX)
             except (BlockingIOError, InterruptedError):
@@ -276,6 +296,7 @@ class BroadcastLink:
             if addr[1] == self._own_port and addr[0] in self._own_addrs:
                 continue
             out.append(data)
+            left -= len(data)
         return out
 
     def write(self, data: bytes) -> None:
@@ -305,15 +326,22 @@ class MemoryLink:
     def fileno(self) -> int | None:
         return self._sock.fileno()
 
-    def read(self) -> list[bytes]:
+    datagrams = True
+
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         out: list[bytes] = []
+        left = _UNBOUNDED if max_bytes is None else max_bytes
         for _ in range(_MAX_CHUNKS_PER_READ):
+            if left <= 0:
+                break
             try:
-                out.append(self._sock.recv(_UDP_MAX))
+                data = self._sock.recv(_UDP_MAX)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 break
+            out.append(data)
+            left -= len(data)
         return out
 
     def write(self, data: bytes) -> None:
@@ -336,11 +364,12 @@ class NullLink:
     (decoding recorded bytes, tests)."""
 
     name = "null"
+    datagrams = False
 
     def fileno(self) -> int | None:
         return None
 
-    def read(self) -> list[bytes]:
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         return []
 
     def write(self, data: bytes) -> None:
@@ -436,6 +465,7 @@ class FaultyLink:
                  tx: FaultSpec | None = None, rx: FaultSpec | None = None) -> None:
         self.inner = inner
         self.name = f"faulty({inner.name})"
+        self.datagrams = inner.datagrams
         self._rng = rng
         self._now = now
         self.tx = tx or FaultSpec()
@@ -491,10 +521,10 @@ class FaultyLink:
     def fileno(self) -> int | None:
         return self.inner.fileno()
 
-    def read(self) -> list[bytes]:
+    def read(self, max_bytes: int | None = None) -> list[bytes]:
         self.flush()
         immediate: list[bytes] = []
-        for data in self.inner.read():
+        for data in self.inner.read(max_bytes):
             for due, chunk in self._apply(data, self.rx, self.rx_counters):
                 if due == 0.0 and not self._rx_held:
                     immediate.append(chunk)
@@ -524,30 +554,7 @@ class FaultyLink:
 # --------------------------------------------------------------------------- channel
 
 
-def load_signing_key(path: str | Path) -> bytes:
-    """A MAVLink 2 signing key: a file of exactly 32 raw bytes, or 64 hex digits (whitespace ignored).
-
-    Raises:
-        LinkError: unreadable file or wrong size/format.
-    """
-    p = Path(path)
-    try:
-        raw = p.read_bytes()
-    except OSError as exc:
-        raise LinkError(str(p), f"cannot read signing key: {exc.strerror or exc}") from None
-    if len(raw) == 32:
-        return raw
-    text = raw.decode("ascii", errors="replace").strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass
-    raise LinkError(str(p), f"a signing key must be 32 raw bytes or 64 hex digits (got {len(raw)} bytes)")
-
-
-def _reject_unsigned(_mav: object, _msg_id: int) -> bool:
-    return False
+_CRC_EXTRAS = {msgid: bytes([cls.crc_extra]) for msgid, cls in mavlink.mavlink_map.items()}
 
 
 @dataclass
@@ -557,9 +564,32 @@ class ChannelStats:
     rx_packets: int = 0
     tx_packets: int = 0
     bad_data: int = 0
-    """Bytes that did not form a valid packet (garbage, CRC errors), counted per parser event."""
+    """Bytes that did not form a valid packet, counted per parser event: the sum of the four
+    counters below and of decoder errors."""
+    bad_prefix: int = 0
+    """Runs of bytes before the next start marker (garbage)."""
+    bad_crc: int = 0
+    """Frames whose CRC is wrong (skipped whole, as every MAVLink parser skips them)."""
+    bad_flags: int = 0
+    """MAVLink 2 frames with an incompatibility flag other than "signed"."""
+    truncated: int = 0
+    """Datagrams that end inside a frame: the partial frame is dropped, the next datagram
+    starts afresh."""
+    read_cut: int = 0
+    """Bounded reads that stopped at their byte or time budget with data still waiting."""
+    shed: int = 0
+    """Whole frames of messages other than GLOBAL_POSITION_INT left undecoded because the
+    read's time budget was spent (pymavlink costs ~10-30 us a frame; positions still pass)."""
     unsigned_rejected: int = 0
     bad_signature: int = 0
+    """Signed with another key (or altered): never touches the signing state."""
+    old_timestamp: int = 0
+    """Genuine signature, but a replay: not newer than the stream's last, or a new stream more
+    than the window behind our clock."""
+    future_timestamp: int = 0
+    """Genuine signature, timestamp more than the window ahead of our clock."""
+    streams_full: int = 0
+    """Genuine signature from a new stream while the stream table is full."""
     unknown_message: int = 0
     by_type: dict[str, int] = field(default_factory=dict)
 
@@ -572,33 +602,39 @@ class Channel:
         src_system: our system id (the vehicle's sysid).
         src_component: default source component of what we send.
         signing_key: 32-byte MAVLink 2 key; when given, everything sent is
-            signed and every unsigned or wrongly signed packet received is
-            rejected (counted, never returned).
+            signed and every unsigned, wrongly signed or replayed packet received
+            is rejected (counted, never returned; see :mod:`.signing`).
         link_id: MAVLink 2 signing link id.
         signing_timestamp: initial signing timestamp [10 us since 2015-01-01];
-            default from the wall clock (peers reject streams more than a
-            minute older than theirs).
+            what is sent never carries one older than the wall clock's.
+        wall_time: the wall clock [s since 1970] of the signing timestamps.
     """
 
     def __init__(self, link: Link, src_system: int, src_component: int,
                  signing_key: bytes | None = None, link_id: int = 0,
-                 signing_timestamp: int | None = None) -> None:
+                 signing_timestamp: int | None = None, wall_time: Callable[[], float] = time.time) -> None:
         self.link = link
         self.mav = mavlink.MAVLink(None, src_system, src_component)
-        self.mav.robust_parsing = True
+        """Packs (and signs) what we send."""
+        self._rx = mavlink.MAVLink(None, src_system, src_component)
+        """Decodes the whole frames the splitter hands on; it never checks signatures (we do)."""
+        self._rx.robust_parsing = True
+        self._partial = b""
+        """The start of a frame that the next chunk of a byte stream completes."""
+        self._datagrams = bool(getattr(link, "datagrams", False))
+        self._deadline = math.inf
+        """Thread CPU time after which a bounded read decodes no more frames with pymavlink."""
+        self._wall = wall_time
         self.stats = ChannelStats()
         self.signed = signing_key is not None
+        self._signature: SignatureCheck | None = None
         if signing_key is not None:
-            if len(signing_key) != 32:
-                raise LinkError(link.name, "signing key must be 32 bytes")
+            self._signature = SignatureCheck(signing_key, link.name, now=wall_time)
             s = self.mav.signing
             s.secret_key = bytes(signing_key)
             s.sign_outgoing = True
-            s.allow_unsigned_callback = _reject_unsigned
             s.link_id = link_id
-            if signing_timestamp is None:
-                signing_timestamp = int(max(time.time() - _SIGNING_EPOCH_S, 0.0) * 100_000)
-            s.timestamp = signing_timestamp
+            s.timestamp = signing_timestamp if signing_timestamp is not None else signing_now(wall_time())
 
     @property
     def name(self) -> str:
@@ -607,6 +643,8 @@ class Channel:
     def pack(self, msg: Any, src_component: int | None = None) -> bytes:
         """Encode (and sign) one message with our sysid and the given component."""
         mav = self.mav
+        if self.signed:  # pymavlink only counts up from the first timestamp
+            mav.signing.timestamp = max(mav.signing.timestamp, signing_now(self._wall()))
         saved = mav.srcComponent
         if src_component is not None:
             mav.srcComponent = src_component
@@ -629,48 +667,91 @@ class Channel:
     def _decode(self, data: bytes) -> Iterator[tuple[Header, bytes] | Any]:
         """Clean GLOBAL_POSITION_INT frames as (header, payload), every other message decoded.
 
-        Those frames are split off by :mod:`~fcs_companion.mavlink.fastgpi`, everything else
-        goes to pymavlink. Signed channels (pymavlink checks every signature and rejects
-        unsigned frames) and chunks that continue a frame pymavlink holds part of go to
-        pymavlink whole.
+        :func:`~fcs_companion.mavlink.fastgpi.split_raw` delimits and CRC-checks every
+        frame; pymavlink decodes the whole frames of other messages. On a signed
+        channel every frame must carry a signature that :class:`SignatureCheck`
+        accepts; its GLOBAL_POSITION_INTs are then decoded by ``struct`` as well.
         """
-        if self.signed or self.mav.buf_len() > 0:
-            yield from self._parse_pymavlink(data)
-            return
+        if self._partial:
+            data, self._partial = self._partial + data, b""
         try:
-            for item in split_raw(data):
-                if isinstance(item, tuple):
-                    self._count(_GPI)
-                    yield item
-                else:
-                    yield from self._parse_pymavlink(item)
+            items, end = split_raw(data, _CRC_EXTRAS)
         except Exception as exc:  # a decoder bug must not take the daemon down
-            log.debug("%s: fast decoder error %s; rest of the chunk dropped", self.name, exc)
+            log.debug("%s: splitter error %s; chunk dropped", self.name, exc)
             self.stats.bad_data += 1
+            return
+        stats = self.stats
+        if end < len(data):
+            if self._datagrams:  # a datagram holds whole frames: no frame goes on in the next one
+                stats.truncated += 1
+                stats.bad_data += 1
+            else:
+                self._partial = data[end:]
+        for item in items:
+            if type(item) is tuple:
+                if self.signed:
+                    stats.unsigned_rejected += 1
+                    continue
+                self._count(_GPI)
+                yield item
+            elif type(item) is int:
+                if item == UNKNOWN_ID:
+                    stats.unknown_message += 1
+                else:
+                    stats.bad_data += 1
+                    if item == BAD_PREFIX:
+                        stats.bad_prefix += 1
+                    elif item == BAD_CRC:
+                        stats.bad_crc += 1
+                    else:
+                        stats.bad_flags += 1
+            elif self._signature is None:
+                yield from self._parse_frame(item)  # type: ignore[arg-type]
+            else:
+                yield from self._signed_frame(item)  # type: ignore[arg-type]
+
+    def _signed_frame(self, frame: bytes) -> Iterator[tuple[Header, bytes] | Any]:
+        """One whole frame with a good CRC on a signed channel: checked, then decoded."""
+        assert self._signature is not None
+        stats = self.stats
+        if frame[0] != 0xFD or not frame[2] & 0x01:
+            stats.unsigned_rejected += 1
+            return
+        reason = self._signature.check(frame)
+        if reason is not None:
+            setattr(stats, reason, getattr(stats, reason) + 1)
+            return
+        position = signed_position(frame)
+        if position is not None:
+            self._count(_GPI)
+            yield position
+        else:
+            yield from self._parse_frame(frame)
+
+    def _parse_frame(self, frame: bytes) -> list[Any]:
+        """One whole frame through pymavlink, unless the read's time budget is spent."""
+        if self._deadline != math.inf and time.thread_time() > self._deadline:
+            self.stats.shed += 1
+            return []
+        return self._parse_pymavlink(frame)
 
     def _parse_pymavlink(self, data: bytes) -> list[Any]:
-        sig = self.mav.signing
-        bad_before, rej_before = sig.badsig_count, sig.reject_count
+        """pymavlink's decoding of ``data`` (it keeps a partial frame for the next call)."""
+        rx = self._rx
         try:
-            msgs = self.mav.parse_buffer(data) or []
+            msgs = rx.parse_buffer(data) or []
         except Exception as exc:  # a decoder bug must not take the daemon down
             log.debug("%s: parser error %s; buffer reset", self.name, exc)
-            self.mav.buf = bytearray()
-            self.mav.buf_index = 0
-            self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+            rx.buf = bytearray()
+            rx.buf_index = 0
+            rx.expected_length = mavlink.HEADER_LEN_V1 + 2
             self.stats.bad_data += 1
             return []
-        bad_sig = sig.badsig_count - bad_before
-        unsigned = (sig.reject_count - rej_before) - bad_sig
-        self.stats.bad_signature += bad_sig
-        self.stats.unsigned_rejected += max(unsigned, 0)
         out = []
         for m in msgs:
             mtype = m.get_type()
             if mtype == "BAD_DATA":
-                reason = str(getattr(m, "reason", ""))
-                if "signature" not in reason:
-                    self.stats.bad_data += 1
+                self.stats.bad_data += 1
                 continue
             if mtype == "UNKNOWN" or mtype.startswith("UNKNOWN_"):
                 self.stats.unknown_message += 1
@@ -691,22 +772,45 @@ class Channel:
             out.extend(self.parse(chunk))
         return out
 
-    def receive_batch(self) -> tuple[PositionBatch, list[Any]]:
+    def receive_batch(self, max_bytes: int | None = None,
+                      budget_s: float | None = None) -> tuple[PositionBatch, list[Any]]:
         """:meth:`receive` with every GLOBAL_POSITION_INT in one :class:`PositionBatch` (a swarm
-        link's bulk, decoded with one ``np.frombuffer``), the other messages in order."""
+        link's bulk, decoded with one ``np.frombuffer``), the other messages in order.
+
+        Args:
+            max_bytes: read at most about this many bytes (the rest waits in the kernel).
+            budget_s: stop reading once this much CPU time is spent [s].
+        """
         headers: list[tuple[int, int]] = []
         payloads: list[bytes] = []
         others: list[Any] = []
-        for chunk in self.link.read():
-            for item in self._decode(chunk):
-                if isinstance(item, tuple):
-                    headers.append(item[0][:2])
-                    payloads.append(item[1])
-                elif item.get_type() == _GPI:  # from pymavlink: signed, or split across chunks
-                    headers.append((item.get_srcSystem(), item.get_srcComponent()))
-                    payloads.append(pack_payload(item))
-                else:
-                    others.append(item)
+        bounded = max_bytes is not None or budget_s is not None
+        left = _UNBOUNDED if max_bytes is None else max_bytes
+        # CPU time, not wall time: a read pre-empted by the scheduler (a busy machine, a lock-step
+        # swarm of many processes on few cores) is not cut short and reads the same as ever.
+        deadline = math.inf if budget_s is None else time.thread_time() + budget_s
+        self._deadline = deadline
+        while True:
+            step = min(left, _READ_STEP) if bounded else None
+            got = 0
+            for chunk in self.link.read(step):
+                got += len(chunk)
+                for item in self._decode(chunk):
+                    if isinstance(item, tuple):
+                        headers.append(item[0][:2])
+                        payloads.append(item[1])
+                    elif item.get_type() == _GPI:  # from pymavlink: a payload struct does not take
+                        headers.append((item.get_srcSystem(), item.get_srcComponent()))
+                        payloads.append(pack_payload(item))
+                    else:
+                        others.append(item)
+            left -= got
+            if step is None or got < step:  # the link is drained
+                break
+            if left <= 0 or time.thread_time() >= deadline:
+                self.stats.read_cut += 1
+                break
+        self._deadline = math.inf
         return position_batch(headers, payloads), others
 
     def close(self) -> None:

@@ -15,6 +15,9 @@ rejected with a per-reason counter and never raises (MAVLINK.md "Peer table"):
 ``duplicate``      ``time_boot_ms`` equal to the one already held
 ``bad_component``  a GLOBAL_POSITION_INT not from the autopilot component (1)
 ``bad_formation``  an FCS_FORM index the mission does not have
+``rate_limited``   more positions from one sysid than its token bucket allows
+``time_ahead``     ``time_boot_ms`` further ahead of the one held than our own clock moved
+                   since (plus a second): a forger cannot take a peer's slot with a later time
 =================  ==============================================================
 """
 
@@ -30,6 +33,7 @@ from numpy.typing import NDArray
 
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.fastgpi import PositionBatch
+from fcs_companion.mavlink.limits import SourceBuckets
 from fcs_companion.mavlink.packets import (
     AUTOPILOT_COMPID,
     PacketError,
@@ -45,9 +49,10 @@ __all__ = ["REJECT_REASONS", "PeerArrays", "PeerEntry", "PeerTable"]
 log = logging.getLogger(__name__)
 
 REJECT_REASONS = ("bad_field", "jump", "unknown_sysid", "own_sysid", "out_of_order", "duplicate",
-                  "bad_component", "bad_formation")
+                  "bad_component", "bad_formation", "rate_limited", "time_ahead")
 _CODE = {reason: k + 1 for k, reason in enumerate(REJECT_REASONS)}  # 0: not rejected
 _SLOTS = 256  # a MAVLink sysid indexes its own slot
+_TIME_SLACK_MS = 1000.0  # network jitter: a late report and the next on time arrive together
 
 UNKNOWN_FORMATION = -1
 """Formation of a peer whose membership is not known (only separation applies to it)."""
@@ -116,11 +121,14 @@ class PeerTable:
         move_on: :meth:`fresh` moves each position on to the asked time by its
             velocity (the wall clock); off where every state is read at the time
             it holds for (lock-step).
+        buckets: per-sysid rate limit of positions (judged after the sysid checks,
+            before the fields); None: no limit.
     """
 
     def __init__(self, frame: LocalFrame, own_sysid: int, known_formations: Mapping[int, int],
                  closed: bool, n_formations: int, max_speed_mps: float, timeout_s: float = 1.0,
-                 drop_after_s: float | None = None, jump_slack_m: float = 5.0, move_on: bool = True) -> None:
+                 drop_after_s: float | None = None, jump_slack_m: float = 5.0, move_on: bool = True,
+                 buckets: SourceBuckets | None = None) -> None:
         if not timeout_s > 0:
             raise ValueError("timeout_s must be > 0")
         self.frame = frame
@@ -133,6 +141,7 @@ class PeerTable:
         self.drop_after_s = 10.0 * timeout_s if drop_after_s is None else drop_after_s
         self.jump_slack_m = jump_slack_m
         self.move_on = move_on
+        self.buckets = buckets
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.accepted = 0
         self.dropped = 0
@@ -196,6 +205,9 @@ class PeerTable:
                             ("unknown_sysid", ~valid | (self.closed & ~self._known[slot])),
                             ("own_sysid", sysid == self.own_sysid)):
             code[bad] = _CODE[reason]
+        if self.buckets is not None:
+            heard = np.flatnonzero(valid & (~self.closed | self._known[slot]) & (sysid != self.own_sysid))
+            code[heard[~self.buckets.take(slot[heard], now_s)]] = _CODE["rate_limited"]
         rest = np.flatnonzero(code == 0)
         for rows in _repeat_passes(rest, slot[rest]):
             code[rows] = self._store(rows, slot[rows], batch.fields, approx, now_s)
@@ -209,10 +221,12 @@ class PeerTable:
         # restarts) or flown far while unheard, so a fresh start is accepted.
         ref = self._have[slot] & (now_s - self._rx_s[slot] <= self.timeout_s)
         dt_ms = fields[rows, 0] - self._fields[slot, 0]
+        ahead = dt_ms > (now_s - self._rx_s[slot]) * 1000.0 + _TIME_SLACK_MS
         gap = approx[rows] - self._approx[slot]
         too_far = np.hypot(gap[:, 0], gap[:, 1]) > self.max_speed_mps * dt_ms / 1000.0 + self.jump_slack_m
         code = np.zeros(len(rows), dtype=np.int8)
         code[ref & too_far] = _CODE["jump"]
+        code[ref & ahead] = _CODE["time_ahead"]
         code[ref & (dt_ms < 0)] = _CODE["out_of_order"]
         code[ref & (dt_ms == 0)] = _CODE["duplicate"]
         ok = code == 0
