@@ -1,7 +1,7 @@
 """WGS-84 <-> local north/east/down about the mission origin, and the
 GLOBAL_POSITION_INT wire resolution.
 
-The FCM works in metres about the mission origin (ALGORITHM.md section 1); the
+The FCM works in metres about the mission origin (docs/algorithm.md); the
 swarm speaks WGS-84 in GLOBAL_POSITION_INT. pymap3d does the geodesy (exact
 ellipsoidal transforms, vectorised over numpy arrays). The quantisation helpers
 reproduce what a GLOBAL_POSITION_INT can carry (1e-7 deg, 1 mm, 1 cm/s), so

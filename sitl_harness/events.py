@@ -1,6 +1,6 @@
 """When mission events and parameter updates fire, and for whom.
 
-The task controller's updates of a vehicle's data in flight (MAVLINK.md: a
+The task controller's updates of a vehicle's data in flight (docs/mavlink.md: a
 split, a merge, new limits, new FCM parameters) come from the mission's
 ``events`` and from ``sim.param_update_period_s`` (Experiment 5 PU). This
 module decides them once, as :class:`TaskUpdate` records; the batch engine

@@ -1,4 +1,4 @@
-"""Flight metrics of Table 2 of the paper (ALGORITHM.md section 8), computed tick by tick.
+"""Flight metrics of Table 2 of the paper (docs/algorithm.md), computed tick by tick.
 
 The batch engine flies up to 10,000 vehicles for thousands of ticks, so nothing
 here keeps a whole trajectory: :class:`MetricsAccumulator` takes one tick at a
@@ -7,7 +7,7 @@ of Experiments 2 and 3). :func:`compute_metrics` feeds a stored trajectory
 through the same accumulator, so a short trajectory and a long run are scored by
 the same code.
 
-Per tick ``t`` and vehicle ``i`` (ALGORITHM.md section 8, "Table 2"):
+Per tick ``t`` and vehicle ``i`` (docs/algorithm.md, "Table 2"):
 
 - ``MD_i(t) = min_j d_ij(t)`` over every other *active* vehicle, whatever its
   formation (the paper counts the whole scenario as one formation for metrics).
@@ -280,7 +280,7 @@ def nearest_distances(pos_ne_m: ArrayLike, active: ArrayLike | None = None) -> t
 
 
 def contact_pairs(pos_ne_m: ArrayLike, radius_m: ArrayLike, active: ArrayLike | None = None) -> IntArray:
-    """Active pairs in contact, ``d_ij < R_i + R_j`` (ALGORITHM.md section 1), as int64 keys.
+    """Active pairs in contact, ``d_ij < R_i + R_j`` (docs/algorithm.md), as int64 keys.
 
     Args:
         pos_ne_m: positions, shape (N, 2) [m; north-east].
@@ -304,7 +304,7 @@ def contact_pairs(pos_ne_m: ArrayLike, radius_m: ArrayLike, active: ArrayLike | 
 def aesr(acr: float, awr: float) -> float:
     """AESR, the escape success rate: ``1 - ACR / AWR``, and 1 when AWR = 0 (Table 2).
 
-    **Decision** (ALGORITHM.md section 8): the paper prints ``(1 - ACR) / AWR``,
+    **Decision** (docs/algorithm.md): the paper prints ``(1 - ACR) / AWR``,
     which contradicts its own tables (values near 1 with AWR near 0.001). With
     no sample within Re there was nothing to escape from, so the rate is 1.
     """
@@ -363,7 +363,7 @@ def escape_phase_histogram(
 
 @dataclass(frozen=True)
 class Metrics:
-    """One run's metrics (Table 2; ALGORITHM.md section 8).
+    """One run's metrics (Table 2; docs/algorithm.md).
 
     Attributes:
         AMD: mean of ``MD_i(t)`` over (i, t) in the window [m] (samples with no

@@ -1,6 +1,6 @@
 """The paper's published figures, for putting our results beside them.
 
-Table 4 of Hu, He & Wei (2025), as restated in EXPERIMENTS.md: Experiment 1's
+Table 4 of Hu, He & Wei (2025), as docs/experiments.md quotes it: Experiment 1's
 AMD and AVIR per guide path and formation size. These are reference values
 for comparison only; nothing in the project is tuned to them.
 """

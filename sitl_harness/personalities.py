@@ -120,7 +120,7 @@ class SetpointCommand:
 
         Acceleration targets are flown as given (limited to Amax). A velocity
         target is reached within one tick when Amax allows it, so a companion
-        that sends the plant's own next velocity (MAVLINK.md, Setpoints) sees
+        that sends the plant's own next velocity (docs/mavlink.md, Setpoints) sees
         exactly that velocity; an acceleration feed-forward next to a velocity
         is therefore already contained in it. Position targets go through a
         proportional loop to a velocity first.

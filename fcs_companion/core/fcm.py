@@ -30,7 +30,7 @@ FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 BoolArray = NDArray[np.bool_]
 
-_TINY = 1e-9  # below this a force has no direction: hat(F) = 0 (ALGORITHM.md section 4)
+_TINY = 1e-9  # below this a force has no direction: hat(F) = 0 (docs/algorithm.md)
 
 
 def unit(vec: FloatArray) -> FloatArray:

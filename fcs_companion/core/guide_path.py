@@ -1,4 +1,4 @@
-"""Guide paths and their trigger points (Eq. 6-7, ALGORITHM.md section 5).
+"""Guide paths and their trigger points (Eq. 6-7, docs/algorithm.md).
 
 A guide path is a polyline from any global planner. It is cut into trigger
 points spaced evenly along its length; every vehicle keeps its own index of

@@ -20,7 +20,7 @@ _MAX_ESCAPE_STEPS = 100  # bounds the prediction's arrays: steps x headings x pa
 
 @dataclass(frozen=True, slots=True)
 class FcsParams:
-    """Parameters of the formation control module (ALGORITHM.md sections 3-7).
+    """Parameters of the formation control module (docs/algorithm.md).
 
     Radii are in metres, weights are dimensionless. The three booleans switch
     the paper's ablations off (``True`` is the full FCM).

@@ -1,7 +1,7 @@
 """The plant model of Eq. 2-3: the one place vehicle motion is defined.
 
 The emulated autopilot moves by it, the batch engine moves by it, and the
-escape system (Eq. 16-17) predicts with it. ALGORITHM.md section 2 makes the
+escape system (Eq. 16-17) predicts with it. docs/algorithm.md makes the
 paper's per-tick update explicit in SI units::
 
     V(t) = sat(V(t-1) + A(t) * dt, Vmax)

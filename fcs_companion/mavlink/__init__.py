@@ -26,7 +26,7 @@ from __future__ import annotations
 import os
 
 # pymavlink picks its dialect generation from this variable at import time;
-# MAVLink 1 would lose the extension fields (MAVLINK.md).
+# MAVLink 1 would lose the extension fields (docs/mavlink.md).
 os.environ["MAVLINK20"] = "1"
 
 __all__: list[str] = []

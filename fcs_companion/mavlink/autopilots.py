@@ -3,7 +3,7 @@
 One object per autopilot flavour knows how to recognise its mode in a
 HEARTBEAT, how to ask for it, which end-action commands it takes and how a
 setpoint is laid out (type_mask and fields). The daemon never branches on the
-firmware itself; it asks the strategy (CONVENTIONS.md). MAVLINK.md gives the
+firmware itself; it asks the strategy. docs/mavlink.md gives the
 numbers used here.
 """
 
@@ -99,7 +99,7 @@ class Px4Offboard(AutopilotStrategy):
     """PX4 in OFFBOARD: velocity + acceleration feed-forward with z position held.
 
     PX4 accepts accel-only targets but leaves the vertical axis open loop
-    (MAVLINK.md, measured in SIH), so z is sent as a position PX4 closes itself.
+    (docs/mavlink.md, measured in SIH), so z is sent as a position PX4 closes itself.
     """
 
     name = "PX4"

@@ -39,7 +39,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-os.environ["MAVLINK20"] = "1"  # before pymavlink is imported (MAVLINK.md)
+os.environ["MAVLINK20"] = "1"  # before pymavlink is imported (docs/mavlink.md)
 
 import contextlib
 

@@ -3,7 +3,7 @@
 GLOBAL_POSITION_INT is turned into a local state about the mission origin with
 the same geodesy as the batch engine (:mod:`fcs_companion.geodesy`), so its
 wire quantisation (1e-7 deg, 1 mm, 1 cm/s) is exactly what the FCM sees.
-Everything here is MAVLink 2 ``common``; MAVLINK.md lists the messages.
+Everything here is MAVLink 2 ``common``; docs/mavlink.md lists the messages.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ One entry per peer sysid holds its last state (local north/east, altitude,
 velocity), its formation, when it was received and the peer's own
 ``time_boot_ms``. Entries older than ``timeout_s`` are not given to the FCM;
 entries older than ``drop_after_s`` are forgotten. Everything implausible is
-rejected with a per-reason counter and never raises (MAVLINK.md "Peer table"):
+rejected with a per-reason counter and never raises (docs/mavlink.md "Peer table"):
 
 =================  ==============================================================
 ``bad_field``      NaN / out-of-range / unreadable fields
@@ -285,7 +285,7 @@ class PeerTable:
 
         With ``move_on``, each position is moved on by its velocity over the time
         since it was received (constant velocity, as the escape system predicts
-        the others, ALGORITHM.md section 7): the daemon reads the swarm link after
+        the others, docs/algorithm.md): the daemon reads the swarm link after
         its tick, so a state waits up to a period in the table.
 
         A peer whose position does not convert to finite local numbers is left

@@ -1,4 +1,4 @@
-"""Each equation of the FCM (ALGORITHM.md, Eq. 2-17) against hand-worked numbers.
+"""Each equation of the FCM (docs/algorithm.md, Eq. 2-17) against hand-worked numbers.
 
 Expected values are worked out by hand in the comments and written as literals
 or as plain arithmetic on those literals, never by calling the implementation.

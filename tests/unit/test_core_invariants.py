@@ -6,7 +6,7 @@
 - Any subset of rows, in any order, is bit-identical to the all-rows result
   (the daemon's single row against the batch engine's all rows).
 - Permuting the vehicles permutes the results.
-- The three ablation switches do what ALGORITHM.md section 6-7 says.
+- The three ablation switches do what docs/algorithm.md says.
 """
 
 from __future__ import annotations
