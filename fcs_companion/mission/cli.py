@@ -430,7 +430,9 @@ def export_plan(mission: Mission, path: str, *, firmware: str = "px4", alt_m: fl
 
 def schema_text() -> str:
     """The mission file's JSON Schema, as committed in ``mission_files/mission.schema.json``."""
-    return json.dumps(Mission.model_json_schema(), indent=2, ensure_ascii=False) + "\n"
+    schema = Mission.model_json_schema()
+    head = {key: schema.pop(key) for key in ("$schema", "$id")}  # first, as JSON Schema files write them
+    return json.dumps(head | schema, indent=2, ensure_ascii=False) + "\n"
 
 
 def examples(out: str | None, force: bool = False) -> str:

@@ -4,11 +4,15 @@
 The YAML is composed into a node tree first so every problem can be traced to
 its line. The loader is stricter than plain ``yaml.safe_load``: a key given
 twice in one mapping is an error (YAML itself would silently keep the last),
-and so is a document that aliases expand beyond :data:`MAX_NODES` nodes.
+and so is a document larger than the limits of :mod:`fcs_companion.mission.limits`
+(file bytes, YAML nodes, items of one list), refused while it is read, before
+a large tree exists. Numbers follow YAML 1.2 as editors do: ``1e-3`` is a
+number (plain YAML 1.1 reads it as text).
 """
 
 from __future__ import annotations
 
+import re
 import types
 import typing
 from pathlib import Path
@@ -19,17 +23,62 @@ from pydantic import BaseModel, ValidationError
 
 from fcs_companion.errors import MissionError, ParameterError
 from fcs_companion.geodesy import LocalFrame
-from fcs_companion.mission.model import FieldProblem, Mission
+from fcs_companion.mission.limits import (
+    MAX_FILE_BYTES,
+    MAX_MISSION_TRIGGER_POINTS,
+    MAX_YAML_ITEMS,
+    MAX_YAML_NODES,
+)
+from fcs_companion.mission.model import FieldProblem, GuidePathSpec, Mission
 
-__all__ = ["MAX_BYTES", "MAX_NODES", "compose_yaml", "format_problem", "line_of", "load_mission",
-           "parse_mission"]
-
-MAX_BYTES = 16 * 1024 * 1024
-"""Largest mission file read [bytes]."""
-MAX_NODES = 1_000_000
-"""Largest YAML node count after expanding aliases (guards against alias bombs)."""
+__all__ = ["compose_yaml", "format_problem", "line_of", "load_mission", "parse_mission"]
 
 Loc = tuple[int | str, ...]
+
+
+class _TooLargeError(Exception):
+    """A document past a size limit, found while it is read."""
+
+    def __init__(self, line: int, loc: Loc, message: str) -> None:
+        super().__init__(message)
+        self.line, self.loc, self.message = line, loc, message
+
+
+class _Loader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that stops at :data:`MAX_YAML_NODES` nodes or :data:`MAX_YAML_ITEMS`
+    items in one list or mapping, as it composes, so an oversized document never becomes a tree."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._nodes = 0
+        self._path: list[int | str] = []
+
+    def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node | None:
+        if parent is not None and len(parent.value) >= MAX_YAML_ITEMS:
+            kind = "list" if isinstance(parent, yaml.SequenceNode) else "mapping"
+            raise _TooLargeError(parent.start_mark.line + 1, tuple(self._path),
+                            f"a {kind} of more than {MAX_YAML_ITEMS} items; the longest list a mission "
+                            f"holds, a guide path's vertices, has at most {MAX_YAML_ITEMS}")
+        self._nodes += 1
+        if self._nodes > MAX_YAML_NODES:
+            raise _TooLargeError(self.peek_event().start_mark.line + 1, (),
+                            f"the document has more than {MAX_YAML_NODES} YAML nodes; a mission file "
+                            f"holds at most {MAX_YAML_NODES}")
+        key = index.value if isinstance(index, yaml.ScalarNode) else index
+        if key is not None:
+            self._path.append(key)
+        try:
+            return super().compose_node(parent, index)
+        finally:
+            if key is not None:
+                self._path.pop()
+
+
+# YAML 1.2 floats that YAML 1.1 reads as text: no dot (1e-3) or an unsigned exponent (1.5e3).
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
 
 
 def line_of(node: yaml.Node | None, loc: Loc) -> int | None:
@@ -116,7 +165,7 @@ def compose_yaml(text: str, source: str) -> tuple[yaml.Node | None, Any]:
     """Parse YAML safely into (node tree for line numbers, plain data); MissionError on bad
     YAML, duplicate keys or alias bombs. Also used for experiment files."""
     try:
-        loader = yaml.SafeLoader(text)
+        loader = _Loader(text)
     except yaml.YAMLError as exc:
         raise MissionError([_yaml_problem(exc, source, text)]) from None
     try:
@@ -126,11 +175,13 @@ def compose_yaml(text: str, source: str) -> tuple[yaml.Node | None, Any]:
         dup = _duplicate_keys(root, source)
         if dup:
             raise MissionError(dup)
-        if _expanded_size(root, {}) > MAX_NODES:
+        if _expanded_size(root, {}) > MAX_YAML_NODES:
             raise MissionError([format_problem(
-                source, 1, (), f"the document expands to more than {MAX_NODES} "
+                source, 1, (), f"the document expands to more than {MAX_YAML_NODES} "
                                f"YAML nodes through aliases; write it out plainly")])
         return root, loader.construct_document(root)
+    except _TooLargeError as exc:
+        raise MissionError([format_problem(source, exc.line, exc.loc, exc.message)]) from None
     except yaml.YAMLError as exc:
         raise MissionError([_yaml_problem(exc, source, text)]) from None
     except RecursionError:
@@ -243,7 +294,8 @@ def parse_mission(text: str, source: str = "<string>") -> Mission:
 
 
 def _geometry_problems(mission: Mission) -> list[FieldProblem]:
-    """Problems only visible once the guide paths are built (trigger indices past the end)."""
+    """Problems only visible once the guide paths are built: sizes (vertices far from the origin,
+    too long, too many trigger points; checked before any point is made) and trigger indices."""
     from fcs_companion.mission.resolve import build_path  # resolve imports the model only
 
     problems: list[FieldProblem] = []
@@ -254,8 +306,15 @@ def _geometry_problems(mission: Mission) -> list[FieldProblem]:
         try:
             counts[spec.name] = build_path(spec, frame).n_points
         except ParameterError as exc:
+            if exc.name in GuidePathSpec.model_fields:  # a limit of the mission format
+                problems.append((("guide_paths", k, exc.name), exc.allowed))
+                continue
             field = "points_ne_m" if spec.points_ne_m is not None else "points_latlon_deg"
             problems.append((("guide_paths", k, field), f"cannot build the path: {exc.allowed}"))
+    total = sum(counts.values())
+    if total > MAX_MISSION_TRIGGER_POINTS:
+        problems.append((("guide_paths",), f"the guide paths have {total} trigger points together; a "
+                         f"mission has at most {MAX_MISSION_TRIGGER_POINTS}: space them further apart"))
     for k, e in enumerate(mission.events):
         if e.when is not None and e.when.guide_path in counts:
             n = counts[e.when.guide_path]
@@ -273,11 +332,12 @@ def load_mission(path: str | Path) -> Mission:
         if p.is_dir():
             raise MissionError([f"{p}: cannot read: is a directory; give a mission file"])
         with p.open("rb") as fh:
-            raw = fh.read(MAX_BYTES + 1)
+            raw = fh.read(MAX_FILE_BYTES + 1)
     except OSError as exc:
         raise MissionError([f"{p}: cannot read: {exc.strerror or exc}"]) from None
-    if len(raw) > MAX_BYTES:
-        raise MissionError([f"{p}: larger than {MAX_BYTES} bytes; not a mission file"])
+    if len(raw) > MAX_FILE_BYTES:
+        raise MissionError([f"{p}: larger than {MAX_FILE_BYTES} bytes; a mission file is at most "
+                            f"{MAX_FILE_BYTES // (1024 * 1024)} MiB"])
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:

@@ -8,6 +8,7 @@ others' draws.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -16,8 +17,9 @@ from numpy.typing import NDArray
 from pydantic import ValidationError
 
 from fcs_companion.core import FcsParams, GuidePath
-from fcs_companion.errors import MissionError
+from fcs_companion.errors import MissionError, ParameterError
 from fcs_companion.geodesy import LocalFrame
+from fcs_companion.mission.limits import MAX_OFFSET_M, MAX_PATH_LENGTH_M, MAX_TRIGGER_POINTS
 from fcs_companion.mission.model import GuidePathSpec, Limit, Mission, Spawn
 
 __all__ = ["ResolvedMission", "VehicleSpec", "build_path", "draw_limit", "limit_rng", "resolve", "with_count"]
@@ -92,13 +94,54 @@ class ResolvedMission:
         }
 
 
-def build_path(spec: GuidePathSpec, frame: LocalFrame) -> GuidePath:
-    """A guide path in north/east metres, converting lat/lon vertices about the origin."""
+def _check_size(spec: GuidePathSpec, pts: NDArray[np.float64]) -> int:
+    """The path's trigger point count, ``ceil(length / spacing) + 1`` at most, computed before
+    any point exists; ParameterError (named after the spec's field) past a limit."""
+    if spec.points_latlon_deg is not None:
+        far = np.max(np.abs(pts), axis=1)
+        k = int(np.argmax(far))
+        if not far[k] <= MAX_OFFSET_M:  # also NaN from a conversion
+            raise ParameterError("points_latlon_deg", spec.points_latlon_deg[k],
+                                 f"vertex {k} lies {far[k] / 1000:.0f} km north or east of the origin; "
+                                 f"every vertex lies within {MAX_OFFSET_M / 1000:g} km of it")
+    closed = np.vstack([pts, pts[:1]]) if spec.loop else pts
+    length = float(np.hypot(*np.diff(closed, axis=0).T).sum())
+    field = "points_latlon_deg" if spec.points_latlon_deg is not None else "points_ne_m"
+    if length > MAX_PATH_LENGTH_M:
+        raise ParameterError(field, f"{length:.0f} m", f"the path is {length:.0f} m long; a guide path "
+                                                       f"is at most {MAX_PATH_LENGTH_M:g} m")
+    count = math.ceil(length / spec.trigger_spacing_m) + 1
+    if count > MAX_TRIGGER_POINTS:
+        raise ParameterError("trigger_spacing_m", spec.trigger_spacing_m,
+                             f"{length:.0f} m cut every {spec.trigger_spacing_m:g} m gives {count} trigger "
+                             f"points, at most {MAX_TRIGGER_POINTS} per path: make trigger_spacing_m >= "
+                             f"{_round_up(length / (MAX_TRIGGER_POINTS - 1))}")
+    return count
+
+
+def _round_up(x: float) -> str:
+    """``x`` rounded up to 3 significant digits, as text."""
+    scale = 10.0 ** (math.floor(math.log10(x)) - 2)
+    return f"{math.ceil(x / scale) * scale:.3g}"
+
+
+def _vertices_ne(spec: GuidePathSpec, frame: LocalFrame) -> NDArray[np.float64]:
+    """The path's vertices in north/east metres, converting lat/lon ones about the origin."""
     if spec.points_ne_m is not None:
-        pts = np.asarray(spec.points_ne_m, dtype=np.float64)
-    else:
-        ll = np.asarray(spec.points_latlon_deg, dtype=np.float64)
-        pts = frame.to_ned(ll[:, 0], ll[:, 1], np.full(len(ll), frame.alt_m))[:, :2]
+        return np.asarray(spec.points_ne_m, dtype=np.float64)
+    ll = np.asarray(spec.points_latlon_deg, dtype=np.float64)
+    return frame.to_ned(ll[:, 0], ll[:, 1], np.full(len(ll), frame.alt_m))[:, :2]
+
+
+def build_path(spec: GuidePathSpec, frame: LocalFrame) -> GuidePath:
+    """A guide path in north/east metres, converting lat/lon vertices about the origin.
+
+    Raises:
+        ParameterError: a lat/lon vertex too far from the origin, a path too long or one with
+            too many trigger points (checked before they are made; ``name`` is the spec's field).
+    """
+    pts = _vertices_ne(spec, frame)
+    _check_size(spec, pts)
     return GuidePath(pts, spec.trigger_spacing_m, spec.loop)
 
 
@@ -107,17 +150,21 @@ def _spawn(spawn: Spawn, n: int, rng: np.random.Generator) -> tuple[NDArray[np.f
 
     Rejection sampling, one vehicle at a time (start-up only, not a hot path).
     If the disc is too crowded for the spacing after many tries, the spacing
-    requirement is relaxed for that vehicle rather than looping for ever.
+    requirement is dropped from that vehicle on: a full disc stays full, and
+    trying again for each of thousands of vehicles would take minutes.
     """
     centre = np.asarray(spawn.center_ne_m, dtype=np.float64)
     pos = np.zeros((n, 2))
+    full = False
     for k in range(n):
-        for _ in range(200):
+        for _ in range(1 if full else 200):
             r = spawn.radius_m * np.sqrt(rng.uniform())
             a = rng.uniform(0.0, 2.0 * np.pi)
             cand = centre + r * np.array([np.cos(a), np.sin(a)])
-            if k == 0 or np.min(np.hypot(*(pos[:k] - cand).T)) >= spawn.min_spacing_m:
+            if full or k == 0 or np.min(np.hypot(*(pos[:k] - cand).T)) >= spawn.min_spacing_m:
                 break
+        else:
+            full = True
         pos[k] = cand
     speed = rng.uniform(spawn.speed_mps[0], spawn.speed_mps[1], n)
     heading = rng.uniform(0.0, 2.0 * np.pi, n)

@@ -352,7 +352,7 @@ CASES = [
         [("[[0, 0], [500, 0]]", "[[0, 0], [500, 0]]\n    trigger_spacing_m: 0")],
         "guide_paths.0.trigger_spacing_m",
         "trigger_spacing_m",
-        allowed="greater than 0",
+        allowed="greater than or equal to 0.1",
     ),
     # sysids and names
     Case(
