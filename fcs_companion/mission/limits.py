@@ -3,9 +3,10 @@
 The loader, the model and the geometry checks all read these numbers, and
 ``docs/mission-format.md`` lists them ("Limits"). Each is physical for a swarm
 of multirotors flown from one local tangent plane, or keeps the cost of
-reading, resolving and flying a mission small: a file at every limit at once
-validates in seconds and well under 500 MB, and a companion's first
-navigation tick stays under about a second and a half on a small board.
+reading, resolving and flying a mission small: ``fcs-mission validate`` and a
+companion's start and first navigation tick stay within seconds and a few
+hundred MB for any file (``tests/unit/test_mission_limits.py`` runs them under
+a 500 MB cap).
 """
 
 from __future__ import annotations

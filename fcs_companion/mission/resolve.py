@@ -109,7 +109,7 @@ def _check_size(spec: GuidePathSpec, pts: NDArray[np.float64]) -> int:
     field = "points_latlon_deg" if spec.points_latlon_deg is not None else "points_ne_m"
     if length > MAX_PATH_LENGTH_M:
         raise ParameterError(field, f"{length:.0f} m", f"the path is {length:.0f} m long; a guide path "
-                                                       f"is at most {MAX_PATH_LENGTH_M:g} m")
+                                                       f"is at most {MAX_PATH_LENGTH_M:.0f} m")
     count = math.ceil(length / spec.trigger_spacing_m) + 1
     if count > MAX_TRIGGER_POINTS:
         raise ParameterError("trigger_spacing_m", spec.trigger_spacing_m,
