@@ -281,15 +281,20 @@ class Vehicles(_Model):
                              f"each sysid once per formation")
         return v
 
+    @field_validator("overrides")
+    @classmethod
+    def _one_override_each(cls, v: list[VehicleOverride]) -> list[VehicleOverride]:
+        dup = _repeated([o.sysid for o in v])
+        if dup:
+            raise _rule(f"sysid(s) {', '.join(map(str, dup))} overridden more than once; "
+                        f"one override per vehicle")
+        return v
+
     @model_validator(mode="after")
     def _count_or_sysids(self) -> Self:
         if (self.count is None) == (self.sysids is None):
             raise _rule(f"give exactly one of count or sysids (got "
                         f"{'neither' if self.count is None else 'both'})")
-        dup = _repeated([o.sysid for o in self.overrides])
-        if dup:
-            raise _rule(f"overrides: sysid(s) {', '.join(map(str, dup))} given more than once; "
-                        f"one override per vehicle")
         return self
 
     @property
@@ -377,6 +382,15 @@ class EventSelect(_Model):
     sysids: Sysids | None = Field(None, description="Only these vehicles, each once")
     probability: Fraction = Field(
         1.0, description="Each selected vehicle takes part with this probability (seeded)")
+
+    @field_validator("sysids")
+    @classmethod
+    def _unique(cls, v: list[int] | None) -> list[int] | None:
+        dup = _repeated(v or [])
+        if dup:  # the schema's uniqueItems
+            raise ValueError(f"sysid(s) {', '.join(map(str, dup))} listed more than once; "
+                             f"each sysid once per event")
+        return v
 
 
 class TriggerCondition(_Model):
