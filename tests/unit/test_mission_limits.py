@@ -405,6 +405,30 @@ def test_a_mission_at_the_limits_validates_and_flies_within_500_mb(tmp_path: Pat
     assert summary["peak_rss_mb"] < 500, summary
 
 
+# ----------------------------------------------------------------------------------------- every command
+
+_POINT_1E308 = FULL.replace("[[0, 0], [400, 0], [400, 300]]", "[[0, 0], [1e308, 0], [400, 300]]")
+
+
+@pytest.mark.parametrize("command", [["fcs-mission", "validate"], ["fcs-mission", "show"],
+                                     ["fcs-mission", "plot", "-o", "map.png"], ["fcs-sitl", "batch"],
+                                     ["fcs-companion", "--sysid", "1", "--autopilot", "udpin:127.0.0.1:14540",
+                                      "--swarm", "udpout:127.0.0.1:9", "--mission"]],
+                         ids=["validate", "show", "plot", "batch", "fcs-companion"])
+def test_every_command_refuses_a_point_at_1e308_in_one_line(command: list[str], tmp_path: Path) -> None:
+    path = tmp_path / "m.yaml"
+    path.write_text(_POINT_1E308, encoding="utf-8")
+    exe = Path(sys.executable).parent / command[0]
+    proc = subprocess.run([str(exe), *command[1:2], str(path), *command[2:]] if command[0] != "fcs-companion"
+                          else [str(exe), *command[1:], str(path)], capture_output=True, text=True,
+                          timeout=120, cwd=tmp_path)
+    prefix = "fcs-companion: " if command[0] == "fcs-companion" else ""
+    line = next(k for k, text in enumerate(_POINT_1E308.splitlines(), start=1) if "1e308" in text)
+    assert (proc.returncode, proc.stdout, proc.stderr) == (
+        1, "", f"{prefix}{path}:{line}: guide_paths.0.points_ne_m.1.0: Input should be less than or equal to "
+               f"100000 (got 1e+308)\n")
+
+
 if __name__ == "__main__":
     if sys.argv[1] == "absurd":
         _child(int(sys.argv[2]))
