@@ -182,6 +182,12 @@ def test_every_number_list_and_string_of_the_schema_is_bounded() -> None:
     assert unbounded == []
 
 
+def test_docs_list_every_limit() -> None:
+    docs = (ROOT / "docs" / "mission-format.md").read_text(encoding="utf-8")
+    table = docs[docs.index("## Limits"):]
+    assert [name for name in limits.__all__ if f"`{name}`" not in table] == []
+
+
 # ----------------------------------------------------------------------------------------- absurd values
 
 def _limit_values() -> list[float]:
