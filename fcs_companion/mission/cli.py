@@ -4,13 +4,14 @@
     fcs-mission show FILE [--n N]         formations, guide paths, events, sim
     fcs-mission plot FILE -o map.png      north-up map of paths, spawn discs, events
     fcs-mission schema [-o FILE]          the JSON Schema generated from the model
-    fcs-mission export-plan FILE --path NAME -o F.plan   a guide path as a QGroundControl plan
+    fcs-mission export-plan FILE -o DIR   one QGroundControl plan per formation
+    fcs-mission export-plan FILE --path NAME -o F.plan   one guide path as a plan
     fcs-mission examples [--out DIR [--force]]   list the shipped missions, or copy them into DIR
 
 ``-o`` is short for ``--out``; ``--output`` means the same.
 
 The command functions (:func:`validate_files`, :func:`describe`, :func:`plot_map`,
-:func:`schema_text`, :func:`export_plan`) are what the tests call; :func:`main` only parses arguments
+:func:`schema_text`, :func:`export_plans`) are what the tests call; :func:`main` only parses arguments
 and turns :class:`MissionError` into lines on stderr and exit code 1.
 """
 
@@ -30,28 +31,20 @@ from fcs_companion.cli_args import (
     add_version,
     formation_size,
     json_target,
+    out_dir,
     out_file,
     positive_float,
     seed,
 )
 from fcs_companion.errors import MissionError
-from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mission.loader import load_mission
-from fcs_companion.mission.model import Formation, Limit, Mission, MissionEvent, _id_ranges
-from fcs_companion.mission.resolve import ResolvedMission, build_path, resolve, with_count
+from fcs_companion.mission.model import Limit, Mission, MissionEvent, _id_ranges
+from fcs_companion.mission.qgc import FIRMWARE_TYPES, export_plan, formation_plans, routes
+from fcs_companion.mission.resolve import ResolvedMission, resolve, with_count
 from fcs_companion.shipped import copy_shipped, shipped_dir, shipped_files
 
-__all__ = ["FIRMWARE_TYPES", "describe", "examples", "export_plan", "main", "plot_map", "schema_text",
-           "validate_files"]
-
-FIRMWARE_TYPES = {"px4": 12, "ardupilot": 3}
-"""MAV_AUTOPILOT of a plan file's ``firmwareType``: PX4 12, ArduPilot (ArduPilotMega) 3."""
-
-# MAVLink and QGroundControl numbers in a plan (mavlink.io common.xml; QGC's plan file format).
-_MAV_CMD_NAV_WAYPOINT = 16
-_MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
-_MAV_TYPE_QUADROTOR = 2
-_QGC_ALTITUDE_MODE_RELATIVE = 1  # QGroundControlQmlGlobal::AltitudeModeRelative
+__all__ = ["FIRMWARE_TYPES", "describe", "examples", "export_plan", "export_plans", "main", "plot_map",
+           "schema_text", "validate_files"]
 
 
 def validate_files(paths: Sequence[str], out: TextIO, err: TextIO) -> int:
@@ -362,70 +355,36 @@ def plot_map(mission: Mission, out: str | Path, seed: int | None = None) -> None
     fig.savefig(out, format="png")
 
 
-def _flown_by(mission: Mission, path: str) -> Formation | None:
-    """A formation that flies ``path``: one that starts on it, else one that an event sends onto it."""
-    for f in mission.formations:
-        if f.guide_path == path:
-            return f
-    for e in mission.events:
-        form = e.set.formation or e.select.formation
-        if e.set.guide_path == path and form is not None:
-            return mission.formations[mission.formation_index(form)]
-    return None
+def _write_plan(plan: dict[str, Any], out_path: Path, paths: list[str], firmware: str, out: TextIO) -> None:
+    out_path.write_text(json.dumps(plan, indent=4, allow_nan=False) + "\n", encoding="utf-8")
+    items = plan["mission"]["items"]
+    what = f"guide {'path' if len(paths) == 1 else 'paths'} {', '.join(repr(p) for p in paths)}"
+    print(f"{out_path}: written (takeoff and {_plural(len(items) - 1, 'waypoint')} of {what} at "
+          f"{items[0]['Altitude']:g} m, firmware {firmware})", file=out)
 
 
-def export_plan(mission: Mission, path: str, *, firmware: str = "px4", alt_m: float | None = None,
-                source: str = "") -> dict[str, Any]:
-    """A guide path as a QGroundControl plan (``.plan`` JSON, the format of QGC's dev guide).
-
-    One MAV_CMD_NAV_WAYPOINT SimpleItem per vertex, at the altitude above home
-    (MAV_FRAME_GLOBAL_RELATIVE_ALT) of a formation that flies the path, or ``alt_m``.
-    Vertices given in lat/lon are written as given; north/east ones go through the
-    mission's local frame. The planned home position is the mission origin.
-
-    Raises:
-        MissionError: unknown path or firmware, or no altitude to give the waypoints.
-    """
-    where = f"{source}: " if source else ""
-    names = [p.name for p in mission.guide_paths]
-    if path not in names:
-        raise MissionError([f"{where}unknown guide path {path!r}; known: {', '.join(names)}"])
-    if firmware not in FIRMWARE_TYPES:
-        raise MissionError([f"unknown firmware {firmware!r}; use one of {', '.join(FIRMWARE_TYPES)}"])
-    spec = mission.guide_paths[names.index(path)]
-    user = _flown_by(mission, path)
-    if alt_m is None:
-        if user is None:
-            raise MissionError([f"{where}no formation flies guide path {path!r}; "
-                                f"give the altitude with --alt"])
-        alt_m = user.altitude_m
-    vmax = user.vehicles.vmax_mps if user is not None else 8.5
-    speed = float(sum(vmax) / 2 if isinstance(vmax, tuple) else vmax)
-    o = mission.origin
-    if spec.points_latlon_deg is not None:
-        latlon = [(float(lat), float(lon)) for lat, lon in spec.points_latlon_deg]
-    else:
-        frame = LocalFrame(o.lat_deg, o.lon_deg, o.alt_m)
-        ne = build_path(spec, frame).waypoints_ne_m
-        geo = frame.to_geodetic([(n, e, 0.0) for n, e in ne])  # at the origin's height, as build_path reads
-        latlon = [(float(g[0]), float(g[1])) for g in geo]
-    items = [{"AMSLAltAboveTerrain": None, "Altitude": alt_m, "AltitudeMode": _QGC_ALTITUDE_MODE_RELATIVE,
-              "autoContinue": True, "command": _MAV_CMD_NAV_WAYPOINT, "doJumpId": k,
-              "frame": _MAV_FRAME_GLOBAL_RELATIVE_ALT,
-              # hold 0 s, acceptance and pass radius 0 (autopilot defaults), yaw unchanged (null = NaN)
-              "params": [0, 0, 0, None, lat, lon, alt_m], "type": "SimpleItem"}
-             for k, (lat, lon) in enumerate(latlon, start=1)]
-    return {
-        "fileType": "Plan",
-        "geoFence": {"circles": [], "polygons": [], "version": 2},
-        "groundStation": "QGroundControl",
-        "mission": {"cruiseSpeed": speed, "firmwareType": FIRMWARE_TYPES[firmware],
-                    "globalPlanAltitudeMode": _QGC_ALTITUDE_MODE_RELATIVE, "hoverSpeed": speed,
-                    "items": items, "plannedHomePosition": [o.lat_deg, o.lon_deg, o.alt_m],
-                    "vehicleType": _MAV_TYPE_QUADROTOR, "version": 2},
-        "rallyPoints": {"points": [], "version": 2},
-        "version": 1,
-    }
+def export_plans(mission: Mission, output: str | Path, *, path: str | None = None, firmware: str = "px4",
+                 alt_m: float | None = None, source: str = "", out: TextIO) -> None:
+    """``export-plan``: with ``path``, that guide path as the plan file ``output``; without, one plan per
+    formation, ``output/FORMATION.plan`` (the directory is made if needed). One line per file on ``out``,
+    and one for each guide path that no plan holds because no formation flies it."""
+    if path is not None:
+        _write_plan(export_plan(mission, path, firmware=firmware, alt_m=alt_m, source=source), Path(output),
+                    [path], firmware, out)
+        return
+    if alt_m is not None:
+        raise MissionError(["--alt needs --path: a formation's plan flies at the formation's altitude"])
+    plans = formation_plans(mission, firmware=firmware)
+    folder = Path(output)
+    folder.mkdir(parents=True, exist_ok=True)
+    route = routes(mission)
+    for name, plan in plans.items():
+        _write_plan(plan, folder / f"{name}.plan", route[name], firmware, out)
+    flown = {p for r in route.values() for p in r}
+    for spec in mission.guide_paths:
+        if spec.name not in flown:
+            print(f"guide path {spec.name!r}: no formation flies it, so no plan holds it "
+                  f"(export it alone with --path {spec.name} --alt M)", file=out)
 
 
 def schema_text() -> str:
@@ -469,11 +428,15 @@ def _parser() -> argparse.ArgumentParser:
                        help="seed of the draws (default: the mission's sim.seed)")
         if name == "plot":
             add_out(c, "output PNG file", metavar="PNG", type=out_file, required=True, aliases=["--output"])
-    e = sub.add_parser("export-plan", help="write a guide path as a QGroundControl plan file",
-                       description="Write a guide path as a QGroundControl plan file (.plan).")
+    e = sub.add_parser("export-plan", help="write QGroundControl plan files: one per formation, or one path",
+                       description="Write QGroundControl plan files (.plan): one per formation, flying its "
+                                   "route, into the directory -o names; or, with --path, one guide path.")
     e.add_argument("file", metavar="FILE")
-    e.add_argument("--path", required=True, metavar="NAME", help="the guide path to export")
-    add_out(e, "output .plan file", metavar="PLAN", type=out_file, required=True, aliases=["--output"])
+    e.add_argument("--path", metavar="NAME",
+                   help="export this guide path only, to the file -o names (default: a plan per formation)")
+    # a directory or a file, depending on --path: checked once both are known (_check_plan_out)
+    add_out(e, "output directory, FORMATION.plan in it for each formation; with --path, the .plan file",
+            metavar="OUT", type=str, required=True, aliases=["--output"])
     e.add_argument("--firmware", choices=sorted(FIRMWARE_TYPES), default="px4",
                    help="firmwareType of the plan")
     e.add_argument("--alt", type=positive_float, default=None, metavar="M",
@@ -493,10 +456,21 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _check_plan_out(parser: argparse.ArgumentParser, out: str, path: str | None) -> None:
+    """export-plan's -o: a file with --path, else a directory (a usage error otherwise)."""
+    try:
+        (out_file if path is not None else out_dir)(out)
+    except argparse.ArgumentTypeError as exc:
+        parser.error(f"export-plan -o: {exc}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``fcs-mission``; returns the exit code (0 ok, 1 bad input, 2 usage)."""
+    parser = _parser()
     try:
-        args = _parser().parse_args(argv)
+        args = parser.parse_args(argv)
+        if args.command == "export-plan":
+            _check_plan_out(parser, args.out, args.path)
     except SystemExit as exc:  # argparse has printed usage or help
         return exc.code if isinstance(exc.code, int) else 2
     try:
@@ -508,12 +482,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             plot_map(_load(args.file, args.n), args.out, args.seed)
             print(f"{args.out}: written")
         elif args.command == "export-plan":
-            plan = export_plan(load_mission(args.file), args.path, firmware=args.firmware, alt_m=args.alt,
-                               source=args.file)
-            Path(args.out).write_text(json.dumps(plan, indent=4) + "\n", encoding="utf-8")
-            items = plan["mission"]["items"]
-            print(f"{args.out}: written ({_plural(len(items), 'waypoint')} of guide path {args.path!r} "
-                  f"at {items[0]['Altitude']:g} m, firmware {args.firmware})")
+            export_plans(load_mission(args.file), args.out, path=args.path, firmware=args.firmware,
+                         alt_m=args.alt, source=args.file, out=sys.stdout)
         elif args.command == "examples":
             sys.stdout.write(examples(args.out, args.force))
         elif args.command == "schema":
