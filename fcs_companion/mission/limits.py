@@ -39,9 +39,10 @@ MAX_VEHICLES = 10_000
 """Vehicles per mission, all formations together (and per counted formation)."""
 MAX_PATH_VERTICES = MAX_YAML_ITEMS
 """Vertices per guide path."""
-MAX_TRIGGER_POINTS = 10_000
+MAX_TRIGGER_POINTS = 5_000
 """Trigger points per guide path, ``ceil(length / trigger_spacing_m) + 1``, computed before any is
-made. A companion's first tick on a path does work quadratic in this count (about 1.4 s at 10 000)."""
+made. A companion's first tick on a path does work quadratic in this count (about 0.4 s of one desktop
+core at 5 000, 1.4 s at 10 000): well within the 3 s after which a lost heartbeat is declared."""
 MAX_MISSION_TRIGGER_POINTS = 100_000
 """Trigger points of all guide paths together (the batch engine prepares every path at start)."""
 

@@ -580,3 +580,26 @@ def test_flies_the_emulated_vehicle(mission_file: Path, personality: str, engage
             proc.communicate()
         host.close()
         swarm.close()
+
+
+@pytest.mark.timeout(90)
+def test_the_largest_path_a_mission_may_hold_navigates_and_stops_on_sigterm(tmp_path: Path) -> None:
+    """A path at the trigger-point limit (5000 points): the first navigation tick ends well within
+    the heartbeat timeout (no failsafe), the next ones follow at the control rate, and SIGTERM
+    stops the companion."""
+    mission = tmp_path / "largest.yaml"
+    mission.write_text(MISSION.replace("points_ne_m: [[0, 0], [600, 0]]",
+                                       "points_ne_m: [[0, 0], [4999, 0]], trigger_spacing_m: 1"))
+    ap = FakeAutopilot(34061).start()
+    swarm = SwarmSink(34062)
+    proc = _companion(mission, 34061, 34062)
+    with _cleanup(proc, ap, swarm):
+        _engaged(ap, timeout=30)
+        t0 = time.monotonic()
+        time.sleep(2.0)
+        assert len(ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t0)) >= 10  # ticks go on
+        t = time.monotonic()
+        code, err = _stop(proc)
+        assert code == 0 and "Traceback" not in err and "stopped (SIGTERM)" in err, err[-3000:]
+        assert time.monotonic() - t < 5
+        assert "LOST" not in err and "trigger 50/5000" in err, err[-3000:]

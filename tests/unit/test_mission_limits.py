@@ -350,13 +350,13 @@ LARGE = {
                    r":7: guide_paths\.0\.trigger_spacing_m: Input should be greater than or equal to 0\.1 "),
     "3km-at-0.2m": ("[[0, 0], [3000, 0]]", 0.2,
                     r":7: guide_paths\.0\.trigger_spacing_m: 3000 m cut every 0\.2 m gives 15001 trigger "
-                    r"points, at most 10000 per path: make trigger_spacing_m >= 0\.301$"),
+                    r"points, at most 5000 per path: make trigger_spacing_m >= 0\.601$"),
     "1000km-at-1mm": (_1000_KM, 0.001,
                       r":7: guide_paths\.0\.trigger_spacing_m: Input should be greater than or equal to 0\.1"
                       ),
     "1000km-at-1m": (_1000_KM, 1.0,
                      r":7: guide_paths\.0\.trigger_spacing_m: 1000000 m cut every 1 m gives 1000001 trigger "
-                     r"points, at most 10000 per path: make trigger_spacing_m >= 101$"),
+                     r"points, at most 5000 per path: make trigger_spacing_m >= 201$"),
     "1100km": (_1100_KM, 1000.0, r":6: guide_paths\.0\.points_ne_m: the path is 1100000 m long; a guide path "
                                  r"is at most 1000000 m$"),
 }
@@ -391,9 +391,9 @@ def test_oversized_missions_are_refused_fast_within_500_mb(tmp_path: Path) -> No
 
 
 def largest_mission(paths: int = 1) -> str:
-    """A valid mission with ``paths`` guide paths of the most vertices, 7 072 trigger points each."""
+    """A valid mission with ``paths`` guide paths of the most vertices, 4 715 trigger points each."""
     vertices = limits.MAX_PATH_VERTICES
-    body = "".join(f"  - name: p{k}\n    points_ne_m: {_zigzag(vertices, 10.0)}\n    trigger_spacing_m: 20\n"
+    body = "".join(f"  - name: p{k}\n    points_ne_m: {_zigzag(vertices, 10.0)}\n    trigger_spacing_m: 30\n"
                    for k in range(paths))
     forms = "".join(f"  - name: f{k}\n    guide_path: p{k}\n    vehicles: {{count: 50}}\n"
                     for k in range(paths))

@@ -591,12 +591,12 @@ CASES = [
     Case("huge-radius", [("rate_hz: 10", "rate_hz: 10\nfcs: {cohesion_radius_m: 1e6}")],
          "fcs.cohesion_radius_m", "fcs:", allowed="less than or equal to 10000"),
     Case("huge-trigger-index", [("trigger_index: 10", "trigger_index: 1000000000")],
-         "events.1.when.trigger_index", "trigger_index", allowed="less than or equal to 9999"),
+         "events.1.when.trigger_index", "trigger_index", allowed="less than or equal to 4999"),
     Case("too-many-trigger-points",
          [("[[0, 0], [500, 0]]", "[[0, 0], [2000, 0]]\n    trigger_spacing_m: 0.15")],
          "guide_paths.0.trigger_spacing_m", "trigger_spacing_m",
-         allowed="2000 m cut every 0.15 m gives 13335 trigger points, at most 10000 per path: make "
-                 "trigger_spacing_m >= 0.201"),
+         allowed="2000 m cut every 0.15 m gives 13335 trigger points, at most 5000 per path: make "
+                 "trigger_spacing_m >= 0.401"),
     Case("too-many-vehicles", [("count: 4", "count: 9999")], "formations", "- name: a",
          allowed="the formations hold 10002 vehicles; a mission holds at most 10000"),
     Case("too-many-events", [("events:\n", "events:\n" + "  - {at_s: 1, set: {formation: b}}\n" * 1001)],
