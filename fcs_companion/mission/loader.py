@@ -57,13 +57,13 @@ class _Loader(yaml.SafeLoader):
         if parent is not None and len(parent.value) >= MAX_YAML_ITEMS:
             kind = "list" if isinstance(parent, yaml.SequenceNode) else "mapping"
             raise _TooLargeError(parent.start_mark.line + 1, tuple(self._path),
-                            f"a {kind} of more than {MAX_YAML_ITEMS} items; the longest list a mission "
-                            f"holds, a guide path's vertices, has at most {MAX_YAML_ITEMS}")
+                                 f"a {kind} of more than {MAX_YAML_ITEMS} items; the longest list a "
+                                 f"mission holds, a guide path's vertices, has at most {MAX_YAML_ITEMS}")
         self._nodes += 1
         if self._nodes > MAX_YAML_NODES:
             raise _TooLargeError(self.peek_event().start_mark.line + 1, (),
-                            f"the document has more than {MAX_YAML_NODES} YAML nodes; a mission file "
-                            f"holds at most {MAX_YAML_NODES}")
+                                 f"the document has more than {MAX_YAML_NODES} YAML nodes; a mission file "
+                                 f"holds at most {MAX_YAML_NODES}")
         key = index.value if isinstance(index, yaml.ScalarNode) else index
         if key is not None:
             self._path.append(key)
@@ -163,7 +163,8 @@ def _yaml_problem(exc: yaml.YAMLError, source: str, text: str) -> str:
 
 def compose_yaml(text: str, source: str) -> tuple[yaml.Node | None, Any]:
     """Parse YAML safely into (node tree for line numbers, plain data); MissionError on bad
-    YAML, duplicate keys or alias bombs. Also used for experiment files."""
+    YAML, duplicate keys, too many nodes or list items, or alias bombs. Also used for experiment
+    files."""
     try:
         loader = _Loader(text)
     except yaml.YAMLError as exc:
