@@ -115,15 +115,14 @@ SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 SCHEMA_ID = "urn:fcs-companion:mission-file:1"
 """The schema's ``$id``: mission file format version 1."""
 
+MODEL_ONLY_RULE = "mission_rule"
+"""Error type of the per-section rules that the JSON Schema cannot express (docs/mission-format.md)."""
+
 
 def _rule(message: str) -> PydanticCustomError:
     """A rule that looks at several values of one section (a range's order, one-of choices):
     the model checks it, the JSON Schema cannot say it (see :data:`MODEL_ONLY_RULE`)."""
     return PydanticCustomError(MODEL_ONLY_RULE, "{rule}", {"rule": message})
-
-
-MODEL_ONLY_RULE = "mission_rule"
-"""Error type of the per-section rules that the JSON Schema cannot express (docs/mission-format.md)."""
 
 
 def _short(value: object) -> str:
