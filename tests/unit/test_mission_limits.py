@@ -54,6 +54,8 @@ fcs:
   w_guidance: 1.0
   w_alignment: 0.1
   w_cohesion: 0.1
+  escape_horizon_s: 1.0
+  escape_right_preference: 0.1
   escape_headings: 72
 guide_paths:
   - name: ne
@@ -90,8 +92,8 @@ events:
       vmax_mps: [5, 6]
       amax_mps2: 4
       params: {separation_radius_m: 40, alignment_radius_m: 70, cohesion_radius_m: 80,
-               trigger_radius_m: 30, escape_radius_m: 2, w_separation: 1, w_guidance: 1,
-               w_alignment: 0.2, w_cohesion: 0.2}
+               trigger_radius_m: 30, escape_radius_m: 2, escape_horizon_s: 0.5, w_separation: 1,
+               w_guidance: 1, w_alignment: 0.2, w_cohesion: 0.2}
   - when: {guide_path: ne, trigger_index: 10}
     set: {vmax_mps: 8}
 sim: {duration_s: 120, warmup_s: 20, seed: 1, disturbance: 0.05, param_update_period_s: 30,
