@@ -206,10 +206,9 @@ def positive_float_list(text: str) -> list[float]:
 
 def formation_size(text: str) -> int:
     """``--n``: vehicles per formation, 1 up to the mission format's largest formation."""
-    from fcs_companion.mission.model import Vehicles  # the mission format owns the limit
+    from fcs_companion.mission.limits import MAX_VEHICLES  # the mission format owns the limit
 
-    high = next(m.le for m in Vehicles.model_fields["count"].metadata if hasattr(m, "le"))
-    return int_in(1, int(high))(text)
+    return int_in(1, MAX_VEHICLES)(text)
 
 
 def out_dir(text: str) -> str:

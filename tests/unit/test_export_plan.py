@@ -245,15 +245,34 @@ def test_latlon_vertices_are_used_as_written_and_event_only_paths_have_an_altitu
     assert cli.export_plan(parse_mission(LATLON), "north", alt_m=20)["mission"]["cruiseSpeed"] == 8.5
 
 
-@pytest.mark.parametrize("alt", ["nan", "inf", "1e308", "-5000"])
-def test_an_altitude_off_the_limits_is_refused(alt: str, tmp_path: Path,
-                                              capsys: pytest.CaptureFixture[str]) -> None:
+@pytest.mark.parametrize("alt", [math.nan, math.inf, 1e308, -5000.0])
+def test_an_altitude_off_the_limits_is_refused(alt: float) -> None:
+    with pytest.raises(MissionError, match=r"^--alt .*: the altitude above home is a number in "
+                                           r"\[-1000, 10000\] m$"):
+        cli.export_plan(load_mission(MISSIONS / "exp5_circle.yaml"), "circle", alt_m=alt)
+
+
+def test_an_altitude_off_the_limits_on_the_command_line(tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "x.plan"
     assert cli.main(["export-plan", str(MISSIONS / "exp5_circle.yaml"), "--path", "circle", "-o", str(out),
-                     "--alt", alt]) == 1
-    assert capsys.readouterr().err == (f"--alt {float(alt):g}: the altitude above home is a number in "
-                                       f"[-1000, 10000] m\n")
+                     "--alt", "1e308"]) == 1
+    assert capsys.readouterr().err == ("--alt 1e+308: the altitude above home is a number in "
+                                       "[-1000, 10000] m\n")
     assert not out.exists()
+
+
+def test_the_output_is_a_file_with_path_and_a_directory_without(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    mission = str(MISSIONS / "exp5_circle.yaml")
+    a_file = tmp_path / "f.plan"
+    a_file.write_text("", encoding="utf-8")
+    assert cli.main(["export-plan", mission, "-o", str(a_file)]) == 2
+    assert cli.main(["export-plan", mission, "--path", "circle", "-o", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"export-plan -o: {a_file} is an existing file, not a directory" in err
+    assert f"export-plan -o: {tmp_path} is a directory, not a file" in err
+    assert a_file.read_text(encoding="utf-8") == ""
 
 
 def test_unknown_path_exits_1_with_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

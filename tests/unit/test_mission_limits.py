@@ -264,7 +264,8 @@ def check_file(path: Path, busy_port: int) -> list[str]:
     log = io.StringIO()
     with contextlib.redirect_stderr(log):
         rc = companion.main(["--mission", str(path), "--sysid", str(min(sysid, 250)),
-                             "--autopilot", f"udpin:127.0.0.1:{busy_port}", "--swarm", "udpout:127.0.0.1:9"])
+                             "--autopilot", f"udpin:127.0.0.1:{busy_port}", "--swarm", "udpout:127.0.0.1:9",
+                             "--unsigned"])
     assert rc == 1, log.getvalue()
     assert "Traceback" not in log.getvalue()
     if mission is None:
@@ -421,7 +422,7 @@ _POINT_1E308 = FULL.replace("[[0, 0], [400, 0], [400, 300]]", "[[0, 0], [1e308, 
 @pytest.mark.parametrize("command", [["fcs-mission", "validate"], ["fcs-mission", "show"],
                                      ["fcs-mission", "plot", "-o", "map.png"], ["fcs-sitl", "batch"],
                                      ["fcs-companion", "--sysid", "1", "--autopilot", "udpin:127.0.0.1:14540",
-                                      "--swarm", "udpout:127.0.0.1:9", "--mission"]],
+                                      "--swarm", "udpout:127.0.0.1:9", "--unsigned", "--mission"]],
                          ids=["validate", "show", "plot", "batch", "fcs-companion"])
 def test_every_command_refuses_a_point_at_1e308_in_one_line(command: list[str], tmp_path: Path) -> None:
     path = tmp_path / "m.yaml"
