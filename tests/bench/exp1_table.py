@@ -34,4 +34,4 @@ def main(results: Path) -> None:
 
 
 if __name__ == "__main__":
-    main(Path(sys.argv[1] if len(sys.argv) > 1 else "docs/results/exp1/results.json"))
+    main(Path(sys.argv[1] if len(sys.argv) > 1 else "docs/results/one-tick/exp1/results.json"))
