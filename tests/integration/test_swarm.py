@@ -237,7 +237,10 @@ def _start_cli(out: Path) -> subprocess.Popen[bytes]:
     cmd = [sys.executable, "-m", "sitl_harness.cli", "swarm", str(STRAIGHT), "--n", "3", "--duration", "600",
            "--out", str(out)]
     with (out / "stderr.txt").open("wb") as err:
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        # Ctrl-C must reach the CLI even when the tests run as a background job, whose
+        # children inherit an ignored SIGINT (Python then installs no KeyboardInterrupt).
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err,
+                                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
     while len(_companions_of(out)) < 3:
         assert proc.poll() is None, (out / "stderr.txt").read_text()
