@@ -313,12 +313,6 @@ def _segment_closest(rel: FloatArray, closing: FloatArray, t0: float, t1: float)
     return np.hypot(rel[:, 0] + closing[:, 0] * tc, rel[:, 1] + closing[:, 1] * tc)
 
 
-def _flown(path: FloatArray, start: FloatArray) -> FloatArray:
-    """How far each row's predicted ``path`` (rows, any axes, ticks, 2) gets from ``start``."""
-    flown = path - start.reshape(len(start), *([1] * (path.ndim - 2)), 2)
-    return np.hypot(flown[..., 0], flown[..., 1]).reshape(len(start), -1).max(axis=1)
-
-
 def _pairs_of(seg: _Segments, rows: IntArray) -> NeighbourPairs:
     """The pairs of the ascending ``rows``, cut from their runs (no pass over every pair)."""
     k = np.searchsorted(seg.present, rows)
