@@ -292,7 +292,7 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
     if not escaped.any():
         return accel, escaped
     accel = accel.copy()
-    accel[escaped] = _escape_commands(pos, vel, vmax, amax, idx, escaped, seg, t, p)
+    accel[escaped] = _escape_commands(pos, vel, speed, vmax, amax, idx, escaped, seg, t, p)
     return accel, escaped
 
 
@@ -345,8 +345,9 @@ def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, drift_m: 
 _CHUNK_ELEMENTS = 1 << 20  # pairs x headings x ticks per pass: bounds the candidates' memory
 
 
-def _escape_commands(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray, idx: IntArray,
-                     escaped: BoolArray, seg: _Segments, t: FloatArray, p: FcsParams) -> FloatArray:
+def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArray,
+                     amax: FloatArray, idx: IntArray, escaped: BoolArray, seg: _Segments, t: FloatArray,
+                     p: FcsParams) -> FloatArray:
     """Eq. 17: of K headings at full Amax, the one whose closest predicted gap is widest."""
     steps = len(t)
     ve = idx[escaped]
@@ -384,9 +385,9 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: F
         # Two vehicles that see each other alike (head-on, equal speeds) would pick the same
         # heading, stay on a collision course and dance; preferring the right of the own
         # velocity, as pilots and sailors do, makes them pass on opposite sides.
-        speed = np.hypot(vel[ve, 0], vel[ve, 1])
-        right = np.divide(np.stack([-vel[ve, 1], vel[ve, 0]], axis=1), speed[:, None],
-                          out=np.zeros((e_n, 2)), where=speed[:, None] > 0)
+        own_speed = speed[ve, None]
+        right = np.divide(np.stack([-vel[ve, 1], vel[ve, 0]], axis=1), own_speed,
+                          out=np.zeros((e_n, 2)), where=own_speed > 0)
         score = score + p.escape_right_preference * p.escape_radius_m * (right @ heading.T)
     best = np.argmax(score, axis=1)  # first maximum: ties go to the smallest theta
     return cand_a[np.arange(e_n), best]
