@@ -29,7 +29,6 @@ __all__ = [
     "add_verbose",
     "add_version",
     "finite_float",
-    "formation_size",
     "fraction",
     "int_in",
     "json_target",
@@ -202,13 +201,6 @@ def positive_float_list(text: str) -> list[float]:
     if not parts:
         raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers")
     return [positive_float(s) for s in parts]
-
-
-def formation_size(text: str) -> int:
-    """``--n``: vehicles per formation, 1 up to the mission format's largest formation."""
-    from fcs_companion.mission.limits import MAX_VEHICLES  # the mission format owns the limit
-
-    return int_in(1, MAX_VEHICLES)(text)
 
 
 def out_dir(text: str) -> str:

@@ -5,9 +5,9 @@ Every error the package raises on purpose derives from :class:`FcsError`::
     FcsError
     ├── ParameterError(ValueError)   a parameter value outside its allowed range
     ├── MissionError(ValueError)     a mission file that cannot be used
-    │   └── sitl_harness.experiment.ExperimentError   an experiment definition that cannot be used
+    │   └── sitl_harness.experiments.runner.ExperimentError   an experiment definition that cannot be used
     ├── LinkError(OSError)           a MAVLink connection that cannot be opened or used
-    └── sitl_harness.swarm.SwarmError(RuntimeError)   a swarm run that cannot start or go on
+    └── sitl_harness.swarm.run.SwarmError(RuntimeError)   a swarm run that cannot start or go on
 
 (``fcs_companion.mavlink.packets.PacketError`` is internal: a rejected packet is counted,
 never raised out of the daemon.)

@@ -24,12 +24,12 @@ _DESCRIPTION = ("Simulate swarms without hardware: fly missions with the in-proc
 
 # Subcommand modules, in the order `fcs-sitl --help` lists them.
 _COMMAND_MODULES = (
-    "sitl_harness.batch",
-    "sitl_harness.bench",
-    "sitl_harness.bench_daemon",
-    "sitl_harness.experiment",
-    "sitl_harness.swarm",
-    "sitl_harness.vehicle",
+    "sitl_harness.batch.cli",
+    "sitl_harness.bench.engine",
+    "sitl_harness.bench.daemon",
+    "sitl_harness.experiments.runner",
+    "sitl_harness.swarm.run",
+    "sitl_harness.emulator.vehicle",
 )
 
 

@@ -29,7 +29,7 @@ from fcs_companion.cli_args import (
     Parser,
     add_out,
     add_version,
-    formation_size,
+    int_in,
     json_target,
     out_dir,
     out_file,
@@ -37,6 +37,7 @@ from fcs_companion.cli_args import (
     seed,
 )
 from fcs_companion.errors import MissionError
+from fcs_companion.mission.limits import MAX_VEHICLES
 from fcs_companion.mission.loader import load_mission
 from fcs_companion.mission.model import Limit, Mission, MissionEvent, _id_ranges
 from fcs_companion.mission.qgc import FIRMWARE_TYPES, export_plan, formation_plans, routes
@@ -422,7 +423,7 @@ def _parser() -> argparse.ArgumentParser:
     for name, text in (("show", "describe a mission"), ("plot", "draw a north-up PNG map")):
         c = sub.add_parser(name, help=text, description=text[0].upper() + text[1:] + ".")
         c.add_argument("file", metavar="FILE")
-        c.add_argument("--n", type=formation_size, default=None, metavar="N",
+        c.add_argument("--n", type=int_in(1, MAX_VEHICLES), default=None, metavar="N",
                        help="vehicles in every formation that gives a count (default: the mission's counts)")
         c.add_argument("--seed", type=seed, default=None, metavar="S",
                        help="seed of the draws (default: the mission's sim.seed)")

@@ -11,7 +11,7 @@ import json
 import sys
 from pathlib import Path
 
-from sitl_harness.paper import TABLE4
+from sitl_harness.experiments.paper import TABLE4
 
 PATHS = {"exp1_straight": "straight", "exp1_folded": "folded", "exp1_sine": "sine"}
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from sitl_harness import experiment as ex
+from sitl_harness.experiments import runner as ex
 
 pytestmark = [pytest.mark.integration]
 

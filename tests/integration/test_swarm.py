@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 from fcs_companion.mission import Mission, load_mission, resolve, with_count
-from sitl_harness.batch import BatchEngine, RunResult
-from sitl_harness.swarm import SwarmOptions, run_swarm
+from sitl_harness.batch.engine import BatchEngine
+from sitl_harness.batch.results import RunResult
+from sitl_harness.swarm.run import SwarmOptions, run_swarm
 
 pytestmark = [pytest.mark.integration]
 

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from fcs_companion.mission import Mission, load_mission, with_count
-from sitl_harness.batch import run_batch
-from sitl_harness.netem import NetemConfig
-from sitl_harness.swarm import SwarmOptions, run_swarm
+from sitl_harness.batch.engine import run_batch
+from sitl_harness.radio import NetemConfig
+from sitl_harness.swarm.run import SwarmOptions, run_swarm
 
 pytestmark = [pytest.mark.integration]
 

@@ -16,7 +16,7 @@ import pytest
 from fcs_companion import shipped
 from fcs_companion.errors import MissionError
 from fcs_companion.mission import cli, load_mission
-from sitl_harness import experiment as ex
+from sitl_harness.experiments import runner as ex
 
 ROOT = Path(__file__).resolve().parents[2]
 CHECKOUT_MISSIONS = ROOT / "mission_files"
@@ -104,7 +104,7 @@ site = Path(sys.argv[1]).resolve()
 import fcs_companion
 from fcs_companion import shipped
 from fcs_companion.mission import load_mission
-from sitl_harness import experiment as ex
+from sitl_harness.experiments import runner as ex
 assert Path(fcs_companion.__file__).resolve().is_relative_to(site), fcs_companion.__file__
 root = shipped.shipped_dir().resolve()
 assert root == site / "fcs_companion" / "mission_files", root
