@@ -10,7 +10,7 @@ with the message's CRC extra, decodes clean GLOBAL_POSITION_INT payloads with
 ``struct`` (a MAVLink 2 payload with its trailing zeros cut padded back to 28
 bytes) and hands only whole frames with a good CRC of other messages (and the
 signed frames, whose signature the channel checks) to pymavlink. Messages,
-drops and counters are what pymavlink alone gives (tests/unit/test_fastgpi.py
+drops and counters are what pymavlink alone gives (tests/unit/mavlink/test_fastgpi.py
 compares the two).
 """
 

@@ -5,7 +5,7 @@ The loader, the model and the geometry checks all read these numbers, and
 of multirotors flown from one local tangent plane, or keeps the cost of
 reading, resolving and flying a mission small: ``fcs-mission validate`` and a
 companion's start and first navigation tick stay within seconds and a few
-hundred MB for any file (``tests/unit/test_mission_limits.py`` runs them under
+hundred MB for any file (``tests/unit/mission/test_mission_limits.py`` runs them under
 a 500 MB cap).
 """
 
