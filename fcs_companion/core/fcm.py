@@ -195,7 +195,8 @@ def compute_accelerations(
         return np.zeros((0, 2)), np.zeros(0, dtype=bool)
 
     p = params
-    speed_max = float(np.max(np.hypot(vel[:, 0], vel[:, 1]), initial=0.0))
+    speed = np.hypot(vel[:, 0], vel[:, 1])
+    speed_max = float(np.max(speed, initial=0.0))
     reach = p.escape_radius_m + p.escape_steps * p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
     cut = max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m, reach)
     if full and neighbours is not None:
@@ -240,20 +241,21 @@ def compute_accelerations(
     accel = amax[idx, None] * terms / p.weight_sum
     escaped = np.zeros(m, dtype=bool)
     if p.escape:
-        accel, escaped = _escape(pos, vel, vmax, amax, idx, seg, d2, accel, p)
+        accel, escaped = _escape(pos, vel, speed, vmax, amax, idx, seg, d2, accel, p)
     return accel, escaped
 
 
-def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray, idx: IntArray,
-            seg: _Segments, d2: FloatArray, accel: FloatArray, p: FcsParams) -> tuple[FloatArray, BoolArray]:
+def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArray, amax: FloatArray,
+            idx: IntArray, seg: _Segments, d2: FloatArray, accel: FloatArray,
+            p: FcsParams) -> tuple[FloatArray, BoolArray]:
     """The escape system (Eq. 15-17): replace commands that lead into a near miss.
 
     Over the horizon H = ``p.escape_steps`` ticks, the own vehicle is predicted
     by the plant model under its constant command and the others by constant
     velocity; a row escapes when its closest predicted approach at any of those
     ticks is below Re. ``seg`` holds every pair within the FCM's search radius,
-    which covers the horizon's reach (docs/algorithm.md), and ``d2`` their
-    squared distances.
+    which covers the horizon's reach (docs/algorithm.md), ``d2`` their squared
+    distances and ``speed`` every vehicle's |V|.
 
     The replacement is the candidate heading with the widest closest predicted
     gap, plus up to ``escape_right_preference * Re`` for headings to the right
@@ -265,22 +267,27 @@ def _escape(pos: FloatArray, vel: FloatArray, vmax: FloatArray, amax: FloatArray
     steps = p.escape_steps
     t: FloatArray = p.dt_s * np.arange(1, steps + 1, dtype=np.float64)
     horizon = float(t[-1])
-    speed = np.hypot(vel[:, 0], vel[:, 1])
     # How far each row's prediction can stray from flying on at constant velocity, without
     # predicting it: the saturation of Eq. 2 is a projection onto the Vmax disc, so from a
     # velocity inside it k ticks of A change the velocity by at most k |A| dt, and the
-    # position by at most |A| H (H + dt) / 2. Outside the disc (a disturbance), by at most
-    # (Vmax + |V|) H.
+    # position by at most |A| H (H + dt) / 2. From a velocity d outside the disc (a
+    # disturbance, or a saturated velocity that rounding left an ulp long) the projection
+    # first moves it by d, so by at most that plus 2 d H; and never by more than (Vmax + |V|) H.
     own_speed = speed[idx]
+    own_vmax = vmax[idx]
     pushed = np.hypot(accel[:, 0], accel[:, 1]) * horizon * (horizon + p.dt_s) / 2.0
-    stray = np.where(own_speed <= vmax[idx], pushed, (vmax[idx] + own_speed) * horizon)
+    outside = np.maximum(own_speed - own_vmax, 0.0)
+    stray = np.minimum(pushed + 2.0 * outside * horizon, (own_vmax + own_speed) * horizon)
     # A pair can only come within Re if its straight-line relative motion does within Re +
-    # stray: first a cheap pass on distances (the closing speed is at most |V_i| + |V_j|),
-    # then the straight-line closest approach (the continuous minimum is at most the ticks').
-    near = _could_reach(seg, d2, p.escape_radius_m + stray + own_speed * horizon, speed * horizon)
-    rel = pos[idx][near.row] - pos[near.other]
-    closing = vel[idx][near.row] - vel[near.other]
-    straight = _segment_closest(rel, closing, t[0], horizon)
+    # stray: first a pass on distances, then the straight-line closest approach (the
+    # continuous minimum is at most the ticks').
+    near = _could_reach(seg, d2, p.escape_radius_m + stray, vel, speed, idx, horizon)
+    if len(near.row) == 0:
+        return accel, escaped
+    pn, pe, vn, ve = pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]
+    me, other = idx[near.row], near.other
+    straight = _segment_closest(pn[me] - pn[other], pe[me] - pe[other],
+                                vn[me] - vn[other], ve[me] - ve[other], t[0], horizon)
     near = near.select(straight < p.escape_radius_m + stray[near.row] + 1e-6)
     if len(near.row):
         # Only rows with a pair left are predicted, through the plant tick by tick.
@@ -305,12 +312,13 @@ def _strayed(path: FloatArray, start: FloatArray, vel: FloatArray, t: FloatArray
     return np.hypot(off[..., 0], off[..., 1]).reshape(len(start), -1).max(axis=1)
 
 
-def _segment_closest(rel: FloatArray, closing: FloatArray, t0: float, t1: float) -> FloatArray:
-    """min over t in [t0, t1] of |rel + closing * t|, per row of (P, 2) arrays."""
-    ww = closing[:, 0] * closing[:, 0] + closing[:, 1] * closing[:, 1]
-    rw = rel[:, 0] * closing[:, 0] + rel[:, 1] * closing[:, 1]
+def _segment_closest(rel_n: FloatArray, rel_e: FloatArray, closing_n: FloatArray, closing_e: FloatArray,
+                     t0: float, t1: float) -> FloatArray:
+    """min over t in [t0, t1] of |rel + closing * t|, per pair (north and east components)."""
+    ww = closing_n * closing_n + closing_e * closing_e
+    rw = rel_n * closing_n + rel_e * closing_e
     tc = np.clip(np.divide(-rw, ww, out=np.zeros_like(ww), where=ww > 0.0), t0, t1)
-    return np.hypot(rel[:, 0] + closing[:, 0] * tc, rel[:, 1] + closing[:, 1] * tc)
+    return np.hypot(rel_n + closing_n * tc, rel_e + closing_e * tc)
 
 
 def _pairs_of(seg: _Segments, rows: IntArray) -> NeighbourPairs:
@@ -324,22 +332,32 @@ def _pairs_of(seg: _Segments, rows: IntArray) -> NeighbourPairs:
     return NeighbourPairs(seg.pairs.row[at], seg.pairs.other[at], seg.n_rows, (seg.present[k], firsts))
 
 
-def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, drift_m: FloatArray) -> NeighbourPairs:
-    """The pairs whose gap can come below their row's ``within_m``.
+def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, vel: FloatArray, speed: FloatArray,
+                 idx: IntArray, horizon_s: float) -> NeighbourPairs:
+    """The pairs whose straight-line relative motion over the horizon can come below their
+    row's ``within_m``.
 
-    Exact, by the triangle inequality: only a pair closer now than ``within_m``
-    (which includes how far the row's own prediction flies) plus how far the
-    other drifts (``drift_m``, per vehicle) can. A first pass on squared
-    distances with the largest drift keeps the full pass to few pairs; the
-    micrometre keeps rounding from dropping a pair on the boundary.
+    Exact, by the triangle inequality: over a horizon H the gap shrinks by at most
+    |V_i - V_j| H, and |V_i - V_j| <= dev_i + dev_j with dev = |V - c| for any one
+    velocity c. With c = 0 that is the two speeds; with c the middle of all velocities it
+    is much less for vehicles flying together, which most neighbours do. One comparison
+    of every pair with the largest such reach keeps the per-pair test to few pairs; the
+    micrometres keep rounding from dropping a pair on the boundary.
     """
-    # A row may opt out with -inf; its bound must stay -inf, not square to +inf.
-    coarse = np.maximum(seg.spread(within_m + float(drift_m.max(initial=0.0)) + 1e-6), 0.0)
-    mask = d2 <= coarse * coarse
-    at = np.flatnonzero(mask)
-    pairs = seg.pairs.take(at, mask)
-    d = np.sqrt(d2[at])
-    return pairs.select(d < within_m[pairs.row] + drift_m[pairs.other] + 1e-6)
+    empty = np.zeros(0, dtype=np.int64)
+    centre = 0.5 * (vel.max(axis=0) + vel.min(axis=0))
+    dev = np.hypot(vel[:, 0] - centre[0], vel[:, 1] - centre[1])
+    if not dev.max() < speed.max():
+        dev = speed
+    drift = dev * horizon_s
+    reach = within_m + drift[idx]
+    coarse = float(reach.max()) + float(drift.max()) + 2e-6
+    if not coarse > 0.0:
+        return NeighbourPairs(empty, empty, seg.n_rows)
+    at = np.flatnonzero(d2 <= coarse * coarse)
+    row, other = seg.pairs.row.take(at), seg.pairs.other.take(at)
+    keep = np.flatnonzero(np.sqrt(d2.take(at)) < reach[row] + drift[other] + 2e-6)
+    return NeighbourPairs(row.take(keep), other.take(keep), seg.n_rows)
 
 
 _CHUNK_ELEMENTS = 1 << 20  # pairs x headings x ticks per pass: bounds the candidates' memory

@@ -75,9 +75,19 @@ def plant_rollout(
     """
     pos = np.asarray(pos_ne_m, dtype=np.float64)
     vel = np.asarray(vel_ne_mps, dtype=np.float64)
+    limit = np.asarray(vmax_mps, dtype=np.float64)
+    # The same operations as plant_step, in the same order, so every bit is the same; the
+    # step's A dt is computed once, and a tick on which no velocity leaves the disc skips
+    # the saturation, whose scale would be exactly 1.0 for every row.
+    step_v = np.asarray(accel_ne_mps2, dtype=np.float64) * dt_s
     out = np.empty((*pos.shape[:-1], steps, 2))
     for k in range(steps):
-        pos, vel = plant_step(pos, vel, accel_ne_mps2, vmax_mps, dt_s)
+        vel = vel + step_v
+        norm = np.hypot(vel[..., 0], vel[..., 1])
+        over = norm > limit
+        if over.any():
+            vel = vel * np.where(over, limit / np.where(norm > 0.0, norm, 1.0), 1.0)[..., None]
+        pos = pos + vel * dt_s
         out[..., k, :] = pos
     return out
 

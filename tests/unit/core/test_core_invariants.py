@@ -311,3 +311,46 @@ def test_brute_force_pairs_equal_the_tree_pairs(seed: int, n: int, radius: float
 
     assert within(brute) == within(tree)
     assert np.all(np.diff(brute.row) >= 0) and brute.n_rows == len(rows)
+
+
+def _every_pair(seg, d2, within_m, vel, speed, idx, horizon_s):  # type: ignore[no-untyped-def]
+    return seg.pairs
+
+
+@settings(max_examples=150, deadline=None)
+@given(swarm=swarms(max_n=30), params=fcs_params(), steps=st.sampled_from([1, 3, 10]),
+       slow=st.booleans())
+def test_the_escape_filters_change_no_result(swarm: Swarm, params: FcsParams, steps: int, slow: bool) -> None:
+    """The escape's pair filters only skip work whose answer is known: predicting every pair
+    within the search radius gives the same accelerations, bit for bit. Velocities up to
+    14 m/s against Vmax 7-10 put some vehicles outside their Vmax disc; ``slow`` keeps
+    them inside, flying together (the tightest bounds)."""
+    from fcs_companion.core import fcm
+
+    params = replace(params, escape=True, escape_horizon_s=steps * params.dt_s)
+    if slow:
+        swarm = Swarm(swarm.pos, 0.2 * swarm.vel + np.array([5.0, 0.0]), swarm.formation, swarm.vmax,
+                      swarm.amax, swarm.target)
+    want = accel(swarm, params)
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(fcm, "_could_reach", _every_pair)
+        m.setattr(fcm, "_segment_closest", lambda rn, re, cn, ce, t0, t1: np.zeros_like(rn))
+        unfiltered = accel(swarm, params)
+    np.testing.assert_array_equal(want[0], unfiltered[0])
+    np.testing.assert_array_equal(want[1], unfiltered[1])
+
+
+@SETTINGS
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(1, 20), steps=st.integers(1, 12))
+def test_the_rollout_is_the_plant_stepped_bit_for_bit(seed: int, n: int, steps: int) -> None:
+    """plant_rollout is plant_step applied tick after tick, inside and outside the Vmax disc."""
+    from fcs_companion.core.plant import plant_rollout, plant_step
+
+    rng = np.random.default_rng(seed)
+    pos, vel = rng.uniform(-50.0, 50.0, (n, 2)), rng.uniform(-12.0, 12.0, (n, 2))
+    accel_cmd, vmax = rng.uniform(-10.0, 10.0, (n, 2)), rng.uniform(7.0, 10.0, n)
+    vel[: n // 3] = 0.0
+    got = plant_rollout(pos, vel, accel_cmd, vmax, 0.1, steps)
+    for k in range(steps):
+        pos, vel = plant_step(pos, vel, accel_cmd, vmax, 0.1)
+        np.testing.assert_array_equal(got[:, k], pos)
