@@ -294,8 +294,9 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
         rows, first = np.unique(near.row, return_index=True)
         own = plant_rollout(pos[idx[rows]], vel[idx[rows]], accel[rows], vmax[idx[rows]], p.dt_s, steps)
         slot = np.repeat(np.arange(len(rows)), np.diff(np.append(first, len(near.row))))
-        gap = own[slot] - _drifted(pos, vel, near.other, t)  # (P, S, 2)
-        escaped = _row_min(near, np.hypot(gap[..., 0], gap[..., 1]).min(axis=1)) < p.escape_radius_m
+        own_n, own_e = np.ascontiguousarray(own[..., 0]), np.ascontiguousarray(own[..., 1])
+        gap = _closest_gaps(own_n[slot], own_e[slot], pos, vel, t, near.other)
+        escaped = _row_min(near, gap) < p.escape_radius_m
     if not escaped.any():
         return accel, escaped
     accel = accel.copy()
@@ -304,21 +305,30 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
 
 
 def _strayed(path: FloatArray, start: FloatArray, vel: FloatArray, t: FloatArray) -> FloatArray:
-    """How far each row's predicted ``path`` (rows, any axes, ticks, 2) strays from
-    ``start + vel * t``, flying on at its current velocity."""
-    lead = [1] * (path.ndim - 3)
-    straight = start.reshape(len(start), *lead, 1, 2) + vel.reshape(len(vel), *lead, 1, 2) * t[:, None]
-    off = path - straight
-    return np.hypot(off[..., 0], off[..., 1]).reshape(len(start), -1).max(axis=1)
+    """How far each predicted ``path`` (2, rows, headings, ticks) strays from ``start + vel * t``,
+    flying on at the row's current velocity: (rows, headings). A bound for the filters only,
+    so no correctly rounded norm is needed (the filters' micrometre covers the rounding)."""
+    on = path[0] - (start[:, 0, None, None] + vel[:, 0, None, None] * t)
+    oe = path[1] - (start[:, 1, None, None] + vel[:, 1, None, None] * t)
+    return np.sqrt((on * on + oe * oe).max(axis=2))
 
 
 def _segment_closest(rel_n: FloatArray, rel_e: FloatArray, closing_n: FloatArray, closing_e: FloatArray,
                      t0: float, t1: float) -> FloatArray:
-    """min over t in [t0, t1] of |rel + closing * t|, per pair (north and east components)."""
+    """min over t in [t0, t1] of |rel + closing * t|, per pair (north and east components).
+
+    A bound for the filters only, at most the minimum over the ticks in [t0, t1]."""
+    tc = _closest_time(rel_n, rel_e, closing_n, closing_e, t0, t1)
+    gn, ge = rel_n + closing_n * tc, rel_e + closing_e * tc
+    return np.sqrt(gn * gn + ge * ge)
+
+
+def _closest_time(rel_n: FloatArray, rel_e: FloatArray, closing_n: FloatArray, closing_e: FloatArray,
+                  t0: float, t1: float) -> FloatArray:
+    """The time in [t0, t1] at which |rel + closing * t| is smallest."""
     ww = closing_n * closing_n + closing_e * closing_e
     rw = rel_n * closing_n + rel_e * closing_e
-    tc = np.clip(np.divide(-rw, ww, out=np.zeros_like(ww), where=ww > 0.0), t0, t1)
-    return np.hypot(rel_n + closing_n * tc, rel_e + closing_e * tc)
+    return np.clip(np.divide(-rw, ww, out=np.zeros_like(ww), where=ww > 0.0), t0, t1)
 
 
 def _pairs_of(seg: _Segments, rows: IntArray) -> NeighbourPairs:
@@ -360,45 +370,54 @@ def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, vel: Floa
     return NeighbourPairs(row.take(keep), other.take(keep), seg.n_rows)
 
 
-_CHUNK_ELEMENTS = 1 << 20  # pairs x headings x ticks per pass: bounds the candidates' memory
+_CHUNK_ELEMENTS = 1 << 20  # (pair, heading) entries x ticks per pass: bounds the candidates' memory
 
 
 def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArray,
                      amax: FloatArray, idx: IntArray, escaped: BoolArray, seg: _Segments, t: FloatArray,
                      p: FcsParams) -> FloatArray:
-    """Eq. 17: of K headings at full Amax, the one whose closest predicted gap is widest."""
+    """Eq. 17: of K headings at full Amax, the one whose closest predicted gap is widest.
+
+    A heading's score is its smallest predicted gap to any vehicle within the search
+    radius. Only the (vehicle, heading) gaps that can be that minimum are predicted: with
+    M_j the closest approach of the straight-line relative motion at the ticks and E_h how
+    far heading h strays from flying on at constant velocity, heading h's gap to j lies
+    within M_j +- E_h. The gaps to each row's likely nearest vehicle are predicted for every
+    heading first; a (vehicle, heading) whose lower bound is not below that gap cannot be
+    the heading's minimum, so leaving it out changes no score.
+    """
     steps = len(t)
-    ve = idx[escaped]
+    rows = np.flatnonzero(escaped)
+    ve = idx[rows]
     theta = 2.0 * np.pi * np.arange(p.escape_headings) / p.escape_headings
     heading = np.stack([np.cos(theta), np.sin(theta)], axis=1)  # (K, 2)
     cand_a = amax[ve, None, None] * heading[None]  # (E, K, 2)
     e_n, k_n = cand_a.shape[:2]
     cand_p = plant_rollout(np.repeat(pos[ve], k_n, axis=0), np.repeat(vel[ve], k_n, axis=0),
                            cand_a.reshape(-1, 2), np.repeat(vmax[ve], k_n), p.dt_s, steps)
-    cand_p = cand_p.reshape(e_n, k_n, steps, 2)
-    # Relative to flying on at constant velocity, every candidate strays by at most E. With
-    # M_j the closest approach of the straight-line relative motion at the ticks, a heading's
-    # closest gap to j lies within M_j +- E: every heading's gap is at most U = min_j M_j + E,
-    # and a pair with M_j - E >= U is the nearest for no heading, so it changes nothing.
-    stray = np.zeros(len(idx))
-    stray[escaped] = _strayed(cand_p, pos[ve], vel[ve], t)
-    mine = _pairs_of(seg, np.flatnonzero(escaped))
-    rel = (pos[idx][mine.row] - pos[mine.other])[:, None, :]
-    closing = (vel[idx][mine.row] - vel[mine.other])[:, None, :]
-    straight = rel + closing * t[None, :, None]
-    m_pair = np.hypot(straight[..., 0], straight[..., 1]).min(axis=1)
-    bound = _row_min(mine, m_pair) + 2.0 * stray + 1e-6
-    pairs = mine.select(m_pair < bound[mine.row])
-    # Renumber the escaping rows 0..E-1 so _row_min can reduce them.
-    slot = np.cumsum(escaped) - 1
-    esc_pairs = NeighbourPairs(slot[pairs.row], pairs.other, e_n)
-    gap_of_pair = np.empty((len(esc_pairs.row), k_n))
-    chunk = max(1, _CHUNK_ELEMENTS // (k_n * steps))
-    for a in range(0, len(esc_pairs.row), chunk):
-        rows_c, others = esc_pairs.row[a:a + chunk], esc_pairs.other[a:a + chunk]
-        diff = cand_p[rows_c] - _drifted(pos, vel, others, t)[:, None]  # (chunk, K, S, 2)
-        gap_of_pair[a:a + chunk] = np.hypot(diff[..., 0], diff[..., 1]).min(axis=2)
-    score = _row_min(esc_pairs, gap_of_pair)  # (E, K)
+    # North and east apart, (2, E, K, S): the gap arithmetic then runs on contiguous rows.
+    cand = np.ascontiguousarray(np.moveaxis(cand_p.reshape(e_n, k_n, steps, 2), -1, 0))
+    stray = _strayed(cand, pos[ve], vel[ve], t)  # (E, K)
+    mine = _pairs_of(seg, rows)
+    slot = np.searchsorted(rows, mine.row)  # each pair's escaping row, 0..E-1
+    me, other = idx[mine.row], mine.other
+    rn, re = pos[me, 0] - pos[other, 0], pos[me, 1] - pos[other, 1]
+    cn, ce = vel[me, 0] - vel[other, 0], vel[me, 1] - vel[other, 1]
+    low = _segment_closest(rn, re, cn, ce, float(t[0]), float(t[-1]))  # <= M_j
+    tick = np.clip(np.rint(_closest_time(rn, re, cn, ce, float(t[0]), float(t[-1])) / p.dt_s) - 1,
+                   0, steps - 1).astype(np.int64)
+    hn, he = rn + cn * t[tick], re + ce * t[tick]
+    high = np.sqrt(hn * hn + he * he)  # >= M_j: the straight-line gap at one tick
+    nearest = _first_min(slot, high, e_n)  # each escaping row's likely nearest pair
+    score = _closest_gaps(cand[0], cand[1], pos, vel, t, other[nearest])  # (E, K)
+    entry_pair, entry_heading = _uncertain_entries(low, stray, score, slot, nearest)
+    flat = score.reshape(-1)
+    chunk = max(1, _CHUNK_ELEMENTS // steps)
+    for a in range(0, len(entry_pair), chunk):
+        at, h = entry_pair[a:a + chunk], entry_heading[a:a + chunk]
+        e = slot[at]
+        gap = _closest_gaps(cand[0, e, h], cand[1, e, h], pos, vel, t, other[at])
+        np.minimum.at(flat, e * k_n + h, gap)
     if p.escape_right_preference > 0.0:
         # Two vehicles that see each other alike (head-on, equal speeds) would pick the same
         # heading, stay on a collision course and dance; preferring the right of the own
@@ -411,6 +430,34 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     return cand_a[np.arange(e_n), best]
 
 
-def _drifted(pos: FloatArray, vel: FloatArray, who: IntArray, t: FloatArray) -> FloatArray:
-    """Constant-velocity predictions P_j + V_j * t of the vehicles ``who``, shape (len(who), S, 2)."""
-    return pos[who][:, None, :] + vel[who][:, None, :] * t[None, :, None]
+def _first_min(slot: IntArray, values: FloatArray, n_slots: int) -> IntArray:
+    """For each slot 0..n_slots-1 (every one has an entry; ``slot`` ascending), the index of
+    its first entry with the slot's smallest value."""
+    low = np.full(n_slots, np.inf)
+    np.minimum.at(low, slot, values)
+    at = np.flatnonzero(values == low[slot])
+    return at[np.unique(slot[at], return_index=True)[1]]
+
+
+def _closest_gaps(path_n: FloatArray, path_e: FloatArray, pos: FloatArray, vel: FloatArray, t: FloatArray,
+                  others: IntArray) -> FloatArray:
+    """Closest predicted gap min_k |path[i, ..., k] - (P_j + V_j t_k)|, j = others[i], over the
+    ticks (last axis) of the north and east components of predicted paths (R, ..., S)."""
+    lead = (len(others),) + (1,) * (path_n.ndim - 2) + (len(t),)
+    dn = path_n - (pos[others, 0, None] + vel[others, 0, None] * t).reshape(lead)
+    de = path_e - (pos[others, 1, None] + vel[others, 1, None] * t).reshape(lead)
+    return np.hypot(dn, de).min(axis=-1)
+
+
+def _uncertain_entries(low: FloatArray, stray: FloatArray, known: FloatArray, slot: IntArray,
+                       done: IntArray) -> tuple[IntArray, IntArray]:
+    """The (pair, heading) entries whose gap may be below the row's ``known`` gap for that
+    heading: the lower bound ``low - stray`` is not above it (the pairs ``done`` excluded).
+
+    Returns the pair and heading indices of those entries, pairs ascending."""
+    reach = (known + stray).max(axis=1)  # a pair farther than this is no heading's candidate
+    pairs = np.flatnonzero(low < reach[slot] + 1e-6)
+    pairs = pairs[~np.isin(pairs, done)]
+    mask = low[pairs, None] - stray[slot[pairs]] < known[slot[pairs]] + 1e-6
+    at, h = np.nonzero(mask)
+    return pairs[at], h

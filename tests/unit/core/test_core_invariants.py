@@ -317,12 +317,18 @@ def _every_pair(seg, d2, within_m, vel, speed, idx, horizon_s):  # type: ignore[
     return seg.pairs
 
 
+def _every_entry(low, stray, known, slot, done):  # type: ignore[no-untyped-def]
+    pairs, headings = np.meshgrid(np.arange(len(low)), np.arange(stray.shape[1]), indexing="ij")
+    return pairs.ravel(), headings.ravel()
+
+
 @settings(max_examples=150, deadline=None)
 @given(swarm=swarms(max_n=30), params=fcs_params(), steps=st.sampled_from([1, 3, 10]),
        slow=st.booleans())
 def test_the_escape_filters_change_no_result(swarm: Swarm, params: FcsParams, steps: int, slow: bool) -> None:
     """The escape's pair filters only skip work whose answer is known: predicting every pair
-    within the search radius gives the same accelerations, bit for bit. Velocities up to
+    within the search radius, and every candidate heading's gap to each of them, gives the
+    same accelerations, bit for bit. Velocities up to
     14 m/s against Vmax 7-10 put some vehicles outside their Vmax disc; ``slow`` keeps
     them inside, flying together (the tightest bounds)."""
     from fcs_companion.core import fcm
@@ -335,6 +341,7 @@ def test_the_escape_filters_change_no_result(swarm: Swarm, params: FcsParams, st
     with pytest.MonkeyPatch.context() as m:
         m.setattr(fcm, "_could_reach", _every_pair)
         m.setattr(fcm, "_segment_closest", lambda rn, re, cn, ce, t0, t1: np.zeros_like(rn))
+        m.setattr(fcm, "_uncertain_entries", _every_entry)
         unfiltered = accel(swarm, params)
     np.testing.assert_array_equal(want[0], unfiltered[0])
     np.testing.assert_array_equal(want[1], unfiltered[1])
