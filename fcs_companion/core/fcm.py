@@ -222,7 +222,10 @@ def compute_accelerations(
     f_gui = target[idx] - pos[idx]
     terms = p.w_separation * a_lin[:, None] * unit(f_sep) + p.w_guidance * unit(f_gui)
     if p.local_interaction:
-        same = None if form.min() == form.max() else _unless_all(seg.spread(form[idx]) == form[j])
+        # Alignment and cohesion only count the own formation; no test when no pair mixes two.
+        mixed = form.min() != form.max() and not (full and neighbours is not None
+                                                   and neighbours.within_groups(form))
+        same = _unless_all(seg.spread(form[idx]) == form[j]) if mixed else None
         own_v = vel[idx]
         # Eq. 9-10: alignment with same-formation vehicles in the ring Rs < d <= Ra.
         ring = ~in_rs if p.alignment_radius_m >= cut else ~in_rs & (d2 <= p.alignment_radius_m**2)

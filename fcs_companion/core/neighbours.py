@@ -168,6 +168,7 @@ class NeighbourList:
         self._pos0: NDArray[np.float64] | None = None
         self._radius0 = 0.0
         self._pairs: NeighbourPairs | None = None
+        self._within_groups: tuple[bytes, bool] | None = None
 
     def pairs(self, pos_ne_m: NDArray[np.float64], radius_m: float) -> NeighbourPairs:
         """A canonical superset of every pair within ``radius_m`` of ``pos_ne_m``, all rows."""
@@ -177,7 +178,22 @@ class NeighbourList:
             self._pairs = neighbour_pairs(pos_ne_m, np.arange(n, dtype=np.int64), self._radius0, full=True)
             self._pos0 = np.array(pos_ne_m, dtype=np.float64)
             self.builds += 1
+            self._within_groups = None
         return self._pairs
+
+    def within_groups(self, group: NDArray[np.integer]) -> bool:
+        """Whether every listed pair joins two vehicles of the same group (``group`` by row).
+
+        Kept per build and per grouping: true means every subset of the pairs, such as the
+        pairs within a smaller radius, is within groups too, and saves the test per tick.
+        """
+        key = np.ascontiguousarray(group).tobytes()
+        if self._pairs is None:
+            return True
+        if self._within_groups is None or self._within_groups[0] != key:
+            pairs = self._pairs
+            self._within_groups = (key, bool(np.array_equal(group[pairs.row], group[pairs.other])))
+        return self._within_groups[1]
 
     def _holds(self, pos: NDArray[np.float64], radius_m: float) -> bool:
         pos0 = self._pos0

@@ -361,3 +361,15 @@ def test_the_rollout_is_the_plant_stepped_bit_for_bit(seed: int, n: int, steps: 
     for k in range(steps):
         pos, vel = plant_step(pos, vel, accel_cmd, vmax, 0.1)
         np.testing.assert_array_equal(got[:, k], pos)
+
+
+def test_a_neighbour_list_knows_when_no_pair_mixes_two_groups() -> None:
+    """Two clusters far apart: no listed pair joins them, until a regrouping (a split or a
+    merge) puts one vehicle of a cluster into the other's group."""
+    pos = np.array([[0.0, 0.0], [5.0, 0.0], [500.0, 0.0], [505.0, 0.0]])
+    nlist = NeighbourList(skin_m=2.0)
+    assert nlist.within_groups(np.array([0, 0, 1, 1]))  # nothing listed yet
+    nlist.pairs(pos, 20.0)
+    assert nlist.within_groups(np.array([0, 0, 1, 1]))
+    assert not nlist.within_groups(np.array([0, 1, 1, 1]))
+    assert nlist.within_groups(np.array([3, 3, 1, 1]))
