@@ -7,7 +7,7 @@ Every error the package raises on purpose derives from :class:`FcsError`::
     ├── MissionError(ValueError)     a mission file that cannot be used
     │   └── sitl_harness.experiments.runner.ExperimentError   an experiment definition that cannot be used
     ├── LinkError(OSError)           a MAVLink connection that cannot be opened or used
-    └── sitl_harness.swarm.run.SwarmError(RuntimeError)   a swarm run that cannot start or go on
+    └── sitl_harness.swarm.companions.SwarmError(RuntimeError)   a swarm run that cannot start or go on
 
 (``fcs_companion.mavlink.packets.PacketError`` is internal: a rejected packet is counted,
 never raised out of the daemon.)

@@ -28,7 +28,7 @@ _COMMAND_MODULES = (
     "sitl_harness.bench.engine",
     "sitl_harness.bench.daemon",
     "sitl_harness.experiments.runner",
-    "sitl_harness.swarm.run",
+    "sitl_harness.swarm.cli",
     "sitl_harness.emulator.vehicle",
 )
 

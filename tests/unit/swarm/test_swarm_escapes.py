@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sitl_harness.swarm.run import EscapeTally
+from sitl_harness.swarm.referee import EscapeTally
 
 
 def test_the_tally_gives_the_increase_since_the_last_tick() -> None:

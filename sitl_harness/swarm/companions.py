@@ -1,0 +1,167 @@
+"""The ``fcs-companion`` processes of a swarm run, and what they need from the orchestrator.
+
+One real daemon per vehicle, started as a subprocess on consecutive free
+loopback ports with the run's mission file and a swarm key made for the run,
+supervised while the run goes on and always stopped at its end. Each process
+is started with a parent-death signal, so none outlives the orchestrator, even
+on Ctrl-C or a crash. Every datagram between an emulated autopilot and its
+companion goes to one MAVLink telemetry log (.tlog) per vehicle.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import random
+import signal
+import socket
+import struct
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import IO
+
+import yaml
+
+from fcs_companion.errors import FcsError
+from fcs_companion.mission import Mission
+
+__all__ = ["Companions", "SwarmError", "TlogWriter", "free_port_range", "write_companion_mission",
+           "write_swarm_key"]
+
+
+class SwarmError(FcsError, RuntimeError):
+    """The swarm could not be started or flown (companions not up, ports taken, ...)."""
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    with contextlib.suppress(Exception):
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
+def _ephemeral_low() -> int:
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+def free_port_range(n: int) -> int:
+    """First port of ``n`` consecutive free UDP ports on 127.0.0.1 (probed by binding).
+
+    Chosen below the kernel's ephemeral range, so the sockets this process and
+    its companions bind to port 0 can never take one of them.
+    """
+    rnd = random.Random()  # ports do not affect results: no need to seed
+    high = _ephemeral_low() - n
+    for _ in range(200):
+        base = rnd.randrange(15000, max(15001, high))
+        socks: list[socket.socket] = []
+        try:
+            for k in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+    raise SwarmError(f"no {n} consecutive free UDP ports on 127.0.0.1")
+
+
+def write_swarm_key(path: Path) -> Path:
+    """A fresh random MAVLink 2 key in a file only its owner can read (what the companions demand)."""
+    with contextlib.suppress(FileNotFoundError):
+        path.unlink()  # a key of an earlier run in the same folder, whatever its mode
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(os.urandom(32))
+    return path
+
+
+def write_companion_mission(mission: Mission, folder: Path) -> Path:
+    """The mission as the companions load it (after ``--n``), written next to the run's results."""
+    path = folder / "mission.yaml"
+    folder.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(mission.model_dump(mode="json"), sort_keys=False), encoding="utf-8")
+    return path
+
+
+class TlogWriter:
+    """One .tlog per vehicle: every datagram in and out, stamped with a microsecond time (big-endian)."""
+
+    def __init__(self, folder: Path, sysids: list[int], epoch_us: int, clock: Callable[[], float]) -> None:
+        folder.mkdir(parents=True, exist_ok=True)
+        self.paths = [folder / f"vehicle_{s:03d}.tlog" for s in sysids]
+        self._files: list[IO[bytes]] = [p.open("wb") for p in self.paths]
+        self._epoch_us = epoch_us
+        self._clock = clock
+
+    def __call__(self, index: int, outgoing: bool, data: bytes) -> None:
+        stamp = struct.pack(">Q", self._epoch_us + round(self._clock() * 1e6))
+        self._files[index].write(stamp + data)
+
+    def close(self) -> None:
+        for f in self._files:
+            f.close()
+
+
+class Companions:
+    """The run's ``fcs-companion`` processes, one per vehicle, their logs in ``out/logs``.
+
+    Args:
+        out: the run's folder.
+        sysids: the vehicles' sysids, in row order.
+    """
+
+    def __init__(self, out: Path, sysids: Sequence[int]) -> None:
+        self.logs = out / "logs"
+        self._out = out
+        self._sysids = list(sysids)
+        self._procs: list[subprocess.Popen[bytes]] = []
+        self._files: list[IO[bytes]] = []
+
+    def start(self, mission_file: Path, seed: int, autopilot_base_port: int,
+              swarm_ports: Sequence[int]) -> None:
+        """Start one process per vehicle: the ``k``-th talks to its autopilot on
+        ``autopilot_base_port + k`` and to the swarm on ``swarm_ports[k]``, lock-step; the swarm link
+        is signed with a key made for this run (``out/swarm.key``, mode 0600)."""
+        self.logs.mkdir(parents=True, exist_ok=True)
+        key_file = write_swarm_key(self._out / "swarm.key")
+        for k, sysid in enumerate(self._sysids):
+            cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission_file),
+                   "--sysid", str(sysid), "--autopilot", f"udpin:127.0.0.1:{autopilot_base_port + k}",
+                   "--swarm", f"udpout:127.0.0.1:{swarm_ports[k]}", "--seed", str(seed),
+                   "--signing-key", str(key_file), "--lockstep", "--log-format", "json"]
+            f = (self.logs / f"companion_{sysid:03d}.log").open("wb")
+            self._files.append(f)
+            self._procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f,
+                                                stderr=subprocess.STDOUT, preexec_fn=_die_with_parent))
+
+    def check_alive(self) -> None:
+        """Raise :class:`SwarmError` if a companion has exited."""
+        dead = [(s, p.returncode) for s, p in zip(self._sysids, self._procs, strict=True)
+                if p.poll() is not None]
+        if dead:
+            raise SwarmError(f"companion process(es) exited: {dead}; see {self.logs}")
+
+    def stop(self) -> None:
+        """Stop every companion (SIGTERM, then SIGKILL) and close their logs."""
+        for p in self._procs:
+            if p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + 5.0
+        for p in self._procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for f in self._files:
+            f.close()
+        self._files = []
