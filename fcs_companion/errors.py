@@ -5,7 +5,7 @@ Every error the package raises on purpose derives from :class:`FcsError`::
     FcsError
     ├── ParameterError(ValueError)   a parameter value outside its allowed range
     ├── MissionError(ValueError)     a mission file that cannot be used
-    │   └── sitl_harness.experiments.runner.ExperimentError   an experiment definition that cannot be used
+    │   └── sitl_harness.experiments.definition.ExperimentError   an experiment definition that cannot be used
     ├── LinkError(OSError)           a MAVLink connection that cannot be opened or used
     └── sitl_harness.swarm.companions.SwarmError(RuntimeError)   a swarm run that cannot start or go on
 

@@ -30,13 +30,13 @@ from fcs_companion.core import (
     velocity_disturbance,
 )
 from fcs_companion.mission import ResolvedMission, resolve
-from fcs_companion.mission.model import Mission
+from fcs_companion.mission.model import Mission, SimSection
 from sitl_harness.batch.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.batch.observation import ExactObservation, Observation, WireObservation
 from sitl_harness.batch.results import RunResult, Trajectory
 from sitl_harness.metrics import MetricsAccumulator
 
-__all__ = ["BatchEngine", "path_deviation", "run_batch"]
+__all__ = ["BatchEngine", "in_analysed_window", "path_deviation", "run_batch"]
 
 log = logging.getLogger(__name__)
 
@@ -173,12 +173,8 @@ class BatchEngine:
         self.t = self.tick * self.dt
         self._measure(prev_vel, escaped)
 
-    def _in_window(self) -> bool:
-        sim = self.mission.sim
-        return self.t >= sim.warmup_s - 1e-9 and (sim.window == "all" or not np.isfinite(self.first_finish_s))
-
     def _measure(self, prev_vel: FloatArray, escaped: BoolArray) -> None:
-        in_window = self._in_window()
+        in_window = in_analysed_window(self.mission.sim, self.t, self.first_finish_s)
         if self.acc is not None:
             self.acc.add_tick(self.t, self.pos, self.vel, prev_vel, self.vmax, self.amax, self.radius,
                               self.active, in_window, escaped)
@@ -226,6 +222,12 @@ class BatchEngine:
         return {"mission": self.mission.name, "seed": self.r.seed, "n_vehicles": self.n,
                 "duration_s": self.duration_s, "dt_s": self.dt, "engine": "batch", "wire": self.wire,
                 "params": dataclasses.asdict(self.params), "sim": self.mission.sim.model_dump()}
+
+
+def in_analysed_window(sim: SimSection, t_s: float, first_finish_s: float) -> bool:
+    """Whether the tick flown to ``t_s`` is scored: after the warm-up, and (unless ``sim.window`` is
+    ``all``) before the first vehicle finished its guide path (at ``first_finish_s``, inf: none yet)."""
+    return t_s >= sim.warmup_s - 1e-9 and (sim.window == "all" or not np.isfinite(first_finish_s))
 
 
 def path_deviation(paths: GuidePathSet, pos_ne_m: FloatArray, path: IntArray, mask: BoolArray) -> float:

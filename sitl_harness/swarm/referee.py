@@ -22,9 +22,10 @@ from numpy.typing import NDArray
 
 from fcs_companion.core import GuidePathSet
 from fcs_companion.mavlink.link import mavlink
+from fcs_companion.mavlink.packets import COMPANION_COMPID
 from fcs_companion.mavlink.params import FIELD_PARAMS
 from fcs_companion.mission import ResolvedMission, VehicleSpec
-from sitl_harness.batch.engine import path_deviation
+from sitl_harness.batch.engine import in_analysed_window, path_deviation
 from sitl_harness.batch.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.batch.observation import WireObservation
 from sitl_harness.batch.results import Trajectory
@@ -34,9 +35,6 @@ from sitl_harness.metrics import Metrics, MetricsAccumulator
 __all__ = ["EscapeTally", "Referee", "Scorecard"]
 
 log = logging.getLogger(__name__)
-
-MAV_PARAM_TYPE_REAL32 = 9
-COMPANION_COMPID = 191
 
 
 class EscapeTally:
@@ -127,7 +125,7 @@ class Referee:
             veh.set_limits(float(self.vmax[i]), float(self.amax[i]))  # the vehicle itself changed
         for name, value in sets:
             msg = mavlink.MAVLink_param_set_message(veh.sysid, COMPANION_COMPID, name.encode(), value,
-                                                    MAV_PARAM_TYPE_REAL32)
+                                                    mavlink.MAV_PARAM_TYPE_REAL32)
             veh.forward(bytes(msg.pack(self._gcs)))
             self.updates_sent += 1
         log.info("t=%.1f %s: sysid %d gets %s", self._clock(), u.source, veh.sysid,
@@ -177,8 +175,7 @@ class Scorecard:
     def add_tick(self, t: float, pos: np.ndarray, vel: np.ndarray, prev_vel: np.ndarray, active: np.ndarray,
                  tasks: Referee, escapes: NDArray[np.int64] | None) -> None:
         """Score and record the tick flown to time ``t`` with the task data in ``tasks``."""
-        sim = self._resolved.mission.sim
-        in_window = t >= sim.warmup_s - 1e-9 and (sim.window == "all" or not np.isfinite(self._first_finish))
+        in_window = in_analysed_window(self._resolved.mission.sim, t, self._first_finish)
         self._acc.add_tick(t, pos, vel, prev_vel, tasks.vmax, tasks.amax, self._radius, active, in_window,
                            escapes)
         if in_window:

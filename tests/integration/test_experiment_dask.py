@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from sitl_harness.experiments import runner as ex
+from sitl_harness.experiments.runner import run_experiment
 
 pytestmark = [pytest.mark.integration]
 
@@ -56,12 +56,12 @@ def test_serial_pool_and_dask_cluster_give_identical_results(tmp_path: Path) -> 
     from distributed import LocalCluster
 
     src = _definition(tmp_path)
-    serial = ex.run_experiment(src, tmp_path / "serial", workers=1, quick=True, progress=False)
-    pool = ex.run_experiment(src, tmp_path / "pool", workers=2, quick=True, progress=False)
+    serial = run_experiment(src, tmp_path / "serial", workers=1, quick=True, progress=False)
+    pool = run_experiment(src, tmp_path / "pool", workers=2, quick=True, progress=False)
     cluster = LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
                            dashboard_address=None)
     try:
-        dask = ex.run_experiment(src, tmp_path / "dask", scheduler=cluster.scheduler_address, quick=True,
+        dask = run_experiment(src, tmp_path / "dask", scheduler=cluster.scheduler_address, quick=True,
                                  progress=False)
     finally:
         cluster.close()

@@ -16,7 +16,7 @@ import pytest
 from fcs_companion import shipped
 from fcs_companion.errors import MissionError
 from fcs_companion.mission import cli, load_mission
-from sitl_harness.experiments import runner as ex
+from sitl_harness.experiments import definition
 
 ROOT = Path(__file__).resolve().parents[2]
 CHECKOUT_MISSIONS = ROOT / "mission_files"
@@ -45,10 +45,10 @@ def test_every_file_in_mission_files_is_shipped() -> None:
 
 
 def test_experiments_are_found_in_the_shipped_files() -> None:
-    assert shipped.experiments_dir() == ex.EXPERIMENTS_DIR
-    assert ex.find_definition("exp4") == shipped.shipped_dir() / "experiments" / "exp4.yaml"
+    assert shipped.experiments_dir() == definition.EXPERIMENTS_DIR
+    assert definition.find_definition("exp4") == shipped.shipped_dir() / "experiments" / "exp4.yaml"
     with pytest.raises(MissionError, match=r"no such experiment; experiments: ablation, exp1, exp2"):
-        ex.find_definition("exp9")
+        definition.find_definition("exp9")
 
 
 def test_examples_copies_every_shipped_file_and_the_copies_work(tmp_path: Path,
@@ -61,8 +61,8 @@ def test_examples_copies_every_shipped_file_and_the_copies_work(tmp_path: Path,
     assert load_mission(out / "example.yaml").name == "example"
     # A copied definition still finds its missions beside it (mission_dir is relative to the file).
     copy = out / "experiments" / "exp4.yaml"
-    defn = ex.load_experiment(copy)
-    cells = ex.expand_cells(defn.quick_version(), copy.parent / defn.mission_dir)
+    defn = definition.load_experiment(copy)
+    cells = definition.expand_cells(defn.quick_version(), copy.parent / defn.mission_dir)
     assert cells and all(c.params["mission"] == "exp4_hexagon" for c in cells)
 
 
@@ -104,11 +104,11 @@ site = Path(sys.argv[1]).resolve()
 import fcs_companion
 from fcs_companion import shipped
 from fcs_companion.mission import load_mission
-from sitl_harness.experiments import runner as ex
+from sitl_harness.experiments import definition
 assert Path(fcs_companion.__file__).resolve().is_relative_to(site), fcs_companion.__file__
 root = shipped.shipped_dir().resolve()
 assert root == site / "fcs_companion" / "mission_files", root
-assert ex.find_definition("exp1").resolve() == root / "experiments" / "exp1.yaml"
+assert definition.find_definition("exp1").resolve() == root / "experiments" / "exp1.yaml"
 assert load_mission(root / "example.yaml").name == "example"
 print(len(shipped.shipped_files()))
 """
