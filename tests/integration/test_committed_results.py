@@ -13,7 +13,8 @@ from typing import Any
 import pytest
 
 from fcs_companion.shipped import experiments_dir
-from sitl_harness.experiments import runner as ex
+from sitl_harness.experiments.definition import ExperimentDef, expand_cells
+from sitl_harness.experiments.runner import build_tasks, run_task
 
 ROOT = Path(__file__).resolve().parents[2]
 RESULTS_DIR = ROOT / "docs" / "results"
@@ -39,12 +40,12 @@ def test_every_experiment_has_committed_results() -> None:
 @pytest.mark.parametrize("path", RESULTS, ids=lambda p: p.parent.relative_to(RESULTS_DIR).as_posix())
 def test_a_committed_cell_is_reproduced_bit_for_bit(path: Path) -> None:
     results = json.loads(path.read_text(encoding="utf-8"))
-    defn = ex.ExperimentDef.model_validate(results["settings"]["definition"])
+    defn = ExperimentDef.model_validate(results["settings"]["definition"])
     cell = _smallest_cell(results)
-    cells = {c.id: c for c in ex.expand_cells(defn, experiments_dir() / defn.mission_dir)}
-    task = next(t for t in ex.build_tasks(defn, [cells[cell["id"]]], 1) if t.rep == 0)
+    cells = {c.id: c for c in expand_cells(defn, experiments_dir() / defn.mission_dir)}
+    task = next(t for t in build_tasks(defn, [cells[cell["id"]]], 1) if t.rep == 0)
     assert task.seed == cell["seeds"][0]
-    now = ex.run_task(task)["metrics"]
+    now = run_task(task)["metrics"]
     # the settling times come from the binned series, the rest straight from the run's metrics
     compared = [k for k in cell["metrics"] if k in now]
     assert {"AMD", "AVIR", "AVCR", "AWR", "collisions", "escapes"} <= set(compared)
