@@ -61,7 +61,6 @@ class ExperimentError(MissionError):
     """An experiment definition, or an output directory, that cannot be used (``problems`` as lines)."""
 
 
-
 # -- the definition file ----------------------------------------------------------------------------
 
 class _Model(BaseModel):

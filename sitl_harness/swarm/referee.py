@@ -90,7 +90,7 @@ class Referee:
         """Trigger state from what the companions see, events, updates.
 
         Returns:
-            who finished now, and the rows sent a new membership (FCS_FORM), whose
+            who finished this tick, and the rows sent a new membership (FCS_FORM), whose
             companions announce it on the swarm link before the next tick.
         """
         self._forms = set()
