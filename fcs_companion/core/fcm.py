@@ -72,9 +72,10 @@ class _Segments:
             out[self.present] = np.minimum.reduceat(values, self.starts)
         return out
 
-    def mean(self, mask: BoolArray | None, x: FloatArray, y: FloatArray,
+    def mean(self, mask: NDArray[Any] | None, x: FloatArray, y: FloatArray,
              premasked: bool = False) -> tuple[FloatArray, FloatArray]:
-        """Mean of (x, y) over the pairs where ``mask`` holds; zero vector and count 0 for none.
+        """Mean of (x, y) over the pairs where ``mask`` (bool, or 0.0/1.0) holds; zero vector
+        and count 0 for none.
 
         ``premasked``: x and y are already zero outside the mask (saves two passes).
         """
@@ -122,13 +123,13 @@ def _within(pairs: NeighbourPairs, idx: IntArray, pn: FloatArray, pe: FloatArray
     """
     seg = _Segments(pairs)
     j = pairs.other
-    dn = seg.spread(pn[idx]) - pn[j]  # P_i - P_j
-    de = seg.spread(pe[idx]) - pe[j]
+    dn = seg.spread(pn[idx]) - pn.take(j)  # P_i - P_j
+    de = seg.spread(pe[idx]) - pe.take(j)
     d2 = dn * dn + de * de
     keep = d2 <= cut * cut
-    if keep.all():
-        return seg, j, dn, de, d2
     at = np.flatnonzero(keep)
+    if len(at) == len(keep):
+        return seg, j, dn, de, d2
     kept = pairs.take(at, keep)
     return _Segments(kept), kept.other, dn.take(at), de.take(at), d2.take(at)
 
@@ -205,17 +206,23 @@ def compute_accelerations(
         pairs = neighbour_pairs(pos, idx, cut, full=full)
     pn, pe = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
     seg, j, dn, de, d2 = _within(pairs, idx, pn, pe, cut)
-    apart = _unless_all(d2 > 0.0)  # coincident vehicles have no direction to each other
-    in_rs = d2 <= p.separation_radius_m**2
+    nearest_d2 = seg.min(d2)  # +inf for rows without pairs
+    closest = float(nearest_d2.min())
+    # Coincident vehicles have no direction to each other; the row minima tell whether any are.
+    apart = None if closest > 0.0 else d2 > 0.0
+    # The masks within Rs and of the alignment ring as 0.0/1.0: multiplied and counted
+    # without a cast from bool each time (the same products and counts).
+    in_rs = np.less_equal(d2, p.separation_radius_m**2, out=np.empty_like(d2))
 
     # Eq. 4-5: separation from every vehicle within Rs, any formation. The clamp only
-    # keeps 1/d^2 finite for coincident vehicles, which the mask then leaves out.
-    sep = in_rs if apart is None else in_rs & apart
-    w_sep = sep / np.maximum(d2, 1e-300)
+    # keeps 1/d^2 finite for coincident vehicles, which the mask then leaves out; it
+    # changes no d^2 when none is below it.
+    sep = in_rs if apart is None else in_rs * apart
+    w_sep = sep / (d2 if closest >= 1e-300 else np.maximum(d2, 1e-300))
     f_sep, _ = seg.mean(sep, dn * w_sep, de * w_sep, premasked=True)
     # Eq. 14: a_i from the nearest known vehicle; pairs beyond Rs give a_i <= 0, clipped to 0.
     if p.linear_separation:
-        a_lin = np.clip(1.0 - np.sqrt(seg.min(d2)) / p.separation_radius_m, 0.0, 1.0)
+        a_lin = np.clip(1.0 - np.sqrt(nearest_d2) / p.separation_radius_m, 0.0, 1.0)
     else:
         a_lin = np.ones(m)
     # Eq. 8: guidance towards the current trigger point.
@@ -228,10 +235,18 @@ def compute_accelerations(
         same = _unless_all(seg.spread(form[idx]) == form[j]) if mixed else None
         own_v = vel[idx]
         # Eq. 9-10: alignment with same-formation vehicles in the ring Rs < d <= Ra.
-        ring = ~in_rs if p.alignment_radius_m >= cut else ~in_rs & (d2 <= p.alignment_radius_m**2)
-        ali = _and(same, ring)
+        # Rs <= Ra (FcsParams), so within Ra minus within Rs is 0.0 or 1.0.
+        if p.alignment_radius_m >= cut:
+            ring = 1.0 - in_rs
+        else:
+            ring = np.less_equal(d2, p.alignment_radius_m**2, out=np.empty_like(d2))
+            ring -= in_rs
+        ali = ring if same is None else ring * same
         vn, ve = np.ascontiguousarray(vel[:, 0]), np.ascontiguousarray(vel[:, 1])
-        mean_v, n_ali = seg.mean(ali, vn[j], ve[j])
+        v_n, v_e = vn.take(j), ve.take(j)
+        v_n *= ali
+        v_e *= ali
+        mean_v, n_ali = seg.mean(ali, v_n, v_e, premasked=True)
         f_ali = np.where(n_ali[:, None] > 0, mean_v - own_v, 0.0)
         # Eq. 11-12: cohesion towards same-formation vehicles within Rc (own velocity
         # subtracted). Every kept pair is within Rc when Rc is the search radius.
@@ -342,7 +357,8 @@ def _pairs_of(seg: _Segments, rows: IntArray) -> NeighbourPairs:
     counts = seg.counts[k]
     firsts = np.cumsum(counts) - counts
     at = np.arange(int(counts.sum())) + np.repeat(seg.starts[k] - firsts, counts)
-    return NeighbourPairs(seg.pairs.row[at], seg.pairs.other[at], seg.n_rows, (seg.present[k], firsts))
+    return NeighbourPairs(np.repeat(seg.present[k], counts), seg.pairs.other[at], seg.n_rows,
+                          (seg.present[k], firsts))
 
 
 def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, vel: FloatArray, speed: FloatArray,

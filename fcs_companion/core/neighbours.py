@@ -54,12 +54,14 @@ class NeighbourPairs:
         present, starts = self.segments()
         if len(present) == 0:
             return self
-        # Per-row counts of the kept pairs give the new runs without another pass.
+        # Per-row counts of the kept pairs give the new runs without another pass, and
+        # the kept rows as a repeat (rows are sorted): cheaper than a gather.
         counts = np.add.reduceat(mask, starts, dtype=np.int64)
         has = counts > 0
         kept = counts[has]
-        return NeighbourPairs(self.row.take(at), self.other.take(at), self.n_rows,
-                              (present[has], np.cumsum(kept) - kept))
+        rows = present[has]
+        return NeighbourPairs(np.repeat(rows, kept), self.other.take(at), self.n_rows,
+                              (rows, np.cumsum(kept) - kept))
 
     def segments(self) -> tuple[IntArray, IntArray]:
         """(rows that have at least one pair, index of each such row's first pair)."""
