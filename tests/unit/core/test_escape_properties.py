@@ -6,8 +6,9 @@ would pass through each other. The envelopes are the ones docs/algorithm.md
 states: for a horizon of S = H / dt ticks,
 
 - two vehicles: side_i + side_j >= 1.25 * (R_i + R_j), where
-  side = min(Amax * H * (H + dt) / 2, Vmax * H) is how far a vehicle can move
-  sideways within the horizon, starting farther apart than
+  side = dt * sum(min(k * Amax * dt, Vmax) for k = 1..S) is how far a vehicle
+  starting from rest can move sideways within the horizon (Amax * H * (H + dt) / 2
+  while Amax * H <= Vmax), starting farther apart than
   Re + H * (Vmax_i + Vmax_j), at any crossing angle and closing speed up to
   Vmax_i + Vmax_j;
 - n <= 12 alike vehicles converging on one point: the pair envelope, and
@@ -60,15 +61,33 @@ def _pair(angle_deg, speeds, vmax, amax, extra_m, params=P) -> tuple[float, floa
     return _fly(-vel * tau, vel, vmax, amax, heading * 5000.0, tau + 5.0, params)
 
 
+def _side(vmax: float, amax: float) -> float:
+    """How far a vehicle starting from rest moves sideways in the horizon's S plant ticks [m]."""
+    dt = P.dt_s
+    return dt * sum(min(k * amax * dt, vmax) for k in range(1, P.escape_steps + 1))
+
+
 def _in_pair_envelope(vmax: tuple[float, float], amax: tuple[float, float]) -> bool:
-    side = [min(a * H * (H + P.dt_s) / 2.0, v * H) for v, a in zip(vmax, amax, strict=True)]
-    return sum(side) >= 1.25 * CONTACT_M
+    return sum(_side(v, a) for v, a in zip(vmax, amax, strict=True)) >= 1.25 * CONTACT_M
+
+
+def _least_amax(vmax: float) -> float:
+    """The least Amax that puts two alike vehicles of this Vmax in the pair envelope."""
+    lo, hi = 0.0, 1e4
+    for _ in range(60):
+        mid = (lo + hi) / 2.0
+        lo, hi = (lo, mid) if _in_pair_envelope((vmax, vmax), (mid, mid)) else (mid, hi)
+    return hi
 
 
 limits = st.tuples(st.floats(1.0, 15.0), st.floats(1.0, 15.0))
 accels = st.tuples(st.floats(0.5, 10.0), st.floats(0.5, 10.0))
 
 
+# Overtaking a vehicle at rest that only then accelerates away at Amax 4 to its Vmax 2: it moves
+# 1.6 m sideways in the horizon, not Vmax * H = 2 m, so this pair (which touched at 1.96 m) lies
+# outside the envelope; it stays here so that the envelope cannot grow back to include it.
+@example(angle=0.0, frac=(1.0, 0.0), vmax=(4.0, 2.0), amax=(1.0, 4.0), extra=0.0, alike=False)
 @settings(max_examples=60, deadline=None)
 @given(angle=st.floats(0.0, 180.0), frac=st.tuples(st.floats(0.0, 1.0), st.floats(0.0, 1.0)),
        vmax=limits, amax=accels, extra=st.floats(0.0, 30.0), alike=st.booleans())
@@ -107,7 +126,7 @@ def test_vehicles_converging_on_one_point_never_touch(n, vmax, frac, extra_amax,
     speed = frac * vmax
     # The least Amax of the pair envelope for alike vehicles (each moves half the margin
     # sideways), or Vmax / H where more vehicles share the space around the point.
-    amax = max(vmax / H, 1.25 * CONTACT_M / (H * (H + P.dt_s))) + extra_amax
+    amax = max(vmax / H, _least_amax(vmax)) + extra_amax
     assert _in_pair_envelope((vmax, vmax), (amax, amax))
     closest, worst_a = _fly(-inward * start_m, inward * speed, np.full(n, vmax), np.full(n, amax),
                             inward * 5000.0, start_m / speed + 10.0)
