@@ -29,7 +29,7 @@ _COMMAND_MODULES = (
     "sitl_harness.bench.daemon",
     "sitl_harness.experiments.runner",
     "sitl_harness.swarm.run",
-    "sitl_harness.emulator.vehicle",
+    "sitl_harness.emulator.cli",
 )
 
 

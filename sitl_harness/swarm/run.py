@@ -73,7 +73,7 @@ from sitl_harness.batch.engine import path_deviation
 from sitl_harness.batch.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.batch.observation import WireObservation
 from sitl_harness.batch.results import RunResult, Trajectory, format_table, summarise, warn_if_unscored
-from sitl_harness.emulator.vehicle import ManualClock, SpawnState, VehicleConfig, VehicleHost
+from sitl_harness.emulator import ManualClock, SpawnState, VehicleConfig, VehicleHost
 from sitl_harness.metrics import MetricsAccumulator, glossary_lines
 from sitl_harness.radio import NetemConfig, SwarmNetwork
 from sitl_harness.records import versions, write_json

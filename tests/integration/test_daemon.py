@@ -547,9 +547,9 @@ def test_signed_swarm_takes_only_genuine_peers(mission_file: Path, tmp_path: Pat
 ])
 def test_flies_the_emulated_vehicle(mission_file: Path, personality: str, engaged: str,
                                     autopilot: str) -> None:
-    """The companion against the harness's emulated PX4 or ArduPilot (sitl_harness.emulator.vehicle), on the
+    """The companion against the harness's emulated PX4 or ArduPilot (sitl_harness.emulator), on the
     wall clock, over each autopilot's own SITL link."""
-    vehicle = pytest.importorskip("sitl_harness.emulator.vehicle")
+    vehicle = pytest.importorskip("sitl_harness.emulator")
     ports = {"base_port": 34051, "gcs_port": None} if autopilot == "udpin" else {
         "base_port": None, "gcs_port": None, "serial0_port": 34051}
     host = vehicle.VehicleHost.create(

@@ -31,7 +31,7 @@ from sitl_harness.emulator.personalities import (
     VerticalSetpoint,
     personality_by_name,
 )
-from sitl_harness.emulator.vehicle import (
+from sitl_harness.emulator import (
     PORT_SCHEMES,
     EmulatedVehicle,
     LandedState,
