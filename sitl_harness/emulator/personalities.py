@@ -7,9 +7,9 @@ DO_SET_MODE / SET_MODE selects, which SET_POSITION_TARGET_LOCAL_NED type masks
 are followed and how, the setpoint-loss failsafe (PX4 OFFBOARD: >1 s of
 setpoint stream before the switch, fall back to AUTO.LOITER after
 COM_OF_LOSS_T; ArduPilot GUIDED: stop after GUID_TIMEOUT), and the small
-parameter set served over the parameter protocol. The vehicle state machine
-(:mod:`sitl_harness.emulator.vehicle`) asks its personality and never tests which
-firmware it is.
+parameter set served over the parameter protocol. The vehicle's parts (the
+mode state machine, the setpoint stream, the motion, the telemetry, the command and
+parameter protocols) ask their personality and never test which firmware it is.
 
 The module imports only the standard library and numpy, so it is cheap to unit
 test; MAVLink numbers are spelled out here once, with their MAVLink names.
