@@ -37,15 +37,22 @@ def test_parameter_protocol_over_the_wire(bench: Any) -> None:
     assert b.send(b.gcs.param_request_read_encode(1, 1, b"NO_SUCH", -1)) == []
 
 
-def _parameters(personality: str, sysid: int = 3, config: VehicleConfig | None = None) -> Parameters:
+def _served(personality: str, sysid: int = 3,
+            config: VehicleConfig | None = None) -> tuple[Parameters, Outbox]:
+    """Parameters of vehicle ``sysid`` and the outbox they answer into."""
     log = VehicleLog(logging.getLogger("test.emulator"), sysid)
-    return Parameters(sysid, personality_by_name(personality), config or VehicleConfig(), Outbox(sysid, log),
-                      log)
+    outbox = Outbox(sysid, log)
+    return Parameters(sysid, personality_by_name(personality), config or VehicleConfig(), outbox, log), outbox
 
 
-def _answers(params: Parameters, decoded: Any) -> list[tuple[str, float, int, int, int]]:
+def _parameters(personality: str, sysid: int = 3, config: VehicleConfig | None = None) -> Parameters:
+    return _served(personality, sysid, config)[0]
+
+
+def _answers(outbox: Outbox, decoded: Any) -> list[tuple[str, float, int, int, int]]:
+    """The PARAM_VALUE answers queued since the last call."""
     return [(m.param_id, m.param_value, m.param_type, m.param_count, m.param_index)
-            for m in decoded(params._outbox.drain())]
+            for m in decoded(outbox.drain())]
 
 
 def test_the_configuration_is_stored_in_the_firmwares_parameters() -> None:
@@ -69,9 +76,9 @@ def test_what_a_parameter_accepts() -> None:
 
 
 def test_request_list_and_read_answer_in_the_firmwares_encoding(decoded: Any, wire: Any) -> None:
-    p = _parameters("px4")
+    p, outbox = _served("px4")
     p.on_request_list(wire(mavlink2.MAVLink_param_request_list_message(3, 1)))
-    answers = _answers(p, decoded)
+    answers = _answers(outbox, decoded)
     assert [a[0] for a in answers] == [s.name for s in Px4.param_specs]
     assert {(a[3], a[4]) for a in answers} == {(8, k) for k in range(8)}
     hitl = next(a for a in answers if a[0] == "SYS_HITL")
@@ -79,17 +86,17 @@ def test_request_list_and_read_answer_in_the_firmwares_encoding(decoded: Any, wi
     p.on_request_read(wire(mavlink2.MAVLink_param_request_read_message(3, 1, b"", 2)))
     p.on_request_read(wire(mavlink2.MAVLink_param_request_read_message(3, 1, b"", 8)))  # past the end
     p.on_request_read(wire(mavlink2.MAVLink_param_request_read_message(3, 1, b"MIS_TAKEOFF_ALT", -1)))
-    assert [(a[0], a[2], a[4]) for a in _answers(p, decoded)] == [("MPC_XY_VEL_MAX", REAL32, 2),
+    assert [(a[0], a[2], a[4]) for a in _answers(outbox, decoded)] == [("MPC_XY_VEL_MAX", REAL32, 2),
                                                                   ("MIS_TAKEOFF_ALT", REAL32, 5)]
 
 
 def test_param_set_takes_or_echoes_and_ignores_unknown_names(decoded: Any, wire: Any) -> None:
-    p = _parameters("ardupilot")
+    p, outbox = _served("ardupilot")
     p.on_set(wire(mavlink2.MAVLink_param_set_message(3, 1, b"GUID_TIMEOUT", 1.5, REAL32)))
     p.on_set(wire(mavlink2.MAVLink_param_set_message(3, 1, b"GUID_TIMEOUT", 9.0, REAL32)))  # > 5
     p.on_set(wire(mavlink2.MAVLink_param_set_message(3, 1, b"FRAME_CLASS", 2.4, INT32)))  # C cast: rounds
     p.on_set(wire(mavlink2.MAVLink_param_set_message(3, 1, b"NO_SUCH", 1.0, REAL32)))
-    assert [(a[0], a[1]) for a in _answers(p, decoded)] == [("GUID_TIMEOUT", 1.5), ("GUID_TIMEOUT", 1.5),
+    assert [(a[0], a[1]) for a in _answers(outbox, decoded)] == [("GUID_TIMEOUT", 1.5), ("GUID_TIMEOUT", 1.5),
                                                             ("FRAME_CLASS", 2.0)]
     assert p.values["GUID_TIMEOUT"] == 1.5 and p.values["FRAME_CLASS"] == 2.0
 
