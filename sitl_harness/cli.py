@@ -29,7 +29,7 @@ _COMMAND_MODULES = (
     "sitl_harness.bench.daemon",
     "sitl_harness.experiments.cli",
     "sitl_harness.swarm.cli",
-    "sitl_harness.emulator.vehicle",
+    "sitl_harness.emulator.cli",
 )
 
 

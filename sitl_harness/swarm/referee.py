@@ -29,7 +29,7 @@ from sitl_harness.batch.engine import in_analysed_window, path_deviation
 from sitl_harness.batch.events import MissionEvents, TaskUpdate, advance_tasks
 from sitl_harness.batch.observation import WireObservation
 from sitl_harness.batch.results import Trajectory
-from sitl_harness.emulator.vehicle import VehicleHost
+from sitl_harness.emulator import VehicleHost
 from sitl_harness.metrics import Metrics, MetricsAccumulator
 
 __all__ = ["EscapeTally", "Referee", "Scorecard"]

@@ -46,7 +46,7 @@ import numpy as np
 from fcs_companion.mavlink.link import mavlink
 from fcs_companion.mission import Mission, ResolvedMission, resolve
 from sitl_harness.batch.results import RunResult
-from sitl_harness.emulator.vehicle import ManualClock, SpawnState, VehicleConfig, VehicleHost
+from sitl_harness.emulator import ManualClock, SpawnState, VehicleConfig, VehicleHost
 from sitl_harness.radio import NetemConfig, SwarmNetwork
 from sitl_harness.swarm.companions import (
     Companions,
