@@ -16,12 +16,14 @@ package         what it is                                                  may 
 ``emulator``    emulated PX4 / ArduPilot autopilots behind real MAVLink,    —
                 ``fcs-sitl vehicles``
 ``swarm``       one real ``fcs-companion`` process per emulated vehicle,    emulator, radio,
-                lock-step or real time, ``fcs-sitl swarm``                  batch, metrics, ...
-``experiments`` the paper's experiments: definitions, sweeps, tables,       batch, metrics, ...
-                figures, ``fcs-sitl experiment``
-``bench``       speed and memory benchmarks, ``fcs-sitl bench`` and         batch, swarm, ...
-                ``bench-daemon``
-``cli``         the ``fcs-sitl`` command line                               every package
+                lock-step or real time, ``fcs-sitl swarm``                  batch, metrics,
+                                                                            records, progress
+``experiments`` the paper's experiments: definitions, sweeps, tables,       batch, metrics,
+                figures, ``fcs-sitl experiment``                            records, progress
+``bench``       speed and memory benchmarks, ``fcs-sitl bench`` and         batch, swarm,
+                ``bench-daemon``                                            records, allocator
+``cli``         the ``fcs-sitl`` command line                               allocator; the
+                                                                            commands by name
 ==============  ==========================================================  =====================
 
 The batch engine never imports MAVLink code (``fcs_companion.mavlink``,
