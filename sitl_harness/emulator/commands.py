@@ -14,7 +14,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sitl_harness.emulator.link import Outbox, VehicleLog
-from sitl_harness.emulator.modes import FlightModes
+from sitl_harness.emulator.modes import Answer, FlightModes
 from sitl_harness.emulator.personalities import Personality
 from sitl_harness.emulator.state import VehicleStats
 from sitl_harness.emulator.telemetry import MSG_AUTOPILOT_VERSION, Telemetry
@@ -22,6 +22,7 @@ from sitl_harness.emulator.telemetry import MSG_AUTOPILOT_VERSION, Telemetry
 __all__ = ["Commands"]
 
 MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
 MAV_RESULT_DENIED = 2
 MAV_RESULT_UNSUPPORTED = 3
 
@@ -39,6 +40,10 @@ FORCE_MAGIC = 21196  # ARM_DISARM param2: skip checks (force disarm in flight)
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 
 Params = tuple[float, ...]
+
+
+_MODE_RESULTS = {Answer.ACCEPTED: MAV_RESULT_ACCEPTED, Answer.DENIED: MAV_RESULT_DENIED,
+                 Answer.TRY_LATER: MAV_RESULT_TEMPORARILY_REJECTED}
 
 
 def _result(accepted: bool) -> int:
@@ -93,7 +98,7 @@ class Commands:
         mode = None
         if msg.base_mode & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
             mode = self._p.mode_from_custom(msg.custom_mode)
-        result = MAV_RESULT_DENIED if mode is None else _result(self._modes.request_mode(mode))
+        result = MAV_RESULT_DENIED if mode is None else _MODE_RESULTS[self._modes.request_mode(mode)]
         if self._p.acks_set_mode_message:
             self._outbox.ack(MSG_ID_SET_MODE, result, msg.get_srcSystem(), msg.get_srcComponent())
 
@@ -129,7 +134,7 @@ class Commands:
 
     def _set_mode(self, p: Params) -> int:
         mode = self._p.mode_from_do_set_mode(p[0], p[1], p[2])
-        return MAV_RESULT_DENIED if mode is None else _result(self._modes.request_mode(mode))
+        return MAV_RESULT_DENIED if mode is None else _MODE_RESULTS[self._modes.request_mode(mode)]
 
     def _set_message_interval(self, p: Params) -> int:
         if not math.isfinite(p[0]):

@@ -2,17 +2,18 @@
 
 :class:`FlightModes` holds armed / disarmed, the flight mode and the landed-state transitions (take-off,
 landing, return to launch, touchdown), with the checks a real autopilot makes before it obeys: no
-arming in LAND or RTL without force, no disarm in the air without force, PX4's setpoint stream before
+arming in LAND or RTL without force, no disarm in the air without force, PX4's fresh setpoint before
 OFFBOARD, no take-off off the ground. It also runs the setpoint-loss failsafe and the auto-disarm
 after landing. Firmware differences come from the
 :class:`~sitl_harness.emulator.personalities.Personality`; the state machine knows no MAVLink numbers
-and answers requests with accepted (True) or denied (False).
+and answers requests with accepted (True) or denied (False), and mode requests with an :class:`Answer`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from enum import Enum
 
 import numpy as np
 
@@ -22,10 +23,18 @@ from sitl_harness.emulator.personalities import Behaviour, Personality
 from sitl_harness.emulator.setpoints import SetpointStream
 from sitl_harness.emulator.state import Body, Clock, LandedState, SpawnState
 
-__all__ = ["TAKEOFF_TOLERANCE_M", "FlightModes"]
+__all__ = ["TAKEOFF_TOLERANCE_M", "Answer", "FlightModes"]
 
 TAKEOFF_TOLERANCE_M = 0.15
 """A take-off ends within this of its target altitude [m], and must aim higher than it."""
+
+
+class Answer(Enum):
+    """The firmware's answer to a mode request."""
+
+    ACCEPTED = "accepted"
+    DENIED = "denied"
+    TRY_LATER = "try later"  # refused for now (PX4: no fresh setpoint for OFFBOARD)
 
 
 class FlightModes:
@@ -120,18 +129,18 @@ class FlightModes:
         self._disarm("Disarmed" if self._body.on_ground else "Force disarm in flight: vehicle dropped")
         return True
 
-    def request_mode(self, mode: str) -> bool:
+    def request_mode(self, mode: str) -> Answer:
         """A mode change asked for over MAVLink: the firmware's checks, then the change."""
         p = self._p
-        if (mode == p.external_mode and mode != self.mode and p.prestream_s > 0.0
-                and not self._setpoints.prestreamed()):
-            self._say(MAV_SEVERITY_WARNING, f"{mode} denied: no setpoint stream")
-            return False
+        if (mode == p.external_mode and mode != self.mode and p.needs_fresh_setpoint
+                and not self._setpoints.fresh()):
+            self._say(MAV_SEVERITY_WARNING, f"{mode} refused: no recent setpoint")
+            return Answer.TRY_LATER
         if p.behaviour(mode) is Behaviour.RTL and self._body.on_ground:
-            return False
+            return Answer.DENIED
         if mode != self.mode:
             self.enter(mode)
-        return True
+        return Answer.ACCEPTED
 
     def takeoff(self, param7: float) -> bool:
         """NAV_TAKEOFF: armed on the ground in a mode the firmware takes off from, to a target
@@ -226,6 +235,9 @@ class FlightModes:
         delay = self._p.auto_disarm_delay_s(self._params)
         if delay >= 0.0 and now - self.landed_since_s >= delay:
             self._disarm("Disarmed by auto disarm on land")
+            next_mode = self._p.mode_after_auto_disarm(self.mode)
+            if next_mode != self.mode:
+                self.enter(next_mode)
 
     def _disarm(self, reason: str) -> None:
         self.armed = False

@@ -4,9 +4,9 @@ Everything in which the two autopilots differ, as far as a companion computer
 or a ground station can see, lives here as one strategy class per firmware:
 HEARTBEAT identity, flight-mode numbering (``custom_mode``), which mode
 DO_SET_MODE / SET_MODE selects, which SET_POSITION_TARGET_LOCAL_NED type masks
-are followed and how, the setpoint-loss failsafe (PX4 OFFBOARD: >1 s of
-setpoint stream before the switch, fall back to AUTO.LOITER after
-COM_OF_LOSS_T; ArduPilot GUIDED: stop after GUID_TIMEOUT), and the small
+are followed and how, the setpoint-loss failsafe (PX4 OFFBOARD: taken while
+the latest setpoint is younger than COM_OF_LOSS_T, fall back to POSCTL
+COM_OF_LOSS_T after the last one; ArduPilot GUIDED: stop after GUID_TIMEOUT), and the small
 parameter set served over the parameter protocol. The vehicle's parts (the
 mode state machine, the setpoint stream, the motion, the telemetry, the command and
 parameter protocols) ask their personality and never test which firmware it is.
@@ -177,8 +177,9 @@ class Personality(ABC):
     external_mode: str
     #: Mode names known to this firmware, in custom_mode order.
     modes: tuple[str, ...]
-    #: Seconds of uninterrupted setpoint stream before the external mode is accepted.
-    prestream_s: float = 0.0
+    #: Whether the external mode is taken only while the latest setpoint is younger than the
+    #: setpoint-loss timeout (PX4 OFFBOARD; refused "temporarily" otherwise).
+    needs_fresh_setpoint: bool = False
     #: Whether a setpoint streamed before entering the external mode is followed at once
     #: (PX4 OFFBOARD) or the vehicle first holds until a new target arrives (Copter GUIDED).
     keeps_setpoint_on_entry: bool = False
@@ -219,6 +220,10 @@ class Personality(ABC):
     @abstractmethod
     def mode_after_takeoff(self, current_mode: str) -> str:
         """The mode once the takeoff altitude is reached."""
+
+    def mode_after_auto_disarm(self, current_mode: str) -> str:
+        """The mode after the auto-disarm that follows a landing."""
+        return current_mode
 
     @abstractmethod
     def takeoff_altitude_m(self, param7: float, home_amsl_m: float, params: dict[str, float]) -> float:
@@ -352,7 +357,7 @@ class Px4(Personality):
     hold_mode = "AUTO.LOITER"
     land_mode = "AUTO.LAND"
     rtl_mode = "AUTO.RTL"
-    prestream_s = 1.0
+    needs_fresh_setpoint = True
     keeps_setpoint_on_entry = True
     sysid_param = "MAV_SYS_ID"
 
@@ -418,6 +423,10 @@ class Px4(Personality):
     def mode_after_takeoff(self, current_mode: str) -> str:
         return "AUTO.LOITER"
 
+    def mode_after_auto_disarm(self, current_mode: str) -> str:
+        # Measured on PX4 SIH: disarmed after AUTO.LAND, the vehicle is in Hold and can arm again.
+        return "AUTO.LOITER"
+
     def takeoff_altitude_m(self, param7: float, home_amsl_m: float, params: dict[str, float]) -> float:
         # PX4's NAV_TAKEOFF param7 is AMSL; MAVSDK sends NaN and sets MIS_TAKEOFF_ALT instead.
         if math.isfinite(param7) and param7 > home_amsl_m:
@@ -435,7 +444,8 @@ class Px4(Personality):
         return params["COM_OF_LOSS_T"]
 
     def setpoint_loss_mode(self) -> str | None:
-        return "AUTO.LOITER"
+        # COM_OBL_RC_ACT's default (0, Position mode), as PX4 SIH without RC does it.
+        return "POSCTL"
 
     def speed_limit_mps(self, params: dict[str, float]) -> float:
         return params["MPC_XY_VEL_MAX"]
@@ -474,7 +484,7 @@ class ArduPilotCopter(Personality):
     land_mode = "LAND"
     rtl_mode = "RTL"
     acks_set_mode_message = True
-    sysid_param = "SYSID_THISMAV"
+    sysid_param = "MAV_SYSID"
 
     MODE_NUMBERS: dict[str, int] = {  # noqa: RUF012
         "STABILIZE": 0,
@@ -510,11 +520,13 @@ class ArduPilotCopter(Personality):
 
     param_specs = (
         ParamSpec("GUID_TIMEOUT", 3.0, 0.1, 5.0, description="Guided velocity/accel target timeout [s]"),
-        ParamSpec("WPNAV_SPEED", 1000.0, 20.0, 2000.0, description="Horizontal speed limit [cm/s]"),
-        ParamSpec("WPNAV_ACCEL", 250.0, 50.0, 2000.0, description="Horizontal acceleration limit [cm/s^2]"),
-        ParamSpec("PILOT_SPEED_UP", 250.0, 50.0, 500.0, description="Max climb rate [cm/s]"),
-        ParamSpec("PILOT_TKOFF_ALT", 0.0, 0.0, 1000.0, description="Default takeoff altitude [cm]"),
-        ParamSpec("SYSID_THISMAV", 1, 1, 255, integer=True, description="MAVLink system id", read_only=True),
+        # The names and SI units of ArduCopter 4.7 and later, as ArduCopter 4.8 SITL lists them (4.6 and
+        # earlier: WPNAV_SPEED, WPNAV_ACCEL [cm/s, cm/s^2], PILOT_SPEED_UP, PILOT_TKOFF_ALT, SYSID_THISMAV).
+        ParamSpec("WP_SPD", 10.0, 0.2, 20.0, description="Horizontal speed limit [m/s]"),
+        ParamSpec("WP_ACC", 2.5, 0.5, 20.0, description="Horizontal acceleration limit [m/s^2]"),
+        ParamSpec("PILOT_SPD_UP", 2.5, 0.5, 5.0, description="Max climb rate [m/s]"),
+        ParamSpec("PILOT_TKO_ALT_M", 0.0, 0.0, 10.0, description="Default takeoff altitude [m]"),
+        ParamSpec("MAV_SYSID", 1, 1, 255, integer=True, description="MAVLink system id", read_only=True),
         ParamSpec("FRAME_CLASS", 1, 0, 20, integer=True, description="Frame class (1 = quad)"),
     )
 
@@ -546,7 +558,7 @@ class ArduPilotCopter(Personality):
         # Copter's NAV_TAKEOFF param7 is relative to home.
         if math.isfinite(param7) and param7 > 0.0:
             return param7
-        return params["PILOT_TKOFF_ALT"] / 100.0
+        return params["PILOT_TKO_ALT_M"]
 
     def accepts_setpoints_in(self, mode: str) -> bool:
         return mode == self.external_mode
@@ -569,20 +581,20 @@ class ArduPilotCopter(Personality):
         return None
 
     def speed_limit_mps(self, params: dict[str, float]) -> float:
-        return params["WPNAV_SPEED"] / 100.0
+        return params["WP_SPD"]
 
     def accel_limit_mps2(self, params: dict[str, float]) -> float:
-        return params["WPNAV_ACCEL"] / 100.0
+        return params["WP_ACC"]
 
     def climb_limit_mps(self, params: dict[str, float]) -> float:
-        return params["PILOT_SPEED_UP"] / 100.0
+        return params["PILOT_SPD_UP"]
 
     def limit_params(self, vmax_mps: float, amax_mps2: float) -> dict[str, float]:
-        return {"WPNAV_SPEED": vmax_mps * 100.0, "WPNAV_ACCEL": amax_mps2 * 100.0}
+        return {"WP_SPD": vmax_mps, "WP_ACC": amax_mps2}
 
     def takeoff_params(self, takeoff_alt_m: float) -> dict[str, float]:
-        # The parameter only goes to 10 m (1000 cm); higher take-offs come with NAV_TAKEOFF's param7.
-        return {"PILOT_TKOFF_ALT": min(takeoff_alt_m * 100.0, 1000.0)}
+        # The parameter only goes to 10 m; higher take-offs come with NAV_TAKEOFF's param7.
+        return {"PILOT_TKO_ALT_M": min(takeoff_alt_m, 10.0)}
 
     def auto_disarm_delay_s(self, params: dict[str, float]) -> float:
         return 1.0

@@ -2,8 +2,8 @@
 
 :class:`SetpointStream` takes SET_POSITION_TARGET_LOCAL_NED, lets the personality decode it into a
 :class:`~sitl_harness.emulator.personalities.SetpointCommand` (or refuse it), and keeps the timing the
-firmware's rules need: how long the stream has run without a gap (PX4 takes OFFBOARD only after
-``prestream_s`` of it) and when the setpoint-loss failsafe is due (COM_OF_LOSS_T / GUID_TIMEOUT).
+firmware's rules need: whether the latest setpoint is fresh (PX4 takes OFFBOARD only while it is
+younger than COM_OF_LOSS_T) and when the setpoint-loss failsafe is due (COM_OF_LOSS_T / GUID_TIMEOUT).
 What the vehicle does with the command is :mod:`sitl_harness.emulator.motion`'s job; switching modes
 on loss is :mod:`sitl_harness.emulator.modes`'.
 """
@@ -42,8 +42,7 @@ class SetpointStream:
         """time_boot_ms of the last SET_POSITION_TARGET_LOCAL_NED received, taken or not."""
         self.loss_fired = False
         """The failsafe acted since the last setpoint or entry into the external mode."""
-        self._start_s = -math.inf  # first setpoint of the stream without a gap longer than the timeout
-        self._last_s = -math.inf
+        self._last_s = -math.inf  # when the latest setpoint was taken
         self._ref_s = start_s  # last setpoint or entry into the external mode
 
     def timeout_s(self) -> float:
@@ -63,18 +62,15 @@ class SetpointStream:
         if cmd is None:
             self._stats.rejected_setpoints += 1
             return
-        if now - self._last_s > self.timeout_s():
-            self._start_s = now
         self._last_s = now
         self.command = cmd
         self._ref_s = now
         self.loss_fired = False
 
-    def prestreamed(self) -> bool:
-        """Whether the stream is alive now and has run for the personality's pre-stream time."""
-        now = self._clock()
-        alive = now - self._last_s <= self.timeout_s()
-        return alive and now - self._start_s >= self._personality.prestream_s
+    def fresh(self) -> bool:
+        """Whether the latest setpoint taken is younger than the loss timeout (PX4's condition for
+        OFFBOARD: one setpoint is enough, as MAVSDK's "set one setpoint, then start" relies on)."""
+        return self._clock() - self._last_s <= self.timeout_s()
 
     def restart(self, keep_command: bool) -> None:
         """Entry into the external mode: the loss timer starts again, and the last setpoint is

@@ -40,9 +40,9 @@ class VehicleConfig:
     """How one emulated vehicle flies (limits, timing, noise).
 
     Attributes:
-        vmax_mps: horizontal speed limit Vmax of Eq. 2 [m/s] (becomes MPC_XY_VEL_MAX / WPNAV_SPEED).
-        amax_mps2: horizontal acceleration limit Amax [m/s^2] (MPC_ACC_HOR_MAX / WPNAV_ACCEL).
-        takeoff_alt_m: default takeoff altitude [m above home] (MIS_TAKEOFF_ALT / PILOT_TKOFF_ALT).
+        vmax_mps: horizontal speed limit Vmax of Eq. 2 [m/s] (becomes MPC_XY_VEL_MAX / WP_SPD).
+        amax_mps2: horizontal acceleration limit Amax [m/s^2] (MPC_ACC_HOR_MAX / WP_ACC).
+        takeoff_alt_m: default takeoff altitude [m above home] (MIS_TAKEOFF_ALT / PILOT_TKO_ALT_M).
         rate_hz: control and default telemetry rate [Hz].
         disturbance: per-tick velocity disturbance, uniform over the disc of radius
             disturbance·Vmax (Experiment 5, :func:`~fcs_companion.core.plant.velocity_disturbance`),

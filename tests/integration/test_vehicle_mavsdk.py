@@ -114,10 +114,9 @@ async def _fly(vehicle_proc: subprocess.Popen[str]) -> None:
         pos = await _first(tel.subscribe_position(), lambda p: p.relative_altitude_m > 4.7, 20)
         assert pos.relative_altitude_m < 5.5
 
-        # Offboard velocity: MAVSDK streams the setpoint at 20 Hz from the first set_*;
-        # the emulated PX4 accepts OFFBOARD only after more than 1 s of stream.
+        # Offboard velocity, MAVSDK's way: one setpoint, then start (MAVSDK streams it on at 20 Hz);
+        # PX4 takes OFFBOARD while the latest setpoint is younger than COM_OF_LOSS_T.
         await _within(offboard.set_velocity_ned(VelocityNedYaw(2.0, -1.0, 0.0, 0.0)))
-        await asyncio.sleep(1.3)
         await _within(offboard.start())
         await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 5)
         await asyncio.sleep(0.5)

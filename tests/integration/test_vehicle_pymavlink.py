@@ -2,8 +2,8 @@
 
 Real ``fcs-sitl vehicles`` processes over loopback UDP: ArduPilot Copter in
 GUIDED (SET_MODE, arming, takeoff, velocity-only 0x0DC7 and accel-only 0x0C3F
-targets, the GUID_TIMEOUT brake, landing) and PX4 OFFBOARD (the >1 s
-pre-stream requirement and the COM_OF_LOSS_T fallback to AUTO.LOITER); and
+targets, the GUID_TIMEOUT brake, landing) and PX4 OFFBOARD (taken while the
+latest setpoint is younger than COM_OF_LOSS_T, the fallback to POSCTL); and
 ArduPilot's own ports (``--ports ardupilot``: serial0 on TCP, UDP to the ground station).
 """
 
@@ -34,6 +34,7 @@ MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_NAV_LAND = 21
 PX4_OFFBOARD = 6 << 16
+PX4_POSCTL = 3 << 16
 PX4_LOITER = (3 << 24) | (4 << 16)
 
 
@@ -232,7 +233,7 @@ def test_ardupilot_guided_flight(ardupilot: Gcs) -> None:
     gcs.wait("HEARTBEAT", lambda m: not m.base_mode & 128, timeout_s=5)
 
 
-def test_px4_offboard_prestream_and_loss_failsafe(px4: Gcs) -> None:
+def test_px4_offboard_by_setpoint_recency_and_loss_failsafe(px4: Gcs) -> None:
     gcs = px4
     hb = gcs.last["HEARTBEAT"]
     assert hb.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
@@ -243,13 +244,14 @@ def test_px4_offboard_prestream_and_loss_failsafe(px4: Gcs) -> None:
     def hold_here() -> None:
         gcs.setpoint(VEL_ONLY, vel=(0.0, 0.0, 0.0))
 
-    # No setpoint stream yet: OFFBOARD is refused.
-    assert gcs.command(MAV_CMD_DO_SET_MODE, 129, 6) == 2  # MAV_RESULT_DENIED
-    # A stream of 0.4 s is not enough either.
-    gcs.stream(0.4, hold_here)
-    assert gcs.command(MAV_CMD_DO_SET_MODE, 1, 6, every=hold_here) == 2
-    # After more than 1 s of stream it is accepted.
-    gcs.stream(1.1, hold_here)
+    # No setpoint yet: OFFBOARD is refused for now.
+    assert gcs.command(MAV_CMD_DO_SET_MODE, 129, 6) == 1  # MAV_RESULT_TEMPORARILY_REJECTED
+    # One setpoint, then more than COM_OF_LOSS_T without: refused again.
+    hold_here()
+    gcs.stream(1.3, lambda: None)
+    assert gcs.command(MAV_CMD_DO_SET_MODE, 1, 6) == 1
+    # One fresh setpoint is enough (MAVSDK's "set one setpoint, then start").
+    hold_here()
     assert gcs.command(MAV_CMD_DO_SET_MODE, 1, 6, every=hold_here) == 0
     gcs.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_OFFBOARD, timeout_s=3, every=hold_here)
 
@@ -257,8 +259,8 @@ def test_px4_offboard_prestream_and_loss_failsafe(px4: Gcs) -> None:
     last_sent = gcs.stream(1.5, lambda: gcs.setpoint(0x0C07, vel=(1.5, 0.0, 0.0), acc=(0.0, 0.0, 0.0)))
     assert gcs.gpi().vx == pytest.approx(150, abs=5)
 
-    # Stop streaming: after COM_OF_LOSS_T = 1 s the vehicle falls back to AUTO.LOITER and brakes.
-    gcs.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_LOITER, timeout_s=4)
+    # Stop streaming: after COM_OF_LOSS_T = 1 s the vehicle falls back to POSCTL and brakes.
+    gcs.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_POSCTL, timeout_s=4)
     waited = time.monotonic() - last_sent
     assert 0.9 < waited < 1.7, waited
     gcs.wait("GLOBAL_POSITION_INT", lambda m: math.hypot(m.vx, m.vy) < 10, timeout_s=5)

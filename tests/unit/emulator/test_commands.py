@@ -114,7 +114,8 @@ def test_do_set_mode_and_flight_commands(flight: Any, decoded: Any) -> None:
     f = _flight(flight, decoded, "px4")
     assert _run(f, 176, 1, 4, 3)[0] == ACCEPTED and f.modes.mode == "AUTO.LOITER"
     assert _run(f, 176, 0, 4, 3)[0] == DENIED  # custom-mode flag missing
-    assert _run(f, 176, 1, 6)[0] == DENIED  # OFFBOARD without a stream
+    # OFFBOARD without a recent setpoint: refused for now, as PX4 SIH answers it
+    assert _run(f, 176, 1, 6)[0] == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED
     assert _run(f, 22, 0, 0, 0, 0, 0, 0, NAN)[0] == DENIED  # disarmed
     assert _run(f, 20)[0] == DENIED  # RTL on the ground
     assert _run(f, 21)[0] == ACCEPTED and f.modes.mode == "AUTO.LAND"

@@ -16,6 +16,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_harness.emulator import LandedState, SpawnState
 from sitl_harness.emulator.link import MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING
+from sitl_harness.emulator.modes import Answer
 
 ACCEPTED, DENIED = mavlink2.MAV_RESULT_ACCEPTED, mavlink2.MAV_RESULT_DENIED
 AIRBORNE = SpawnState(pos_ne_m=(10.0, 0.0), alt_m=20.0, airborne=True)
@@ -44,6 +45,8 @@ def test_px4_arm_takeoff_land_auto_disarm(bench: Any) -> None:
     b.tick(100)
     assert b.v.landed_state is LandedState.ON_GROUND
     assert not b.v.armed  # COM_DISARM_LAND = 2 s
+    assert b.v.mode == "AUTO.LOITER"  # as PX4 SIH: back in Hold, and it arms again
+    assert b.command(400, 1) == ACCEPTED
 
 
 def test_force_disarm_in_flight(bench: Any) -> None:
@@ -66,25 +69,26 @@ def test_ardupilot_guided_takeoff_needs_guided(bench: Any) -> None:
     assert b.v.mode == "GUIDED" and b.v.alt_m == pytest.approx(5.0, abs=0.2)
 
 
-def test_px4_offboard_prestream_and_loss(bench: Any) -> None:
+def test_px4_offboard_by_setpoint_recency_and_loss(bench: Any) -> None:
     b = bench("px4")
     b.fly()
 
     def stream() -> None:
         b.setpoint(0x0DC7, vel=(1.0, 0.0, 0.0))
 
-    assert b.command(176, 1, 6) == DENIED  # no stream
-    b.tick(5, stream)
-    assert b.command(176, 1, 6) == DENIED  # 0.4 s of stream
-    b.tick(7, stream)
-    assert b.command(176, 1, 6) == ACCEPTED  # > 1 s
+    assert b.command(176, 1, 6) == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED  # no setpoint yet
+    stream()
+    b.tick(11)
+    assert b.command(176, 1, 6) == mavlink2.MAV_RESULT_TEMPORARILY_REJECTED  # 1.1 s old
+    stream()
+    assert b.command(176, 1, 6) == ACCEPTED  # one fresh setpoint is enough
     b.tick(20, stream)
     assert b.v.mode == "OFFBOARD"
     np.testing.assert_allclose(b.v.vel_ne_mps, [1.0, 0.0])
     b.tick(8)  # 0.9 s since the last setpoint: still OFFBOARD
     assert b.v.mode == "OFFBOARD"
     b.tick(2)  # 1.1 s > COM_OF_LOSS_T
-    assert b.v.mode == "AUTO.LOITER"
+    assert b.v.mode == "POSCTL"
     assert any(m.get_type() == "STATUSTEXT" and "Setpoint loss" in m.text for m in b.received)
     b.tick(20)
     np.testing.assert_allclose(b.v.vel_ne_mps, [0.0, 0.0], atol=1e-9)
@@ -97,7 +101,7 @@ def test_ardupilot_guid_timeout_brakes_but_stays_guided(bench: Any) -> None:
     assert b.v.vel_ne_mps[1] == pytest.approx(1.0, abs=1e-9)
     b.tick(29)  # the last target is flown until GUID_TIMEOUT = 3 s has passed ...
     assert b.v.vel_ne_mps[1] == pytest.approx(3.9, abs=1e-9)
-    b.tick(1)  # ... then the vehicle brakes at Amax (WPNAV_ACCEL)
+    b.tick(1)  # ... then the vehicle brakes at Amax (WP_ACC)
     assert b.v.vel_ne_mps[1] == pytest.approx(3.9 - 0.5, abs=1e-9)
     b.tick(20)
     np.testing.assert_allclose(b.v.vel_ne_mps, [0.0, 0.0], atol=1e-9)
@@ -138,24 +142,26 @@ def test_force_disarm_drops_the_vehicle_where_it_is(flight: Any) -> None:
     assert f.modes.landed_state is LandedState.ON_GROUND
 
 
-def test_px4_offboard_needs_a_second_of_unbroken_stream(flight: Any) -> None:
+def test_px4_offboard_takes_one_fresh_setpoint(flight: Any) -> None:
+    """PX4 accepts OFFBOARD while the latest setpoint is younger than COM_OF_LOSS_T (MAVSDK's
+    "set one setpoint, then start"), and refuses it for now otherwise."""
     f = flight("px4", spawn=AIRBORNE)
-    assert not f.modes.request_mode("OFFBOARD")
-    assert f.said[-1] == (MAV_SEVERITY_WARNING, "OFFBOARD denied: no setpoint stream")
-    f.move(9, lambda: f.setpoint(0x0DC7, vel=(1.0, 0.0, 0.0)))
-    assert not f.modes.request_mode("OFFBOARD")  # 0.9 s of stream
-    f.move(2, lambda: f.setpoint(0x0DC7, vel=(1.0, 0.0, 0.0)))
-    assert f.modes.request_mode("OFFBOARD") and f.modes.mode == "OFFBOARD"
-    assert f.setpoints.command is not None  # PX4 follows the streamed setpoint at once
+    assert f.modes.request_mode("OFFBOARD") is Answer.TRY_LATER
+    assert f.said[-1] == (MAV_SEVERITY_WARNING, "OFFBOARD refused: no recent setpoint")
+    f.setpoint(0x0DC7, vel=(1.0, 0.0, 0.0))
+    assert f.modes.request_mode("OFFBOARD") is Answer.ACCEPTED and f.modes.mode == "OFFBOARD"
+    assert f.setpoints.command is not None  # PX4 follows the setpoint at once
 
 
-def test_a_gap_longer_than_the_timeout_restarts_the_pre_stream(flight: Any) -> None:
+def test_px4_offboard_is_refused_once_the_latest_setpoint_is_older_than_the_timeout(flight: Any) -> None:
     f = flight("px4", spawn=AIRBORNE)
-    f.move(15, lambda: f.setpoint(0x0DC7))
-    f.move(11)  # 1.1 s without setpoints > COM_OF_LOSS_T
-    assert not f.modes.request_mode("OFFBOARD")  # the stream is dead
-    f.move(5, lambda: f.setpoint(0x0DC7))
-    assert not f.modes.request_mode("OFFBOARD")  # alive again, but only 0.4 s long
+    f.setpoint(0x0DC7)
+    f.move(10)  # 1.0 s: still fresh (COM_OF_LOSS_T = 1 s)
+    assert f.setpoints.fresh()
+    f.move(1)  # 1.1 s
+    assert f.modes.request_mode("OFFBOARD") is Answer.TRY_LATER and f.modes.mode != "OFFBOARD"
+    f.params["COM_OF_LOSS_T"] = 2.0  # the timeout is the parameter's
+    assert f.modes.request_mode("OFFBOARD") is Answer.ACCEPTED
 
 
 def test_copter_drops_a_setpoint_streamed_before_guided(flight: Any) -> None:
@@ -170,7 +176,7 @@ def test_copter_drops_a_setpoint_streamed_before_guided(flight: Any) -> None:
 
 def test_rtl_is_refused_on_the_ground_and_land_always_taken(flight: Any) -> None:
     f = flight("ardupilot")
-    assert not f.modes.return_to_launch() and not f.modes.request_mode("RTL")
+    assert not f.modes.return_to_launch() and f.modes.request_mode("RTL") is Answer.DENIED
     assert f.modes.mode == "STABILIZE"
     assert f.modes.land() and f.modes.mode == "LAND"
 
@@ -199,7 +205,7 @@ def test_entering_a_takeoff_mode_on_the_ground_aims_at_the_default_altitude(flig
 
 
 @pytest.mark.parametrize(("personality", "mode", "after"), [
-    ("px4", "OFFBOARD", "AUTO.LOITER"),  # COM_OF_LOSS_T: switch to Hold
+    ("px4", "OFFBOARD", "POSCTL"),  # COM_OF_LOSS_T: COM_OBL_RC_ACT's default, as PX4 SIH does
     ("ardupilot", "GUIDED", "GUIDED"),  # GUID_TIMEOUT: brake, stay in GUIDED
 ])
 def test_setpoint_loss_failsafe(flight: Any, personality: str, mode: str, after: str) -> None:
@@ -232,6 +238,12 @@ def test_auto_disarm_after_the_delay_and_never_with_a_negative_one(flight: Any) 
     assert f.modes.armed
     f.modes.auto_disarm(touchdown + 2.0)  # COM_DISARM_LAND = 2 s
     assert not f.modes.armed and f.texts()[-1] == "Disarmed by auto disarm on land"
+    assert f.modes.mode == "AUTO.LOITER"  # PX4 returns to Hold once disarmed
+
+    c = flight("ardupilot", spawn=SpawnState(alt_m=0.5, airborne=True))
+    c.modes.enter("LAND")
+    c.move(30)
+    assert not c.modes.armed and c.modes.mode == "LAND"  # Copter stays in LAND
 
     g = flight("px4", spawn=SpawnState(alt_m=0.5, airborne=True))
     g.params["COM_DISARM_LAND"] = -1.0

@@ -154,7 +154,7 @@ def test_rtl_flies_home_then_lands(flight: Any) -> None:
 
 def test_the_limits_follow_the_parameters(flight: Any) -> None:
     f = flight("ardupilot")
-    f.params["WPNAV_SPEED"], f.params["WPNAV_ACCEL"] = 350.0, 125.0
+    f.params["WP_SPD"], f.params["WP_ACC"] = 3.5, 1.25
     assert (f.motion.vmax_mps, f.motion.amax_mps2) == (3.5, 1.25)
     a = saturate(np.array([3.0, 4.0]), 1.25)
     assert float(np.hypot(*a)) == pytest.approx(1.25)

@@ -60,8 +60,8 @@ def test_the_configuration_is_stored_in_the_firmwares_parameters() -> None:
     assert (px4.values["MPC_XY_VEL_MAX"], px4.values["MPC_ACC_HOR_MAX"], px4.values["MIS_TAKEOFF_ALT"],
             px4.values["MAV_SYS_ID"]) == (7.0, 3.0, 12.0, 3.0)
     ap = _parameters("ardupilot", config=VehicleConfig(vmax_mps=7.0, amax_mps2=3.0, takeoff_alt_m=12.0))
-    assert (ap.values["WPNAV_SPEED"], ap.values["WPNAV_ACCEL"], ap.values["PILOT_TKOFF_ALT"],
-            ap.values["SYSID_THISMAV"]) == (700.0, 300.0, 1000.0, 3.0)  # PILOT_TKOFF_ALT tops at 10 m
+    assert (ap.values["WP_SPD"], ap.values["WP_ACC"], ap.values["PILOT_TKO_ALT_M"],
+            ap.values["MAV_SYSID"]) == (7.0, 3.0, 10.0, 3.0)  # PILOT_TKO_ALT_M tops at 10 m
     with pytest.raises(ParameterError, match="MPC_ACC_HOR_MAX"):
         _parameters("px4", config=VehicleConfig(amax_mps2=31.0))
 
@@ -105,10 +105,10 @@ def test_set_limits_checks_the_encoded_values() -> None:
     p = _parameters("ardupilot")
     values = p.values
     p.set_limits(7.5, 3.0)
-    assert (values["WPNAV_SPEED"], values["WPNAV_ACCEL"]) == (750.0, 300.0) and p.values is values
-    with pytest.raises(ParameterError, match="WPNAV_SPEED"):
-        p.set_limits(25.0, 3.0)  # 2500 cm/s > 2000
-    assert values["WPNAV_SPEED"] == 750.0
+    assert (values["WP_SPD"], values["WP_ACC"]) == (7.5, 3.0) and p.values is values
+    with pytest.raises(ParameterError, match="WP_SPD"):
+        p.set_limits(25.0, 3.0)  # > 20 m/s
+    assert values["WP_SPD"] == 7.5
 
 
 def test_param_names_lose_their_padding() -> None:

@@ -93,6 +93,6 @@ def test_param_encodings() -> None:
     assert ap.encode_param(spec, 1) == 1.0  # C cast
     assert px4.speed_limit_mps(px4.limit_params(7.0, 3.0) | px4.default_params()) == 12.0
     assert ap.speed_limit_mps(ap.default_params() | ap.limit_params(7.0, 3.0)) == 7.0
-    assert ap.takeoff_params(5.0) == {"PILOT_TKOFF_ALT": 500.0}
+    assert ap.takeoff_params(5.0) == {"PILOT_TKO_ALT_M": 5.0}
     with pytest.raises(ValueError, match="unknown personality"):
         personality_by_name("inav")

@@ -40,22 +40,17 @@ def test_copter_takes_setpoints_only_in_guided(flight: Any) -> None:
     assert f.setpoints.command is not None and f.stats.rejected_setpoints == 1
 
 
-def test_prestream_counts_from_the_first_setpoint_after_a_gap(flight: Any) -> None:
+def test_a_setpoint_is_fresh_for_the_loss_timeout(flight: Any) -> None:
     f = flight("px4")
-    assert not f.setpoints.prestreamed()  # never streamed
-    for _ in range(9):
-        f.setpoint(0x0DC7)
-        f.clock.advance(DT)
+    assert not f.setpoints.fresh()  # none yet
     f.setpoint(0x0DC7)
-    assert not f.setpoints.prestreamed()  # 0.9 s of stream
-    for _ in range(2):
-        f.clock.advance(DT)
-        f.setpoint(0x0DC7)
-    assert f.setpoints.prestreamed()  # 1.1 s
-    f.clock.advance(1.01)
-    assert not f.setpoints.prestreamed()  # dead: COM_OF_LOSS_T = 1 s passed
+    assert f.setpoints.fresh()  # one is enough
+    f.clock.advance(1.0)
+    assert f.setpoints.fresh()  # COM_OF_LOSS_T = 1 s: still fresh
+    f.clock.advance(0.01)
+    assert not f.setpoints.fresh()
     f.setpoint(0x0DC7)
-    assert not f.setpoints.prestreamed()  # a new stream starts
+    assert f.setpoints.fresh()
 
 
 def test_loss_is_due_after_the_timeout_from_the_last_setpoint_or_the_restart(flight: Any) -> None:

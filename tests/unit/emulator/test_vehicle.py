@@ -30,7 +30,7 @@ def test_config_and_spawn_validation() -> None:
         EmulatedVehicle(1, Px4(), FRAME, config=VehicleConfig(vmax_mps=99.0))  # MPC_XY_VEL_MAX <= 30
     v = EmulatedVehicle(1, ArduPilotCopter(), FRAME)
     v.set_limits(7.5, 3.0)
-    assert (v.vmax_mps, v.amax_mps2, v.params["WPNAV_SPEED"]) == (7.5, 3.0, 750.0)
+    assert (v.vmax_mps, v.amax_mps2, v.params["WP_SPD"]) == (7.5, 3.0, 7.5)
     with pytest.raises(ParameterError):
         v.set_limits(math.inf, 3.0)
 
