@@ -19,279 +19,12 @@ boots while the other targets are tested.
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-import os
-import shutil
-import signal
-import socket
-import subprocess
-import sys
-import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 import pytest
-from autopilot_link import Link
+from autopilot_targets import REAL_IDS, TARGET_IDS, Target, emulated, real_arducopter, real_px4
 
-from sitl_harness.swarm.companions import free_port_range
-
-PROJECT_ROOT = Path(__file__).resolve().parents[2]
-SHARED_AUTOPILOTS = PROJECT_ROOT.parent / "shared" / "autopilots"
-ARDUCOPTER_HOME = "-35.363261,149.165230,584,353"
-PX4_TAKEOFF_ALT_M = 2.5  # PX4's MIS_TAKEOFF_ALT default; the emulated PX4 is given the same
-TARGET_IDS = ("emulated-px4", "emulated-ardupilot", "px4-sih", "arducopter-sitl")
-REAL_IDS = ("px4-sih", "arducopter-sitl")
-
-
-@dataclass
-class Target:
-    """One autopilot under test and how to talk to it.
-
-    Attributes:
-        name: the target's id (``emulated-px4``, ``px4-sih``, ...).
-        personality: ``px4`` or ``ardupilot`` (which autopilot it is or emulates).
-        real: a real autopilot binary, not the emulator.
-        address: the ground station's pymavlink connection string.
-        sysid: the system id the autopilot was configured with.
-        ready_timeout_s: how long after start-up arming may still be refused (EKF, pre-arm checks).
-        workdir: the instance's working directory (real ones), with its console output in ``console.log``.
-    """
-
-    name: str
-    personality: str
-    real: bool
-    address: str
-    sysid: int
-    ready_timeout_s: float
-    proc: subprocess.Popen[bytes]
-    workdir: Path | None = None
-    _link: Link | None = field(default=None, repr=False)
-
-    @property
-    def link(self) -> Link:
-        """The ground station's link (opened on first use, kept for the module)."""
-        if self._link is None:
-            self.check_alive()
-            self._link = Link(self.address, heartbeat_timeout_s=30.0)
-        self._link.drain()
-        return self._link
-
-    def release_link(self) -> None:
-        """Close the link (another client, MAVSDK, takes the port), reopened by the next ``link``."""
-        if self._link is not None:
-            self._link.close()
-            self._link = None
-
-    def check_alive(self) -> None:
-        if self.proc.poll() is not None:
-            raise AssertionError(f"{self.name} exited with {self.proc.returncode}: {self.console_tail()}")
-
-    def console_tail(self) -> str:
-        if self.workdir is None:
-            return ""
-        log = self.workdir / "console.log"
-        return log.read_text(errors="replace")[-2000:] if log.exists() else ""
-
-    def stop(self) -> None:
-        self.release_link()
-        _kill_group(self.proc)
-
-
-# ---------------------------------------------------------------------- processes and ports
-def _die_with_parent() -> None:  # in the child between fork and exec
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
-def _popen(argv: list[str], cwd: Path | None, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
-    """A process in its own process group (PX4 runs shell scripts and clients under it), output to
-    ``cwd/console.log`` (or discarded), killed if the test process dies."""
-    out: int | object = subprocess.DEVNULL
-    if cwd is not None:
-        out = (cwd / "console.log").open("wb")
-    try:
-        return subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=out,
-                                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
-    finally:
-        if cwd is not None:
-            out.close()  # type: ignore[union-attr]
-
-
-def _kill_group(proc: subprocess.Popen[bytes]) -> None:
-    """SIGTERM to the process group, SIGKILL after 5 s; always reaped."""
-    for sig, grace_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0)):
-        if proc.poll() is not None:
-            break
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, sig)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout=grace_s)
-    with contextlib.suppress(ProcessLookupError):  # what the group left behind (PX4's shell)
-        os.killpg(proc.pid, signal.SIGKILL)
-
-
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def _free_tcp_port() -> int:
-    for _ in range(100):
-        port = free_port_range(1)
-        if _free(port, socket.SOCK_STREAM):
-            return port
-    raise RuntimeError("no free TCP port on 127.0.0.1")
-
-
-def _wait_tcp(port: int, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
-    """Wait until something listens on TCP ``port`` (without connecting: ArduCopter's serial0 takes
-    its first client as the one to serve)."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise AssertionError(f"process exited with {proc.returncode} before listening on {port}")
-        if not _free(port, socket.SOCK_STREAM):
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"nothing listens on TCP {port} after {timeout_s:g} s")
-
-
-# ---------------------------------------------------------------------- emulated targets
-def _emulated(personality: str) -> Target:
-    if personality == "px4":
-        port = free_port_range(1)
-        ports = ["--base-port", str(port), "--gcs-port", "0", "--takeoff-alt", str(PX4_TAKEOFF_ALT_M)]
-        address = f"udpin:127.0.0.1:{port}"
-    else:
-        port = _free_tcp_port()
-        ports = ["--ports", "ardupilot", "--serial0-port", str(port), "--base-port", "0", "--gcs-port", "0",
-                 "--home=" + ",".join(ARDUCOPTER_HOME.split(",")[:3])]
-        address = f"tcp:127.0.0.1:{port}"
-    proc = _popen([sys.executable, "-m", "sitl_harness.cli", "vehicles", "--count", "1",
-                   "--personality", personality, "--seed", "1", *ports], cwd=None)
-    if personality == "ardupilot":
-        _wait_tcp(port, proc, 30.0)
-    return Target(f"emulated-{personality}", personality, False, address, 1, 10.0, proc)
-
-
-# ---------------------------------------------------------------------- real PX4 SIH
-def _px4_build() -> tuple[Path, Path] | None:
-    """(px4 binary, etc folder) from $PX4_SITL or ../shared/autopilots/px4."""
-    env = os.environ.get("PX4_SITL")
-    root = Path(env) if env else SHARED_AUTOPILOTS / "px4"
-    binary = root if root.is_file() else root / "bin" / "px4"
-    etc = binary.parent.parent / "etc"
-    if binary.is_file() and os.access(binary, os.X_OK) and (etc / "init.d-posix" / "rcS").is_file():
-        return binary, etc
-    return None
-
-
-def _px4_bin_dir(binary: Path, into: Path) -> Path:
-    """A writable copy of PX4's bin folder with its ``px4-<command>`` links (the start-up scripts call
-    the commands through them; a read-only or copied build may have lost them)."""
-    into.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(binary, into / "px4")
-    alias = binary.parent / "px4-alias.sh"
-    if alias.is_file():
-        shutil.copy2(alias, into / "px4-alias.sh")
-        for line in alias.read_text().splitlines():
-            if line.startswith("alias ") and "='px4-" in line:
-                command = line.split("='", 1)[1].split()[0]
-                link = into / command
-                if not link.exists():
-                    link.symlink_to("px4")
-    return into
-
-
-def _real_px4(tmp: Path) -> Target:
-    build = _px4_build()
-    if build is None:
-        pytest.skip("real PX4 SIH not found: set PX4_SITL to a px4_sitl_default build folder "
-                    f"(bin/px4, etc/) or provide {SHARED_AUTOPILOTS / 'px4'}")
-    binary, etc = build
-    bindir = _px4_bin_dir(binary, tmp / "px4-bin")
-    instance = next((i for i in range(5, 30) if _free(14540 + i, socket.SOCK_DGRAM)
-                     and _free(14580 + i, socket.SOCK_DGRAM) and _free(18570 + i, socket.SOCK_DGRAM)), None)
-    if instance is None:
-        pytest.fail("no free PX4 instance: UDP 14545..14569 are all taken")
-    workdir = tmp / f"px4-{instance}"
-    workdir.mkdir()
-    env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim",
-               PATH=f"{bindir}{os.pathsep}{os.environ.get('PATH', '')}")
-    proc = _popen([str(bindir / "px4"), "-i", str(instance), "-d", str(etc)], cwd=workdir, env=env)
-    return Target("px4-sih", "px4", True, f"udpin:127.0.0.1:{14540 + instance}", instance + 1, 60.0, proc,
-                  workdir)
-
-
-# ---------------------------------------------------------------------- real ArduCopter SITL
-def _arducopter_build() -> Path | None:
-    env = os.environ.get("ARDUCOPTER_SITL")
-    binary = Path(env) if env else SHARED_AUTOPILOTS / "arducopter" / "arducopter"
-    if binary.is_dir():
-        binary = binary / "arducopter"
-    return binary if binary.is_file() and os.access(binary, os.X_OK) else None
-
-
-ARDUCOPTER_SYSID = 7
-
-
-def _start_arducopter(tmp: Path) -> Target:
-    binary = _arducopter_build()
-    if binary is None:
-        pytest.skip("real ArduCopter SITL not found: set ARDUCOPTER_SITL to an arducopter binary "
-                    "(./waf configure --board sitl; ./waf copter) or provide "
-                    f"{SHARED_AUTOPILOTS / 'arducopter'}")
-    instance = next((i for i in range(5, 30)
-                     if all(_free(5760 + 10 * i + k, socket.SOCK_STREAM) for k in (0, 2, 3))), None)
-    if instance is None:
-        pytest.fail("no free ArduCopter instance: TCP 5810..6050 are all taken")
-    workdir = tmp / f"arducopter-{instance}"
-    workdir.mkdir(parents=True)
-    defaults = ["extra.parm"]
-    parm = binary.parent / "copter.parm"
-    if parm.is_file():
-        shutil.copy2(parm, workdir / "copter.parm")
-        defaults.insert(0, "copter.parm")
-    # ArduCopter 4.7+ names the system id MAV_SYSID (SYSID_THISMAV is ignored).
-    (workdir / "extra.parm").write_text(f"MAV_SYSID {ARDUCOPTER_SYSID}\n")
-    proc = _popen([str(binary), "--model", "+", "--speedup", "1", "--defaults", ",".join(defaults),
-                   "--home", ARDUCOPTER_HOME, "-I", str(instance), "-w"], cwd=workdir)
-    port = 5760 + 10 * instance
-    target = Target("arducopter-sitl", "ardupilot", True, f"tcp:127.0.0.1:{port}", ARDUCOPTER_SYSID, 150.0,
-                    proc, workdir)
-    try:
-        _wait_tcp(port, proc, 30.0)
-    except AssertionError:
-        target.stop()
-        raise
-    return target
-
-
-def _real_arducopter(tmp: Path) -> Target:
-    """A started instance whose serial0 link is up; one retry, because an instance now and then
-    exits silently right after its first client connects."""
-    for attempt in range(2):
-        target = _start_arducopter(tmp / f"try{attempt}")
-        try:
-            _ = target.link
-            time.sleep(1.0)
-            target.check_alive()
-            return target
-        except AssertionError:
-            target.stop()
-            if attempt == 1:
-                raise
-    raise AssertionError("unreachable")
-
-
-# ---------------------------------------------------------------------- fixtures
 MEASURED: list[tuple[str, str]] = []
 """(test id, what was measured) of this run, printed at the end."""
 
@@ -324,7 +57,7 @@ def _early_arducopter(request: pytest.FixtureRequest, tmp_path_factory: pytest.T
                  and item.module is request.module for item in request.session.items)
     if wanted:
         try:
-            started["arducopter-sitl"] = _real_arducopter(tmp_path_factory.mktemp("arducopter"))
+            started["arducopter-sitl"] = real_arducopter(tmp_path_factory.mktemp("arducopter"))
         except (AssertionError, pytest.skip.Exception, pytest.fail.Exception) as exc:
             started["arducopter-sitl"] = exc
     try:
@@ -343,16 +76,16 @@ def target(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFact
     if name == "arducopter-sitl":
         early = _early_arducopter.get(name)
         if early is None:
-            early = _real_arducopter(tmp_path_factory.mktemp("arducopter"))
+            early = real_arducopter(tmp_path_factory.mktemp("arducopter"))
             _early_arducopter[name] = early
         if isinstance(early, BaseException):
             raise early
         yield early  # stopped by _early_arducopter
         return
     if name == "px4-sih":
-        t = _real_px4(tmp_path_factory.mktemp("px4"))
+        t = real_px4(tmp_path_factory.mktemp("px4"))
     else:
-        t = _emulated(name.removeprefix("emulated-"))
+        t = emulated(name.removeprefix("emulated-"))
     try:
         yield t
     finally:

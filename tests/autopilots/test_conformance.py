@@ -1,4 +1,4 @@
-"""The conformance battery: one set of tests, run against every target of ``conftest.py``.
+"""The conformance battery: one set of tests, run against every target of ``autopilot_targets.py``.
 
 The emulator must behave as the real autopilots do wherever a test can tell, so each test has one body
 for all targets; a target that cannot do a thing by design is skipped with the reason. What each check
@@ -31,7 +31,7 @@ from autopilot_link import (
     Link,
     LinkTimeoutError,
 )
-from conftest import ARDUCOPTER_HOME, PX4_TAKEOFF_ALT_M, Target
+from autopilot_targets import ARDUCOPTER_HOME, PX4_TAKEOFF_ALT_M, Target
 from pymavlink import mavutil
 
 from sitl_harness.emulator import personality_by_name
