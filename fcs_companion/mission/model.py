@@ -34,6 +34,7 @@ __all__ = [
     "MODEL_ONLY_RULE",
     "SCHEMA_DIALECT",
     "SCHEMA_ID",
+    "CompanionSection",
     "EndAction",
     "EventSelect",
     "EventSet",
@@ -435,6 +436,14 @@ class MissionEvent(_Model):
         return self
 
 
+class CompanionSection(_Model):
+    """What the companion daemon may do on its own in real flight."""
+
+    reengage_after_restart: Flag = Field(
+        False, description="A companion that starts with its vehicle already in the air requests "
+                           "OFFBOARD/GUIDED itself; false: it waits for the operator to switch")
+
+
 class SimSection(_Model):
     """How the harness simulates the mission (ignored by a daemon in real flight)."""
 
@@ -468,6 +477,8 @@ class Mission(_Model):
                                         description="Formations")
     events: list[MissionEvent] = Field(default_factory=list, max_length=limits.MAX_EVENTS,
                                        description="In-flight changes")
+    companion: CompanionSection = Field(default_factory=CompanionSection,
+                                        description="Companion daemon behaviour in real flight")
     sim: SimSection = Field(default_factory=SimSection, description="Harness settings")
 
     @model_validator(mode="after")
