@@ -59,6 +59,7 @@ from fcs_companion.mavlink.packets import (
 )
 from fcs_companion.mavlink.params import TaskController, TaskState
 from fcs_companion.mavlink.peers import PeerTable
+from fcs_companion.mavlink.restart import StartInFlight
 from fcs_companion.mission import ResolvedMission
 
 __all__ = ["Clock", "Daemon", "DaemonConfig", "ManualClock", "Phase", "SimClock", "WallClock", "serve"]
@@ -221,6 +222,7 @@ class Daemon:
         self.laps = 0
         self._v_est = np.zeros(2)
         self.engaged_once = False
+        self.start_in_flight = StartInFlight(mission.companion.reengage_after_restart)
         self._stale = False
         self._mode_next_s = -math.inf
         self._interval_next_s = -math.inf
@@ -449,6 +451,8 @@ class Daemon:
             self._on_system_time(msg)
         elif mtype == "COMMAND_ACK":
             self._on_command_ack(msg)
+        elif mtype == "EXTENDED_SYS_STATE":
+            self.start_in_flight.on_extended_sys_state(int(msg.landed_state))
         elif mtype == "STATUSTEXT":
             log.debug("autopilot: %s", getattr(msg, "text", ""))
 
@@ -500,6 +504,7 @@ class Daemon:
         changed = (base, custom) != self.hb_mode
         self.hb_mode = (base, custom)
         self.in_mode = self.strategy.is_controlled_mode(base, custom)
+        self.start_in_flight.on_heartbeat(base)
         if changed:
             log.info("autopilot mode: %s", self.strategy.describe_mode(base, custom))
         if self.phase == Phase.LOST:
@@ -571,6 +576,8 @@ class Daemon:
         if new.guide_path != old.guide_path:
             self.trigger_index, self.laps = 0, 0
             log.info("guide path %d -> %d: trigger state reset", old.guide_path, new.guide_path)
+        if any(name == "FCS_ENGAGE" for name, _, _ in changes):
+            self.start_in_flight.release()  # the operator's word replaces the start-in-flight judgement
         if any(name == "FCS_ENGAGE" for name, _, _ in changes) and self.phase == Phase.OVERRIDDEN:
             self.engaged_once = False
             self._set_phase(Phase.PRESTREAM if self._heartbeat_fresh(self.now()) else Phase.WAIT_AUTOPILOT,
@@ -642,7 +649,7 @@ class Daemon:
             return
         if phase == Phase.PRESTREAM:
             if now - self.phase_since_s >= cfg.prestream_s:
-                self._set_phase(Phase.ENGAGE, f"waiting for {self._mode_name()}")
+                self._set_phase(Phase.ENGAGE, self._engage_reason())
             return
         if phase == Phase.ENGAGE:
             if self.in_mode:
@@ -650,7 +657,8 @@ class Daemon:
                 self._stale = False
                 self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
             elif (self.tc.state.engage and not self.engaged_once and self.strategy is not None
-                  and now >= self._mode_next_s and self._at_altitude()):
+                  and not self.start_in_flight.holds_back and now >= self._mode_next_s
+                  and self._at_altitude()):
                 self.autopilot.send(self.strategy.mode_request(self.sysid), COMPANION_COMPID)
                 self.counters["mode_requests"] += 1
                 self._mode_next_s = now + cfg.retry_s
@@ -668,6 +676,21 @@ class Daemon:
             return
         if phase == Phase.FINISHED:
             self._advance_end_action(now)
+
+    def _engage_reason(self) -> str:
+        """The ENGAGE STATUSTEXT; the first time, judge whether the vehicle was already flying."""
+        sif = self.start_in_flight
+        first = sif.in_flight is None
+        if not sif.judge(self._at_altitude()) or self.in_mode or self.engaged_once:
+            return f"waiting for {self._mode_name()}"
+        if first:
+            log.warning("vehicle %s when the companion came up (%s): %s", sif.describe(),
+                        self.strategy.describe_mode(*self.hb_mode) if self.strategy else "no autopilot",
+                        f"requesting {self._mode_name()} (companion.reengage_after_restart)" if sif.reengage
+                        else f"not requesting {self._mode_name()}; waiting for the operator to select it")
+        if not sif.holds_back:
+            return f"in air at start, requesting {self._mode_name()}"
+        return f"in air at start, waiting for {self._mode_name()}"
 
     def _mode_name(self) -> str:
         return self.strategy.mode_name if self.strategy is not None else "mode"

@@ -109,10 +109,16 @@ def test_setpoint_layouts():
 
 
 class Rig:
-    """A daemon between a fake autopilot and a fake swarm, all in memory, time by hand."""
+    """A daemon between a fake autopilot and a fake swarm, all in memory, time by hand.
 
-    def __init__(self, autopilot=PX4, sysid=1, lockstep=False, engage=True, **cfg):
-        self.resolved = resolve(parse_mission(MISSION))
+    The vehicle starts on the ground (disarmed, EXTENDED_SYS_STATE ON_GROUND) and takes off at
+    ``takeoff_ms`` of its boot time: armed, in the air at 20 m, as an operator flies it up after the
+    companion came up. ``airborne=True``: armed and in the air from the start (a restart in flight);
+    ``landed_state=False``: no EXTENDED_SYS_STATE at all."""
+
+    def __init__(self, autopilot=PX4, sysid=1, lockstep=False, engage=True, airborne=False, landed_state=True,
+                 takeoff_ms=2000, mission=MISSION, **cfg):
+        self.resolved = resolve(parse_mission(mission))
         self.frame: LocalFrame = self.resolved.frame
         self.clock = SimClock() if lockstep else ManualClock(100.0)
         ap_a, self.ap_b = memory_pair()
@@ -124,7 +130,9 @@ class Rig:
         self.ap = Channel(self.ap_b, sysid, 1)
         self.net = Channel(self.sw_b, 250, 1)
         self.autopilot = autopilot
-        self.base = 1 | 128
+        self.airborne = airborne
+        self.landed_state = landed_state
+        self.takeoff_ms = takeoff_ms
         self.custom = PX4_POSCTL if autopilot == PX4 else APM_LOITER
         self.pos, self.vel, self.alt = (0.0, 0.0), (0.0, 0.0), 20.0
         self.tb = 0
@@ -141,16 +149,22 @@ class Rig:
         return PX4_OFFBOARD if self.autopilot == PX4 else APM_GUIDED
 
     def heartbeat(self):
-        self.ap.send(mavlink.MAVLink_heartbeat_message(2, self.autopilot, self.base, self.custom, 4, 3))
+        base = 1 | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.airborne else 0)
+        self.ap.send(mavlink.MAVLink_heartbeat_message(2, self.autopilot, base, self.custom, 4, 3))
+        if self.landed_state:
+            landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.airborne else mavlink.MAV_LANDED_STATE_ON_GROUND
+            self.ap.send(mavlink.MAVLink_extended_sys_state_message(0, landed))
 
     def position(self):
-        self.ap.send(encode_global_position(self.frame, self.tb, self.pos, self.alt, self.vel))
+        alt = self.alt if self.airborne else 0.0
+        self.ap.send(encode_global_position(self.frame, self.tb, self.pos, alt, self.vel))
 
     def step(self, dt=0.1, hb=True, gpi=True, n=1):
         """Advance time, send telemetry, let the daemon run; returns what it sent to the autopilot."""
         out = []
         for _ in range(n):
             self.tb += round(dt * 1000)
+            self.airborne = self.airborne or self.tb >= self.takeoff_ms
             if hb:
                 self.heartbeat()
             if gpi:
