@@ -60,6 +60,13 @@ from fcs_companion.mavlink.packets import (
 from fcs_companion.mavlink.params import TaskController, TaskState
 from fcs_companion.mavlink.peers import PeerTable
 from fcs_companion.mavlink.restart import StartInFlight
+from fcs_companion.mavlink.watchdog import (
+    ON_TIME_PERIODS,
+    OVERRUN_PERIODS,
+    RECOVER_PERIODS,
+    TickWatchdog,
+    Verdict,
+)
 from fcs_companion.mission import ResolvedMission
 
 __all__ = ["Clock", "Daemon", "DaemonConfig", "ManualClock", "Phase", "SimClock", "WallClock", "serve"]
@@ -238,6 +245,7 @@ class Daemon:
         self._next_tick_s = clock.monotonic()
         self._last_tick_s = -math.inf
         self._last_tick_by_timer = False
+        self.watchdog = TickWatchdog(self.dt_s, enabled=not config.lockstep)
         self._own_arrived = False
         """An own position has arrived that no tick has used yet."""
         self._arrival_wake_s = 0.0
@@ -609,6 +617,7 @@ class Daemon:
             self._last_tick_s = now
             self._last_tick_by_timer = by_timer
             self.counters["ticks"] += 1
+            self._judge_tick(now)
             try:
                 self._control_tick(now)
             except Exception:
@@ -617,6 +626,27 @@ class Daemon:
         if now >= self._next_stats_s:
             self._next_stats_s = now + self.config.stats_period_s
             self._log_stats("stats")
+
+    def _judge_tick(self, now: float) -> None:
+        """The tick watchdog's verdict on this tick's start (mavlink/watchdog.py), said and logged."""
+        wd = self.watchdog
+        verdict = wd.on_tick(now)
+        if verdict is Verdict.TRIPPED:
+            log.warning("control tick %.2f s after the last one (> %g periods): hold setpoints, no mode "
+                        "request, until the ticks are on time for %g periods", wd.last_gap_s, OVERRUN_PERIODS,
+                        RECOVER_PERIODS)
+            self._status(f"FCS tick overrun {wd.last_gap_s:.2f} s: hold until on time",
+                         mavlink.MAV_SEVERITY_WARNING)
+        elif verdict is Verdict.RECOVERED:
+            log.info("control ticks on time (<= %g periods apart) for %g periods: back to normal",
+                     ON_TIME_PERIODS, RECOVER_PERIODS)
+            self._status("FCS ticks on time again: hold over")
+        elif wd.tripped and wd.last_gap_s > wd.overrun_s:
+            log.warning("control tick %.2f s after the last one: still holding", wd.last_gap_s)
+
+    def status_line(self) -> str:
+        """The phase, and the tick watchdog's hold if any (systemd's STATUS=)."""
+        return self.phase.name + (" (tick overrun: holding)" if self.watchdog.tripped else "")
 
     def _second(self, now: float) -> None:
         self._send_heartbeat()
@@ -657,7 +687,8 @@ class Daemon:
                 self._stale = False
                 self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
             elif (self.tc.state.engage and not self.engaged_once and self.strategy is not None
-                  and not self.start_in_flight.holds_back and now >= self._mode_next_s
+                  and not self.start_in_flight.holds_back and not self.watchdog.tripped
+                  and now >= self._mode_next_s
                   and self._at_altitude()):
                 self.autopilot.send(self.strategy.mode_request(self.sysid), COMPANION_COMPID)
                 self.counters["mode_requests"] += 1
@@ -730,7 +761,7 @@ class Daemon:
         if phase in (Phase.PRESTREAM, Phase.ENGAGE):
             self._send_setpoint(self._hold_setpoint(now))
         elif phase == Phase.NAVIGATE:
-            if self._position_fresh(now):
+            if self._position_fresh(now) and not self.watchdog.tripped:
                 sp = self._fcm_setpoint(now)
                 if sp is None:  # the path was finished this tick
                     self._finish(now)
@@ -814,6 +845,8 @@ class Daemon:
         out["tc_accepted"] = self.tc.accepted
         out["tc_foreign"] = self.tc.foreign
         out["tc_list_limited"] = self.tc.list_limited
+        out["tick_overruns"] = self.watchdog.overruns
+        out["tick_gap_max_ms"] = round(self.watchdog.worst_gap_s * 1000.0)
         for key, samples in (("latency", self._latency_s), ("latency_cpu", self._latency_cpu_s)):
             if samples:
                 lat_us = np.asarray(samples) * 1e6
