@@ -134,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
     from fcs_companion.mavlink.daemon import Daemon, DaemonConfig, SimClock, WallClock, serve
     from fcs_companion.mavlink.link import Channel, load_signing_key, open_link
     from fcs_companion.mavlink.packets import AUTOPILOT_COMPID, COMPANION_COMPID
+    from fcs_companion.mavlink.sdnotify import SystemdNotifier
     from fcs_companion.mission import load_mission, resolve
 
     log = logging.getLogger("fcs_companion.mavlink.cli")
@@ -180,14 +181,19 @@ def run(args: argparse.Namespace) -> int:
     if key is None:
         log.warning("swarm link %s is UNSIGNED (--unsigned): anyone who can send on it can feed this "
                     "vehicle false peers; give --signing-key FILE to sign it", args.swarm)
+    notifier = SystemdNotifier()
+    if notifier.enabled:
+        log.info("systemd notifications on; watchdog %s", f"pinged every {notifier.watchdog_interval_s:g} s "
+                 "while the ticks are on time" if notifier.watchdog_interval_s else "off (no WatchdogSec)")
     t0 = time.monotonic()
     # Everything loaded so far (numpy, scipy, pydantic, the mission) lives as long as the
     # daemon: take it out of the cyclic collector so collections stay small and short.
     gc.collect()
     gc.freeze()
     try:
-        serve(daemon, lambda: bool(stop["flag"]), wake_r.fileno())
+        serve(daemon, lambda: bool(stop["flag"]), wake_r.fileno(), notifier)
     finally:
+        notifier.close()
         autopilot.close()
         swarm.close()
         wake_r.close()

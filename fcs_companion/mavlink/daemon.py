@@ -60,6 +60,7 @@ from fcs_companion.mavlink.packets import (
 from fcs_companion.mavlink.params import TaskController, TaskState
 from fcs_companion.mavlink.peers import PeerTable
 from fcs_companion.mavlink.restart import StartInFlight
+from fcs_companion.mavlink.sdnotify import SystemdNotifier
 from fcs_companion.mavlink.watchdog import (
     ON_TIME_PERIODS,
     OVERRUN_PERIODS,
@@ -875,13 +876,16 @@ def _sysid_ranges(ids: Any) -> str:
     return ", ".join(parts)
 
 
-def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None = None) -> None:
+def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None = None,
+          notifier: SystemdNotifier | None = None) -> None:
     """Run the daemon until ``should_stop()``: one selector over both links, no busy waiting.
 
     Args:
         daemon: the daemon (its channels' links provide the descriptors).
         should_stop: checked after every wake-up.
         wake_fd: a readable descriptor that wakes the loop (a signal handler's self-pipe).
+        notifier: systemd's notifications (READY, STATUS, WATCHDOG while the ticks are on time,
+            STOPPING); None: none.
 
     A :class:`~fcs_companion.mavlink.link.FaultyLink` used here must take its
     time from ``time.monotonic`` (its default): its ``wakeup_at`` is compared
@@ -915,11 +919,16 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
                 registered[key] = fd
         return polling or links["autopilot"].fileno() is None
 
+    notifier = notifier or SystemdNotifier({})
     daemon.start()
+    notifier.ready(daemon.status_line())
     try:
         while not should_stop():
             polling = _register()
             timeout = daemon.service()
+            ping = notifier.service(daemon.status_line(), daemon.watchdog.on_time(daemon.now()))
+            if ping is not None:
+                timeout = ping if timeout is None else min(timeout, ping)
             mono = time.monotonic()
             for link in (*links.values(), swarm_link):
                 due = link.wakeup_at()
@@ -934,5 +943,6 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
                     with contextlib.suppress(OSError):
                         os.read(key.fd, 512)
     finally:
+        notifier.stopping("stopping")
         sel.close()
         daemon.shutdown()
