@@ -12,10 +12,12 @@ os.environ["MAVLINK20"] = "1"
 
 import contextlib
 import itertools
+import math
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
@@ -33,6 +35,8 @@ pytestmark = [pytest.mark.integration]
 FRAME = LocalFrame(47.397742, 8.545594, 488.0)
 LOOPBACK = "127.0.0.1"
 PX4_POSCTL, PX4_OFFBOARD, APM_LOITER, APM_GUIDED = 3 << 16, 6 << 16, 5, 4
+PX4_AUTO_LOITER = (4 << 16) | (3 << 24)
+ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
 
 MISSION = """
 version: 1
@@ -55,13 +59,14 @@ def mission_file(tmp_path: Path) -> Path:
 
 
 def _companion(mission: Path, ap_port: int, swarm_port: int, *extra: str,
-               autopilot: str = "udpin") -> subprocess.Popen[str]:
+               autopilot: str = "udpin", env: dict[str, str] | None = None) -> subprocess.Popen[str]:
     """A companion, its swarm link unsigned (these tests inject bare frames) unless ``extra`` gives a key."""
     signing = [] if "--signing-key" in extra else ["--unsigned"]
     cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission), "--sysid", "1",
            "--autopilot", f"{autopilot}:{LOOPBACK}:{ap_port}", "--swarm", f"udpout:{LOOPBACK}:{swarm_port}",
            "--log-format", "json", *signing, *extra]
-    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env=None if env is None else {**os.environ, **env})
 
 
 @contextlib.contextmanager
@@ -97,7 +102,13 @@ class Received:
 
 @dataclass
 class FakeAutopilot:
-    """A minimal autopilot: HEARTBEAT, GLOBAL_POSITION_INT, COMMAND_ACK; accepts DO_SET_MODE if told to."""
+    """A minimal autopilot: HEARTBEAT, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, COMMAND_ACK; accepts
+    DO_SET_MODE if told to.
+
+    It starts on the ground (disarmed, ON_GROUND, at the origin's altitude) and takes off ``takeoff_s``
+    after the companion's first message: armed, in the air at the formation's 20 m, as an operator
+    flies it up once the companion is running. ``airborne=True``: armed and in the air from the start
+    (the companion restarts in flight); ``landed_state=False``: no EXTENDED_SYS_STATE."""
 
     companion_port: int
     autopilot: int = mavlink.MAV_AUTOPILOT_PX4
@@ -105,6 +116,9 @@ class FakeAutopilot:
     accept_mode: bool = True
     send_heartbeat: bool = True
     send_position: bool = True
+    airborne: bool = False
+    takeoff_s: float = 2.5
+    landed_state: bool = True
     pos_ne_m: tuple[float, float] = (0.0, 0.0)
     rate_hz: float = 10.0
     received: list[Received] = field(default_factory=list)
@@ -120,6 +134,7 @@ class FakeAutopilot:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._t0 = time.monotonic()
+        self._companion_seen: float | None = None
 
     def start(self) -> FakeAutopilot:
         self._thread.start()
@@ -145,11 +160,18 @@ class FakeAutopilot:
             if now >= next_tick:
                 next_tick += 1.0 / self.rate_hz
                 tb = round((now - self._t0) * 1000)
+                seen = self._companion_seen
+                self.airborne = self.airborne or (seen is not None and now - seen >= self.takeoff_s)
                 if self.send_heartbeat and k % 2 == 0:
-                    self.send(mavlink.MAVLink_heartbeat_message(2, self.autopilot, 1 | 128, self.custom_mode,
+                    base = 1 | (mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.airborne else 0)
+                    self.send(mavlink.MAVLink_heartbeat_message(2, self.autopilot, base, self.custom_mode,
                                                                 4, 3))
+                    if self.landed_state:
+                        landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.airborne else ON_GROUND
+                        self.send(mavlink.MAVLink_extended_sys_state_message(0, landed))
                 if self.send_position:
-                    self.send(encode_global_position(FRAME, tb, self.pos_ne_m, 20.0, (0.0, 0.0)))
+                    alt = 20.0 if self.airborne else 0.0
+                    self.send(encode_global_position(FRAME, tb, self.pos_ne_m, alt, (0.0, 0.0)))
                 k += 1
             try:
                 data = self.sock.recv(65535)
@@ -162,6 +184,8 @@ class FakeAutopilot:
                     continue
                 with self.lock:
                     self.received.append(Received(time.monotonic(), m))
+                    if self._companion_seen is None:
+                        self._companion_seen = time.monotonic()
                 if m.get_type() == "COMMAND_LONG":
                     ok = True
                     if m.command == mavlink.MAV_CMD_DO_SET_MODE:
@@ -540,38 +564,65 @@ def test_signed_swarm_takes_only_genuine_peers(mission_file: Path, tmp_path: Pat
         assert code == 0 and "is UNSIGNED (--unsigned)" in err, err[-2000:]
 
 
+PHASE_ENGAGE = 2  # fcs_companion.mavlink.daemon.Phase, the companion HEARTBEAT's custom_mode
+
+
 @pytest.mark.timeout(90)
-@pytest.mark.parametrize(("personality", "engaged", "autopilot"), [
-    ("px4", "OFFBOARD", "udpin"),  # PX4 SITL: the companion listens on the offboard API port
-    ("ardupilot", "GUIDED", "tcp"),  # ArduPilot SITL: the companion connects to serial0 on TCP
+@pytest.mark.parametrize(("personality", "engaged", "autopilot", "airborne"), [
+    # PX4 SITL, the companion on the offboard API port: the vehicle on the ground, the operator arms
+    # and takes off, the companion requests OFFBOARD at the formation altitude
+    ("px4", "OFFBOARD", "udpin", False),
+    # ArduPilot SITL, the companion on serial0 over TCP: the vehicle already flying in LOITER (a
+    # restart in flight), the companion waits until the operator switches to GUIDED
+    ("ardupilot", "GUIDED", "tcp", True),
 ])
 def test_flies_the_emulated_vehicle(mission_file: Path, personality: str, engaged: str,
-                                    autopilot: str) -> None:
+                                    autopilot: str, airborne: bool) -> None:
     """The companion against the harness's emulated PX4 or ArduPilot (sitl_harness.emulator), on the
-    wall clock, over each autopilot's own SITL link."""
+    wall clock, over each autopilot's own SITL link; the test is the operator's ground station."""
     vehicle = pytest.importorskip("sitl_harness.emulator")
     ports = {"base_port": 34051, "gcs_port": None} if autopilot == "udpin" else {
         "base_port": None, "gcs_port": None, "serial0_port": 34051}
+    config = vehicle.VehicleConfig(vmax_mps=8.0, amax_mps2=5.0, takeoff_alt_m=20.0)
     host = vehicle.VehicleHost.create(
-        1, personality, frame=FRAME, config=vehicle.VehicleConfig(vmax_mps=8.0, amax_mps2=5.0),
-        spawns=[vehicle.SpawnState(airborne=True, alt_m=20.0)], **ports)
+        1, personality, frame=FRAME, config=config,
+        spawns=[vehicle.SpawnState(airborne=airborne, alt_m=20.0 if airborne else 0.0)], **ports)
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind((LOOPBACK, 0))
+    gcs_mav = mavlink.MAVLink(None, 255, 190)
+
+    def command(cmd: int, *params: float) -> None:
+        msg = mavlink.MAVLink_command_long_message(1, 1, cmd, 0, *params, *[math.nan] * (7 - len(params)))
+        gcs.sendto(msg.pack(gcs_mav), host.endpoints[0].bound)
+
+    def wait(done: Any, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not done():
+            assert time.monotonic() < deadline, f"timed out waiting for {what}: {host.states()[0]}"
+            time.sleep(0.1)
+
     stop = threading.Event()
     thread = threading.Thread(target=host.run, args=(stop,), daemon=True)
     swarm = SwarmSink(34052)
     proc = _companion(mission_file, 34051, 34052, autopilot=autopilot)
     thread.start()
     try:
-        deadline = time.monotonic() + 30
+        veh = host.vehicles[0]
+        wait(lambda: veh.companion_phase == PHASE_ENGAGE, 30, "the companion in ENGAGE")
+        if airborne:
+            time.sleep(3.0)
+            assert host.states()[0].mode == "LOITER"  # the companion did not take it
+            command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4)  # the operator: GUIDED
+        else:
+            command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0)
+            command(mavlink.MAV_CMD_NAV_TAKEOFF)  # to MIS_TAKEOFF_ALT, 20 m
+        wait(lambda: host.states()[0].mode == engaged and host.states()[0].pos_ne_m[0] > 10.0, 40,
+             f"{engaged} and 10 m north")
         state = host.states()[0]
-        while time.monotonic() < deadline:
-            state = host.states()[0]
-            if state.mode == engaged and state.pos_ne_m[0] > 10.0:
-                break
-            time.sleep(0.2)
-        assert state.mode == engaged, state
-        assert state.pos_ne_m[0] > 10.0 and abs(state.alt_m - 20.0) < 2.0, state
+        assert abs(state.alt_m - 20.0) < 2.0, state
         code, err = _stop(proc)
         assert code == 0, err[-2000:]
+        assert ("not requesting GUIDED; waiting for the operator" in err) == airborne, err[-3000:]
     finally:
         stop.set()
         thread.join(timeout=5)
@@ -580,6 +631,7 @@ def test_flies_the_emulated_vehicle(mission_file: Path, personality: str, engage
             proc.communicate()
         host.close()
         swarm.close()
+        gcs.close()
 
 
 @pytest.mark.timeout(90)
@@ -603,3 +655,113 @@ def test_the_largest_path_a_mission_may_hold_navigates_and_stops_on_sigterm(tmp_
         assert code == 0 and "Traceback" not in err and "stopped (SIGTERM)" in err, err[-3000:]
         assert time.monotonic() - t < 5
         assert "LOST" not in err and "trigger 50/5000" in err, err[-3000:]
+
+
+def _mode_requests(ap: FakeAutopilot, since: float = 0.0) -> list[Received]:
+    return [r for r in ap.of_type("COMMAND_LONG", since=since) if r.msg.command == 176]  # DO_SET_MODE
+
+
+@pytest.mark.timeout(60)
+def test_started_in_flight_waits_for_the_operator_then_navigates(mission_file: Path) -> None:
+    """The companion comes up with the vehicle armed, in the air (EXTENDED_SYS_STATE IN_AIR) and in
+    LOITER: for seconds no mode request, only hold setpoints and a STATUSTEXT that says it waits; the
+    operator's switch to GUIDED starts the navigation."""
+    ap = FakeAutopilot(34091, autopilot=mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA, custom_mode=APM_LOITER,
+                       airborne=True).start()
+    swarm = SwarmSink(34092)
+    proc = _companion(mission_file, 34091, 34092)
+    with _cleanup(proc, ap, swarm):
+        waiting = ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and m.text.startswith("FCS ENGAGE"), 20,
+                              "ENGAGE")
+        assert waiting.msg.text == "FCS ENGAGE: in air at start, waiting for GUIDED"
+        time.sleep(4.0)
+        assert _mode_requests(ap) == []
+        held = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=waiting.t)
+        assert len(held) >= 30 and all(abs(r.msg.afx) < 1e-3 for r in held)  # streaming, holding
+        t_switch = time.monotonic()
+        ap.custom_mode = APM_GUIDED  # the operator switches
+        _engaged(ap, 5)
+        time.sleep(1.0)
+        nav = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t_switch + 0.5)
+        assert nav and nav[-1].msg.afx > 0.5  # pulled north along the guide path
+        assert _mode_requests(ap) == []
+        code, err = _stop(proc)
+        assert code == 0, err[-2000:]
+        assert "not requesting GUIDED; waiting for the operator to select it" in err, err[-3000:]
+
+
+@pytest.mark.timeout(60)
+def test_started_in_flight_reengages_when_the_mission_allows_it(mission_file: Path) -> None:
+    """With companion.reengage_after_restart the companion takes the vehicle back by itself; here a
+    PX4 in AUTO.LOITER that sends no EXTENDED_SYS_STATE (judged by armed and altitude)."""
+    mission_file.write_text(MISSION + "companion: {reengage_after_restart: true}\n")
+    ap = FakeAutopilot(34093, custom_mode=PX4_AUTO_LOITER, airborne=True, landed_state=False).start()
+    swarm = SwarmSink(34094)
+    proc = _companion(mission_file, 34093, 34094)
+    with _cleanup(proc, ap, swarm):
+        req = ap.wait_for(lambda m: m.get_type() == "COMMAND_LONG" and m.command == 176, 20, "DO_SET_MODE")
+        assert (req.msg.param1, req.msg.param2) == (1, 6)
+        _engaged(ap, 5)
+        assert "FCS ENGAGE: in air at start, requesting OFFBOARD" in ap.statustexts()
+        code, err = _stop(proc)
+        assert code == 0, err[-2000:]
+
+
+def _notifications(sock: socket.socket, until: float) -> list[tuple[float, str]]:
+    out: list[tuple[float, str]] = []
+    while time.monotonic() < until:
+        try:
+            out.append((time.monotonic(), sock.recv(4096).decode()))
+        except TimeoutError:
+            continue
+    return out
+
+
+@pytest.mark.timeout(90)
+def test_systemd_notify_ready_watchdog_and_a_stalled_loop(mission_file: Path) -> None:
+    """Under NOTIFY_SOCKET and WATCHDOG_USEC (1 s) the companion sends READY=1, STATUS= with each phase
+    and WATCHDOG=1 every 0.5 s. Stopped for 1.2 s (SIGSTOP: the loop stalls twelve periods), it pings
+    nothing, then holds (STATUSTEXT, hold setpoints) until its ticks are on time for 2 s, and
+    navigates again; SIGTERM sends STOPPING=1."""
+    ap = FakeAutopilot(34095).start()
+    swarm = SwarmSink(34096)
+    with tempfile.TemporaryDirectory(dir="/tmp") as d:
+        path = str(Path(d) / "notify")
+        systemd = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        systemd.bind(path)
+        systemd.settimeout(0.05)
+        proc = _companion(mission_file, 34095, 34096, env={"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "1000000"})
+        with _cleanup(proc, ap, swarm, systemd):
+            _engaged(ap, 20)
+            early = [text for _, text in _notifications(systemd, time.monotonic() + 0.3)]  # queued ones
+            assert early[0] == "READY=1\nSTATUS=WAIT_AUTOPILOT", early
+            assert [t for t in early if t.startswith("STATUS=")] == [
+                "STATUS=PRESTREAM", "STATUS=ENGAGE", "STATUS=NAVIGATE"], early
+            got = _notifications(systemd, time.monotonic() + 3.0)
+            assert all(text == "WATCHDOG=1" for _, text in got), got
+            pings = [t for t, _ in got]
+            assert 5 <= len(pings) <= 7, pings
+            assert max(b - a for a, b in itertools.pairwise(pings)) < 0.8
+            proc.send_signal(signal.SIGSTOP)
+            time.sleep(1.2)
+            proc.send_signal(signal.SIGCONT)
+            after = _notifications(systemd, time.monotonic() + 4.0)
+            hold = ap.wait_for(lambda m: m.get_type() == "STATUSTEXT"
+                               and m.text.startswith("FCS tick overrun 1."), 1, "tick overrun STATUSTEXT")
+            back = ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "on time again" in m.text, 5,
+                               "ticks on time again")
+            assert 1.9 <= back.t - hold.t <= 3.0, back.t - hold.t  # 20 periods on time
+            held = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=hold.t + 0.05)
+            held = [r for r in held if r.t < back.t]
+            assert len(held) >= 15 and all(abs(r.msg.afx) < 1e-3 for r in held)
+            time.sleep(0.5)
+            nav = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=back.t + 0.2)
+            assert nav and nav[-1].msg.afx > 0.5
+            statuses = [text for _, text in after if text.startswith("STATUS=")]
+            assert statuses == ["STATUS=NAVIGATE (tick overrun: holding)", "STATUS=NAVIGATE"], after
+            assert len([t for t, text in after if text == "WATCHDOG=1"]) >= 6  # pinging again
+            proc.send_signal(signal.SIGTERM)
+            end = _notifications(systemd, time.monotonic() + 3.0)
+            assert any(text.startswith("STOPPING=1") for _, text in end), end
+            code, err = _stop(proc)
+            assert code == 0 and "tick_overruns=1" in err, err[-3000:]
