@@ -585,9 +585,10 @@ class Daemon:
         if new.guide_path != old.guide_path:
             self.trigger_index, self.laps = 0, 0
             log.info("guide path %d -> %d: trigger state reset", old.guide_path, new.guide_path)
-        if any(name == "FCS_ENGAGE" for name, _, _ in changes):
+        engage_written = any(name == "FCS_ENGAGE" for name, _, _ in changes)
+        if engage_written:
             self.start_in_flight.release()  # the operator's word replaces the start-in-flight judgement
-        if any(name == "FCS_ENGAGE" for name, _, _ in changes) and self.phase == Phase.OVERRIDDEN:
+        if engage_written and self.phase == Phase.OVERRIDDEN:
             self.engaged_once = False
             self._set_phase(Phase.PRESTREAM if self._heartbeat_fresh(self.now()) else Phase.WAIT_AUTOPILOT,
                             "re-armed by FCS_ENGAGE")
@@ -689,8 +690,7 @@ class Daemon:
                 self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
             elif (self.tc.state.engage and not self.engaged_once and self.strategy is not None
                   and not self.start_in_flight.holds_back and not self.watchdog.tripped
-                  and now >= self._mode_next_s
-                  and self._at_altitude()):
+                  and now >= self._mode_next_s and self._at_altitude()):
                 self.autopilot.send(self.strategy.mode_request(self.sysid), COMPANION_COMPID)
                 self.counters["mode_requests"] += 1
                 self._mode_next_s = now + cfg.retry_s
