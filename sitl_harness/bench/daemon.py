@@ -116,6 +116,9 @@ def bench_mission(peers: int, rate_hz: float = 10.0, length_m: float = 3000.0) -
                         "vehicles": {"count": n, "vmax_mps": 8.0, "amax_mps2": 5.0},
                         "spawn": {"center_ne_m": [0.0, 0.0], "radius_m": SPREAD_M}}],
         "sim": {"duration_s": 3600.0, "warmup_s": 0.0, "seed": 1},
+        # The fake autopilot is a vehicle already flying at the formation altitude, which a
+        # companion takes only when the mission allows it to engage a vehicle in the air.
+        "companion": {"reengage_after_restart": True},
     }
     Mission.model_validate(doc)  # a bad mission here is a bug in this module: fail loudly
     return doc

@@ -251,10 +251,15 @@ async def _mavsdk_offboard(target: Target) -> None:
         await asyncio.wait_for(action.arm(), 15)
         await asyncio.wait_for(action.takeoff(), 15)
         await _first(tel.subscribe_position(), lambda p: p.relative_altitude_m > 0.8 * PX4_TAKEOFF_ALT_M, 60)
+        # Watch the flight mode from before the switch: a subscription made after it may
+        # see no change to report.
+        seen = asyncio.ensure_future(_first(tel.subscribe_flight_mode(),
+                                            lambda m: m == FlightMode.OFFBOARD, 30))
+        await asyncio.sleep(0.5)  # the subscription is made before the mode can change
         # MAVSDK's documented sequence: one setpoint, then start (MAVSDK streams it on at 20 Hz).
         await asyncio.wait_for(offboard.set_velocity_ned(VelocityNedYaw(0.0, 0.0, 0.0, 0.0)), 15)
         await asyncio.wait_for(offboard.start(), 15)
-        await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 10)
+        await seen
         await asyncio.wait_for(offboard.stop(), 15)
         await asyncio.wait_for(action.land(), 15)
         await _first(tel.subscribe_in_air(), lambda in_air: not in_air, 90)
