@@ -296,22 +296,28 @@ class Personality(ABC):
 
     # --- limits and parameters -----------------------------------------------------------
     param_specs: tuple[ParamSpec, ...]
+    speed_param: ClassVar[str]
+    """The parameter holding the horizontal speed limit Vmax [m/s]."""
+    accel_param: ClassVar[str]
+    """The parameter holding the horizontal acceleration limit Amax [m/s^2]."""
+    climb_param: ClassVar[str]
+    """The parameter holding the maximum climb rate [m/s]."""
 
-    @abstractmethod
     def speed_limit_mps(self, params: dict[str, float]) -> float:
         """Horizontal speed limit Vmax [m/s] from the parameters."""
+        return params[self.speed_param]
 
-    @abstractmethod
     def accel_limit_mps2(self, params: dict[str, float]) -> float:
         """Horizontal acceleration limit Amax [m/s^2] from the parameters."""
+        return params[self.accel_param]
 
-    @abstractmethod
     def climb_limit_mps(self, params: dict[str, float]) -> float:
         """Maximum climb rate [m/s] from the parameters."""
+        return params[self.climb_param]
 
-    @abstractmethod
     def limit_params(self, vmax_mps: float, amax_mps2: float) -> dict[str, float]:
         """Parameter values that encode a vehicle's Vmax and Amax."""
+        return {self.speed_param: vmax_mps, self.accel_param: amax_mps2}
 
     @abstractmethod
     def takeoff_params(self, takeoff_alt_m: float) -> dict[str, float]:
@@ -354,6 +360,9 @@ class Px4(Personality):
     flight_sw_version = (1 << 24) | (15 << 16) | (0 << 8) | 0xFF  # v1.15.0 official
     extra_capabilities = 0x10  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
     external_mode = "OFFBOARD"
+    speed_param = "MPC_XY_VEL_MAX"
+    accel_param = "MPC_ACC_HOR_MAX"
+    climb_param = "MPC_Z_VEL_MAX_UP"
     hold_mode = "AUTO.LOITER"
     land_mode = "AUTO.LAND"
     rtl_mode = "AUTO.RTL"
@@ -447,18 +456,6 @@ class Px4(Personality):
         # COM_OBL_RC_ACT's default (0, Position mode), as PX4 SIH without RC does it.
         return "POSCTL"
 
-    def speed_limit_mps(self, params: dict[str, float]) -> float:
-        return params["MPC_XY_VEL_MAX"]
-
-    def accel_limit_mps2(self, params: dict[str, float]) -> float:
-        return params["MPC_ACC_HOR_MAX"]
-
-    def climb_limit_mps(self, params: dict[str, float]) -> float:
-        return params["MPC_Z_VEL_MAX_UP"]
-
-    def limit_params(self, vmax_mps: float, amax_mps2: float) -> dict[str, float]:
-        return {"MPC_XY_VEL_MAX": vmax_mps, "MPC_ACC_HOR_MAX": amax_mps2}
-
     def takeoff_params(self, takeoff_alt_m: float) -> dict[str, float]:
         return {"MIS_TAKEOFF_ALT": takeoff_alt_m}
 
@@ -480,6 +477,9 @@ class ArduPilotCopter(Personality):
     flight_sw_version = (4 << 24) | (5 << 16) | (0 << 8) | 0xFF  # v4.5.0 official
     extra_capabilities = 0x20000  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
     external_mode = "GUIDED"
+    speed_param = "WP_SPD"
+    accel_param = "WP_ACC"
+    climb_param = "PILOT_SPD_UP"
     hold_mode = "LOITER"
     land_mode = "LAND"
     rtl_mode = "RTL"
@@ -579,18 +579,6 @@ class ArduPilotCopter(Personality):
 
     def setpoint_loss_mode(self) -> str | None:
         return None
-
-    def speed_limit_mps(self, params: dict[str, float]) -> float:
-        return params["WP_SPD"]
-
-    def accel_limit_mps2(self, params: dict[str, float]) -> float:
-        return params["WP_ACC"]
-
-    def climb_limit_mps(self, params: dict[str, float]) -> float:
-        return params["PILOT_SPD_UP"]
-
-    def limit_params(self, vmax_mps: float, amax_mps2: float) -> dict[str, float]:
-        return {"WP_SPD": vmax_mps, "WP_ACC": amax_mps2}
 
     def takeoff_params(self, takeoff_alt_m: float) -> dict[str, float]:
         # The parameter only goes to 10 m; higher take-offs come with NAV_TAKEOFF's param7.
