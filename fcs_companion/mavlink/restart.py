@@ -45,11 +45,16 @@ class StartInFlight:
     def on_extended_sys_state(self, landed_state: int) -> None:
         self.landed_state = int(landed_state)
 
+    @property
+    def _reports_landed_state(self) -> bool:
+        """The autopilot tells its landed state (an EXTENDED_SYS_STATE other than UNDEFINED came)."""
+        return self.landed_state is not None and self.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED
+
     def airborne(self, at_altitude: bool) -> bool:
         """Flying now, from the last HEARTBEAT and EXTENDED_SYS_STATE (or the altitude without one)."""
         if not self.armed:
             return False
-        if self.landed_state is not None and self.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED:
+        if self._reports_landed_state:
             return self.landed_state in AIRBORNE_LANDED_STATES
         return at_altitude
 
@@ -70,7 +75,7 @@ class StartInFlight:
 
     def describe(self) -> str:
         """How the vehicle was judged to be flying (for the STATUSTEXT and log)."""
-        if self.landed_state is not None and self.landed_state != mavlink.MAV_LANDED_STATE_UNDEFINED:
+        if self._reports_landed_state:
             how = "landing" if self.landed_state == mavlink.MAV_LANDED_STATE_LANDING else "in air"
             return f"armed, {how}"
         return "armed, at altitude"
