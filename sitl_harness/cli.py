@@ -27,6 +27,7 @@ _COMMAND_MODULES = (
     "sitl_harness.batch.cli",
     "sitl_harness.bench.engine",
     "sitl_harness.bench.daemon",
+    "sitl_harness.bench.fuzz",
     "sitl_harness.experiments.cli",
     "sitl_harness.swarm.cli",
     "sitl_harness.emulator.cli",

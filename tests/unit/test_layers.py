@@ -40,7 +40,8 @@ ALLOWED: dict[str, set[str]] = {
                                  "sitl_harness.progress"},
     "sitl_harness.bench": {"fcs_companion.base", "fcs_companion.core", "fcs_companion.mission",
                            "fcs_companion.mavlink", "sitl_harness.batch", "sitl_harness.swarm",
-                           "sitl_harness.records", "sitl_harness.allocator"},
+                           "sitl_harness.emulator", "sitl_harness.records", "sitl_harness.allocator",
+                           "sitl_harness.progress"},
     "sitl_harness.cli": {"fcs_companion.base", "sitl_harness.allocator"},  # the rest by name, lazily
 }
 # Third-party modules a package must never import.
