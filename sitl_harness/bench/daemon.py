@@ -13,13 +13,15 @@ over loopback UDP:
   10 Hz each, spread evenly over the period, on a sunflower pattern within
   100 m of the vehicle that moves with it (plus a small circular wobble, so
   the plausibility filter sees real motion), and each peer's ``FCS_FORM`` at
-  1 Hz.
+  1 Hz. With ``--junk HZ`` it also sends that many junk datagrams a second
+  (random bytes, broken and truncated frames, 2 B to 1 KB) between them.
 
 Figures over the measurement window (after NAVIGATE and a warm-up):
 
 - **CPU** - the companion's utime + stime from ``/proc/PID/stat`` over the
   window's wall time [% of one core];
 - **setpoint rate** - SET_POSITION_TARGET_LOCAL_NED per second;
+- **memory** - the companion's resident memory at the window's start and end;
 - **arrival -> setpoint** - from sending an own GLOBAL_POSITION_INT to
   receiving the next setpoint (a fresh own position triggers the daemon's
   tick at once), in three parts: as this process sees it; to the setpoint's
@@ -55,6 +57,7 @@ import contextlib
 import itertools
 import math
 import os
+import random
 import re
 import select
 import signal
@@ -142,6 +145,11 @@ def cpu_seconds(pid: int) -> float:
     text = Path(f"/proc/{pid}/stat").read_text()
     fields = text[text.rfind(")") + 2:].split()  # the command name may contain spaces
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of a process [MB], from ``/proc/PID/statm``."""
+    return int(Path(f"/proc/{pid}/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def machine_cpu() -> tuple[float, float, float]:
@@ -345,8 +353,33 @@ def inprocess_costs(peers: int, ticks: int = 100, rate_hz: float = 10.0,
 # --------------------------------------------------------------------------- the fake swarm (child process)
 
 
-def _swarm_main(peers: int, t0: float, until: float, rate_hz: float) -> int:
-    """Stream P peers to the companion until ``until`` (monotonic); prints the bound port first."""
+def junk_datagrams(count: int = 512, seed: int = 7) -> list[bytes]:
+    """A pool of junk for the swarm link: random bytes, bytes behind a MAVLink start byte, and genuine
+    position reports with a wrong checksum or cut short; 2 bytes to 1 KB."""
+    rng = random.Random(seed)
+    enc = mavlink.MAVLink(None, 77, 1)
+    frame = LocalFrame(*ORIGIN)
+    pool = []
+    for i in range(count):
+        kind = i % 4
+        if kind == 0:
+            pool.append(rng.randbytes(rng.randint(2, 1024)))
+        elif kind == 1:
+            pool.append(rng.choice((b"\xfd", b"\xfe")) + rng.randbytes(rng.randint(1, 280)))
+        else:
+            good = bytearray(encode_global_position(frame, i, (rng.uniform(-50, 50), 0.0), ALTITUDE_M,
+                                                    (0.0, 0.0)).pack(enc))
+            if kind == 2:
+                good[-1] ^= 0xFF
+                pool.append(bytes(good))
+            else:
+                pool.append(bytes(good[: rng.randint(1, len(good) - 1)]))
+    return pool
+
+
+def _swarm_main(peers: int, t0: float, until: float, rate_hz: float, junk_hz: float = 0.0) -> int:
+    """Stream P peers (and ``junk_hz`` junk datagrams a second) to the companion until ``until``
+    (monotonic); prints the bound port first."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((LOOPBACK, 0))
     sock.setblocking(False)
@@ -367,6 +400,18 @@ def _swarm_main(peers: int, t0: float, until: float, rate_hz: float) -> int:
                 _, companion = sock.recvfrom(65535)
     slot = 0
     t_slot = time.monotonic()
+    junk = junk_datagrams() if junk_hz > 0 else []
+    junk_sent = 0
+    t_junk0 = t_slot
+
+    def send_junk_due(to: tuple[str, int]) -> None:  # between the peers' reports, at the rate on average
+        nonlocal junk_sent
+        due = int((time.monotonic() - t_junk0) * junk_hz)
+        while junk_sent < due:
+            with contextlib.suppress(OSError):
+                sock.sendto(junk[junk_sent % len(junk)], to)
+            junk_sent += 1
+
     while companion is not None and time.monotonic() < until:
         t = t_slot - t0
         (n0, e0), _ = own_position(t)
@@ -379,6 +424,8 @@ def _swarm_main(peers: int, t0: float, until: float, rate_hz: float) -> int:
         tb = 1000 + round(t * 1000.0)
         for i in range(peers):
             due = t_slot + i * dt / peers
+            if junk:
+                send_junk_due(companion)
             wait = due - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
@@ -399,7 +446,10 @@ def _swarm_main(peers: int, t0: float, until: float, rate_hz: float) -> int:
         now = time.monotonic()
         if t_slot < now:  # fell behind a whole period: skip, do not burst
             t_slot = now
-        wait = t_slot - now
+        while junk and time.monotonic() < t_slot:
+            send_junk_due(companion)
+            time.sleep(min(0.0005, max(0.0, t_slot - time.monotonic())))
+        wait = t_slot - time.monotonic()
         if wait > 0:
             time.sleep(wait)
     sock.close()
@@ -459,10 +509,13 @@ def _final_counters(log_text: str) -> dict[str, int]:
 
 
 def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockstep: bool = False,
-             rate_hz: float = 10.0, startup_timeout_s: float = 30.0, floor: bool = False) -> dict[str, Any]:
+             rate_hz: float = 10.0, startup_timeout_s: float = 30.0, floor: bool = False,
+             junk_hz: float = 0.0) -> dict[str, Any]:
     """Run one companion with ``peers`` peers and measure it over ``duration_s`` after NAVIGATE + warm-up.
 
     ``floor``: run :mod:`sitl_harness.bench.io_floor` (the same traffic, no FCM) instead of the companion.
+    ``junk_hz``: junk datagrams a second on the swarm link besides the peers (:func:`junk_datagrams`).
+
 
     Raises:
         RuntimeError: the companion or the fake swarm did not start, or never reached NAVIGATE.
@@ -494,7 +547,8 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     try:
         swarm = subprocess.Popen([sys.executable, "-m", "sitl_harness.bench.daemon", "--swarm-child",
                                   "--peers", str(peers), "--t0", repr(t0), "--until", repr(hard_end),
-                                  "--rate", repr(rate_hz)], stdout=subprocess.PIPE, text=True)
+                                  "--rate", repr(rate_hz), "--junk", repr(junk_hz)],
+                                 stdout=subprocess.PIPE, text=True)
         swarm_port = _read_port(swarm, 20.0)
         log_file = log_path.open("wb")
         links = ["--sysid", "1", "--autopilot", f"udpout:{LOOPBACK}:{ap.getsockname()[1]}",
@@ -511,7 +565,7 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
         phase = -1
         t_nav: float | None = None
         win_start = win_end = math.inf
-        cpu0 = cpu1 = math.nan
+        cpu0 = cpu1 = rss0 = rss1 = math.nan
         w0 = w1 = math.nan
         m0 = m1 = (math.nan, math.nan, math.nan)
         next_pos = time.monotonic()
@@ -536,8 +590,10 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
                                    + log_path.read_text()[-2000:])
             if now >= win_start and math.isnan(cpu0):
                 cpu0, w0, m0 = cpu_seconds(daemon.pid), time.monotonic(), machine_cpu()
+                rss0 = rss_mb(daemon.pid)
             if now >= win_end:
                 cpu1, w1, m1 = cpu_seconds(daemon.pid), time.monotonic(), machine_cpu()
+                rss1 = rss_mb(daemon.pid)
                 break
             r, _, _ = select.select([ap], [], [], max(0.0, min(next_pos, win_end) - now))
             if r:
@@ -610,7 +666,9 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     rejected = sum(v for key, v in counters.items() if key.startswith("rejected_"))
     return {
         "mode": "floor" if floor else "lockstep" if lockstep else "wall",
-        "peers": peers, "duration_s": wall, "cpu_s": cpu1 - cpu0,
+        "peers": peers, "junk_hz": junk_hz, "duration_s": wall,
+        "rss_start_mb": rss0, "rss_end_mb": rss1, "swarm_bad_data": counters.get("swarm_bad_data", 0),
+        "cpu_s": cpu1 - cpu0,
         "cpu_pct_one_core": 100.0 * (cpu1 - cpu0) / wall,
         "setpoints": n_sp, "setpoint_rate_hz": n_sp / wall, "own_positions_sent": len(win_sends),
         "latency_samples": len(latency),
@@ -641,7 +699,8 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
 
 
 def run_cases(peer_counts: list[int], duration_s: float, warmup_s: float,
-              lockstep: bool, inprocess: bool = True, floor: bool = False) -> list[dict[str, Any]]:
+              lockstep: bool, inprocess: bool = True, floor: bool = False,
+              junk_hz: float = 0.0) -> list[dict[str, Any]]:
     """Every case in turn (wall clock, then lock-step and the I/O floor if asked), one fresh process each."""
     rows = []
     modes = ["wall"] + (["lockstep"] if lockstep else []) + (["floor"] if floor else [])
@@ -649,7 +708,8 @@ def run_cases(peer_counts: list[int], duration_s: float, warmup_s: float,
         for p in peer_counts:
             print(f"running {mode}, {p} peers: {warmup_s:g} s warm-up + {duration_s:g} s ...",
                   file=sys.stderr, flush=True)
-            row = run_case(p, duration_s, warmup_s, lockstep=mode == "lockstep", floor=mode == "floor")
+            row = run_case(p, duration_s, warmup_s, lockstep=mode == "lockstep", floor=mode == "floor",
+                           junk_hz=junk_hz)
             if mode == "wall" and inprocess:
                 row.update({f"inproc_{k}": v for k, v in inprocess_costs(p).items()})
                 row.update({f"inproc_cold_{k}": v for k, v in inprocess_costs(p, sleep_s=0.05).items()})
@@ -661,7 +721,8 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
     """The figures as a plain table."""
     print(f"{'mode':>8} {'peers':>5} {'CPU %':>6} {'sp Hz':>6} {'arr->sp p50':>11} {'p99':>6} {'max':>6} "
           f"{'kernel p50':>10} {'p99':>6} {'daemon p50':>10} {'p99':>5} {'max':>5} {'cpu p50':>7} {'p99':>5} "
-          f"{'late p50':>8} {'p99':>5} {'max':>5} {'table':>5} {'rejected':>8} {'host %':>6}", file=file)
+          f"{'late p50':>8} {'p99':>5} {'max':>5} {'table':>5} {'rejected':>8} {'junk/s':>7} {'MB':>4} "
+          f"{'+MB':>4} {'host %':>6}", file=file)
     for r in rows:
         late = f"{'-':>8} {'-':>5} {'-':>5}"
         if r["mode"] == "wall":
@@ -673,8 +734,8 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
               f"{r['daemon_latency_p50_ms']:>10.2f} {r['daemon_latency_p99_ms']:>5.2f} "
               f"{r['daemon_latency_max_ms']:>5.1f} {r['daemon_latency_cpu_p50_ms']:>7.2f} "
               f"{r['daemon_latency_cpu_p99_ms']:>5.2f} {late} {r['peer_table'] or 0:>5} "
-              f"{r['peers_rejected']:>8} "
-              f"{r['machine_busy_pct']:>6.1f}", file=file)
+              f"{r['peers_rejected']:>8} {r['junk_hz']:>7.0f} {r['rss_start_mb']:>4.0f} "
+              f"{r['rss_end_mb'] - r['rss_start_mb']:>4.1f} {r['machine_busy_pct']:>6.1f}", file=file)
     inproc = [r for r in rows if "inproc_tick_p50_ms" in r]
     if inproc:
         print(f"\nin-process (no OS scheduling): {'peers':>5} {'us/peer msg':>11} {'tick p50':>8} {'p99':>5} "
@@ -691,7 +752,9 @@ def print_table(rows: list[dict[str, Any]], file: IO[str] = sys.stdout) -> None:
           "read the position to the setpoint sent (its whole run; wall clock only); cpu: the same span "
           "in the daemon's CPU time (no pre-emption). late: "
           "setpoint's time_boot_ms after its scheduled tick (1 ms resolution). table: peers in the "
-          "companion's table at exit; host %: all CPUs busy over the window.", file=file)
+          "companion's table at exit; junk/s: junk datagrams a second on the swarm link; MB, +MB: the "
+          "companion's resident memory at the window's start and its growth over it; host %: all CPUs busy "
+          "over the window.", file=file)
 
 
 def _cmd_bench_daemon(args: argparse.Namespace) -> int:
@@ -702,7 +765,8 @@ def _cmd_bench_daemon(args: argparse.Namespace) -> int:
               "each ...", file=sys.stderr, flush=True)
         floor = wake_overshoot(args.calibrate)
         echo = echo_round_trip(args.calibrate)
-    rows = run_cases(args.peers, args.duration, args.warmup, args.lockstep, floor=args.floor)
+    rows = run_cases(args.peers, args.duration, args.warmup, args.lockstep, floor=args.floor,
+                     junk_hz=args.junk)
     report = report_stream(args.json)
     print_table(rows, report)
     if floor is not None:
@@ -716,7 +780,8 @@ def _cmd_bench_daemon(args: argparse.Namespace) -> int:
     if args.json:
         from sitl_harness.records import versions, write_json
 
-        settings = {"peers": args.peers, "duration_s": args.duration, "warmup_s": args.warmup,
+        settings = {"peers": args.peers, "junk_hz": args.junk, "duration_s": args.duration,
+                    "warmup_s": args.warmup,
                     "lockstep": args.lockstep, "floor": args.floor, "cpu_count": os.cpu_count(),
                     "versions": versions()}
         write_json(args.json, {"settings": settings, "wake_overshoot": floor, "echo_round_trip": echo,
@@ -740,6 +805,9 @@ def register(sub: Any) -> None:
     p.add_argument("--floor", action="store_true",
                    help="also run every case against a bare relay in place of the companion: the same "
                         "links and traffic without the FCM, what the I/O alone costs")
+    p.add_argument("--junk", type=nonneg_float, default=0.0, metavar="HZ",
+                   help="also send this many junk datagrams a second on the swarm link (random bytes, "
+                        "broken frames; 2 B to 1 KB), e.g. 10000")
     p.add_argument("--calibrate", type=nonneg_float, default=5.0, metavar="S",
                    help="first measure this machine's idle wake-up latency for this long [s] (0: skip)")
     add_json(p, "the figures")
@@ -756,5 +824,6 @@ if __name__ == "__main__":  # the fake swarm (used by run_case) or the echo (ech
     ap_.add_argument("--t0", type=float, required=True)
     ap_.add_argument("--until", type=float, required=True)
     ap_.add_argument("--rate", type=float, default=10.0)
+    ap_.add_argument("--junk", type=float, default=0.0)
     a = ap_.parse_args()
-    sys.exit(_swarm_main(a.peers, a.t0, a.until, a.rate))
+    sys.exit(_swarm_main(a.peers, a.t0, a.until, a.rate, a.junk))

@@ -56,6 +56,17 @@ def test_the_io_floor_answers_every_position() -> None:
     assert 0 < row["latency_p50_ms"] <= row["latency_p99_ms"]
 
 
+def test_junk_on_the_swarm_link_is_counted_and_the_ticks_go_on() -> None:
+    (row,) = bench_daemon.run_cases([5], duration_s=2.0, warmup_s=0.5, lockstep=False, inprocess=False,
+                                    junk_hz=2000.0)
+    assert row["junk_hz"] == 2000.0
+    assert row["swarm_bad_data"] > 2000  # it arrived (about 2,000 a second for the whole run) and was dropped
+    assert row["setpoint_rate_hz"] > 5 and row["peer_table"] == 5 and row["peers_rejected"] == 0
+    assert 0 < row["rss_start_mb"] and math.isfinite(row["rss_end_mb"])
+    pool = bench_daemon.junk_datagrams(64)
+    assert len(pool) == 64 and all(2 <= len(d) <= 1024 for d in pool)
+
+
 def test_echo_round_trip_measures_a_real_echo() -> None:
     echo = bench_daemon.echo_round_trip(1.0, period_s=0.05)
     assert 15 <= echo["samples"] <= 21
