@@ -7,7 +7,12 @@ jitter (seeded). Everything dropped is counted by reason.
 
 A companion joins with ``--swarm udpout:127.0.0.1:PORT`` (its member port):
 the emulator learns the companion's address from its first datagram and
-replies there.
+replies there. A restarted companion sends from a new port: after
+:meth:`SwarmNetwork.forget` the member's address is learned again from its
+next datagram, so the restart rejoins the swarm.
+
+:meth:`SwarmNetwork.partition` splits the radio into groups that do not hear
+each other (a fault a harness schedules), until it is called with None.
 
 The emulator never blocks: :meth:`SwarmNetwork.pump` reads what has arrived
 and schedules deliveries, :meth:`SwarmNetwork.deliver_due` sends what is due
@@ -76,6 +81,10 @@ class NetemStats:
     """Arrived from somewhere other than the member's learned address or loopback."""
     dropped_silent: int = 0
     """Sent by a member that is not on the air (a vehicle that has not joined yet)."""
+    dropped_partition: int = 0
+    """Sender and receiver were in different groups of a partition."""
+    forgotten: int = 0
+    """Member addresses forgotten (a restarted companion, learned again from its next datagram)."""
     send_errors: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -104,6 +113,7 @@ class _Pending:
     seq: int
     receiver: int = field(compare=False)
     data: bytes = field(compare=False)
+    sender: int = field(compare=False, default=-1)
 
 
 class SwarmNetwork:
@@ -140,6 +150,9 @@ class SwarmNetwork:
         self._peer_addr: list[tuple[str, int] | None] = [None] * n_members
         self._queue: list[_Pending] = []
         self._seq = 0
+        self._group: list[int] | None = None  # member -> its group while partitioned
+        self.delivered_pairs = np.zeros((n_members, n_members), dtype=np.int64)
+        """Datagrams delivered, [sender, receiver] (what each member heard from each other one)."""
         try:
             for _ in range(n_members):
                 s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -158,6 +171,24 @@ class SwarmNetwork:
     def sockets(self) -> list[socket.socket]:
         """The member sockets (non-blocking), for an outside selector."""
         return list(self._socks)
+
+    def forget(self, member: int) -> None:
+        """Forget ``member``'s address: its companion was restarted and sends from a new port.
+
+        The address is learned again from the member's next datagram; deliveries to it until
+        then are dropped as to an unknown receiver.
+        """
+        if not 0 <= member < len(self._peer_addr):
+            raise ParameterError("member", member, f"0..{len(self._peer_addr) - 1}")
+        self._peer_addr[member] = None
+        self.stats.forgotten += 1
+
+    def partition(self, groups: list[int] | None) -> None:
+        """Split the radio: ``groups[k]`` is member k's group, and only members of one group hear
+        each other (datagrams already queued are still delivered). None heals the split."""
+        if groups is not None and len(groups) != len(self._peer_addr):
+            raise ParameterError("groups", len(groups), f"one group per member ({len(self._peer_addr)})")
+        self._group = None if groups is None else list(groups)
 
     def pump(self) -> int:
         """Read every datagram waiting on every member socket and schedule its deliveries.
@@ -208,15 +239,18 @@ class SwarmNetwork:
             if not self._in_range(sender, r):
                 self.stats.dropped_range += 1
                 continue
-            # Two draws per (datagram, receiver) whatever the settings: a run's
-            # random stream does not depend on which faults are switched on.
+            # Two draws per (datagram, receiver) in range whatever the settings: a run's
+            # random stream does not depend on which faults (loss, partition) are switched on.
             u_loss, u_jit = self._rng.uniform(0.0, 1.0, 2)
+            if self._group is not None and self._group[r] != self._group[sender]:
+                self.stats.dropped_partition += 1
+                continue
             if u_loss < cfg.loss:
                 self.stats.dropped_loss += 1
                 continue
             self._seq += 1
             due = now + cfg.latency_s + u_jit * cfg.jitter_s
-            heapq.heappush(self._queue, _Pending(due, self._seq, r, data))
+            heapq.heappush(self._queue, _Pending(due, self._seq, r, data, sender))
 
     def next_due_s(self) -> float | None:
         """Time of the next scheduled delivery, or None."""
@@ -235,6 +269,7 @@ class SwarmNetwork:
             try:
                 self._socks[item.receiver].sendto(item.data, addr)
                 self.stats.delivered += 1
+                self.delivered_pairs[item.sender, item.receiver] += 1
                 sent += 1
             except OSError:
                 self.stats.send_errors += 1

@@ -93,6 +93,9 @@ class _Slot:
     sent: int = 0
     destinations: list[tuple[str, int]] = field(default_factory=list)
     serial0: Serial0 | None = None
+    blocked: bool = False
+    """The link is cut (a fault): what comes in is read and dropped, what goes out is dropped."""
+    blocked_datagrams: int = 0
 
 
 class VehicleHost:
@@ -201,6 +204,16 @@ class VehicleHost:
         """The vehicles' UDP sockets (non-blocking), for an outside selector or event loop."""
         return [s.sock for s in self._slots]
 
+    def block_link(self, index: int, blocked: bool) -> None:
+        """Cut (or restore) vehicle ``index``'s links, as a broken cable or radio would: while cut,
+        datagrams and serial0 bytes in are read and dropped and nothing goes out (all counted in
+        :meth:`blocked_datagrams`); the vehicle itself goes on flying."""
+        self._slots[index].blocked = blocked
+
+    def blocked_datagrams(self, index: int) -> int:
+        """Datagrams, serial0 chunks and packets vehicle ``index`` lost to a cut link."""
+        return self._slots[index].blocked_datagrams
+
     def _readable(self) -> dict[socket.socket, int]:
         """Every socket to watch for input (UDP, TCP servers and their clients) -> vehicle index."""
         out = {slot.sock: slot.index for slot in self._slots}
@@ -246,6 +259,9 @@ class VehicleHost:
             count += 1
             if addr[0] != LOOPBACK:
                 continue
+            if slot.blocked:
+                slot.blocked_datagrams += 1
+                continue
             if self._tap is not None:
                 self._tap(index, False, data)
             slot.vehicle.handle_datagram(data)
@@ -259,6 +275,9 @@ class VehicleHost:
         chunks, gone = serial0.read()
         if changed or gone:
             self._socket_changes += 1
+        if slot.blocked:
+            slot.blocked_datagrams += len(chunks)
+            return len(chunks)
         for client, data in chunks:
             if self._tap is not None:
                 self._tap(slot.index, False, data)
@@ -284,7 +303,11 @@ class VehicleHost:
             self._flush(slot)
 
     def _flush(self, slot: _Slot) -> None:
-        for packet in slot.vehicle.drain_outbox():
+        packets = slot.vehicle.drain_outbox()
+        if slot.blocked:
+            slot.blocked_datagrams += len(packets)
+            return
+        for packet in packets:
             if self._tap is not None:
                 self._tap(slot.index, True, packet)
             for dest in slot.destinations:

@@ -3,7 +3,9 @@
 :class:`Telemetry` keeps one stream per periodic message (HEARTBEAT, GLOBAL_POSITION_INT,
 LOCAL_POSITION_NED, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION) with its interval, which
 SET_MESSAGE_INTERVAL changes, and queues each when it is due. Positions and velocities are reported
-with the configured GPS noise on the true state; the builders also answer REQUEST_MESSAGE
+with the configured GPS noise on the true state, and not at all while the position is invalid
+(:attr:`Telemetry.position_valid`, a GPS loss: PX4 then stops publishing them, and SYS_STATUS shows the
+GPS unhealthy); the builders also answer REQUEST_MESSAGE
 (AUTOPILOT_VERSION among them) and make the SYSTEM_TIME the lock-step harness ticks the companion with.
 """
 
@@ -39,7 +41,8 @@ MAV_STATE_ACTIVE = 4
 MAV_VTOL_STATE_UNDEFINED = 0
 
 # SYS_STATUS sensor bits: gyro, accel, mag, baro, GPS, pre-arm checks passing.
-SENSORS = 0x01 | 0x02 | 0x04 | 0x08 | 0x20 | 0x10000000
+SENSOR_GPS = 0x20
+SENSORS = 0x01 | 0x02 | 0x04 | 0x08 | SENSOR_GPS | 0x10000000
 
 CAPABILITIES = (0x02  # PARAM_FLOAT
                 | 0x04  # MISSION_INT
@@ -85,6 +88,8 @@ class Telemetry:
         self._clock = clock
         self._rng = rng
         self._boot_s = boot_s
+        self.position_valid = True
+        """Whether the vehicle knows its position (False: a GPS loss; no position messages are sent)."""
         self._rep_pos_ned = np.array([body.pos_ne_m[0], body.pos_ne_m[1], -body.alt_m])
         self._rep_vel_ned = np.array([body.vel_ne_mps[0], body.vel_ne_mps[1], 0.0])
         period = 1.0 / config.rate_hz
@@ -129,7 +134,9 @@ class Telemetry:
                                         now + stream.interval_s - tolerance)
 
     def emit(self, msg_id: int) -> None:
-        """Queue message ``msg_id`` now (one of :meth:`can_send`)."""
+        """Queue message ``msg_id`` now (one of :meth:`can_send`); no position without a valid one."""
+        if not self.position_valid and msg_id in (MSG_GLOBAL_POSITION_INT, MSG_LOCAL_POSITION_NED):
+            return
         self._outbox.send(self._builders[msg_id]())
 
     def can_send(self, msg_id: int) -> bool:
@@ -189,8 +196,10 @@ class Telemetry:
                                                    float(rel[2]), float(v[0]), float(v[1]), float(v[2]))
 
     def sys_status(self) -> mavlink2.MAVLink_message:
-        """SYS_STATUS: every sensor present, enabled and healthy; a full battery."""
-        return self._mav.sys_status_encode(SENSORS, SENSORS, SENSORS, 100, 16_000, -1, 100,
+        """SYS_STATUS: every sensor present, enabled and healthy (the GPS not while the position is
+        invalid); a full battery."""
+        healthy = SENSORS if self.position_valid else SENSORS & ~SENSOR_GPS
+        return self._mav.sys_status_encode(SENSORS, SENSORS, healthy, 100, 16_000, -1, 100,
                                            0, 0, 0, 0, 0, 0)
 
     def extended_sys_state(self) -> mavlink2.MAVLink_message:

@@ -238,6 +238,10 @@ class EmulatedVehicle:
         """Put the vehicle in ``mode`` without any check (operator/orchestrator override)."""
         self.modes.override_mode(mode)
 
+    def set_position_valid(self, valid: bool) -> None:
+        """Lose (False) or regain the own position, as on a GPS loss: no position messages meanwhile."""
+        self.telemetry.position_valid = valid
+
     # ------------------------------------------------------------------ time
     def publish(self, dt_s: float) -> None:
         """Queue the telemetry that is due without moving the vehicle (a frozen start-up tick)."""

@@ -4,8 +4,11 @@ One real daemon per vehicle, started as a subprocess on consecutive free
 loopback ports with the run's mission file and a swarm key made for the run,
 supervised while the run goes on and always stopped at its end. Each process
 is started with a parent-death signal, so none outlives the orchestrator, even
-on Ctrl-C or a crash. Every datagram between an emulated autopilot and its
-companion goes to one MAVLink telemetry log (.tlog) per vehicle.
+on Ctrl-C or a crash. A companion that exits during the run is recorded
+(:class:`CompanionExit`) and the run goes on; one can be killed and started
+again on purpose (:meth:`Companions.kill`, :meth:`Companions.restart`).
+Every datagram between an emulated autopilot and its companion goes to one
+MAVLink telemetry log (.tlog) per vehicle.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
@@ -29,8 +33,8 @@ import yaml
 from fcs_companion.errors import FcsError
 from fcs_companion.mission import Mission
 
-__all__ = ["Companions", "SwarmError", "TlogWriter", "free_port_range", "write_companion_mission",
-           "write_swarm_key"]
+__all__ = ["CompanionExit", "Companions", "SwarmError", "TlogWriter", "free_port_range",
+           "write_companion_mission", "write_swarm_key"]
 
 
 class SwarmError(FcsError, RuntimeError):
@@ -111,6 +115,31 @@ class TlogWriter:
             f.close()
 
 
+@dataclass(frozen=True, slots=True)
+class CompanionExit:
+    """A companion process that ended while the run went on.
+
+    Attributes:
+        row: the vehicle's row (sysid order).
+        sysid: the vehicle's sysid.
+        returncode: the exit status; negative: killed by that signal.
+        killed: the harness killed it (a scheduled fault); False: it exited by itself.
+    """
+
+    row: int
+    sysid: int
+    returncode: int
+    killed: bool
+
+    def describe(self) -> str:
+        """The exit status in words: ``exit status 1`` or ``killed by SIGKILL``."""
+        if self.returncode < 0:
+            with contextlib.suppress(ValueError):
+                return f"killed by {signal.Signals(-self.returncode).name}"
+            return f"killed by signal {-self.returncode}"
+        return f"exit status {self.returncode}"
+
+
 class Companions:
     """The run's ``fcs-companion`` processes, one per vehicle, their logs in ``out/logs``.
 
@@ -125,6 +154,10 @@ class Companions:
         self._sysids = list(sysids)
         self._procs: list[subprocess.Popen[bytes]] = []
         self._files: list[IO[bytes]] = []
+        self._cmds: list[list[str]] = []
+        self._reported: list[bool] = []  # the exit of the current process was returned by exits()
+        self._killed: list[bool] = []  # the current process was killed on purpose
+        self._ended: list[CompanionExit] = []  # killed by a restart, not yet returned by exits()
 
     def start(self, mission_file: Path, seed: int, autopilot_base_port: int,
               swarm_ports: Sequence[int]) -> None:
@@ -134,14 +167,57 @@ class Companions:
         self.logs.mkdir(parents=True, exist_ok=True)
         key_file = write_swarm_key(self._out / "swarm.key")
         for k, sysid in enumerate(self._sysids):
-            cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission_file),
-                   "--sysid", str(sysid), "--autopilot", f"udpin:127.0.0.1:{autopilot_base_port + k}",
-                   "--swarm", f"udpout:127.0.0.1:{swarm_ports[k]}", "--seed", str(seed),
-                   "--signing-key", str(key_file), "--lockstep", "--log-format", "json"]
-            f = (self.logs / f"companion_{sysid:03d}.log").open("wb")
-            self._files.append(f)
-            self._procs.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f,
-                                                stderr=subprocess.STDOUT, preexec_fn=_die_with_parent))
+            self._cmds.append([
+                sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission_file),
+                "--sysid", str(sysid), "--autopilot", f"udpin:127.0.0.1:{autopilot_base_port + k}",
+                "--swarm", f"udpout:127.0.0.1:{swarm_ports[k]}", "--seed", str(seed),
+                "--signing-key", str(key_file), "--lockstep", "--log-format", "json"])
+            log_file = self.logs / f"companion_{sysid:03d}.log"
+            log_file.write_bytes(b"")
+            # Appending: a restarted process and this one write at the end of what is there.
+            self._files.append(log_file.open("ab"))
+            self._procs.append(self._spawn(k))
+            self._reported.append(False)
+            self._killed.append(False)
+
+    def _spawn(self, k: int) -> subprocess.Popen[bytes]:
+        f = self._files[k]
+        return subprocess.Popen(self._cmds[k], stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+                                preexec_fn=_die_with_parent)
+
+    def alive(self, k: int) -> bool:
+        """Whether row ``k``'s companion process is running."""
+        return self._procs[k].poll() is None
+
+    def kill(self, k: int) -> bool:
+        """SIGKILL row ``k``'s companion and reap it; False if it was not running."""
+        p = self._procs[k]
+        if p.poll() is not None:
+            return False
+        self._killed[k] = True
+        p.kill()
+        p.wait()
+        return True
+
+    def restart(self, k: int) -> None:
+        """Start row ``k``'s companion again with the same command line (its log goes on in the
+        same file); a companion still running is killed first, as a crash would end it."""
+        if self.kill(k):
+            self._ended.append(CompanionExit(k, self._sysids[k], int(self._procs[k].returncode), True))
+        self._files[k].write(b"--- restarted by the harness ---\n")
+        self._files[k].flush()
+        self._procs[k] = self._spawn(k)
+        self._reported[k] = False
+        self._killed[k] = False
+
+    def exits(self) -> list[CompanionExit]:
+        """The companions that ended since the last call (each exit once)."""
+        out, self._ended = self._ended, []
+        for k, p in enumerate(self._procs):
+            if not self._reported[k] and p.poll() is not None:
+                self._reported[k] = True
+                out.append(CompanionExit(k, self._sysids[k], int(p.returncode), self._killed[k]))
+        return out
 
     def check_alive(self) -> None:
         """Raise :class:`SwarmError` if a companion has exited."""

@@ -26,6 +26,15 @@ in, and the referee scores the increase with the tick that setpoint is flown to.
 ``--realtime`` runs the same protocol paced by the wall clock, without
 waiting for anybody.
 
+A companion that dies during the flight is recorded (time, vehicle, exit
+status) and the run goes on, its vehicle flying on as its autopilot's
+failsafe makes it. Faults (:mod:`sitl_harness.swarm.faults`) are carried out
+at their times, in lock-step and in real time alike. A lock-step tick waits
+only for the companions in step: one hit by a fault (dead, restarted, cut
+off, without position, overridden) is waited for again from the first tick
+it answers on time. A restart in lock-step holds the simulated clock until
+the new process announces itself, so a slow start costs no simulated time.
+
 The companions are always terminated in a ``finally``.
 """
 
@@ -49,12 +58,14 @@ from sitl_harness.batch.results import RunResult
 from sitl_harness.emulator import ManualClock, SpawnState, VehicleConfig, VehicleHost
 from sitl_harness.radio import NetemConfig, SwarmNetwork
 from sitl_harness.swarm.companions import (
+    CompanionExit,
     Companions,
     SwarmError,
     TlogWriter,
     free_port_range,
     write_companion_mission,
 )
+from sitl_harness.swarm.faults import Fault, FaultInjector, FaultObserver
 from sitl_harness.swarm.referee import Referee, Scorecard
 
 __all__ = ["CONTROLLED_MODE", "SwarmOptions", "SwarmRun", "run_swarm"]
@@ -86,6 +97,8 @@ class SwarmOptions:
     """Wall seconds a lock-step tick waits for relays and setpoints before going on without them."""
     startup_timeout_s: float = 120.0
     """Wall seconds for every companion to come up and start navigating."""
+    faults: tuple[Fault, ...] = ()
+    """Faults to carry out, checked against the mission (:func:`~sitl_harness.swarm.faults.check_faults`)."""
 
 
 @dataclass
@@ -151,6 +164,16 @@ class SwarmRun:
         self._sel = selectors.DefaultSelector()
         for s in self.host.sockets() + self.net.sockets():
             self._sel.register(s, selectors.EVENT_READ)
+        self.faults = FaultInjector(options.faults, self.sysid.tolist(), self.companions, self.host, self.net,
+                                    self._gcs)
+        self.observer = FaultObserver(options.faults, self.faults.rows, self.sysid.tolist(), self.net)
+        # The rows a lock-step barrier waits for (relays, setpoints): a fault takes a row out,
+        # and it is back once it answers on time again.
+        self._in_step_relay = np.ones(n, dtype=bool)
+        self._in_step_sp = np.ones(n, dtype=bool)
+        self._alive = np.ones(n, dtype=bool)
+        self._flying = False
+        self._flight_clock0 = 0.0
 
     # ------------------------------------------------------------------ plumbing
 
@@ -194,9 +217,25 @@ class SwarmRun:
             left = end - time.monotonic()
             if left <= 0:
                 return False
-            self.companions.check_alive()
+            self._supervise()
             self._pump(min(left, 0.05))
         return True
+
+    def _supervise(self, t_s: float | None = None) -> None:
+        """During start-up a companion's death ends the run; in flight it is recorded (at mission
+        time ``t_s``, default now) and the run goes on."""
+        if not self._flying:
+            self.companions.check_alive()
+            return
+        for e in self.companions.exits():
+            self._record_exit(e, self.clock() - self._flight_clock0 if t_s is None else t_s)
+
+    def _record_exit(self, e: CompanionExit, t: float) -> None:
+        self._alive[e.row] = False
+        self._in_step_relay[e.row] = self._in_step_sp[e.row] = False
+        (log.info if e.killed else log.warning)("t=%.1f companion of sysid %d ended: %s", t, e.sysid,
+                                                 e.describe())
+        self.observer.exited(t, e.sysid, e.describe(), e.killed)
 
     # ------------------------------------------------------------------ one tick of the protocol
 
@@ -210,20 +249,68 @@ class SwarmRun:
         return self._boot_ms
 
     def _barrier(self, deadline_s: float) -> tuple[int, int]:
-        """Steps 2-3 of the protocol at the current boot time; returns (relays missed, setpoints missed)."""
-        n = len(self.vehicles)
-        alive = set(range(n))
+        """Steps 2-3 of the protocol at the current boot time, for the rows in step; returns
+        (relays missed, setpoints missed) among them."""
+        relays = {int(k) for k in np.flatnonzero(self._in_step_relay)}
         w = self._wait
-        self._wait_until(lambda: w.relays >= alive and w.forms >= w.forms_expected, deadline_s)
-        missed_relays = n - len(self._wait.relays & alive)
+        self._wait_until(lambda: w.relays >= relays and w.forms >= w.forms_expected, deadline_s)
+        missed_relays = len(relays - self._wait.relays)
         stamp = self._send_system_time()
+        vehicles = self.host.vehicles
+        setpoints = np.flatnonzero(self._in_step_sp)
 
         def answered() -> bool:
-            return all(v.last_setpoint_boot_ms == stamp for v in self.host.vehicles)
+            return all(vehicles[k].last_setpoint_boot_ms == stamp for k in setpoints)
 
         self._wait_until(answered, deadline_s)
-        missed_sp = sum(v.last_setpoint_boot_ms != stamp for v in self.host.vehicles)
+        missed_sp = sum(vehicles[k].last_setpoint_boot_ms != stamp for k in setpoints)
+        self._back_in_step(stamp)
         return missed_relays, missed_sp
+
+    def _back_in_step(self, stamp: int) -> None:
+        """Rows out of step that answered this tick on time, with nothing cutting them off, are waited
+        for again."""
+        healthy = self._alive & ~self.faults.link_blocked
+        for k in np.flatnonzero(~self._in_step_relay & healthy & ~self.faults.gps_lost):
+            self._in_step_relay[k] = k in self._wait.relays
+        for k in np.flatnonzero(~self._in_step_sp & healthy):
+            self._in_step_sp[k] = self.host.vehicles[k].last_setpoint_boot_ms == stamp
+
+    def _apply_faults(self, t_s: float) -> None:
+        """The faults due by mission time ``t_s``: carried out, their rows out of step."""
+        for fault, begins in self.faults.apply_due(t_s):
+            log.info("t=%.1f fault %s %s", t_s, fault.describe(), "begins" if begins else "ends")
+            if begins and fault.kind != "partition":
+                rows = self.faults.rows(fault.sysids)
+                self._in_step_relay[rows] = False
+                self._in_step_sp[rows] = False
+        self._supervise(t_s)  # a kill is recorded at its time
+        for k in self.faults.restarted:
+            self._alive[k] = True
+            if not self.options.realtime:
+                self._await_restart(k)
+
+    def _await_restart(self, k: int) -> None:
+        """Lock-step: hold the simulated clock until the restarted companion's first HEARTBEAT."""
+        veh = self.host.vehicles[k]
+        next_hb = [0.0]
+
+        def heard() -> bool:
+            # The companion replies to the address the vehicle's packets come from: with the clock
+            # held, only a heartbeat now and then (at the same simulated time) gives it one.
+            if time.monotonic() >= next_hb[0]:
+                veh.send(veh.telemetry.heartbeat())
+                self.host.flush()
+                next_hb[0] = time.monotonic() + 0.2
+            return veh.companion_phase is not None
+
+        if not self._wait_until(heard, self.options.startup_timeout_s):
+            log.warning("restarted companion of sysid %d not heard after %g s; going on", veh.sysid,
+                        self.options.startup_timeout_s)
+
+    def _companion_phases(self) -> list[int | None]:
+        """Each companion's phase from its last HEARTBEAT; None for one that is not running."""
+        return [ph if alive else None for ph, alive in zip(self.phases(), self._alive, strict=True)]
 
     def _pace(self, wall0: float, t: float) -> None:
         """Realtime: keep serving datagrams until the wall clock reaches simulated time t."""
@@ -231,7 +318,7 @@ class SwarmRun:
         self._send_system_time()
         while (left := end - time.monotonic()) > 0:
             self._pump(left)
-        self.companions.check_alive()
+        self._supervise()
 
     def _advance(self, move: bool) -> None:
         """Step 4 and step 1 of the next tick: move (or only publish) and send telemetry."""
@@ -311,7 +398,11 @@ class SwarmRun:
         t = 0.0
         realtime0 = time.monotonic()
         prev_vel = np.array([s.vel_ne_mps for s in self.host.states()])
+        self._flying, self._flight_clock0 = True, self.clock()
+        self.observer.phases(0.0, self._companion_phases())
         while t < duration_s - 1e-9:
+            # A fault at time T is in effect from the step that reaches T on.
+            self._apply_faults((ticks + 1) * self.dt)
             self._advance(move=True)
             ticks += 1
             t = ticks * self.dt
@@ -323,6 +414,8 @@ class SwarmRun:
             # step on: the batch engine's order.
             active = self.joined & score.running()
             score.add_tick(t, pos, vel, prev_vel, active, referee, referee.flown_escapes(active))
+            self.observer.tick(t, pos, vel, self.joined, [v.stats.setpoints for v in self.host.vehicles])
+            self.observer.phases(t, self._companion_phases())
             prev_vel = vel
             if progress is not None and ticks % max(1, round(10.0 / self.dt)) == 0:
                 progress(t)
@@ -355,6 +448,8 @@ class SwarmRun:
                 "netem": dataclasses.asdict(o.netem), "startup_s": startup_s,
                 "missed_relays": missed[0], "missed_setpoints": missed[1],
                 "netem_stats": self.net.stats.as_dict(), "task_updates_sent": self.referee.updates_sent,
+                "faults": self.observer.report(), "companion_exits": self.observer.exits,
+                "companion_phase_changes": self.observer.phase_changes,
                 "params": dataclasses.asdict(self.resolved.params), "sim": self.mission.sim.model_dump()}
 
 

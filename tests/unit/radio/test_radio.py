@@ -158,3 +158,54 @@ def test_bad_configuration_is_refused() -> None:
         NetemConfig(latency_s=-1)
     with pytest.raises(ParameterError):
         SwarmNetwork(2, NetemConfig(range_m=10), np.random.default_rng(0), Clock())
+
+
+def test_a_forgotten_member_is_learned_again_from_its_new_port() -> None:
+    """A restarted companion sends from a new port: before forget() it is foreign, after it a member."""
+    net = SwarmNetwork(2, NetemConfig(), np.random.default_rng(0), Clock())
+    a, old = _client(net.ports[0]), _client(net.ports[1])
+    new = _client(net.ports[1])
+    try:
+        for c in (a, old):
+            c.send(b"hello")
+        _settle(net)
+        net.deliver_due()
+        _drain(a)
+        _drain(old)
+        new.send(b"restarted")
+        _settle(net)
+        assert net.stats.dropped_foreign == 1
+        net.forget(1)
+        new.send(b"restarted")
+        _settle(net)
+        net.deliver_due()
+        assert _drain(a) == [b"restarted"]
+        a.send(b"to the new one")
+        _settle(net)
+        net.deliver_due()
+        assert _drain(new) == [b"to the new one"] and _drain(old) == []
+        assert net.stats.forgotten == 1
+    finally:
+        for c in (a, old, new):
+            c.close()
+        net.close()
+
+
+def test_a_partition_drops_across_the_groups_until_healed(three: tuple) -> None:
+    net, clients, _ = three
+    heard = net.delivered_pairs.copy()  # the fixture's hellos
+    net.partition([0, 1, 1])
+    clients[1].send(b"from 1")
+    _settle(net)
+    net.deliver_due()
+    assert _drain(clients[0]) == []  # the other group
+    assert net.stats.dropped_partition == 1
+    net.partition(None)
+    clients[1].send(b"healed")
+    _settle(net)
+    net.deliver_due()
+    assert _drain(clients[0]) == [b"healed"]
+    new = net.delivered_pairs - heard
+    assert new[1, 0] == 1 and new.sum() == 1  # 2 is out of range
+    with pytest.raises(ParameterError):
+        net.partition([0, 1])

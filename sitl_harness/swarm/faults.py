@@ -1,0 +1,470 @@
+"""Faults scheduled into a swarm run (``fcs-sitl swarm --fault``), and what they did.
+
+A fault is written ``KIND:VEHICLES@START[+DURATION]``, times in simulated
+seconds after start-up (``20``, ``20s``, ``2.5s``), vehicles as sysids and
+ranges (``3``, ``1-3,7``):
+
+- ``kill:3@20s`` - SIGKILL vehicle 3's companion;
+- ``restart:3@30s`` - start it again (killed first if it still runs); in flight
+  it waits for the operator unless the mission allows re-engagement
+  (``companion.reengage_after_restart``);
+- ``link-block:3@20s+5s`` - vehicle 3's autopilot link cut for 5 s;
+- ``mode-override:3=LOITER@20s`` - a ground station switches vehicle 3 to
+  LOITER (a mode of the personality; PX4's AUTO.* modes also by their short
+  name);
+- ``gps-loss:3@20s+5s`` - vehicle 3 loses its own position for 5 s;
+- ``partition:1-5/6-10@30s+20s`` - the swarm radio split in two groups (which
+  together hold every vehicle) for 20 s.
+
+:func:`parse_fault` reads one (its errors say what is wrong with the text),
+:func:`check_faults` checks a list against the mission and the run,
+:class:`FaultInjector` carries them out at their times and :class:`FaultObserver`
+records their effect for ``result.json``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fcs_companion.errors import FcsError
+from fcs_companion.mavlink.daemon import Phase
+from fcs_companion.mavlink.link import mavlink
+from sitl_harness.emulator import VehicleHost
+from sitl_harness.metrics import nearest_distances
+from sitl_harness.radio import SwarmNetwork
+from sitl_harness.swarm.companions import Companions
+
+__all__ = ["FAULT_KINDS", "Fault", "FaultError", "FaultInjector", "FaultObserver", "check_faults",
+           "parse_fault", "phase_name"]
+
+FAULT_KINDS = {
+    "kill": "SIGKILL the vehicles' companions",
+    "restart": "start the vehicles' companions again",
+    "link-block": "cut the vehicles' autopilot links for DURATION",
+    "mode-override": "a ground station switches the vehicles to MODE",
+    "gps-loss": "the vehicles lose their own position for DURATION",
+    "partition": "split the swarm radio into groups A/B for DURATION",
+}
+"""Each fault kind and what it does."""
+_LASTING = frozenset({"link-block", "gps-loss", "partition"})  # the kinds that take +DURATION
+_EXAMPLE = {"kill": "kill:3@20s", "restart": "restart:3@30s", "link-block": "link-block:3@20s+5s",
+            "mode-override": "mode-override:3=LOITER@20s", "gps-loss": "gps-loss:3@20s+5s",
+            "partition": "partition:1-5/6-10@30s+20s"}
+_TIME = re.compile(r"(\d+(?:\.\d*)?|\.\d+)s?")
+WINDOW_BEFORE_S = 5.0
+"""The effect of a fault is observed from this long before it starts ..."""
+WINDOW_AFTER_S = 10.0
+"""... to this long after it ends (a fault without a duration ends where it starts)."""
+
+
+class FaultError(FcsError, ValueError):
+    """A ``--fault`` that cannot be used; the message says what is wrong with it."""
+
+
+def phase_name(phase: int | None) -> str:
+    """A companion phase's name (``none``: no companion heard, or it is not running)."""
+    if phase is None:
+        return "none"
+    try:
+        return Phase(phase).name
+    except ValueError:
+        return f"phase {phase}"
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """One scheduled fault.
+
+    Attributes:
+        text: as written.
+        kind: one of :data:`FAULT_KINDS`.
+        start_s: when it happens [s of mission time after start-up].
+        duration_s: how long it lasts [s] (None: it does not end by itself).
+        sysids: the vehicles it hits (for a partition: the first group).
+        others: a partition's second group.
+        mode: a mode override's flight mode.
+    """
+
+    text: str
+    kind: str
+    start_s: float
+    duration_s: float | None
+    sysids: tuple[int, ...]
+    others: tuple[int, ...] = ()
+    mode: str | None = None
+
+    @property
+    def end_s(self) -> float:
+        """When it ends (its start if it has no duration)."""
+        return self.start_s + (self.duration_s or 0.0)
+
+    def describe(self) -> str:
+        """One line for the summary: ``link-block 3 at 20 s for 5 s``."""
+        who = _compact(self.sysids) + (f" / {_compact(self.others)}" if self.kind == "partition" else "")
+        mode = f" to {self.mode}" if self.mode else ""
+        lasting = f" for {self.duration_s:g} s" if self.duration_s is not None else ""
+        return f"{self.kind} {who}{mode} at {self.start_s:g} s{lasting}"
+
+
+def _compact(sysids: Sequence[int]) -> str:
+    """``1-3,7`` for (1, 2, 3, 7)."""
+    parts: list[str] = []
+    ids = sorted(sysids)
+    i = 0
+    while i < len(ids):
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        parts.append(str(ids[i]) if i == j else f"{ids[i]}-{ids[j]}")
+        i = j + 1
+    return ",".join(parts)
+
+
+def _seconds(text: str, what: str) -> float:
+    if not _TIME.fullmatch(text):
+        raise FaultError(f"{what} {text!r} is not a time in seconds (write e.g. 20s or 2.5)")
+    return float(text.rstrip("s"))
+
+
+def _sysids(text: str, what: str) -> tuple[int, ...]:
+    out: list[int] = []
+    if not text:
+        raise FaultError(f"{what} is empty (write sysids and ranges, e.g. 3 or 1-3,7)")
+    for part in text.split(","):
+        m = re.fullmatch(r"(\d+)(?:-(\d+))?", part.strip())
+        if m is None:
+            raise FaultError(f"{what}: {part!r} is not a sysid or a range like 1-5")
+        lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+        if hi < lo:
+            raise FaultError(f"{what}: range {part!r} runs backwards (write {hi}-{lo})")
+        out.extend(range(lo, hi + 1))
+    if len(set(out)) != len(out):
+        raise FaultError(f"{what}: a vehicle is listed twice in {text!r}")
+    return tuple(out)
+
+
+def _split_time(text: str, kind: str) -> tuple[str, float, float | None]:
+    """``VEHICLES@START[+DURATION]`` -> (VEHICLES, start, duration)."""
+    if "@" not in text:
+        raise FaultError(f"no start time: add @START, e.g. {_EXAMPLE[kind]}")
+    target, _, when = text.rpartition("@")
+    start_text, plus, dur_text = when.partition("+")
+    start = _seconds(start_text, "start time")
+    duration = _seconds(dur_text, "duration") if plus else None
+    if kind in _LASTING and duration is None:
+        raise FaultError(f"{kind} needs a duration: add +DURATION, e.g. {_EXAMPLE[kind]}")
+    if kind not in _LASTING and duration is not None:
+        raise FaultError(f"{kind} takes no duration (it lasts until the run ends): drop '+{dur_text}'")
+    if duration is not None and duration <= 0:
+        raise FaultError(f"duration {dur_text!r} must be more than 0 s")
+    return target, start, duration
+
+
+def parse_fault(text: str) -> Fault:
+    """Read one ``KIND:VEHICLES@START[+DURATION]``; a :class:`FaultError` says what is wrong."""
+    kind, colon, rest = text.strip().partition(":")
+    if not colon:
+        raise FaultError(f"expected KIND:VEHICLES@START[+DURATION], e.g. kill:3@20s (kinds: "
+                         f"{', '.join(FAULT_KINDS)})")
+    if kind not in FAULT_KINDS:
+        raise FaultError(f"unknown fault kind {kind!r} (kinds: {', '.join(FAULT_KINDS)})")
+    target, start, duration = _split_time(rest, kind)
+    mode = None
+    others: tuple[int, ...] = ()
+    if kind == "mode-override":
+        target, eq, mode = target.partition("=")
+        if not eq or not mode:
+            raise FaultError(f"mode-override needs the mode: VEHICLES=MODE, e.g. {_EXAMPLE[kind]}")
+        mode = mode.upper()
+    if kind == "partition":
+        first, slash, second = target.partition("/")
+        if not slash:
+            raise FaultError(f"partition needs two groups A/B, e.g. {_EXAMPLE[kind]}")
+        sysids, others = _sysids(first, "first group"), _sysids(second, "second group")
+        both = sorted(set(sysids) & set(others))
+        if both:
+            raise FaultError(f"vehicles {_compact(both)} are in both groups")
+    else:
+        sysids = _sysids(target, "vehicles")
+    return Fault(text.strip(), kind, start, duration, sysids, others, mode)
+
+
+def _override_mode(fault: Fault, modes: Sequence[str], controlled: str) -> str:
+    """The personality's name of a mode override's mode (PX4's AUTO.X also as X)."""
+    wanted = fault.mode or ""
+    name = wanted if wanted in modes else f"AUTO.{wanted}" if f"AUTO.{wanted}" in modes else None
+    choices = ", ".join(m for m in modes if m != controlled)
+    if name is None:
+        raise FaultError(f"no flight mode {wanted!r} on this autopilot (modes: {choices})")
+    if name == controlled:
+        raise FaultError(f"{name} is the mode the companion flies in, not an override (modes: {choices})")
+    return name
+
+
+def check_faults(faults: Sequence[Fault], sysids: Sequence[int], duration_s: float,
+                 modes: Sequence[str], controlled_mode: str) -> list[Fault]:
+    """Check every fault against the mission's vehicles, the run's length and the autopilot's
+    modes; returns them in time order, mode names as the autopilot spells them."""
+    known = set(sysids)
+    out = []
+    for f in faults:
+        try:
+            unknown = sorted(set(f.sysids + f.others) - known)
+            if unknown:
+                raise FaultError(f"no vehicle with sysid {_compact(unknown)} in the mission "
+                                 f"(its sysids: {_compact(sorted(known))})")
+            if f.kind == "partition" and set(f.sysids) | set(f.others) != known:
+                missing = sorted(known - set(f.sysids) - set(f.others))
+                raise FaultError(f"vehicles {_compact(missing)} are in neither group (the groups must hold "
+                                 f"every vehicle)")
+            if f.start_s >= duration_s:
+                raise FaultError(f"starts at {f.start_s:g} s, not before the end of the run "
+                                 f"({duration_s:g} s)")
+            if f.kind == "mode-override":
+                f = Fault(f.text, f.kind, f.start_s, f.duration_s, f.sysids, f.others,
+                          _override_mode(f, modes, controlled_mode))
+        except FaultError as exc:
+            raise FaultError(f"--fault {f.text}: {exc}") from None
+        out.append(f)
+    return sorted(out, key=lambda f: f.start_s)
+
+
+# ---------------------------------------------------------------------------- carrying them out
+
+
+@dataclass
+class _Action:
+    t_s: float
+    fault: Fault
+    begins: bool
+
+
+class FaultInjector:
+    """Carries out the faults at their times, as a ground station, a cable or a crash would.
+
+    Args:
+        faults: checked faults (:func:`check_faults`).
+        sysids: the vehicles' sysids in row order.
+        companions, host, net: the run's companions, emulated vehicles and radio.
+        gcs: the ground station's MAVLink identity (mode overrides are sent as its SET_MODE).
+    """
+
+    def __init__(self, faults: Sequence[Fault], sysids: Sequence[int], companions: Companions,
+                 host: VehicleHost, net: SwarmNetwork, gcs: mavlink.MAVLink) -> None:
+        self.faults = list(faults)
+        self._row = {int(s): k for k, s in enumerate(sysids)}
+        self._companions, self._host, self._net, self._gcs = companions, host, net, gcs
+        self._actions = sorted([_Action(f.start_s, f, True) for f in faults]
+                               + [_Action(f.end_s, f, False) for f in faults if f.duration_s is not None],
+                               key=lambda a: a.t_s)
+        n = len(sysids)
+        self.link_blocked = np.zeros(n, dtype=bool)
+        self.gps_lost = np.zeros(n, dtype=bool)
+        self.restarted: list[int] = []
+        """Rows whose companion was started again by the last :meth:`apply_due`."""
+
+    def rows(self, sysids: Sequence[int]) -> list[int]:
+        """The rows of ``sysids``."""
+        return [self._row[s] for s in sysids]
+
+    def apply_due(self, t_s: float) -> list[tuple[Fault, bool]]:
+        """Carry out every start and end due by ``t_s``; returns them as (fault, begins)."""
+        self.restarted = []
+        done = []
+        while self._actions and self._actions[0].t_s <= t_s + 1e-9:
+            a = self._actions.pop(0)
+            (self._begin if a.begins else self._end)(a.fault)
+            done.append((a.fault, a.begins))
+        return done
+
+    def _begin(self, f: Fault) -> None:
+        rows = self.rows(f.sysids)
+        if f.kind == "kill":
+            for k in rows:
+                self._companions.kill(k)
+                self._net.forget(k)  # nothing more goes to the dead process's port
+        elif f.kind == "restart":
+            for k in rows:
+                self._companions.restart(k)
+                self._net.forget(k)  # the new process sends from a new port
+                self._host.vehicles[k].companion.phase = None  # not heard from yet
+                self.restarted.append(k)
+        elif f.kind == "link-block":
+            self._set_blocked(rows, True)
+        elif f.kind == "gps-loss":
+            self._set_gps(rows, False)
+        elif f.kind == "mode-override":
+            self._override(rows, f.mode or "")
+        elif f.kind == "partition":
+            groups = [0] * len(self._row)
+            for k in self.rows(f.others):
+                groups[k] = 1
+            self._net.partition(groups)
+
+    def _end(self, f: Fault) -> None:
+        rows = self.rows(f.sysids)
+        if f.kind == "link-block":
+            self._set_blocked(rows, False)
+        elif f.kind == "gps-loss":
+            self._set_gps(rows, True)
+        elif f.kind == "partition":
+            self._net.partition(None)
+
+    def _set_blocked(self, rows: list[int], blocked: bool) -> None:
+        for k in rows:
+            self._host.block_link(k, blocked)
+            self.link_blocked[k] = blocked
+
+    def _set_gps(self, rows: list[int], valid: bool) -> None:
+        for k in rows:
+            self._host.vehicles[k].set_position_valid(valid)
+            self.gps_lost[k] = not valid
+
+    def _override(self, rows: list[int], mode: str) -> None:
+        """SET_MODE from the ground station, handled by the vehicle as any GCS's would be."""
+        for k in rows:
+            veh = self._host.vehicles[k]
+            msg = mavlink.MAVLink_set_mode_message(veh.sysid, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                                   veh.personality.custom_mode(mode))
+            veh.handle_datagram(bytes(msg.pack(self._gcs)))
+        self._host.flush()
+
+
+# ---------------------------------------------------------------------------- their effect
+
+
+@dataclass
+class _Watch:
+    """What is observed around one fault."""
+
+    fault: Fault
+    rows: list[int]
+    min_sep_m: float = math.inf
+    min_sep_affected_m: float = math.inf
+    gap_s: dict[int, float] = field(default_factory=dict)
+    speeds: dict[str, list[float]] = field(default_factory=dict)
+    pairs: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+class FaultObserver:
+    """Each fault's observed effect, tick by tick: the companions' phase changes, the minimum
+    separation around it, the longest setpoint gap at the vehicles it hit, their speed at its start
+    and end, and for a partition what each group heard from the other (radio deliveries).
+
+    Args:
+        faults: the run's faults.
+        rows_of: sysids -> rows.
+        sysids: the vehicles' sysids in row order.
+        net: the radio (its per-pair delivery counts).
+    """
+
+    def __init__(self, faults: Sequence[Fault], rows_of: Callable[[Sequence[int]], list[int]],
+                 sysids: Sequence[int], net: SwarmNetwork) -> None:
+        self._sysid = [int(s) for s in sysids]
+        self._net = net
+        self._watches = [_Watch(f, rows_of(f.sysids + f.others)) for f in faults]  # a partition hits all
+        self._rows_of = rows_of
+        self.phase_changes: list[dict[str, Any]] = []
+        """Every companion phase change of the run: t_s, sysid, from, to."""
+        self.exits: list[dict[str, Any]] = []
+        """Every companion that ended: t_s, sysid, status, killed."""
+        self._phases: list[int | None] | None = None
+        self._last_sp_t = np.zeros(len(sysids))
+        self._sp_count = np.zeros(len(sysids), dtype=np.int64)
+
+    def phases(self, t_s: float, phases: Sequence[int | None]) -> None:
+        """The companions' phases at ``t_s`` (None: not running or not heard); changes are kept."""
+        if self._phases is not None:
+            for k, (old, new) in enumerate(zip(self._phases, phases, strict=True)):
+                if old != new:
+                    self.phase_changes.append({"t_s": round(t_s, 3), "sysid": self._sysid[k],
+                                               "from": phase_name(old), "to": phase_name(new)})
+        self._phases = list(phases)
+
+    def exited(self, t_s: float, sysid: int, status: str, killed: bool) -> None:
+        """A companion process ended at ``t_s``."""
+        self.exits.append({"t_s": round(t_s, 3), "sysid": sysid, "status": status, "killed": killed})
+
+    def tick(self, t_s: float, pos: np.ndarray, vel: np.ndarray, active: np.ndarray,
+             setpoints: Sequence[int]) -> None:
+        """One flown tick: positions, velocities, who flew, each vehicle's setpoints received so far."""
+        counts = np.asarray(setpoints, dtype=np.int64)
+        self._last_sp_t[counts != self._sp_count] = t_s
+        self._sp_count = counts
+        gap = t_s - self._last_sp_t
+        md: np.ndarray | None = None
+        for w in self._watches:
+            f = w.fault
+            if not f.start_s - WINDOW_BEFORE_S <= t_s + 1e-9 <= f.end_s + WINDOW_AFTER_S:
+                continue
+            if md is None:
+                md, _ = nearest_distances(pos, active)
+            finite = md[np.isfinite(md)]
+            if len(finite):
+                w.min_sep_m = min(w.min_sep_m, float(finite.min()))
+            mine = md[w.rows]
+            mine = mine[np.isfinite(mine)]
+            if len(mine):
+                w.min_sep_affected_m = min(w.min_sep_affected_m, float(mine.min()))
+            if t_s + 1e-9 >= f.start_s:
+                for k in w.rows:
+                    w.gap_s[k] = max(w.gap_s.get(k, 0.0), float(gap[k]))
+            self._moments(w, t_s, vel)
+
+    def _moments(self, w: _Watch, t_s: float, vel: np.ndarray) -> None:
+        """Speeds and radio counts at the fault's start and end."""
+        f = w.fault
+        for name, at in (("start", f.start_s), ("end", f.end_s)):
+            if name not in w.speeds and t_s + 1e-9 >= at:
+                w.speeds[name] = [round(float(np.hypot(*vel[k])), 3) for k in w.rows]
+                w.pairs[name] = self._net.delivered_pairs.copy()
+        w.pairs["last"] = self._net.delivered_pairs.copy()
+
+    def report(self) -> list[dict[str, Any]]:
+        """One entry per fault for ``result.json``."""
+        return [self._entry(w) for w in self._watches]
+
+    def _entry(self, w: _Watch) -> dict[str, Any]:
+        f = w.fault
+        lo, hi = f.start_s - WINDOW_BEFORE_S, f.end_s + WINDOW_AFTER_S
+        hit = set(f.sysids) if f.kind != "partition" else set(self._sysid)
+        entry: dict[str, Any] = {
+            "fault": f.text, "kind": f.kind, "start_s": f.start_s, "end_s": f.end_s if f.duration_s else None,
+            "sysids": list(f.sysids), "window_s": [lo, hi],
+            "phase_changes": [c for c in self.phase_changes if c["sysid"] in hit and lo <= c["t_s"] <= hi],
+            "min_separation_m": _finite_or_none(w.min_sep_m),
+            "min_separation_of_hit_m": _finite_or_none(w.min_sep_affected_m),
+            "max_setpoint_gap_s": {str(self._sysid[k]): round(g, 3) for k, g in w.gap_s.items()},
+            "speed_at_start_mps": w.speeds.get("start"), "speed_at_end_mps": w.speeds.get("end"),
+        }
+        if f.mode:
+            entry["mode"] = f.mode
+        if f.kind == "partition":
+            entry["others"] = list(f.others)
+            entry["heard"] = self._heard(w)
+        return entry
+
+    def _heard(self, w: _Watch) -> dict[str, int]:
+        """Radio deliveries within and across the groups during the split and after it."""
+        a, b = self._rows_of(w.fault.sysids), self._rows_of(w.fault.others)
+
+        def between(m: np.ndarray) -> dict[str, int]:
+            within = int(m[np.ix_(a, a)].sum() + m[np.ix_(b, b)].sum())
+            return {"within": within, "across": int(m[np.ix_(a, b)].sum() + m[np.ix_(b, a)].sum())}
+
+        p = w.pairs
+        zero = np.zeros_like(self._net.delivered_pairs)
+        during = between(p.get("end", p.get("last", zero)) - p.get("start", zero))
+        after = between(p.get("last", zero) - p.get("end", p.get("last", zero)))
+        return {"within_during": during["within"], "across_during": during["across"],
+                "within_after": after["within"], "across_after": after["across"]}
+
+
+def _finite_or_none(x: float) -> float | None:
+    return round(x, 3) if math.isfinite(x) else None

@@ -1,0 +1,86 @@
+"""``fcs-sitl swarm --fault``: the syntax, its error messages, the checks against the mission."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sitl_harness.emulator import personality_by_name
+from sitl_harness.swarm.faults import Fault, FaultError, check_faults, parse_fault
+
+ROOT = Path(__file__).resolve().parents[3]
+PX4_MODES = personality_by_name("px4").modes
+ARDUPILOT_MODES = personality_by_name("ardupilot").modes
+
+
+def test_every_kind_parses() -> None:
+    assert parse_fault("kill:3@20s") == Fault("kill:3@20s", "kill", 20.0, None, (3,))
+    assert parse_fault("restart:1-3,7@2.5").sysids == (1, 2, 3, 7)
+    block = parse_fault("link-block:3@20s+5s")
+    assert (block.start_s, block.duration_s, block.end_s) == (20.0, 5.0, 25.0)
+    assert parse_fault("gps-loss:2@1s+.5s").duration_s == 0.5
+    assert parse_fault("mode-override:3=loiter@20s").mode == "LOITER"
+    split = parse_fault("partition:1-5/6-10@30s+20s")
+    assert split.sysids == (1, 2, 3, 4, 5) and split.others == (6, 7, 8, 9, 10)
+
+
+@pytest.mark.parametrize(("text", "says"), [
+    ("kill3@20s", "expected KIND:VEHICLES@START[+DURATION]"),
+    ("kil:3@20s", "unknown fault kind 'kil' (kinds: kill, restart"),
+    ("kill:3", "no start time: add @START, e.g. kill:3@20s"),
+    ("kill:3@soon", "start time 'soon' is not a time in seconds"),
+    ("kill:3@20s+5s", "kill takes no duration"),
+    ("link-block:3@20s", "link-block needs a duration: add +DURATION, e.g. link-block:3@20s+5s"),
+    ("gps-loss:3@20s+0", "duration '0' must be more than 0 s"),
+    ("kill:x@20s", "vehicles: 'x' is not a sysid or a range like 1-5"),
+    ("kill:5-2@20s", "range '5-2' runs backwards (write 2-5)"),
+    ("kill:2,2@20s", "a vehicle is listed twice"),
+    ("kill:@20s", "vehicles is empty"),
+    ("mode-override:3@20s", "mode-override needs the mode: VEHICLES=MODE"),
+    ("partition:1-5@20s+5s", "partition needs two groups A/B"),
+    ("partition:1-5/5-9@20s+5s", "vehicles 5 are in both groups"),
+])
+def test_parse_errors_say_what_is_wrong(text: str, says: str) -> None:
+    with pytest.raises(FaultError) as err:
+        parse_fault(text)
+    assert says in str(err.value)
+
+
+@pytest.mark.parametrize(("text", "says"), [
+    ("kill:42@20s", "--fault kill:42@20s: no vehicle with sysid 42 in the mission (its sysids: 1-10)"),
+    ("partition:1-4/6-10@5s+5s", "vehicles 5 are in neither group"),
+    ("kill:3@60s", "starts at 60 s, not before the end of the run (60 s)"),
+    ("mode-override:3=WARP@5s", "no flight mode 'WARP' on this autopilot (modes: MANUAL, ALTCTL, POSCTL"),
+    ("mode-override:3=OFFBOARD@5s", "OFFBOARD is the mode the companion flies in, not an override"),
+])
+def test_checks_against_the_mission_and_the_autopilot(text: str, says: str) -> None:
+    with pytest.raises(FaultError) as err:
+        check_faults([parse_fault(text)], range(1, 11), 60.0, PX4_MODES, "OFFBOARD")
+    assert says in str(err.value)
+
+
+def test_checked_faults_come_in_time_order_with_the_autopilots_mode_names() -> None:
+    faults = check_faults([parse_fault("mode-override:2=loiter@9s"), parse_fault("kill:1@3s")], [1, 2], 20.0,
+                          PX4_MODES, "OFFBOARD")
+    assert [f.kind for f in faults] == ["kill", "mode-override"]
+    assert faults[1].mode == "AUTO.LOITER"  # PX4's short name
+    (brake,) = check_faults([parse_fault("mode-override:2=BRAKE@1s")], [1, 2], 20.0, ARDUPILOT_MODES,
+                            "GUIDED")
+    assert brake.mode == "BRAKE"
+
+
+def test_the_cli_refuses_a_bad_fault_before_starting_anything(tmp_path: Path) -> None:
+    mission = ROOT / "mission_files" / "exp1_straight.yaml"
+    cmd = [sys.executable, "-m", "sitl_harness.cli", "swarm", str(mission), "--n", "3",
+           "--out", str(tmp_path / "run")]
+    bad_syntax = subprocess.run([*cmd, "--fault", "link-block:2@5s"], capture_output=True, text=True,
+                                timeout=60)
+    assert bad_syntax.returncode == 2
+    assert "argument --fault: 'link-block:2@5s': link-block needs a duration" in bad_syntax.stderr
+    unknown = subprocess.run([*cmd, "--fault", "kill:7@5s"], capture_output=True, text=True, timeout=60)
+    assert unknown.returncode == 2
+    assert "no vehicle with sysid 7 in the mission (its sysids: 1-3)" in unknown.stderr
+    assert not (tmp_path / "run").exists()
