@@ -448,7 +448,19 @@ class FaultObserver:
         if f.kind == "partition":
             entry["others"] = list(f.others)
             entry["heard"] = self._heard(w)
+        else:
+            entry["heard_from_hit"] = self._heard_from(w)
         return entry
+
+    def _heard_from(self, w: _Watch) -> dict[str, int]:
+        """Radio deliveries from the hit vehicles to the others while the fault lasted and after it
+        (to the end of its window): a dead companion is silent, a restarted one heard again."""
+        rest = [k for k in range(len(self._sysid)) if k not in w.rows]
+        p = w.pairs
+        zero = np.zeros_like(self._net.delivered_pairs)
+        start, end, last = p.get("start", zero), p.get("end", p.get("last", zero)), p.get("last", zero)
+        return {"during": int((end - start)[np.ix_(w.rows, rest)].sum()),
+                "after": int((last - end)[np.ix_(w.rows, rest)].sum())}
 
     def _heard(self, w: _Watch) -> dict[str, int]:
         """Radio deliveries within and across the groups during the split and after it."""

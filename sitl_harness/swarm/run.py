@@ -75,6 +75,10 @@ log = logging.getLogger(__name__)
 MSG_GLOBAL_POSITION_INT = 33
 MSG_NAMED_VALUE_INT = 251  # FCS_FORM membership
 PHASE_NAVIGATE = 3  # fcs_companion.mavlink.daemon.Phase
+_STEP_HIT = {"kill": (True, True), "restart": (True, True), "link-block": (True, True),
+             "gps-loss": (True, False), "mode-override": (False, True), "partition": (False, False)}
+"""Per fault kind: whether it stops a row's (relays, setpoints) at the lock-step barrier (an
+overridden companion sends no setpoint; one without position relays none; a partition stops neither)."""
 CONTROLLED_MODE = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 """The flight mode each emulated autopilot flies the companion's setpoints in."""
 
@@ -171,6 +175,9 @@ class SwarmRun:
         # and it is back once it answers on time again.
         self._in_step_relay = np.ones(n, dtype=bool)
         self._in_step_sp = np.ones(n, dtype=bool)
+        # Rows back from a cut link or a GPS loss, waited for on trial: one miss and they are out.
+        self._trial_relay = np.zeros(n, dtype=bool)
+        self._trial_sp = np.zeros(n, dtype=bool)
         self._alive = np.ones(n, dtype=bool)
         self._flying = False
         self._flight_clock0 = 0.0
@@ -268,22 +275,31 @@ class SwarmRun:
         return missed_relays, missed_sp
 
     def _back_in_step(self, stamp: int) -> None:
-        """Rows out of step that answered this tick on time, with nothing cutting them off, are waited
-        for again."""
+        """Rows out of step (or on trial) that answered this tick on time, with nothing cutting them off,
+        are waited for again; a row on trial that did not is out of step."""
         healthy = self._alive & ~self.faults.link_blocked
-        for k in np.flatnonzero(~self._in_step_relay & healthy & ~self.faults.gps_lost):
-            self._in_step_relay[k] = k in self._wait.relays
-        for k in np.flatnonzero(~self._in_step_sp & healthy):
-            self._in_step_sp[k] = self.host.vehicles[k].last_setpoint_boot_ms == stamp
+        relayed = np.isin(np.arange(len(self.vehicles)), list(self._wait.relays))
+        answered = np.array([v.last_setpoint_boot_ms == stamp for v in self.host.vehicles])
+        for in_step, trial, ok, fit in ((self._in_step_relay, self._trial_relay, relayed,
+                                         healthy & ~self.faults.gps_lost),
+                                        (self._in_step_sp, self._trial_sp, answered, healthy)):
+            in_step[trial] = ok[trial]
+            trial[:] = False
+            back = ~in_step & fit & ok
+            in_step[back] = True
 
     def _apply_faults(self, t_s: float) -> None:
         """The faults due by mission time ``t_s``: carried out, their rows out of step."""
         for fault, begins in self.faults.apply_due(t_s):
             log.info("t=%.1f fault %s %s", t_s, fault.describe(), "begins" if begins else "ends")
-            if begins and fault.kind != "partition":
-                rows = self.faults.rows(fault.sysids)
-                self._in_step_relay[rows] = False
-                self._in_step_sp[rows] = False
+            relay, setpoint = _STEP_HIT[fault.kind]
+            rows = [k for k in self.faults.rows(fault.sysids) if self._alive[k]]
+            for hit, in_step, trial in ((relay, self._in_step_relay, self._trial_relay),
+                                        (setpoint, self._in_step_sp, self._trial_sp)):
+                if hit:
+                    # Out while the fault lasts; at its end on trial (the link and position are back).
+                    in_step[rows] = not begins
+                    trial[rows] = not begins
         self._supervise(t_s)  # a kill is recorded at its time
         for k in self.faults.restarted:
             self._alive[k] = True
