@@ -1,7 +1,8 @@
 """The MAVLink swarm: emulated vehicles, the radio emulator and one real ``fcs-companion`` process
 per vehicle, flown in lock-step or in real time and scored like the batch engine. ``run`` flies a
 run (``SwarmRun``, ``run_swarm``), ``companions`` starts and supervises the companion processes,
-``referee`` judges each tick (tasks, escapes, metrics), ``cli`` is ``fcs-sitl swarm``.
+``referee`` judges each tick (tasks, escapes, metrics), ``faults`` parses, carries out and observes
+``--fault``, ``cli`` is ``fcs-sitl swarm``.
 
 May import: ``emulator``, ``radio``, ``batch``, ``metrics``, ``records``, ``progress`` and
 ``fcs_companion``.

@@ -176,17 +176,17 @@ def _cmd_swarm(args: Any) -> int:
     return 0
 
 
-_FAULT_HELP = """faults (--fault KIND:VEHICLES@START[+DURATION], VEHICLES as sysids and ranges, e.g. 1-3,7):
+_FAULT_HELP = """faults: --fault KIND:VEHICLES@START[+DURATION], VEHICLES as sysids and ranges (1-3,7):
   kill:3@20s                  SIGKILL vehicle 3's companion; the run goes on and records the death
-  restart:3@30s               start it again (killed first if it runs); in flight it waits for the
-                              operator unless the mission has companion.reengage_after_restart
+  restart:3@30s               start it again (killed first if it runs); in flight it waits for the \
+operator unless the mission has companion.reengage_after_restart
   link-block:3@20s+5s         vehicle 3's autopilot link cut for 5 s
-  mode-override:3=LOITER@20s  a ground station switches vehicle 3 to LOITER (any mode of the
-                              personality but its controlled one; PX4's AUTO.X also as X)
+  mode-override:3=LOITER@20s  a ground station switches vehicle 3 to LOITER (any mode of the \
+personality but its controlled one; PX4's AUTO.X also as X)
   gps-loss:3@20s+5s           vehicle 3 loses its own position for 5 s (no position messages)
   partition:1-5/6-10@30s+20s  the swarm radio split in two groups, which hold every vehicle, for 20 s
-  Each fault's effect (phase changes, minimum separation, setpoint gaps) goes to result.json
-  ("faults"), with every companion exit ("companion_exits"); the plot marks the fault times.
+  Each fault's effect (phase changes, minimum separation, setpoint gaps) goes to result.json \
+("faults"), with every companion exit ("companion_exits"); the plot marks the fault times.
 
 """
 
@@ -197,8 +197,7 @@ def register(sub: Any) -> None:
                        description="Fly a mission with one real fcs-companion process per vehicle, against "
                                    "emulated autopilots and an emulated swarm radio, and print the paper's "
                                    "metrics.",
-                       epilog=_FAULT_HELP + "metrics:\n  " + "\n  ".join(glossary_lines()),
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+                       epilog=_FAULT_HELP + "metrics:\n  " + "\n  ".join(glossary_lines()))
     add_run_options(p)
     p.add_argument("--seed", type=seed, metavar="S", help="seed (default: the mission's sim.seed)")
     p.add_argument("--duration", type=positive_float, metavar="S",
@@ -217,7 +216,7 @@ def register(sub: Any) -> None:
     p.add_argument("--jitter", type=nonneg_float, default=0.0, metavar="S", help="swarm radio jitter [s]")
     p.add_argument("--fault", type=_fault, action="append", metavar="KIND:VEHICLES@START[+DURATION]",
                    help="schedule a fault (repeatable), times in simulated s after start-up; "
-                        "see 'faults' below")
+                        "see 'faults' below (default: none)")
     add_json(p, "the settings and metrics")
     add_out(p, "directory for trajectories, plots, tlogs and companion logs "
                "(default: runs/swarm-MISSION)", metavar="DIR", type=out_dir)
