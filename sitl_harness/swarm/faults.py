@@ -259,6 +259,11 @@ class FaultInjector:
                  host: VehicleHost, net: SwarmNetwork, gcs: mavlink.MAVLink) -> None:
         self.faults = list(faults)
         self._row = {int(s): k for k, s in enumerate(sysids)}
+        for f in faults:  # check_faults says more; this keeps a caller that skipped it from a KeyError
+            unknown = sorted(set(f.sysids + f.others) - set(self._row))
+            if unknown:
+                raise FaultError(f"--fault {f.text}: no vehicle with sysid {_compact(unknown)} "
+                                 "in the mission")
         self._companions, self._host, self._net, self._gcs = companions, host, net, gcs
         self._actions = sorted([_Action(f.start_s, f, True) for f in faults]
                                + [_Action(f.end_s, f, False) for f in faults if f.duration_s is not None],

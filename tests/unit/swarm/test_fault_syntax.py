@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from sitl_harness.emulator import personality_by_name
-from sitl_harness.swarm.faults import Fault, FaultError, check_faults, parse_fault
+from sitl_harness.swarm.faults import Fault, FaultError, FaultInjector, check_faults, parse_fault
 
 ROOT = Path(__file__).resolve().parents[3]
 PX4_MODES = personality_by_name("px4").modes
@@ -84,3 +84,8 @@ def test_the_cli_refuses_a_bad_fault_before_starting_anything(tmp_path: Path) ->
     assert unknown.returncode == 2
     assert "no vehicle with sysid 7 in the mission (its sysids: 1-3)" in unknown.stderr
     assert not (tmp_path / "run").exists()
+
+
+def test_the_injector_refuses_an_unchecked_fault_for_an_unknown_vehicle() -> None:
+    with pytest.raises(FaultError, match="no vehicle with sysid 9 in the mission"):
+        FaultInjector([parse_fault("kill:9@1s")], [1, 2], None, None, None, None)  # type: ignore[arg-type]
