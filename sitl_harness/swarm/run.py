@@ -323,6 +323,11 @@ class SwarmRun:
         if not self._wait_until(heard, self.options.startup_timeout_s):
             log.warning("restarted companion of sysid %d not heard after %g s; going on", veh.sysid,
                         self.options.startup_timeout_s)
+            return
+        # Its simulated clock starts at the run's time now, not at 0: what it heard while it waited is
+        # then not taken for seconds old at the first tick (a spurious LOST).
+        veh.send(veh.system_time(self._boot_ms))
+        self.host.flush()
 
     def _companion_phases(self) -> list[int | None]:
         """Each companion's phase from its last HEARTBEAT; None for one that is not running."""

@@ -59,7 +59,7 @@ def test_kill_restart_and_mode_override_in_lock_step(tmp_path: Path) -> None:
     restart = _fault(result, "restart:1@6s")
     assert restart["heard_from_hit"]["after"] > 100
     phases = _phases_of(restart, 1)
-    assert phases[-1] == "ENGAGE" and "NAVIGATE" not in phases
+    assert phases[-1] == "ENGAGE" and "NAVIGATE" not in phases and "LOST" not in phases
     assert run.host.vehicles[0].mode == "POSCTL"
     # The ground station's POSCTL: OVERRIDDEN within a tick, no setpoint and no mode request after it.
     override = _fault(result, "mode-override:2=POSCTL@3s")
