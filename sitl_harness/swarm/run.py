@@ -32,7 +32,8 @@ failsafe makes it. Faults (:mod:`sitl_harness.swarm.faults`) are carried out
 at their times, in lock-step and in real time alike. A lock-step tick waits
 only for the companions in step: one hit by a fault (dead, restarted, cut
 off, without position, overridden) is waited for again from the first tick
-it answers on time. A restart in lock-step holds the simulated clock until
+it answers on time; one whose link or position comes back is waited for once
+on trial, and stays in step only if it answers. A restart in lock-step holds the simulated clock until
 the new process announces itself, so a slow start costs no simulated time.
 
 The companions are always terminated in a ``finally``.
