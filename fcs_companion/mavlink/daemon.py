@@ -58,7 +58,7 @@ from fcs_companion.mavlink.packets import (
     statustext,
 )
 from fcs_companion.mavlink.params import TaskController, TaskState
-from fcs_companion.mavlink.peers import PeerTable
+from fcs_companion.mavlink.peers import PeerArrays, PeerTable, SilentPeerModel
 from fcs_companion.mavlink.restart import StartInFlight
 from fcs_companion.mavlink.sdnotify import SystemdNotifier
 from fcs_companion.mavlink.watchdog import (
@@ -202,18 +202,21 @@ class Daemon:
                       formation=self.spec.formation, guide_path=self.spec.guide_path, engage=config.engage),
             n_formations=len(mission.formations), n_paths=len(resolved.paths), on_change=self._on_task_change,
             gcs_sysids=config.gcs_sysids)
+        self._limits_by_sysid = np.full((256, 2), np.nan)
+        """(Vmax, Amax) of every vehicle the mission lists, by sysid; NaN for the others."""
+        for v in resolved.vehicles:
+            self._limits_by_sysid[v.sysid] = (v.vmax_mps, v.amax_mps2)
         known_formations = {v.sysid: v.formation for v in resolved.vehicles}
+        silent = SilentPeerModel(hold_s=mission.companion.silent_peer_hold_s,
+                                 dead_reckoning_s=mission.companion.silent_peer_dead_reckoning_s)
         self.peers = PeerTable(resolved.frame, config.sysid, known_formations,
                                closed=mission.closed_swarm, n_formations=len(mission.formations),
                                max_speed_mps=self.max_speed_mps, timeout_s=config.position_timeout_s,
                                move_on=not config.lockstep,
                                buckets=SourceBuckets(_POSITIONS_PER_PERIOD / self.dt_s,
-                                                     _POSITIONS_PER_PERIOD / self.dt_s))
+                                                     _POSITIONS_PER_PERIOD / self.dt_s),
+                               silent=silent, limits=self._limits_by_sysid)
         self._other_buckets = SourceBuckets(_OTHERS_PER_S, _OTHERS_PER_S)
-        self._limits_by_sysid = np.full((256, 2), np.nan)
-        """(Vmax, Amax) of every vehicle the mission lists, by sysid; NaN for the others."""
-        for v in resolved.vehicles:
-            self._limits_by_sysid[v.sysid] = (v.vmax_mps, v.amax_mps2)
         self.strategy: AutopilotStrategy | None = None
         self.phase = Phase.WAIT_AUTOPILOT
         self.phase_since_s = clock.monotonic()
@@ -619,6 +622,7 @@ class Daemon:
             self._last_tick_s = now
             self._last_tick_by_timer = by_timer
             self.counters["ticks"] += 1
+            self._watch_peers(now)
             self._judge_tick(now)
             try:
                 self._control_tick(now)
@@ -655,7 +659,15 @@ class Daemon:
         self._send_formation()
         self._send_escapes()
         self._request_interval(now)
-        self.peers.prune(now)
+
+    def _watch_peers(self, now: float) -> None:
+        """Say which peers fell silent (an obstacle from now on) and which were dropped."""
+        fell, dropped = self.peers.watch(now)
+        hold_s = self.peers.drop_after_s
+        for sysid in fell:
+            self._status(f"FCS peer {sysid} silent: obstacle {hold_s:g} s", mavlink.MAV_SEVERITY_WARNING)
+        for sysid in dropped:
+            self._status(f"FCS peer {sysid} dropped: silent {hold_s:g} s")
 
     def _request_interval(self, now: float) -> None:
         """Ask for GLOBAL_POSITION_INT at the control rate until acknowledged, and whenever it is stale."""
@@ -808,7 +820,7 @@ class Daemon:
         self.trigger_index, self.laps = int(k[0]), int(laps[0])
         if path.finished(k)[0]:
             return None
-        peers = self.peers.fresh(now)
+        peers = self._peer_rows(now, pos[0])
         # Rows in sysid order, as the batch engine keeps them: the FCM then sums every
         # neighbour in the same order, so this row equals the batch engine's bit for bit.
         # (The peers come sorted by sysid; the own row goes in between.)
@@ -831,6 +843,17 @@ class Daemon:
         return self.strategy.setpoint(alt_target_m=self.altitude_target_m, alt_m=self.own.alt_m,
                                       vel_next_ne_mps=(float(vel_next[0, 0]), float(vel_next[0, 1])),
                                       accel_ne_mps2=(float(accel[0, 0]), float(accel[0, 1])))
+
+    def _peer_rows(self, now: float, own_pos_ne_m: np.ndarray) -> PeerArrays:
+        """The fresh peers and the silent peers' obstacles, together in sysid order."""
+        peers = self.peers.fresh(now)
+        obstacles = self.peers.obstacles(now, own_pos_ne_m)
+        if len(obstacles) == 0:
+            return peers
+        order = np.argsort(np.concatenate([peers.sysid, obstacles.sysid]), kind="stable")
+        pairs = ((peers.sysid, obstacles.sysid), (peers.pos_ne_m, obstacles.pos_ne_m),
+                 (peers.vel_ne_mps, obstacles.vel_ne_mps), (peers.formation, obstacles.formation))
+        return PeerArrays(*(np.concatenate([a, b])[order] for a, b in pairs))
 
     # ------------------------------------------------------------------ stats
 

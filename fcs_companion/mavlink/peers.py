@@ -2,9 +2,12 @@
 
 One entry per peer sysid holds its last state (local north/east, altitude,
 velocity), its formation, when it was received and the peer's own
-``time_boot_ms``. Entries older than ``timeout_s`` are not given to the FCM;
-entries older than ``drop_after_s`` are forgotten. Everything implausible is
-rejected with a per-reason counter and never raises (docs/mavlink.md "Peer table"):
+``time_boot_ms``. Entries older than ``timeout_s`` are not given to the FCM as
+peers; with a :class:`SilentPeerModel` they are *silent*: an obstacle at the
+worst-case point of their uncertainty disc (:meth:`PeerTable.obstacles`) until
+they are forgotten, ``hold_s`` after their last report (docs/mavlink.md
+"Silent peers"). Everything implausible is rejected with a per-reason counter
+and never raises (docs/mavlink.md "Peer table"):
 
 =================  ==============================================================
 ``bad_field``      NaN / out-of-range / unreadable fields
@@ -19,6 +22,10 @@ rejected with a per-reason counter and never raises (docs/mavlink.md "Peer table
 ``time_ahead``     ``time_boot_ms`` further ahead of the one held than our own clock moved
                    since (plus a second): a forger cannot take a peer's slot with a later time
 =================  ==============================================================
+
+A second copy of the report already held (the same ``time_boot_ms`` and the same
+fields: the companion's relay and the autopilot's own message both forwarded onto
+the swarm link) is no rejection: it is counted as ``copies`` and changes nothing.
 """
 
 from __future__ import annotations
@@ -29,7 +36,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.fastgpi import PositionBatch
@@ -44,18 +51,65 @@ from fcs_companion.mavlink.packets import (
     position_problem,
 )
 
-__all__ = ["REJECT_REASONS", "PeerArrays", "PeerEntry", "PeerTable"]
+__all__ = ["REJECT_REASONS", "PeerArrays", "PeerEntry", "PeerTable", "SilentPeerModel",
+           "obstacle_formation"]
 
 log = logging.getLogger(__name__)
 
 REJECT_REASONS = ("bad_field", "jump", "unknown_sysid", "own_sysid", "out_of_order", "duplicate",
                   "bad_component", "bad_formation", "rate_limited", "time_ahead")
 _CODE = {reason: k + 1 for k, reason in enumerate(REJECT_REASONS)}  # 0: not rejected
+_COPY = len(REJECT_REASONS) + 1  # a second copy of the held report: neither accepted nor rejected
 _SLOTS = 256  # a MAVLink sysid indexes its own slot
 _TIME_SLACK_MS = 1000.0  # network jitter: a late report and the next on time arrive together
 
 UNKNOWN_FORMATION = -1
 """Formation of a peer whose membership is not known (only separation applies to it)."""
+
+
+def obstacle_formation(sysid: NDArray[np.int64]) -> NDArray[np.int64]:
+    """The formation id of a silent peer's obstacle row: one that no vehicle and no other obstacle
+    has (below :data:`UNKNOWN_FORMATION`), so the FCM's alignment and cohesion, which count only
+    the own formation, leave it out while separation and the escape system see it."""
+    return UNKNOWN_FORMATION - 1 - sysid
+
+
+@dataclass(frozen=True, slots=True)
+class SilentPeerModel:
+    """How a peer that fell silent stays an obstacle (docs/mavlink.md "Silent peers").
+
+    Seen ``tau`` seconds after its last report, a silent peer is a disc: its
+    centre is the last position moved on by the last velocity for at most
+    ``dead_reckoning_s``, then held; its radius is ``min(Amax tau^2 / 2,
+    Amax T^2 / 2 + Vmax^2 / (2 Amax))`` with T = ``dead_reckoning_s``: how far
+    a vehicle that may change its velocity by Amax can have strayed from the
+    dead-reckoned path, up to what it strays if its autopilot flies on for T
+    and then brakes to a hover (the setpoint-loss failsafe of PX4 and
+    ArduPilot). The obstacle is the point of that disc nearest to the own
+    vehicle, never nearer than ``min_gap_m``.
+    """
+
+    hold_s: float = 30.0
+    """A silent peer is forgotten this long after its last report [s]."""
+    dead_reckoning_s: float = 1.0
+    """Longest time a silent peer is moved on by its last velocity [s]."""
+    min_gap_m: float = 0.1
+    """Distance of the obstacle from the own vehicle when the own vehicle is inside the disc [m]."""
+
+    def __post_init__(self) -> None:
+        for name in ("hold_s", "dead_reckoning_s", "min_gap_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, not {value!r}")
+        if not self.min_gap_m > 0:
+            raise ValueError("min_gap_m must be > 0")
+
+    def radius_m(self, age_s: NDArray[np.float64], vmax_mps: NDArray[np.float64],
+                 amax_mps2: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Uncertainty radius ``age_s`` after the last report, for the peers' Vmax/Amax [m]."""
+        t_dr = self.dead_reckoning_s
+        cap = 0.5 * amax_mps2 * t_dr**2 + vmax_mps**2 / (2.0 * amax_mps2)
+        return np.minimum(0.5 * amax_mps2 * age_s**2, cap)
 
 
 @dataclass(slots=True)
@@ -81,6 +135,24 @@ class PeerArrays:
 
     def __len__(self) -> int:
         return len(self.sysid)
+
+
+def _no_peers() -> PeerArrays:
+    return PeerArrays(sysid=np.zeros(0, dtype=np.int64), pos_ne_m=np.zeros((0, 2)),
+                      vel_ne_mps=np.zeros((0, 2)), formation=np.zeros(0, dtype=np.int64))
+
+
+def _silent_limits(limits: NDArray[np.float64] | None, max_speed_mps: float) -> NDArray[np.float64]:
+    """(256, 2) Vmax/Amax by sysid for the uncertainty radius; a sysid without usable limits gets
+    the physical maximum speed and the largest Amax known (a larger disc is the safe side)."""
+    out = np.full((_SLOTS, 2), np.nan) if limits is None else np.array(limits, dtype=np.float64)
+    if out.shape != (_SLOTS, 2):
+        raise ValueError(f"limits must have shape ({_SLOTS}, 2), not {out.shape}")
+    good = np.isfinite(out) & (out > 0)
+    amax = float(out[good[:, 1], 1].max()) if good[:, 1].any() else 10.0
+    out[~good[:, 0], 0] = max_speed_mps
+    out[~good[:, 1], 1] = amax
+    return out
 
 
 def _repeat_passes(rows: NDArray[np.int64], slot: NDArray[np.int64]) -> list[NDArray[np.int64]]:
@@ -116,21 +188,29 @@ class PeerTable:
         max_speed_mps: physical maximum speed; faster jumps and velocity
             fields are rejected [m/s].
         timeout_s: entries older than this are not fresh [s].
-        drop_after_s: entries older than this are forgotten [s] (default 10 x timeout).
+        drop_after_s: entries older than this are forgotten [s] (default: ``silent.hold_s``
+            with a silent-peer model, else 10 x timeout; never less than ``timeout_s``).
         jump_slack_m: position noise allowed on top of max speed x elapsed time [m].
         move_on: :meth:`fresh` moves each position on to the asked time by its
             velocity (the wall clock); off where every state is read at the time
             it holds for (lock-step).
         buckets: per-sysid rate limit of positions (judged after the sysid checks,
             before the fields); None: no limit.
+        silent: how a silent peer stays an obstacle; None: a stale entry is only held.
+        limits: (256, 2) Vmax [m/s] and Amax [m/s^2] by sysid, for the silent peers'
+            uncertainty; a sysid without finite positive limits gets ``max_speed_mps``
+            and the largest Amax given (or 10 m/s^2). Needed with ``silent``.
     """
 
     def __init__(self, frame: LocalFrame, own_sysid: int, known_formations: Mapping[int, int],
                  closed: bool, n_formations: int, max_speed_mps: float, timeout_s: float = 1.0,
                  drop_after_s: float | None = None, jump_slack_m: float = 5.0, move_on: bool = True,
-                 buckets: SourceBuckets | None = None) -> None:
+                 buckets: SourceBuckets | None = None, silent: SilentPeerModel | None = None,
+                 limits: NDArray[np.float64] | None = None) -> None:
         if not timeout_s > 0:
             raise ValueError("timeout_s must be > 0")
+        if drop_after_s is None:
+            drop_after_s = 10.0 * timeout_s if silent is None else silent.hold_s
         self.frame = frame
         self.own_sysid = own_sysid
         self.known_formations = dict(known_formations)
@@ -138,13 +218,18 @@ class PeerTable:
         self.n_formations = n_formations
         self.max_speed_mps = max_speed_mps
         self.timeout_s = timeout_s
-        self.drop_after_s = 10.0 * timeout_s if drop_after_s is None else drop_after_s
+        self.drop_after_s = max(drop_after_s, timeout_s)
+        self.silent = silent
+        self._limits = _silent_limits(limits, max_speed_mps)
         self.jump_slack_m = jump_slack_m
         self.move_on = move_on
         self.buckets = buckets
         self.rejected: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
         self.accepted = 0
         self.dropped = 0
+        self.copies = 0
+        self.silenced = 0
+        """Peers that fell silent (each time one did)."""
         self._pending_formation: dict[int, tuple[int, float]] = {}
         self._known = np.zeros(_SLOTS, dtype=bool)
         self._mission_formation = np.full(_SLOTS, UNKNOWN_FORMATION, dtype=np.int64)
@@ -158,6 +243,8 @@ class PeerTable:
         self._approx = np.zeros((_SLOTS, 2))
         self._formation = np.full(_SLOTS, UNKNOWN_FORMATION, dtype=np.int64)
         self._formation_rx = np.full(_SLOTS, np.nan)
+        self._silent = np.zeros(_SLOTS, dtype=bool)
+        """The peer has been announced silent (:meth:`watch`) and has not reported since."""
 
     def _reject(self, reason: str, sysid: object, detail: str = "") -> bool:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -228,12 +315,17 @@ class PeerTable:
         code[ref & too_far] = _CODE["jump"]
         code[ref & ahead] = _CODE["time_ahead"]
         code[ref & (dt_ms < 0)] = _CODE["out_of_order"]
-        code[ref & (dt_ms == 0)] = _CODE["duplicate"]
+        same = ref & (dt_ms == 0)
+        code[same] = _CODE["duplicate"]
+        code[same & (fields[rows] == self._fields[slot]).all(axis=1)] = _COPY
         ok = code == 0
         for s in slot[ok & ~self._have[slot]]:  # a new peer: its formation from FCS_FORM or the mission
             form, f_rx = self._pending_formation.pop(int(s), (int(self._mission_formation[s]), math.nan))
             self._formation[s], self._formation_rx[s] = form, f_rx
         good = slot[ok]
+        for s in good[self._silent[good]]:
+            log.info("peer %d heard again", s)
+        self._silent[good] = False
         self._have[good] = True
         self._rx_s[good] = now_s
         self._fields[good] = fields[rows[ok]]
@@ -242,12 +334,13 @@ class PeerTable:
 
     def _count(self, code: NDArray[np.int8], sysid: NDArray[np.int64], fields: NDArray[np.int64],
                problem: NDArray[np.int8]) -> None:
-        counts = np.bincount(code, minlength=len(_CODE) + 1)
+        counts = np.bincount(code, minlength=_COPY + 1)
         self.accepted += int(counts[0])
+        self.copies += int(counts[_COPY])
         for reason, k in _CODE.items():
             self.rejected[reason] += int(counts[k])
         if counts[0] < len(code) and log.isEnabledFor(logging.DEBUG):
-            for i in np.flatnonzero(code):
+            for i in np.flatnonzero((code > 0) & (code != _COPY)):
                 reason = REJECT_REASONS[code[i] - 1]
                 detail = position_problem(int(problem[i]), fields[i]) if reason == "bad_field" else ""
                 log.debug("peer %d rejected (%s) %s", sysid[i], reason, detail)
@@ -275,6 +368,7 @@ class PeerTable:
         for slot in old:
             log.info("peer %d dropped (silent for > %.1f s)", slot, self.drop_after_s)
         self._have[old] = False
+        self._silent[old] = False
         for s in [s for s, (_, t) in self._pending_formation.items() if now_s - t > self.drop_after_s]:
             del self._pending_formation[s]
         self.dropped += len(old)
@@ -304,6 +398,56 @@ class PeerTable:
         return PeerArrays(sysid=slot.astype(np.int64), pos_ne_m=pos[:, :2].copy(),
                           vel_ne_mps=vel[:, :2].copy(), formation=self._formation[slot])
 
+    def _silent_slots(self, now_s: float) -> NDArray[np.int64]:
+        age = now_s - self._rx_s
+        return np.flatnonzero(self._have & (age > self.timeout_s) & (age <= self.drop_after_s))
+
+    def watch(self, now_s: float) -> tuple[list[int], list[int]]:
+        """Peers that fell silent since the last call, and peers dropped (forgotten) now.
+
+        With a silent-peer model a peer is silent from ``timeout_s`` after its last
+        report until it is dropped; without one nothing is ever silent.
+        """
+        fell: list[int] = []
+        if self.silent is not None:
+            new = self._silent_slots(now_s)
+            new = new[~self._silent[new]]
+            self._silent[new] = True
+            self.silenced += len(new)
+            fell = [int(s) for s in new]
+            for s in fell:
+                log.info("peer %d silent for %.1f s: an obstacle until %.1f s after its last report",
+                         s, now_s - self._rx_s[s], self.drop_after_s)
+        dropped = [int(s) for s in np.flatnonzero(self._have & (now_s - self._rx_s > self.drop_after_s))]
+        self.prune(now_s)
+        return fell, dropped
+
+    def obstacles(self, now_s: float, own_pos_ne_m: ArrayLike) -> PeerArrays:
+        """Silent peers as FCM obstacle rows (sorted by sysid): the worst-case point of each one's
+        uncertainty disc seen from ``own_pos_ne_m``, in a formation of its own
+        (:func:`obstacle_formation`), with its last velocity while it is dead-reckoned and
+        zero once it is held. Empty without a silent-peer model."""
+        model = self.silent
+        slot = np.zeros(0, dtype=np.int64) if model is None else self._silent_slots(now_s)
+        if model is None or len(slot) == 0:
+            return _no_peers()
+        pos, vel = decode_fields(self.frame, self._fields[slot])
+        ok = np.isfinite(pos).all(axis=1) & np.isfinite(vel).all(axis=1)
+        slot, pos, vel = slot[ok], pos[ok, :2], vel[ok, :2]
+        age = now_s - self._rx_s[slot]
+        moving = age < model.dead_reckoning_s
+        centre = pos + vel * np.minimum(age, model.dead_reckoning_s)[:, None]
+        radius = model.radius_m(age, self._limits[slot, 0], self._limits[slot, 1])
+        own = np.asarray(own_pos_ne_m, dtype=np.float64).reshape(2)
+        away = own - centre
+        dist = np.hypot(away[:, 0], away[:, 1])
+        # A peer exactly where we are has no direction: any one will do (probability zero).
+        unit = np.where(dist[:, None] > 0, away / np.where(dist > 0, dist, 1.0)[:, None], (1.0, 0.0))
+        gap = np.maximum(dist - radius, model.min_gap_m)
+        point = own - unit * gap[:, None]
+        return PeerArrays(sysid=slot.astype(np.int64), pos_ne_m=point,
+                          vel_ne_mps=np.where(moving[:, None], vel, 0.0), formation=obstacle_formation(slot))
+
     # ------------------------------------------------------------------ inspection
 
     @property
@@ -322,6 +466,7 @@ class PeerTable:
     def counters(self) -> dict[str, int]:
         """Accepted / dropped / per-reason rejection counts."""
         return {"accepted": self.accepted, "dropped": self.dropped, "peers": int(self._have.sum()),
+                "copies": self.copies, "silenced": self.silenced, "silent": int(self._silent.sum()),
                 **{f"rejected_{k}": v for k, v in self.rejected.items()}}
 
     def sysids(self) -> Iterable[int]:

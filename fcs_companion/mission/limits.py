@@ -12,12 +12,12 @@ a 500 MB cap).
 from __future__ import annotations
 
 __all__ = [
-    "MAX_ACCEL_MPS2", "MAX_ALT_M", "MAX_DURATION_S", "MAX_ESCAPE_HORIZON_S", "MAX_EVENTS", "MAX_FCM_RADIUS_M",
-    "MAX_FILE_BYTES",
+    "MAX_ACCEL_MPS2", "MAX_ALT_M", "MAX_DEAD_RECKONING_S", "MAX_DURATION_S", "MAX_ESCAPE_HORIZON_S",
+    "MAX_EVENTS", "MAX_FCM_RADIUS_M", "MAX_FILE_BYTES",
     "MAX_FORMATIONS", "MAX_GUIDE_PATHS", "MAX_MISSION_TRIGGER_POINTS", "MAX_OFFSET_M", "MAX_PATH_LENGTH_M",
-    "MAX_PATH_VERTICES", "MAX_SEED", "MAX_SPAWN_RADIUS_M", "MAX_SPEED_MPS", "MAX_TRIGGER_POINTS",
-    "MAX_TRIGGER_SPACING_M", "MAX_VEHICLES", "MAX_VEHICLE_RADIUS_M", "MAX_WEIGHT", "MAX_YAML_ITEMS",
-    "MAX_YAML_NODES", "MIN_ALT_M", "MIN_TRIGGER_SPACING_M",
+    "MAX_PATH_VERTICES", "MAX_SEED", "MAX_SILENT_HOLD_S", "MAX_SPAWN_RADIUS_M", "MAX_SPEED_MPS",
+    "MAX_TRIGGER_POINTS", "MAX_TRIGGER_SPACING_M", "MAX_VEHICLES", "MAX_VEHICLE_RADIUS_M", "MAX_WEIGHT",
+    "MAX_YAML_ITEMS", "MAX_YAML_NODES", "MIN_ALT_M", "MIN_TRIGGER_SPACING_M",
 ]
 
 # --- the file (checked while it is read, before the YAML tree is complete)
@@ -77,6 +77,11 @@ MAX_ACCEL_MPS2 = 100.0
 """Largest Amax [m/s^2]."""
 MAX_DURATION_S = 86_400.0
 """Longest time of any kind: sim duration and warm-up, event times, spawn times, update periods [s]."""
+MAX_SILENT_HOLD_S = 600.0
+"""Longest time a silent peer stays an obstacle [s]: a phantom held longer blocks airspace for good."""
+MAX_DEAD_RECKONING_S = 10.0
+"""Longest time a silent peer is moved on by its last velocity [s] (autopilots' setpoint-loss
+timeouts are seconds)."""
 MAX_WEIGHT = 1_000.0
 """Largest FCM weight (ws, wg, wa, wc)."""
 MAX_SEED = 2**32 - 1

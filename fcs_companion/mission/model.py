@@ -96,6 +96,8 @@ Spacing = Annotated[float, Strict(),
                     _within(ge=limits.MIN_TRIGGER_SPACING_M, le=limits.MAX_TRIGGER_SPACING_M)]
 Sysid = Annotated[int, Strict(), Field(ge=1, le=250), _INTEGRAL]
 Count = Annotated[int, Strict(), Field(ge=0, le=limits.MAX_VEHICLES), _INTEGRAL]
+SilentHold = Annotated[float, Strict(), _within(ge=0, le=limits.MAX_SILENT_HOLD_S)]
+DeadReckoning = Annotated[float, Strict(), _within(ge=0, le=limits.MAX_DEAD_RECKONING_S)]
 Headings = Annotated[int, Strict(), Field(ge=4, le=3600), _INTEGRAL]
 TriggerIndex = Annotated[int, Strict(), Field(ge=0, le=limits.MAX_TRIGGER_POINTS - 1), _INTEGRAL]
 Seed = Annotated[int, Strict(), Field(ge=0, le=limits.MAX_SEED), _INTEGRAL]
@@ -442,6 +444,13 @@ class CompanionSection(_Model):
     reengage_after_restart: Flag = Field(
         False, description="A companion that starts with its vehicle already in the air requests "
                            "OFFBOARD/GUIDED itself; false: it waits for the operator to switch")
+    silent_peer_hold_s: SilentHold = Field(
+        30.0, description="A peer that falls silent stays an obstacle until this long after its last "
+                          "report, then it is forgotten [s]")
+    silent_peer_dead_reckoning_s: DeadReckoning = Field(
+        1.0, description="A silent peer is moved on by its last velocity for at most this long, then "
+                         "held (the autopilot's setpoint-loss timeout: PX4 COM_OF_LOSS_T, ArduCopter "
+                         "GUID_TIMEOUT) [s]")
 
 
 class SimSection(_Model):

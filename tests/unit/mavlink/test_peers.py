@@ -59,7 +59,7 @@ def test_every_rejection_reason_is_counted():
         "unknown_sysid": _gpi(77, 1000),
         "own_sysid": _gpi(OWN, 1000),
         "out_of_order": _gpi(2, 900),
-        "duplicate": _gpi(2, 1000),
+        "duplicate": _gpi(2, 1000, (1.0, 0.0)),  # the held time with other fields (a copy is no rejection)
         "bad_component": _gpi(3, 1000, compid=191),
     }
     for reason, msg in cases.items():
