@@ -152,24 +152,26 @@ def _wait(run: SwarmRun, done: Callable[[], bool], timeout_s: float, router: _Ro
         run._sel.select(timeout=0.01)
 
 
-def _fly(run: SwarmRun, victim: int, router: _Router | None) -> float:
+def _fly(run: SwarmRun, victim: int, router: _Router | None) -> tuple[float, float]:
     """Fly with the victim's companion killed at KILL_AT_S; the closest any other vehicle came to the
-    victim's vehicle from then on [m]."""
+    victim's vehicle from then on [m], and the wall time of the kill [s since 1970]."""
     run.start_up()
     alive = set(range(len(run.vehicles)))
     closest = np.inf
+    killed_s = np.inf
     pid = _companion_pid(run.out, int(run.sysid[victim]))
     for tick in range(1, round(FLIGHT_S / run.dt) + 1):
         run._advance(move=True)
         if tick * run.dt >= KILL_AT_S and victim in alive:
             os.kill(pid, signal.SIGKILL)
+            killed_s = time.time()
             alive.discard(victim)
         pos = np.array([s.pos_ne_m for s in run.host.states()])
         if victim not in alive:
             gap = np.hypot(*(np.delete(pos, victim, axis=0) - pos[victim]).T)
             closest = min(closest, float(gap.min()))
         _barrier(run, alive, router)
-    return closest
+    return closest, killed_s
 
 
 def _barrier(run: SwarmRun, alive: set[int], router: _Router | None) -> None:
@@ -180,15 +182,34 @@ def _barrier(run: SwarmRun, alive: set[int], router: _Router | None) -> None:
     _wait(run, lambda: all(run.host.vehicles[k].last_setpoint_boot_ms == stamp for k in alive), 5.0, router)
 
 
+def _stop_living(out: Path, sysids: list[int], timeout_s: float = 30.0) -> None:
+    """SIGTERM the living companions and wait for them to write their final counters line (the
+    harness's own stop turns to SIGKILL after 5 s, which a loaded machine may need)."""
+    pids = [_companion_pid(out, s) for s in sysids]
+    for pid in pids:
+        os.kill(pid, signal.SIGTERM)
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and any(_running(pid) for pid in pids):
+        time.sleep(0.05)
+
+
+def _running(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().split()[2] != "Z"
+    except OSError:
+        return False
+
+
 def _counters(out: Path, sysid: int) -> dict[str, int]:
     """The last counters line of a companion's JSON log."""
     lines = (out / "logs" / f"companion_{sysid:03d}.log").read_text().splitlines()
-    last = [json.loads(line)["msg"] for line in lines if "accepted=" in line][-1]
+    last = [json.loads(line)["msg"] for line in lines if line.startswith("{") and "final:" in line][-1]
     return {k: int(v) for k, v in (item.split("=") for item in last.replace(",", " ").split() if "=" in item)}
 
 
-def _run(tmp_path: Path, mission: Mission, forward: bool) -> tuple[float, Path, list[int]]:
-    """Fly ``mission`` with a kill; (closest pass [m], output folder, the other vehicles' sysids)."""
+def _run(tmp_path: Path, mission: Mission, forward: bool) -> tuple[float, float, Path, int, list[int]]:
+    """Fly ``mission`` with a kill; (closest pass [m], wall time of the kill, output folder, the
+    victim's sysid, the other vehicles' sysids)."""
     resolved = resolve(mission)
     victim = next(k for k, v in enumerate(sorted(resolved.vehicles, key=lambda v: v.sysid))
                   if v.formation == 1)
@@ -208,14 +229,16 @@ def _run(tmp_path: Path, mission: Mission, forward: bool) -> tuple[float, Path, 
                 if outgoing and index == victim:
                     router.autopilot_packet(data)
             run.host._tap = tap
-        closest = _fly(run, victim, router)
+        closest, killed_s = _fly(run, victim, router)
+        _stop_living(run.out, [int(s) for k, s in enumerate(run.sysid) if k != victim])
     finally:
         run.close()
         if router is not None:
             router.sock.close()
     if router is not None:
         assert router.forwarded > 100
-    return closest, out, [int(s) for k, s in enumerate(run.sysid) if k != victim]
+    others = [int(s) for k, s in enumerate(run.sysid) if k != victim]
+    return closest, killed_s, out, int(run.sysid[victim]), others
 
 
 @pytest.mark.timeout(120)
@@ -225,16 +248,28 @@ def test_the_hovering_vehicle_of_a_killed_companion_is_kept_at_re(tmp_path: Path
                                                                    forward: bool) -> None:
     mission = _encounter(hold_s)
     re_m = resolve(mission).params.escape_radius_m
-    closest, out, others = _run(tmp_path, mission, forward)
-    counters = [_counters(out, s) for s in others]
+    closest, killed_s, out, victim, others = _run(tmp_path, mission, forward)
     if hold_s == 0.0:  # the scenario is a real test: blind, A flies into the hovering vehicle
         assert closest < re_m, f"closest pass {closest:.2f} m: the scenario no longer tests anything"
         return
     assert closest >= re_m, f"a neighbour passed the hovering vehicle at {closest:.2f} m"
-    for c in counters:
-        assert c.get("swarm_bad_signature", 0) == 0 and c.get("swarm_old_timestamp", 0) == 0
-        assert c.get("rejected_jump", 0) == 0 and c.get("rejected_time_ahead", 0) == 0
+    for sysid in others:
+        c = _counters(out, sysid)
+        # (a companion slow to start may have been silent for a while before: not counted)
+        said = _said(out, sysid, victim, killed_s)
+        assert c.get("swarm_bad_signature", 0) == 0 and c.get("swarm_old_timestamp", 0) == 0, c
+        assert c.get("rejected_jump", 0) == 0 and c.get("rejected_time_ahead", 0) == 0, c
         if forward:  # the vehicle never fell silent; its reports came twice and were taken once
-            assert c.get("silenced", 0) == 0 and c.get("copies", 0) > 0
+            assert said == [] and c.get("copies", 0) > 0, (said, c)
         else:  # silent from a second after the kill, held as an obstacle to the end
-            assert c.get("silenced") == 1 and c.get("silent") == 1
+            assert said == ["silent"], said
+
+
+def _said(out: Path, sysid: int, peer: int, since_s: float) -> list[str]:
+    """What companion ``sysid`` logged from ``since_s`` (wall time) about ``peer`` falling silent or
+    being dropped, in order."""
+    lines = (out / "logs" / f"companion_{sysid:03d}.log").read_text().splitlines()
+    records = [json.loads(line) for line in lines if line.startswith("{")]
+    msgs = [r["msg"] for r in records if r["time"] >= since_s]
+    words = [m.split() for m in msgs if m.startswith(f"peer {peer} ")]
+    return [w[2] for w in words if w[2] in ("silent", "dropped")]
