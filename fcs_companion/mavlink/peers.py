@@ -199,7 +199,7 @@ class PeerTable:
         silent: how a silent peer stays an obstacle; None: a stale entry is only held.
         limits: (256, 2) Vmax [m/s] and Amax [m/s^2] by sysid, for the silent peers'
             uncertainty; a sysid without finite positive limits gets ``max_speed_mps``
-            and the largest Amax given (or 10 m/s^2). Needed with ``silent``.
+            and the largest Amax given (or 10 m/s^2). Only read with ``silent``.
     """
 
     def __init__(self, frame: LocalFrame, own_sysid: int, known_formations: Mapping[int, int],
