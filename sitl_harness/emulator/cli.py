@@ -17,6 +17,7 @@ from fcs_companion.cli_args import fraction, int_in, nonneg_float, positive_floa
 from fcs_companion.errors import ParameterError
 from fcs_companion.geodesy import LocalFrame
 from sitl_harness.emulator.host import PORT_SCHEMES, VehicleHost
+from sitl_harness.emulator.invariants import write_report_at_exit
 from sitl_harness.emulator.state import SpawnState, VehicleConfig
 
 __all__ = ["register", "run_vehicles"]
@@ -75,6 +76,7 @@ def _address(addr: tuple[str, int] | None) -> str:
 
 def run_vehicles(args: argparse.Namespace) -> int:
     """``fcs-sitl vehicles``: build the host from parsed arguments and run it until stopped."""
+    write_report_at_exit()
     try:
         config = VehicleConfig(vmax_mps=args.vmax, amax_mps2=args.amax, takeoff_alt_m=args.takeoff_alt,
                                rate_hz=args.rate_hz, disturbance=args.disturbance,

@@ -11,20 +11,28 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 from enum import Enum
-from typing import Any
+from typing import Any, Protocol
 
 from pymavlink.dialects.v20 import common as mavlink2
 
 from sitl_harness.emulator.state import VehicleStats
 
 __all__ = ["MAV_SEVERITY_INFO", "MAV_SEVERITY_WARNING", "Addressed", "Inbox", "Outbox", "VehicleLog",
-           "new_parser"]
+           "Watcher", "new_parser"]
 
 MAV_SEVERITY_WARNING = 4
 MAV_SEVERITY_INFO = 6
 AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1
 
 Handler = Callable[[Any], None]
+
+
+class Watcher(Protocol):
+    """Told of every message an :class:`Inbox` acts on, before and after."""
+
+    def before(self, msg: Any) -> None: ...
+
+    def after(self) -> None: ...
 
 
 class VehicleLog(logging.LoggerAdapter):
@@ -100,6 +108,9 @@ class Inbox:
         self.stats = stats
         self._log = log
         self._routes: dict[str, tuple[Handler, Addressed]] = {}
+        self.watcher: Watcher | None = None
+        """Sees every message before it is acted on, and is told when that is done (the safety
+        monitor: a mode change during a message is that message's sender's doing)."""
 
     def route(self, msg_type: str, handler: Handler, addressed: Addressed) -> None:
         """Hand every ``msg_type`` message to ``handler`` once its targets name this vehicle."""
@@ -145,6 +156,17 @@ class Inbox:
         self.stats.messages += 1
         if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == AUTOPILOT_COMPID:
             return  # our own traffic echoed back
+        watcher = self.watcher
+        if watcher is None:
+            self._route(msg)
+            return
+        watcher.before(msg)
+        try:
+            self._route(msg)
+        finally:
+            watcher.after()
+
+    def _route(self, msg: mavlink2.MAVLink_message) -> None:
         route = self._routes.get(msg.get_type())
         if route is None:
             return

@@ -51,11 +51,13 @@ class FlightModes:
         say: sends a STATUSTEXT (severity, text).
         announce: sends a HEARTBEAT at once (armed state and mode are read from it).
         log: the vehicle's logger.
+        watch: told (old, new) of every mode change (the safety monitor).
     """
 
     def __init__(self, personality: Personality, params: dict[str, float], body: Body,
                  setpoints: SetpointStream, home_amsl_m: float, spawn: SpawnState, *, clock: Clock,
-                 say: Callable[[int, str], None], announce: Callable[[], None], log: VehicleLog) -> None:
+                 say: Callable[[int, str], None], announce: Callable[[], None], log: VehicleLog,
+                 watch: Callable[[str, str], None] | None = None) -> None:
         self._p = personality
         self._params = params
         self._body = body
@@ -65,6 +67,7 @@ class FlightModes:
         self._say = say
         self._announce = announce
         self._log = log
+        self._watch = watch
         self.armed = spawn.airborne if spawn.armed is None else bool(spawn.armed)
         if not body.on_ground and not self.armed:
             raise ParameterError("spawn.armed", spawn.armed, "True for an airborne spawn")
@@ -188,6 +191,8 @@ class FlightModes:
         if behaviour is Behaviour.EXTERNAL:
             self._setpoints.restart(p.keeps_setpoint_on_entry)
         if old != mode:
+            if self._watch is not None:
+                self._watch(old, mode)
             self._log.info("mode %s -> %s", old, mode)
             self._announce()  # tell everyone at once, as autopilots do
 

@@ -14,6 +14,8 @@ encoded MAVLink 2 packets come out of :meth:`~EmulatedVehicle.drain_outbox`, and
   :class:`~sitl_harness.emulator.motion.Motion` - setpoints received, and the physics that follows them;
 - :class:`~sitl_harness.emulator.telemetry.Telemetry` - the message streams;
 - :class:`~sitl_harness.emulator.companion.CompanionReports` - the own companion's phase and escapes;
+- :class:`~sitl_harness.emulator.invariants.SafetyMonitor` - the safety invariants over everything the
+  companion sends (``vehicle.safety``);
 - a :class:`~sitl_harness.emulator.personalities.Personality` - everything PX4 and ArduPilot do differently.
 """
 
@@ -31,6 +33,7 @@ from fcs_companion.errors import ParameterError
 from fcs_companion.geodesy import LocalFrame
 from sitl_harness.emulator.commands import Commands
 from sitl_harness.emulator.companion import CompanionReports
+from sitl_harness.emulator.invariants import SafetyMonitor
 from sitl_harness.emulator.link import Addressed, Inbox, Outbox, VehicleLog
 from sitl_harness.emulator.modes import FlightModes
 from sitl_harness.emulator.motion import Motion
@@ -93,7 +96,10 @@ class EmulatedVehicle:
         self.body = Body.spawned(spawn, cfg.takeoff_alt_m)
         self.setpoints = SetpointStream(personality, self.params, clock, self.stats, now)
         self.modes = FlightModes(personality, self.params, self.body, self.setpoints, frame.alt_m, spawn,
-                                 clock=clock, say=self.outbox.statustext, announce=self._announce, log=vlog)
+                                 clock=clock, say=self.outbox.statustext, announce=self._announce, log=vlog,
+                                 watch=self._mode_changed)
+        self.safety = SafetyMonitor(sysid, personality, cfg, self.body, self.modes, self.params, clock)
+        """The safety invariants over what the companion sends (docs/sitl.md)."""
         self.motion = Motion(personality, cfg, self.params, self.body, self.modes, self.setpoints,
                              rng_disturbance)
         self.telemetry = Telemetry(sysid, personality, frame, cfg, self.body, self.modes, self.outbox,
@@ -101,6 +107,7 @@ class EmulatedVehicle:
         self.commands = Commands(personality, self.modes, self.telemetry, self.outbox, self.stats, vlog)
         self.companion = CompanionReports(sysid, self.stats)
         self.inbox = inbox = Inbox(sysid, self.stats, vlog)
+        inbox.watcher = self.safety
         for msg_type, handler, addressed in (
             ("COMMAND_LONG", self.commands.on_command_long, Addressed.COMPONENT),
             ("COMMAND_INT", self.commands.on_command_int, Addressed.COMPONENT),
@@ -110,7 +117,7 @@ class EmulatedVehicle:
             ("NAMED_VALUE_INT", self.companion.on_named_value_int, Addressed.ANYONE),
             ("PARAM_REQUEST_LIST", self.parameters.on_request_list, Addressed.COMPONENT),
             ("PARAM_REQUEST_READ", self.parameters.on_request_read, Addressed.COMPONENT),
-            ("PARAM_SET", self.parameters.on_set, Addressed.COMPONENT),
+            ("PARAM_SET", self._on_param_set, Addressed.COMPONENT),
             ("MISSION_REQUEST_LIST", self.commands.on_mission_request_list, Addressed.COMPONENT),
         ):
             inbox.route(msg_type, handler, addressed)
@@ -120,6 +127,13 @@ class EmulatedVehicle:
 
     def _on_setpoint(self, msg: Any) -> None:
         self.setpoints.receive(msg, self.modes.mode)
+
+    def _mode_changed(self, old: str, new: str) -> None:
+        self.safety.mode_changed(old, new)
+
+    def _on_param_set(self, msg: Any) -> None:
+        self.safety.limits_changing(self.motion.vmax_mps, self.motion.amax_mps2)
+        self.parameters.on_set(msg)
 
     # ------------------------------------------------------------------ state access
     @property
@@ -223,6 +237,7 @@ class EmulatedVehicle:
     def forward(self, packet: bytes) -> None:
         """Queue a packet from someone else unchanged, as MAVLink routing forwards a
         ground station's message to the companion."""
+        self.safety.forwarded(packet)
         self.outbox.forward(packet)
 
     def system_time(self, time_boot_ms: int, time_unix_usec: int = 0) -> mavlink2.MAVLink_message:
@@ -232,6 +247,7 @@ class EmulatedVehicle:
     # ------------------------------------------------------------------ overrides
     def set_limits(self, vmax_mps: float, amax_mps2: float) -> None:
         """Change Vmax/Amax in flight (through the firmware's parameters, as a PARAM_SET would)."""
+        self.safety.limits_changing(self.motion.vmax_mps, self.motion.amax_mps2)
         self.parameters.set_limits(vmax_mps, amax_mps2)
 
     def set_mode(self, mode: str) -> None:

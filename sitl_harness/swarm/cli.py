@@ -34,7 +34,10 @@ from sitl_harness.records import versions, write_json
 from sitl_harness.swarm.companions import SwarmError
 from sitl_harness.swarm.run import CONTROLLED_MODE, SwarmOptions, run_swarm
 
-__all__ = ["register"]
+__all__ = ["EXIT_INVARIANTS", "register", "report_invariants"]
+
+EXIT_INVARIANTS = 3
+"""Exit code of a run that broke a safety invariant (its results are written all the same)."""
 
 
 @contextlib.contextmanager
@@ -52,7 +55,10 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 def _cmd_swarm(args: Any) -> int:
     from sitl_harness.batch.plots import save_run
+    from sitl_harness.emulator.invariants import write_report_at_exit
     from sitl_harness.progress import progress_bar
+
+    write_report_at_exit()
 
     try:
         mission = load_mission(args.mission)
@@ -95,7 +101,20 @@ def _cmd_swarm(args: Any) -> int:
         print(f"wrote {path}", file=report)
     print(f"wrote {out / 'tlogs'} ({len(result.sysid)} telemetry logs), companion logs in {out / 'logs'}",
           file=report)
-    return 0
+    return report_invariants(result.settings["invariants"], report)
+
+
+def report_invariants(verdict: dict[str, Any], report: Any) -> int:
+    """The safety invariants' line of the summary; exit code 3 if any was broken (docs/sitl.md)."""
+    total = verdict["violations"]
+    if not total:
+        print(f"safety invariants: all held ({verdict['messages']} companion messages checked)", file=report)
+        return 0
+    rules = ", ".join(f"{rule} {n}" for rule, n in verdict["by_rule"].items() if n)
+    print(f"fcs-sitl swarm: safety invariants broken {total} times ({rules}); the first:", file=sys.stderr)
+    for v in verdict["first"][:10]:
+        print(f"  sysid {v['sysid']} t={v['time_s']:.3f} s {v['rule']}: {v['detail']}", file=sys.stderr)
+    return EXIT_INVARIANTS
 
 
 def register(sub: Any) -> None:

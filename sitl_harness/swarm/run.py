@@ -47,6 +47,7 @@ from fcs_companion.mavlink.link import mavlink
 from fcs_companion.mission import Mission, ResolvedMission, resolve
 from sitl_harness.batch.results import RunResult
 from sitl_harness.emulator import ManualClock, SpawnState, VehicleConfig, VehicleHost
+from sitl_harness.emulator.invariants import Allowances, summarise
 from sitl_harness.radio import NetemConfig, SwarmNetwork
 from sitl_harness.swarm.companions import (
     Companions,
@@ -136,8 +137,10 @@ class SwarmRun:
                                        spawns=spawns, sysids=[v.sysid for v in vs], seed=resolved.seed,
                                        clock=self.clock,
                                        base_port=self._base_port, gcs_port=None, tap=self.tlog)
+        allow = Allowances(reengage_after_restart=m.companion.reengage_after_restart)
         for veh, spec in zip(self.host.vehicles, vs, strict=True):
             veh.set_limits(spec.vmax_mps, spec.amax_mps2)
+            veh.safety.allow = allow
         # What an operator's ground station sends (take-off, task-controller updates) comes from here.
         self._gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         self.referee = Referee(resolved, vs, self.host, self._gcs, self.clock)
@@ -339,6 +342,9 @@ class SwarmRun:
                 missed[0] += r
                 missed[1] += s
         metrics, finish = score.result(self.sysid)
+        for veh in self.host.vehicles:
+            for violation in veh.safety.violations:
+                log.error("safety invariant broken: %s", violation)
         if metrics.escapes is None:
             log.warning("escapes not measured: some ticks came without every companion's FCS_ESC "
                         "(never heard from sysids %s)", referee.silent())
@@ -355,6 +361,7 @@ class SwarmRun:
                 "netem": dataclasses.asdict(o.netem), "startup_s": startup_s,
                 "missed_relays": missed[0], "missed_setpoints": missed[1],
                 "netem_stats": self.net.stats.as_dict(), "task_updates_sent": self.referee.updates_sent,
+                "invariants": summarise([v.safety for v in self.host.vehicles]),
                 "params": dataclasses.asdict(self.resolved.params), "sim": self.mission.sim.model_dump()}
 
 
