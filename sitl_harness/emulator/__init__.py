@@ -16,6 +16,7 @@ Modules by job:
 - :mod:`~sitl_harness.emulator.motion` - setpoint following and the plant step (Eq. 2-3);
 - :mod:`~sitl_harness.emulator.telemetry` - the message streams and their builders;
 - :mod:`~sitl_harness.emulator.companion` - the own companion's phase and escape count;
+- :mod:`~sitl_harness.emulator.invariants` - the safety invariants over what the companion sends;
 - :mod:`~sitl_harness.emulator.personalities` - what PX4 and ArduPilot Copter do differently;
 - :mod:`~sitl_harness.emulator.host` - :class:`VehicleHost`, many vehicles on loopback sockets;
 - :mod:`~sitl_harness.emulator.serial0` - ArduPilot's serial0 as a TCP stream;

@@ -38,7 +38,9 @@ import atexit
 import contextlib
 import json
 import math
+import operator
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -147,27 +149,36 @@ class SetpointRing:
                 "values": self._values[order]}
 
 
-_FLOAT_FIELDS: dict[type, tuple[str, ...]] = {}
+_FLOAT_FIELDS: dict[type, tuple[tuple[str, ...], Callable[[Any], Any]]] = {}
 
 
-def _float_fields(msg: Any) -> tuple[str, ...]:
-    """The names of a message type's float and double fields (looked up once per type)."""
+def _float_fields(msg: Any) -> tuple[tuple[str, ...], Callable[[Any], Any]]:
+    """A message type's float and double fields, and a getter of all their values at once (looked up
+    once per type)."""
     cls = type(msg)
-    names = _FLOAT_FIELDS.get(cls)
-    if names is None:
+    found = _FLOAT_FIELDS.get(cls)
+    if found is None:
         pairs = zip(cls.fieldnames, cls.fieldtypes, strict=True)
-        names = _FLOAT_FIELDS[cls] = tuple(n for n, t in pairs if t in ("float", "double"))
-    return names
+        names = tuple(n for n, t in pairs if t in ("float", "double"))
+        many = len(names) > 1  # attrgetter of one name gives the value, not a tuple
+        getter = operator.attrgetter(*names) if many else (lambda m: tuple(getattr(m, n) for n in names))
+        found = _FLOAT_FIELDS[cls] = (names, getter)
+    return found
 
 
 def non_finite_fields(msg: Any) -> list[str]:
     """The float fields of ``msg`` holding NaN or infinity that MAVLink does not allow there."""
+    names, getter = _float_fields(msg)
+    values = getter(msg)
+    try:
+        if math.isfinite(sum(values)):  # a NaN or an infinity makes the sum NaN or infinite
+            return []
+    except TypeError:  # an array field (a list among the values): look at each
+        pass
     allowed = _NAN_ALLOWED.get(msg.get_type(), frozenset())
     bad = []
-    for name in _float_fields(msg):
-        value = getattr(msg, name)
-        values = value if isinstance(value, list | tuple) else (value,)
-        for v in values:
+    for name, value in zip(names, values, strict=True):
+        for v in value if isinstance(value, list | tuple) else (value,):
             if not math.isfinite(v) and not (math.isnan(v) and name in allowed):
                 bad.append(f"{name}={v}")
                 break
