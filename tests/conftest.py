@@ -46,6 +46,8 @@ def _broken() -> list[str]:
     for report in invariants.read_reports(_STATE["folder"]):
         lines += [f"sysid {v['sysid']} t={v['time_s']:.3f} s {v['rule']}: {v['detail']} (another process)"
                   for v in report["first"]]
+        if report.get("checker_errors"):
+            lines.append(f"{report['checker_errors']} messages the checker failed on (another process)")
     return lines
 
 

@@ -37,6 +37,7 @@ from __future__ import annotations
 import atexit
 import contextlib
 import json
+import logging
 import math
 import operator
 import os
@@ -53,6 +54,7 @@ from sitl_harness.emulator.personalities import TM_AX, TM_AY, TM_VX, TM_VY, Pers
 from sitl_harness.emulator.state import Body, Clock, LandedState, VehicleConfig
 
 __all__ = [
+    "CHECKER_ERROR",
     "MAX_KEPT",
     "REPORT_DIR_ENV",
     "RULES",
@@ -67,8 +69,12 @@ __all__ = [
     "write_report_at_exit",
 ]
 
+log = logging.getLogger(__name__)
+
 RULES = ("setpoint_limit", "setpoint_off_mode", "reengaged_after_override", "non_finite")
 """The invariants, by the name their violations carry."""
+CHECKER_ERROR = "checker_error"
+"""What the test suite is told when the checker itself failed on a message."""
 MAX_KEPT = 100
 """Violations kept in full per vehicle; later ones are only counted."""
 REPORT_DIR_ENV = "FCS_SITL_INVARIANTS_DIR"
@@ -223,6 +229,8 @@ class SafetyMonitor:
         """Violations by rule (all of them)."""
         self.messages = 0
         """Messages from the companion judged."""
+        self.errors = 0
+        """Messages the checker failed on (a bug of the checker, not of the companion)."""
         # the state the rules need
         self._companion_seen = False
         self._window = False  # engagement window: off-mode hold setpoints allowed
@@ -236,11 +244,20 @@ class SafetyMonitor:
 
     # ------------------------------------------------------------------ what the vehicle tells it
     def before(self, msg: Any) -> None:
-        """Any decoded message for the vehicle, before the vehicle acts on it."""
-        if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPANION_COMPID:
-            self.companion_message(msg)
-        elif msg.get_type() == "PARAM_SET":
-            self.engage_written(msg)
+        """Any decoded message for the vehicle, before the vehicle acts on it. A message the checker
+        cannot judge is counted (``errors``), never kept from the vehicle."""
+        try:
+            if msg.get_srcSystem() == self.sysid and msg.get_srcComponent() == COMPANION_COMPID:
+                self.companion_message(msg)
+            elif msg.get_type() == "PARAM_SET":
+                self.engage_written(msg)
+        except Exception as exc:  # a checker bug must not change what the vehicle does
+            self.errors += 1
+            if self.errors == 1:
+                log.exception("sysid %d: the safety checker failed on %s", self.sysid, msg.get_type())
+            if _SINK is not None and len(_SINK) < SINK_ROWS:
+                detail = f"{msg.get_type()}: {exc!r}"
+                _SINK.append(Violation(CHECKER_ERROR, self.sysid, self._clock(), detail))
 
     def after(self) -> None:
         """The vehicle has acted on the message handed to :meth:`before` (mode changes after this are
@@ -386,7 +403,8 @@ class SafetyMonitor:
 
     def report(self) -> dict[str, Any]:
         """This vehicle's verdict (JSON-ready)."""
-        return {"sysid": self.sysid, "messages": self.messages, "setpoints": self.setpoints.count,
+        return {"sysid": self.sysid, "messages": self.messages, "checker_errors": self.errors,
+                "setpoints": self.setpoints.count,
                 "violations": self.total, "by_rule": dict(self.counts),
                 "first": [asdict(v) for v in self.violations]}
 
@@ -399,7 +417,7 @@ def summarise(monitors: list[SafetyMonitor]) -> dict[str, Any]:
             by_rule[rule] += n
     first = [asdict(v) for m in monitors for v in m.violations][:MAX_KEPT]
     return {"violations": sum(by_rule.values()), "by_rule": by_rule, "first": first,
-            "messages": sum(m.messages for m in monitors)}
+            "messages": sum(m.messages for m in monitors), "checker_errors": sum(m.errors for m in monitors)}
 
 
 _COLLECTING: list[SafetyMonitor] | None = None

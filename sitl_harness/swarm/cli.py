@@ -107,6 +107,9 @@ def _cmd_swarm(args: Any) -> int:
 def report_invariants(verdict: dict[str, Any], report: Any) -> int:
     """The safety invariants' line of the summary; exit code 3 if any was broken (docs/sitl.md)."""
     total = verdict["violations"]
+    if verdict.get("checker_errors"):
+        print(f"fcs-sitl swarm: the safety checker failed on {verdict['checker_errors']} messages "
+              "(see the log)", file=sys.stderr)
     if not total:
         print(f"safety invariants: all held ({verdict['messages']} companion messages checked)", file=report)
         return 0

@@ -201,3 +201,19 @@ def test_violations_reach_the_suite_and_the_swarm_summary(px4_flying: Probe,
     assert "safety invariants broken 1 times (setpoint_limit 1)" in capsys.readouterr().err
     clean = {"violations": 0, "by_rule": {}, "messages": 2, "first": []}
     assert report_invariants(clean, sys.stdout) == 0
+
+
+def test_a_checker_that_fails_is_counted_and_never_keeps_a_setpoint_from_the_vehicle(
+        px4_flying: Probe, monkeypatch: pytest.MonkeyPatch) -> None:
+    sink = start_sink()
+    sink.clear()
+    p = px4_flying
+
+    def broken(msg: Any) -> None:  # a bug in the checker, which nothing else can produce
+        raise ZeroDivisionError("checker bug")
+
+    monkeypatch.setattr(p.safety, "companion_message", broken)
+    p.setpoint(MASK_VEL_ACC, (3.0, 0.0))
+    assert p.vehicle.setpoints.command is not None  # the vehicle flies it all the same
+    assert p.safety.errors == 1 and p.safety.report()["checker_errors"] == 1
+    assert [v.rule for v in sink] == ["checker_error"]
