@@ -13,7 +13,7 @@ each event at once against four rules (docs/sitl.md, "Safety invariants"):
   the companion).
 - ``setpoint_off_mode``: a setpoint while the vehicle is not in the companion's mode (PX4 OFFBOARD,
   ArduPilot GUIDED) is allowed only as a *hold* setpoint in the engagement window (from the
-  companion's start, an FCS_ENGAGE write or an allowed restart until the vehicle enters the mode), or
+  companion's start, an FCS_ENGAGE write or a restart, off the mode, until the vehicle enters it), or
   within one control period after the vehicle left the mode.
 - ``reengaged_after_override``: no flight-mode command from the companion (DO_SET_MODE, SET_MODE,
   NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH) after the vehicle left the companion's mode by anyone
@@ -296,7 +296,8 @@ class SafetyMonitor:
         if (text_of(msg.param_id) == _ENGAGE_PARAM and int(msg.target_system) == self.sysid
                 and int(msg.target_component) in (COMPANION_COMPID, 0) and msg.param_value == 1.0):
             self._overridden = False
-            self._window = True
+            # in its mode already the companion has nothing to engage: no window to leave open
+            self._window = self._modes.mode != self._p.external_mode
 
     def mode_changed(self, old: str, new: str) -> None:
         """The vehicle switched from ``old`` to ``new`` (the companion's doing if during its message)."""
@@ -307,6 +308,7 @@ class SafetyMonitor:
             self._overridden = False  # whoever selected it, the companion may fly it
         elif old == mine:
             self._left_s = now
+            self._window = False  # it had engaged: only an FCS_ENGAGE or a restart opens the window again
             if not self._handling_companion:
                 self._overridden = True
 
@@ -326,7 +328,7 @@ class SafetyMonitor:
         """The companion (re)started: its engagement window opens; a vehicle already flying in another
         mode is not its to take unless the mission allows it."""
         self._companion_seen = True
-        self._window = True
+        self._window = self._modes.mode != self._p.external_mode
         m = self._modes
         if m.mode != self._p.external_mode and m.armed and m.landed_state in _AIRBORNE:
             self._overridden = True

@@ -129,6 +129,7 @@ def test_off_mode_setpoints_hold_before_engagement_none_after_an_override() -> N
         p.command(DO_SET_MODE, 1, 6)  # OFFBOARD: engaged
         assert p.vehicle.mode == "OFFBOARD"
         p.setpoint(MASK_VEL_ACC, (2.0, 0.0))
+        p.send(mavlink2.MAVLink_param_set_message(1, 191, b"FCS_ENGAGE", 1.0, 9), p.gcs)  # opens nothing
         p.vehicle.set_mode("AUTO.LOITER")  # someone else takes it
         p.setpoint(MASK_VEL_ACC, (2.0, 0.0))  # already on its way: within one control period
         assert p.rules() == ["setpoint_off_mode"]
