@@ -286,6 +286,10 @@ def test_the_cli_writes_results_json(tmp_path: Path) -> None:
     data = json.loads(js.read_text())
     assert data["settings"]["engine"] == "swarm" and data["settings"]["lockstep"] is True
     assert "AMD" in data["metrics"] and (tmp_path / "run" / "trajectories.png").stat().st_size > 10_000
+    # every vehicle judged what its companion sent: 3 vehicles x (start-up + 50 ticks) of setpoints at least
+    verdict = data["settings"]["invariants"]
+    assert verdict["violations"] == 0 and verdict["checker_errors"] == 0, verdict
+    assert verdict["messages"] > 150, verdict
 
 
 @pytest.mark.timeout(120)
