@@ -38,7 +38,10 @@ from sitl_harness.swarm.companions import SwarmError
 from sitl_harness.swarm.faults import Fault, FaultError, check_faults, parse_fault
 from sitl_harness.swarm.run import CONTROLLED_MODE, SwarmOptions, run_swarm
 
-__all__ = ["register"]
+__all__ = ["EXIT_INVARIANTS", "register", "report_invariants"]
+
+EXIT_INVARIANTS = 3
+"""Exit code of a run that broke a safety invariant (its results are written all the same)."""
 
 
 @contextlib.contextmanager
@@ -124,7 +127,10 @@ def _mark_faults(png: Path, result: Any, mission: Any, faults: list[dict[str, An
 
 
 def _cmd_swarm(args: Any) -> int:
+    from sitl_harness.emulator.invariants import write_report_at_exit
     from sitl_harness.progress import progress_bar
+
+    write_report_at_exit()
 
     try:
         mission = load_mission(args.mission)
@@ -173,7 +179,23 @@ def _cmd_swarm(args: Any) -> int:
         print(f"wrote {path}", file=report)
     print(f"wrote {out / 'tlogs'} ({len(result.sysid)} telemetry logs), companion logs in {out / 'logs'}",
           file=report)
-    return 0
+    return report_invariants(result.settings["invariants"], report)
+
+
+def report_invariants(verdict: dict[str, Any], report: Any) -> int:
+    """The safety invariants' line of the summary; exit code 3 if any was broken (docs/sitl.md)."""
+    total = verdict["violations"]
+    if verdict.get("checker_errors"):
+        print(f"fcs-sitl swarm: the safety checker failed on {verdict['checker_errors']} messages "
+              "(see the log)", file=sys.stderr)
+    if not total:
+        print(f"safety invariants: all held ({verdict['messages']} companion messages checked)", file=report)
+        return 0
+    rules = ", ".join(f"{rule} {n}" for rule, n in verdict["by_rule"].items() if n)
+    print(f"fcs-sitl swarm: safety invariants broken {total} times ({rules}); the first:", file=sys.stderr)
+    for v in verdict["first"][:10]:
+        print(f"  sysid {v['sysid']} t={v['time_s']:.3f} s {v['rule']}: {v['detail']}", file=sys.stderr)
+    return EXIT_INVARIANTS
 
 
 _FAULT_HELP = """faults: --fault KIND:VEHICLES@START[+DURATION], VEHICLES as sysids and ranges (1-3,7):
