@@ -234,6 +234,7 @@ class SafetyMonitor:
         # the state the rules need
         self._companion_seen = False
         self._window = False  # engagement window: off-mode hold setpoints allowed
+        self._engaged = False  # the companion's vehicle entered its mode since the window opened
         self._left_s = -math.inf  # when the vehicle last left the companion's mode
         self._overridden = False  # left the mode by someone else's doing (or came up in flight)
         self._handling_companion = False
@@ -280,7 +281,7 @@ class SafetyMonitor:
         self.messages += 1
         now = self._clock()
         if not self._companion_seen or self._restart(msg):
-            self._companion_up(now)
+            self._companion_up(now, restart=self._companion_seen)
         bad = non_finite_fields(msg)
         if bad:
             self._violate("non_finite", now, f"{msg.get_type()} {', '.join(bad)}")
@@ -298,6 +299,7 @@ class SafetyMonitor:
             self._overridden = False
             # in its mode already the companion has nothing to engage: no window to leave open
             self._window = self._modes.mode != self._p.external_mode
+            self._engaged = not self._window
 
     def mode_changed(self, old: str, new: str) -> None:
         """The vehicle switched from ``old`` to ``new`` (the companion's doing if during its message)."""
@@ -305,10 +307,12 @@ class SafetyMonitor:
         mine = self._p.external_mode
         if new == mine:
             self._window = False  # engaged: the companion owns the mode
+            self._engaged = True
             self._overridden = False  # whoever selected it, the companion may fly it
         elif old == mine:
             self._left_s = now
-            self._window = False  # it had engaged: only an FCS_ENGAGE or a restart opens the window again
+            if self._engaged:  # it had engaged: only an FCS_ENGAGE or a restart opens the window again
+                self._window = False
             if not self._handling_companion:
                 self._overridden = True
 
@@ -324,11 +328,21 @@ class SafetyMonitor:
     def _restart(self, msg: Any) -> bool:
         return msg.get_type() == "STATUSTEXT" and str(msg.text).rstrip("\x00").endswith(_STARTED_TEXT)
 
-    def _companion_up(self, now: float) -> None:
+    def companion_restarted(self) -> None:
+        """The companion's process was started again (the harness says so: a restarted companion on a
+        listening link cannot send its first STATUSTEXT before the vehicle speaks to it)."""
+        self._companion_up(self._clock(), restart=True)
+
+    def _companion_up(self, now: float, restart: bool = False) -> None:
         """The companion (re)started: its engagement window opens; a vehicle already flying in another
-        mode is not its to take unless the mission allows it."""
+        mode is not its to take unless the mission allows it.
+
+        A new process has engaged nothing yet: after a restart the window is open even while the vehicle
+        is still in the companion's mode (its setpoint-loss failsafe has not yet taken it out), so the
+        hold setpoints the new process streams after that failsafe are allowed."""
         self._companion_seen = True
-        self._window = self._modes.mode != self._p.external_mode
+        self._window = restart or self._modes.mode != self._p.external_mode
+        self._engaged = not self._window
         m = self._modes
         if m.mode != self._p.external_mode and m.armed and m.landed_state in _AIRBORNE:
             self._overridden = True

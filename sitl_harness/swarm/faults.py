@@ -299,6 +299,7 @@ class FaultInjector:
                 self._companions.restart(k)
                 self._net.forget(k)  # the new process sends from a new port
                 self._host.vehicles[k].companion.phase = None  # not heard from yet
+                self._host.vehicles[k].safety.companion_restarted()
                 self.restarted.append(k)
         elif f.kind == "link-block":
             self._set_blocked(rows, True)
