@@ -130,7 +130,9 @@ class Commands:
     # ------------------------------------------------------------------ commands
     def _arm_disarm(self, p: Params) -> int:
         force = int(p[1]) == FORCE_MAGIC if math.isfinite(p[1]) else False
-        return _result(self._modes.arm(force) if p[0] >= 0.5 else self._modes.disarm(force))
+        if p[0] >= 0.5:
+            return _MODE_RESULTS[self._modes.arm(force)]
+        return _result(self._modes.disarm(force))
 
     def _set_mode(self, p: Params) -> int:
         mode = self._p.mode_from_do_set_mode(p[0], p[1], p[2])

@@ -3,7 +3,8 @@
 :class:`FlightModes` holds armed / disarmed, the flight mode and the landed-state transitions (take-off,
 landing, return to launch, touchdown), with the checks a real autopilot makes before it obeys: no
 arming in LAND or RTL without force, no disarm in the air without force, PX4's fresh setpoint before
-OFFBOARD, no take-off off the ground. It also runs the setpoint-loss failsafe and the auto-disarm
+OFFBOARD, no arming in or switching to a mode that needs RC (the emulated vehicles have none), no
+take-off off the ground. It also runs the setpoint-loss failsafe and the auto-disarm
 after landing. Firmware differences come from the
 :class:`~sitl_harness.emulator.personalities.Personality`; the state machine knows no MAVLink numbers
 and answers requests with accepted (True) or denied (False), and mode requests with an :class:`Answer`.
@@ -107,18 +108,22 @@ class FlightModes:
                                or (behaviour is Behaviour.RTL and self.rtl_landing))
 
     # ------------------------------------------------------------------ requests (commands)
-    def arm(self, force: bool) -> bool:
-        """Arm (already armed: accepted); denied in LAND and RTL unless forced."""
+    def arm(self, force: bool) -> Answer:
+        """Arm (already armed: accepted); denied in LAND and RTL unless forced, refused for now in a
+        mode the firmware arms in only with RC (PX4's manual modes)."""
         if self.armed:
-            return True
+            return Answer.ACCEPTED
         if self._p.behaviour(self.mode) in (Behaviour.LAND, Behaviour.RTL) and not force:
-            return False
+            return Answer.DENIED
+        if self.mode in self._p.rc_modes and not force:
+            self._say(MAV_SEVERITY_WARNING, f"Arming refused: {self.mode} needs manual control")
+            return Answer.TRY_LATER
         self.armed = True
         self.landed_since_s = None
         self.alt_target_m = self._body.alt_m
         self._say(MAV_SEVERITY_INFO, "Armed")
         self._announce()
-        return True
+        return Answer.ACCEPTED
 
     def disarm(self, force: bool) -> bool:
         """Disarm (already disarmed: accepted); denied in the air unless forced, when the vehicle drops."""
@@ -132,6 +137,9 @@ class FlightModes:
     def request_mode(self, mode: str) -> Answer:
         """A mode change asked for over MAVLink: the firmware's checks, then the change."""
         p = self._p
+        if mode in p.rc_modes and mode != self.mode:
+            self._say(MAV_SEVERITY_WARNING, f"{mode} refused: no manual control")
+            return Answer.TRY_LATER
         if (mode == p.external_mode and mode != self.mode and p.needs_fresh_setpoint
                 and not self._setpoints.fresh()):
             self._say(MAV_SEVERITY_WARNING, f"{mode} refused: no recent setpoint")

@@ -2,7 +2,10 @@
 
 Horizontal motion is the plant model of Eq. 2-3 (:func:`fcs_companion.core.plant.plant_step`) and
 nothing else; :class:`Motion` only chooses the acceleration fed to it (the companion's setpoint in the
-external mode, flying home in RTL, braking to hover otherwise) and draws the velocity disturbance.
+external mode, flying home in RTL, braking to hover otherwise) and draws the velocity disturbance. In
+the external mode the configured response decides how a velocity setpoint becomes that acceleration:
+reached within one tick (``plant``) or through the firmware's measured velocity loop (``autopilot``,
+:mod:`~sitl_harness.emulator.response`).
 The vertical axis is a first-order altitude loop with the take-off, landing and setpoint targets; it
 reports take-off completion, lift-off and touchdown to the mode state machine.
 """
@@ -13,7 +16,14 @@ import numpy as np
 
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 from sitl_harness.emulator.modes import TAKEOFF_TOLERANCE_M, FlightModes
-from sitl_harness.emulator.personalities import Behaviour, Personality, VerticalSetpoint
+from sitl_harness.emulator.personalities import (
+    Behaviour,
+    HorizontalSetpoint,
+    Personality,
+    SetpointCommand,
+    VerticalSetpoint,
+)
+from sitl_harness.emulator.response import VelocityFollower
 from sitl_harness.emulator.setpoints import SetpointStream
 from sitl_harness.emulator.state import Body, FloatArray, VehicleConfig
 
@@ -51,6 +61,9 @@ class Motion:
         self._modes = modes
         self._setpoints = setpoints
         self._rng = rng
+        self._follower: VelocityFollower | None = None
+        if config.response == "autopilot":
+            self._follower = VelocityFollower(personality.velocity_loop)
 
     @property
     def vmax_mps(self) -> float:
@@ -61,6 +74,12 @@ class Motion:
     def amax_mps2(self) -> float:
         """Current horizontal acceleration limit [m/s^2] (from the parameters)."""
         return self._p.accel_limit_mps2(self._params)
+
+    @property
+    def land_speed_mps(self) -> float:
+        """Descent rate when landing [m/s]: the configured one, else the firmware's."""
+        configured = self._config.land_speed_mps
+        return self._p.land_speed_mps if configured is None else configured
 
     def draw_disturbance(self) -> FloatArray:
         """This tick's velocity disturbance [m/s; north-east]; drawn every tick whatever the state,
@@ -81,14 +100,16 @@ class Motion:
             if abs(body.alt_m - target) < TAKEOFF_TOLERANCE_M:
                 modes.takeoff_reached(target)
         elif modes.descending():
-            vz_cmd = -cfg.land_speed_mps
+            vz_cmd = -self.land_speed_mps
+        elif modes.behaviour is Behaviour.SINK:
+            vz_cmd = -self._p.sink_speed_mps
         elif modes.behaviour is Behaviour.EXTERNAL and cmd is not None:
             if cmd.vertical is VerticalSetpoint.POSITION and cmd.z_m is not None:
                 target = modes.alt_target_m = -cmd.z_m
             elif cmd.vertical is VerticalSetpoint.VELOCITY and cmd.vz_mps is not None:
                 vz_cmd = -cmd.vz_mps
             elif (cmd.vertical is VerticalSetpoint.ACCELERATION and cmd.az_mps2 is not None
-                  and not self._p.vertical_accel_holds_altitude()):
+                  and not self._p.vertical_accel_holds_altitude(self._config.response)):
                 vz_cmd = body.vz_up_mps - cmd.az_mps2 * dt_s  # open loop, as PX4 with accel-only
         if vz_cmd is None:
             vz_cmd = cfg.climb_gain_per_s * (target - body.alt_m)
@@ -120,7 +141,11 @@ class Motion:
         amax, vmax = self.amax_mps2, self.vmax_mps
         cmd = self._setpoints.command
         if behaviour is Behaviour.EXTERNAL and cmd is not None and modes.takeoff_target_m is None:
+            if self._follower is not None:
+                return self._autopilot_accel(cmd, amax, vmax, dt_s)
             return cmd.horizontal_accel(body.pos_ne_m - body.home_ne_m, body.vel_ne_mps, amax, vmax, dt_s)
+        if self._follower is not None:
+            self._follower.reset()
         if behaviour is Behaviour.RTL and not modes.rtl_landing:
             err = body.home_ne_m - body.pos_ne_m
             if float(np.hypot(*err)) < RTL_ARRIVAL_M and _speed(body.vel_ne_mps) < 0.5:
@@ -129,3 +154,14 @@ class Motion:
                 vel_sp = saturate(err, vmax)
                 return saturate((vel_sp - body.vel_ne_mps) / dt_s, amax)
         return hold_accelerations(body.vel_ne_mps, amax, dt_s)
+
+    def _autopilot_accel(self, cmd: SetpointCommand, amax: float, vmax: float, dt_s: float) -> FloatArray:
+        """The firmware's answer to the setpoint: acceleration targets flown as given (limited to
+        Amax; the speed limit is the plant step's), velocity and position targets through the
+        measured velocity loop, the setpoint limited to Vmax as the firmware limits it."""
+        assert self._follower is not None
+        body = self._body
+        if cmd.horizontal is HorizontalSetpoint.ACCELERATION:
+            return self._follower.acceleration(saturate(cmd.accel_feedforward(), amax), body.vel_ne_mps, dt_s)
+        vel_sp = saturate(cmd.velocity_target(body.pos_ne_m - body.home_ne_m, vmax), vmax)
+        return self._follower.velocity(vel_sp, cmd.accel_feedforward(), body.vel_ne_mps, amax, dt_s)

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion.core.plant import saturate
+from sitl_harness.emulator.response import VelocityLoop
 
 __all__ = [
     "PERSONALITIES",
@@ -72,6 +73,7 @@ class Behaviour(Enum):
     """What the vehicle does in a flight mode, independent of firmware."""
 
     STANDBY = "standby"  # manual/stabilised modes without RC: keeps still
+    SINK = "sink"  # a manual position mode without RC (PX4 POSCTL): holds position, sinks to the ground
     HOLD = "hold"  # brake to hover and hold altitude (PX4 Hold, Copter LOITER/BRAKE)
     TAKEOFF = "takeoff"  # climb to the takeoff altitude, then hold
     LAND = "land"  # descend and touch down
@@ -126,16 +128,25 @@ class SetpointCommand:
         proportional loop to a velocity first.
         """
         if self.horizontal is HorizontalSetpoint.ACCELERATION:
-            assert self.accel_ne_mps2 is not None
-            return saturate(np.asarray(self.accel_ne_mps2, dtype=np.float64), amax_mps2)
+            return saturate(self.accel_feedforward(), amax_mps2)
+        vel_sp = self.velocity_target(pos_ne_m, vmax_mps)
+        return saturate((vel_sp - vel_ne_mps) / dt_s, amax_mps2)
+
+    def velocity_target(self, pos_ne_m: FloatArray, vmax_mps: float) -> FloatArray:
+        """The horizontal velocity a velocity or position target asks for [m/s]: the velocity as
+        given, or a proportional loop on the position error limited to Vmax."""
         if self.horizontal is HorizontalSetpoint.VELOCITY:
             assert self.vel_ne_mps is not None
-            vel_sp = np.asarray(self.vel_ne_mps, dtype=np.float64)
-        else:
-            assert self.pos_ne_m is not None
-            err = np.asarray(self.pos_ne_m, dtype=np.float64) - pos_ne_m
-            vel_sp = saturate(POSITION_GAIN_PER_S * err, vmax_mps)
-        return saturate((vel_sp - vel_ne_mps) / dt_s, amax_mps2)
+            return np.asarray(self.vel_ne_mps, dtype=np.float64)
+        assert self.pos_ne_m is not None
+        err = np.asarray(self.pos_ne_m, dtype=np.float64) - pos_ne_m
+        return saturate(POSITION_GAIN_PER_S * err, vmax_mps)
+
+    def accel_feedforward(self) -> FloatArray:
+        """The horizontal acceleration field [m/s^2] (zero when the mask ignores it)."""
+        if self.accel_ne_mps2 is None:
+            return np.zeros(2)
+        return np.asarray(self.accel_ne_mps2, dtype=np.float64)
 
 
 @dataclass(frozen=True, slots=True)
@@ -187,6 +198,12 @@ class Personality(ABC):
     acks_set_mode_message: bool = False
     #: The parameter holding the MAVLink system id.
     sysid_param: str
+    #: Whether GLOBAL_POSITION_INT and LOCAL_POSITION_NED are streamed before anyone asks (PX4 does;
+    #: ArduCopter's serial0 sends them only after a SET_MESSAGE_INTERVAL or a stream-rate request).
+    streams_position_unasked: bool = True
+    #: Modes that need manual control (RC): without it the firmware neither arms in them nor
+    #: switches to them on request (a failsafe may still put the vehicle there).
+    rc_modes: tuple[str, ...] = ()
 
     # --- modes ---------------------------------------------------------------------------
     @abstractmethod
@@ -283,8 +300,16 @@ class Personality(ABC):
         return True
 
     @abstractmethod
-    def vertical_accel_holds_altitude(self) -> bool:
-        """With a vertical acceleration target: True if the firmware holds altitude itself."""
+    def vertical_accel_holds_altitude(self, response: str) -> bool:
+        """With a vertical acceleration target: True if the vehicle holds altitude itself under the
+        ``response`` (``plant`` or ``autopilot``, :mod:`~sitl_harness.emulator.response`)."""
+
+    #: The firmware's horizontal velocity loop and airframe as measured (the ``autopilot`` response).
+    velocity_loop: ClassVar[VelocityLoop]
+    #: Descent rate of the land mode below its slow-down altitude, as measured [m/s].
+    land_speed_mps: ClassVar[float]
+    #: Descent rate in a manual position mode without RC (:attr:`Behaviour.SINK`), as measured [m/s].
+    sink_speed_mps: ClassVar[float] = 0.0
 
     @abstractmethod
     def setpoint_loss_timeout_s(self, params: dict[str, float]) -> float:
@@ -369,6 +394,12 @@ class Px4(Personality):
     needs_fresh_setpoint = True
     keeps_setpoint_on_entry = True
     sysid_param = "MAV_SYS_ID"
+    # Measured on PX4 SIH without RC: arming in POSCTL and switching to it are TEMPORARILY_REJECTED.
+    rc_modes = ("MANUAL", "ALTCTL", "POSCTL")
+    # Fitted to PX4 SIH's 0x0D23 step and ramp responses (tests/autopilots/response_replay.py).
+    velocity_loop = VelocityLoop(kp_per_s=1.235, ki_per_s2=0.227, ff_gain=0.804, drag_per_s=0.699, lag_s=0.305)
+    land_speed_mps = 0.7
+    sink_speed_mps = 0.8
 
     #: name -> (main_mode, sub_mode) (PX4 px4_custom_mode.h).
     MODE_NUMBERS: dict[str, tuple[int, int]] = {  # noqa: RUF012 (read-only table)
@@ -385,7 +416,7 @@ class Px4(Personality):
     _BEHAVIOUR: dict[str, Behaviour] = {  # noqa: RUF012
         "MANUAL": Behaviour.STANDBY,
         "ALTCTL": Behaviour.STANDBY,
-        "POSCTL": Behaviour.HOLD,
+        "POSCTL": Behaviour.SINK,  # measured on PX4 SIH without RC, after the offboard-loss fallback
         "AUTO.TAKEOFF": Behaviour.TAKEOFF,
         "AUTO.LOITER": Behaviour.HOLD,
         "AUTO.RTL": Behaviour.RTL,
@@ -424,7 +455,8 @@ class Px4(Personality):
         return self._BEHAVIOUR[mode]
 
     def default_mode(self, airborne: bool) -> str:
-        return "AUTO.LOITER" if airborne else "POSCTL"
+        # Measured on PX4 SIH: it boots in Hold (AUTO.LOITER).
+        return "AUTO.LOITER"
 
     def takeoff_mode(self, current_mode: str) -> str | None:
         return "AUTO.TAKEOFF"
@@ -445,7 +477,7 @@ class Px4(Personality):
     def accepts_mask(self, type_mask: int) -> bool:
         return not type_mask & TM_FORCE
 
-    def vertical_accel_holds_altitude(self) -> bool:
+    def vertical_accel_holds_altitude(self, response: str) -> bool:
         # Measured on PX4 SIH: with accel-only targets the vertical axis is open loop.
         return False
 
@@ -474,7 +506,7 @@ class ArduPilotCopter(Personality):
 
     name = "ardupilot"
     autopilot = MAV_AUTOPILOT_ARDUPILOTMEGA
-    flight_sw_version = (4 << 24) | (5 << 16) | (0 << 8) | 0xFF  # v4.5.0 official
+    flight_sw_version = (4 << 24) | (8 << 16) | (0 << 8) | 0x00  # v4.8.0-dev, as the SITL tested reports
     extra_capabilities = 0x20000  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
     external_mode = "GUIDED"
     speed_param = "WP_SPD"
@@ -485,6 +517,10 @@ class ArduPilotCopter(Personality):
     rtl_mode = "RTL"
     acks_set_mode_message = True
     sysid_param = "MAV_SYSID"
+    streams_position_unasked = False  # measured on ArduCopter SITL's serial0
+    # Fitted to ArduCopter SITL's 0x0C07 and 0x0C3F step and ramp responses (response_replay.py).
+    velocity_loop = VelocityLoop(kp_per_s=3.095, ki_per_s2=0.0, ff_gain=0.765, drag_per_s=0.002, lag_s=0.422)
+    land_speed_mps = 0.5
 
     MODE_NUMBERS: dict[str, int] = {  # noqa: RUF012
         "STABILIZE": 0,
@@ -570,9 +606,10 @@ class ArduPilotCopter(Personality):
         # GUID_TIMEOUT applies to velocity and acceleration targets; position targets stay.
         return horizontal is not HorizontalSetpoint.POSITION
 
-    def vertical_accel_holds_altitude(self) -> bool:
-        # Measured on ArduCopter SITL: accel-only targets, altitude held by the autopilot.
-        return True
+    def vertical_accel_holds_altitude(self, response: str) -> bool:
+        # Measured on ArduCopter SITL: accel-only targets leave z free, the climb rate persists. The
+        # paper's plant keeps the formation altitude, so that response holds it.
+        return response == "plant"
 
     def setpoint_loss_timeout_s(self, params: dict[str, float]) -> float:
         return params["GUID_TIMEOUT"]

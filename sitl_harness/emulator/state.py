@@ -16,6 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion.errors import ParameterError
+from sitl_harness.emulator.response import RESPONSES
 
 __all__ = ["Body", "Clock", "FloatArray", "LandedState", "SpawnState", "VehicleConfig", "VehicleState",
            "VehicleStats"]
@@ -51,7 +52,10 @@ class VehicleConfig:
         gps_vel_noise_mps: standard deviation of the reported velocity's Gaussian noise [m/s].
         vz_max_mps: vertical speed limit [m/s].
         climb_gain_per_s: first-order gain of the altitude loop [1/s].
-        land_speed_mps: descent rate when landing [m/s].
+        land_speed_mps: descent rate when landing [m/s]; None: the personality's, as measured on the
+            real autopilot.
+        response: how a horizontal velocity setpoint is followed: ``plant`` (Eq. 2-3 exactly) or
+            ``autopilot`` (the firmware's measured velocity loop, :mod:`~sitl_harness.emulator.response`).
     """
 
     vmax_mps: float = 10.0
@@ -63,7 +67,8 @@ class VehicleConfig:
     gps_vel_noise_mps: float = 0.0
     vz_max_mps: float = 3.0
     climb_gain_per_s: float = 1.0
-    land_speed_mps: float = 1.0
+    land_speed_mps: float | None = None
+    response: str = "plant"
 
     def __post_init__(self) -> None:
         checks = (("vmax_mps", self.vmax_mps > 0), ("amax_mps2", self.amax_mps2 > 0),
@@ -72,11 +77,13 @@ class VehicleConfig:
                   ("gps_pos_noise_m", self.gps_pos_noise_m >= 0),
                   ("gps_vel_noise_mps", self.gps_vel_noise_mps >= 0),
                   ("vz_max_mps", self.vz_max_mps > 0), ("climb_gain_per_s", self.climb_gain_per_s > 0),
-                  ("land_speed_mps", self.land_speed_mps > 0))
+                  ("land_speed_mps", self.land_speed_mps is None or self.land_speed_mps > 0))
         for name, ok in checks:
             value = getattr(self, name)
-            if not (ok and math.isfinite(value)):
+            if value is not None and not (ok and math.isfinite(value)):
                 raise ParameterError(name, value, "a finite value in range")
+        if self.response not in RESPONSES:
+            raise ParameterError("response", self.response, f"one of {', '.join(RESPONSES)}")
 
 
 @dataclass(frozen=True, slots=True)

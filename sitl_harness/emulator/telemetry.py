@@ -88,10 +88,11 @@ class Telemetry:
         self._rep_pos_ned = np.array([body.pos_ne_m[0], body.pos_ne_m[1], -body.alt_m])
         self._rep_vel_ned = np.array([body.vel_ne_mps[0], body.vel_ne_mps[1], 0.0])
         period = 1.0 / config.rate_hz
+        position_s = period if personality.streams_position_unasked else None
         self._streams: dict[int, _Stream] = {
             MSG_HEARTBEAT: _Stream(1.0, 1.0),
-            MSG_GLOBAL_POSITION_INT: _Stream(period, period),
-            MSG_LOCAL_POSITION_NED: _Stream(period, period),
+            MSG_GLOBAL_POSITION_INT: _Stream(position_s, period),
+            MSG_LOCAL_POSITION_NED: _Stream(position_s, period),
             MSG_SYS_STATUS: _Stream(1.0, 1.0),
             MSG_EXTENDED_SYS_STATE: _Stream(0.5, 0.5),
             MSG_HOME_POSITION: _Stream(5.0, 5.0),

@@ -29,6 +29,8 @@ MAV_LANDED_STATE_ON_GROUND = 1
 MAV_LANDED_STATE_IN_AIR = 2
 MSG_HEARTBEAT = 0
 MSG_GLOBAL_POSITION_INT = 33
+MSG_LOCAL_POSITION_NED = 32
+MSG_AUTOPILOT_VERSION = 148
 MSG_HOME_POSITION = 242
 MSG_EXTENDED_SYS_STATE = 245
 
@@ -142,10 +144,12 @@ class Link:
                 continue
         return None
 
-    def setpoint(self, type_mask: int, *, vel: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
+    def setpoint(self, type_mask: int, *, pos: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 vel: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 acc: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
         """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED."""
-        self.conn.mav.set_position_target_local_ned_send(0, self.sysid, 1, 1, type_mask, 0.0, 0.0, 0.0,
-                                                         *vel, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self.conn.mav.set_position_target_local_ned_send(0, self.sysid, 1, 1, type_mask, *pos, *vel, *acc,
+                                                         0.0, 0.0)
 
     # ------------------------------------------------------------------ state
     def armed(self, timeout_s: float = 5.0) -> bool:

@@ -9,27 +9,28 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import time
 from collections.abc import AsyncGenerator, Callable
 from typing import TypeVar
 
 import pytest
 from autopilot_link import (
-    MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
-    MAV_CMD_NAV_LAND,
-    MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_REQUEST_MESSAGE,
-    MAV_LANDED_STATE_IN_AIR,
-    MAV_LANDED_STATE_ON_GROUND,
     MAV_RESULT_ACCEPTED,
-    MSG_EXTENDED_SYS_STATE,
     MSG_GLOBAL_POSITION_INT,
     MSG_HEARTBEAT,
     MSG_HOME_POSITION,
-    Link,
     LinkTimeoutError,
+)
+from autopilot_steps import (
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    PX4_AUTO_LOITER,
+    PX4_OFFBOARD,
+    PX4_POSCTL,
+    auto_disarm_delay_s,
+    land_and_auto_disarm,
+    take_off,
 )
 from autopilot_targets import ARDUCOPTER_HOME, PX4_TAKEOFF_ALT_M, Target
 from pymavlink import mavutil
@@ -41,12 +42,6 @@ pytestmark = [pytest.mark.integration, pytest.mark.timeout(300)]
 T = TypeVar("T")
 
 MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-PX4_POSCTL = 3 << 16
-PX4_OFFBOARD = 6 << 16
-PX4_AUTO_LOITER = (3 << 24) | (4 << 16)
-COPTER_GUIDED = 4
-COPTER_TAKEOFF_ALT_M = 3.0
 VEL_ONLY = 0x0DC7
 #: The home each target is started with (PX4 SIH's built-in home is the emulator's default).
 HOMES = {"px4": (47.397742, 8.545594), "ardupilot": tuple(float(x) for x in ARDUCOPTER_HOME.split(",")[:2])}
@@ -57,73 +52,6 @@ SLACK_S = 3.0
 def _px4_only(target: Target, why: str) -> None:
     if target.personality != "px4":
         pytest.skip(f"ArduCopter has no OFFBOARD mode: {why}")
-
-
-# ---------------------------------------------------------------------- steps shared by the tests
-def _ready_and_armed(target: Target, link: Link) -> None:
-    """Arm, in the mode the personality takes off from, retrying while the autopilot is not ready
-    (EKF, pre-arm checks) for at most the target's ready time."""
-    end = time.monotonic() + target.ready_timeout_s
-    result = None
-    while time.monotonic() < end:
-        # Copter takes off by command only in GUIDED, which it enters once it has a position estimate.
-        if target.personality == "ardupilot" and link.command(
-                MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, COPTER_GUIDED) != MAV_RESULT_ACCEPTED:
-            link.wait("HEARTBEAT", timeout_s=5)
-            continue
-        result = link.command(MAV_CMD_COMPONENT_ARM_DISARM, 1)
-        if result == MAV_RESULT_ACCEPTED:
-            link.wait("HEARTBEAT", lambda m: m.base_mode & 128, timeout_s=10, what="an armed HEARTBEAT")
-            return
-        link.wait("HEARTBEAT", timeout_s=5)
-    raise AssertionError(f"{target.name}: not armable within {target.ready_timeout_s:g} s "
-                         f"(last result {result}, texts {link.texts[-5:]})")
-
-
-def _takeoff_alt_m(target: Target, link: Link) -> float:
-    if target.personality == "px4":
-        value = link.param("MIS_TAKEOFF_ALT")
-        assert value is not None, "PX4 has MIS_TAKEOFF_ALT"
-        return value
-    return COPTER_TAKEOFF_ALT_M
-
-
-def _take_off(target: Target, link: Link) -> float:
-    """Arm and take off the personality's way; returns the take-off altitude [m above home]."""
-    alt_m = _takeoff_alt_m(target, link)
-    link.set_interval(MSG_EXTENDED_SYS_STATE, 0.2)
-    link.set_interval(MSG_GLOBAL_POSITION_INT, 0.1)
-    _ready_and_armed(target, link)
-    # PX4: param7 NaN climbs to MIS_TAKEOFF_ALT (AUTO.TAKEOFF); Copter: param7 is metres above home.
-    param7 = math.nan if target.personality == "px4" else alt_m
-    result = link.command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, param7)
-    assert result == MAV_RESULT_ACCEPTED, f"NAV_TAKEOFF: result {result}"
-    link.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 800 * alt_m, timeout_s=60,
-              what=f"a climb above 80 % of {alt_m:g} m")
-    link.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == MAV_LANDED_STATE_IN_AIR, timeout_s=30,
-              what="landed_state IN_AIR")
-    return alt_m
-
-
-def _auto_disarm_delay_s(target: Target, link: Link) -> float:
-    """How long after touchdown the autopilot disarms by itself, by its documentation."""
-    if target.personality == "px4":
-        value = link.param("COM_DISARM_LAND")
-        assert value is not None, "PX4 has COM_DISARM_LAND"
-        return value
-    return 1.0  # Copter's LAND mode disarms once the land detector is sure (about 1 s)
-
-
-def _land_and_auto_disarm(target: Target, link: Link) -> tuple[float, float]:
-    """NAV_LAND, then wait for touchdown and the disarm nobody asked for: (touchdown seen [s since
-    the command], disarm seen after touchdown [s])."""
-    t0 = time.monotonic()
-    assert link.command(MAV_CMD_NAV_LAND) == MAV_RESULT_ACCEPTED
-    link.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == MAV_LANDED_STATE_ON_GROUND, timeout_s=90,
-              what="landed_state ON_GROUND")
-    t_ground = time.monotonic()
-    t_disarm = link.wait_disarmed(timeout_s=30)
-    return t_ground - t0, t_disarm - t_ground
 
 
 # ---------------------------------------------------------------------- the battery
@@ -174,10 +102,10 @@ def test_takeoff_land_auto_disarm(target: Target, measured: Callable[[str], None
     link = target.link
     link.set_interval(MSG_HEARTBEAT, 0.1)  # finer timing where the autopilot allows it
     t0 = time.monotonic()
-    alt_m = _take_off(target, link)
+    alt_m = take_off(target, link)
     took_off_s = time.monotonic() - t0
-    delay_s = _auto_disarm_delay_s(target, link)
-    landed_s, disarm_after_s = _land_and_auto_disarm(target, link)
+    delay_s = auto_disarm_delay_s(target, link)
+    landed_s, disarm_after_s = land_and_auto_disarm(link)
     measured(f"armed and climbed to {alt_m:g} m in {took_off_s:.1f} s, landed in {landed_s:.1f} s, "
              f"auto-disarm seen {disarm_after_s:.2f} s after ON_GROUND (delay {delay_s:g} s)")
     assert disarm_after_s <= delay_s + SLACK_S, f"auto-disarm {disarm_after_s:.2f} s after touchdown"
@@ -193,7 +121,7 @@ def test_offboard_loss_falls_back_and_acceptance_is_by_recency(target: Target,
     link.set_interval(MSG_HEARTBEAT, 0.1)
     loss_s = link.param("COM_OF_LOSS_T")
     assert loss_s is not None
-    _take_off(target, link)
+    take_off(target, link)
     link.wait_custom_mode(lambda m: m == PX4_AUTO_LOITER, timeout_s=30, what="AUTO.LOITER after take-off")
 
     def offboard() -> int:
@@ -215,7 +143,7 @@ def test_offboard_loss_falls_back_and_acceptance_is_by_recency(target: Target,
              f"to custom_mode {link.last['HEARTBEAT'].custom_mode:#x}")
     assert loss_s - 0.05 <= waited <= loss_s + SLACK_S, f"fell back {waited:.2f} s after the setpoint"
     assert link.last["HEARTBEAT"].custom_mode == PX4_POSCTL
-    _land_and_auto_disarm(target, link)
+    land_and_auto_disarm(link)
 
 
 async def _first(gen: AsyncGenerator[T, None], predicate: Callable[[T], bool], timeout_s: float) -> T:

@@ -95,7 +95,9 @@ def test_requested_messages_go_out_after_the_ack(flight: Any, decoded: Any) -> N
                                     (520, (), "AUTOPILOT_VERSION"), (510, (33,), "MESSAGE_INTERVAL")):
         result, msgs = _run(f, command, *params)
         assert result == ACCEPTED and [m.get_type() for m in msgs] == ["COMMAND_ACK", answer]
-    assert msgs[1].message_id == 33 and msgs[1].interval_us == 100_000
+    assert msgs[1].message_id == 33 and msgs[1].interval_us == -1  # ArduCopter: off until asked
+    assert _run(f, 511, 33, 0)[0] == ACCEPTED  # 0: the default rate
+    assert _run(f, 510, 33)[1][1].interval_us == 100_000
     for command, params in ((512, (397,)), (512, (NAN,)), (510, (148,)), (510, (NAN,))):
         result, msgs = _run(f, command, *params)
         assert result == UNSUPPORTED and [m.get_type() for m in msgs] == ["COMMAND_ACK"]

@@ -42,7 +42,7 @@ def test_px4_arm_takeoff_land_auto_disarm(bench: Any) -> None:
     assert b.v.mode == "AUTO.LAND"
     b.tick(3)
     assert b.v.landed_state is LandedState.LANDING
-    b.tick(100)
+    b.tick(150)  # 8 m at PX4's 0.7 m/s land speed, then COM_DISARM_LAND
     assert b.v.landed_state is LandedState.ON_GROUND
     assert not b.v.armed  # COM_DISARM_LAND = 2 s
     assert b.v.mode == "AUTO.LOITER"  # as PX4 SIH: back in Hold, and it arms again
@@ -119,15 +119,28 @@ def test_ardupilot_guid_timeout_brakes_but_stays_guided(bench: Any) -> None:
 
 def test_arming_is_said_and_announced_and_refused_while_landing(flight: Any) -> None:
     f = flight("px4")
-    assert f.modes.arm(force=False) and f.modes.armed
+    assert f.modes.arm(force=False) is Answer.ACCEPTED and f.modes.armed
     assert f.said == [(MAV_SEVERITY_INFO, "Armed")] and f.announced == 1
-    assert f.modes.arm(force=False) and f.announced == 1  # already armed: nothing new to tell
+    assert f.modes.arm(force=False) is Answer.ACCEPTED and f.announced == 1  # already armed: nothing new
     assert f.modes.disarm(force=False) and not f.modes.armed  # on the ground
     f.modes.enter("AUTO.LAND")
     announced = f.announced
-    assert not f.modes.arm(force=False) and not f.modes.armed  # in LAND
-    assert f.modes.arm(force=True) and f.modes.armed
+    assert f.modes.arm(force=False) is Answer.DENIED and not f.modes.armed  # in LAND
+    assert f.modes.arm(force=True) is Answer.ACCEPTED and f.modes.armed
     assert f.announced == announced + 1
+
+
+def test_px4_without_rc_neither_arms_in_nor_switches_to_posctl(flight: Any) -> None:
+    """As PX4 SIH without RC: arming in POSCTL and a request for POSCTL are TEMPORARILY_REJECTED;
+    the offboard-loss failsafe still puts the vehicle there."""
+    f = flight("px4")
+    assert f.modes.mode == "AUTO.LOITER"  # PX4 boots in Hold
+    assert f.modes.request_mode("POSCTL") is Answer.TRY_LATER and f.modes.mode == "AUTO.LOITER"
+    f.modes.override_mode("POSCTL")
+    assert f.modes.arm(force=False) is Answer.TRY_LATER and not f.modes.armed
+    assert f.said[-1] == (MAV_SEVERITY_WARNING, "Arming refused: POSCTL needs manual control")
+    assert f.modes.request_mode("AUTO.LOITER") is Answer.ACCEPTED
+    assert f.modes.arm(force=False) is Answer.ACCEPTED
 
 
 def test_force_disarm_drops_the_vehicle_where_it_is(flight: Any) -> None:
