@@ -17,6 +17,7 @@ from fcs_companion.cli_args import fraction, int_in, nonneg_float, positive_floa
 from fcs_companion.errors import ParameterError
 from fcs_companion.geodesy import LocalFrame
 from sitl_harness.emulator.host import PORT_SCHEMES, VehicleHost
+from sitl_harness.emulator.response import RESPONSES
 from sitl_harness.emulator.state import SpawnState, VehicleConfig
 
 __all__ = ["register", "run_vehicles"]
@@ -55,6 +56,10 @@ def register(subparsers: Any) -> None:
     p.add_argument("--serial0-port", type=int_in(0, 65535), default=None,
                    help="vehicle k serves serial0 on TCP SERIAL0_PORT+10k (0: none; "
                         "default: 5760 with --ports ardupilot, none with --ports px4)")
+    p.add_argument("--response", choices=RESPONSES, default="plant",
+                   help="how setpoints are followed: plant = the paper's Eq. 2-3 exactly; autopilot = "
+                        "the firmware's velocity loop as measured on PX4 SIH / ArduCopter SITL "
+                        "(default: plant)")
     p.add_argument("--disturbance", type=fraction, default=0.0, help="velocity disturbance, fraction of Vmax")
     p.add_argument("--gps-noise", type=nonneg_float, default=0.0, help="reported position noise std [m]")
     p.add_argument("--seed", type=seed, default=0, help="random seed")
@@ -78,7 +83,7 @@ def run_vehicles(args: argparse.Namespace) -> int:
     try:
         config = VehicleConfig(vmax_mps=args.vmax, amax_mps2=args.amax, takeoff_alt_m=args.takeoff_alt,
                                rate_hz=args.rate_hz, disturbance=args.disturbance,
-                               gps_pos_noise_m=args.gps_noise)
+                               gps_pos_noise_m=args.gps_noise, response=args.response)
         spawns = [SpawnState(pos_ne_m=(0.0, k * args.spacing)) for k in range(args.count)]
         scheme = PORT_SCHEMES[args.ports]
 

@@ -3,8 +3,8 @@
 :class:`FlightModes` holds armed / disarmed, the flight mode and the landed-state transitions (take-off,
 landing, return to launch, touchdown), with the checks a real autopilot makes before it obeys: no
 arming in LAND or RTL without force, no disarm in the air without force, PX4's fresh setpoint before
-OFFBOARD, no arming in or switching to a mode that needs RC (the emulated vehicles have none), no
-take-off off the ground. It also runs the setpoint-loss failsafe and the auto-disarm
+OFFBOARD, no arming in a mode that needs RC (the emulated vehicles have none) nor switching to it in
+the air, no take-off off the ground. It also runs the setpoint-loss failsafe and the auto-disarm
 after landing. Firmware differences come from the
 :class:`~sitl_harness.emulator.personalities.Personality`; the state machine knows no MAVLink numbers
 and answers requests with accepted (True) or denied (False), and mode requests with an :class:`Answer`.
@@ -137,7 +137,7 @@ class FlightModes:
     def request_mode(self, mode: str) -> Answer:
         """A mode change asked for over MAVLink: the firmware's checks, then the change."""
         p = self._p
-        if mode in p.rc_modes and mode != self.mode:
+        if mode in p.rc_modes and mode != self.mode and not self._body.on_ground:
             self._say(MAV_SEVERITY_WARNING, f"{mode} refused: no manual control")
             return Answer.TRY_LATER
         if (mode == p.external_mode and mode != self.mode and p.needs_fresh_setpoint

@@ -201,8 +201,8 @@ class Personality(ABC):
     #: Whether GLOBAL_POSITION_INT and LOCAL_POSITION_NED are streamed before anyone asks (PX4 does;
     #: ArduCopter's serial0 sends them only after a SET_MESSAGE_INTERVAL or a stream-rate request).
     streams_position_unasked: bool = True
-    #: Modes that need manual control (RC): without it the firmware neither arms in them nor
-    #: switches to them on request (a failsafe may still put the vehicle there).
+    #: Modes that need manual control (RC): without it the firmware does not arm in them and, in the
+    #: air, does not switch to them on request (a failsafe may still put the vehicle there).
     rc_modes: tuple[str, ...] = ()
 
     # --- modes ---------------------------------------------------------------------------
@@ -394,10 +394,12 @@ class Px4(Personality):
     needs_fresh_setpoint = True
     keeps_setpoint_on_entry = True
     sysid_param = "MAV_SYS_ID"
-    # Measured on PX4 SIH without RC: arming in POSCTL and switching to it are TEMPORARILY_REJECTED.
+    # Measured on PX4 SIH without RC: arming in POSCTL, and switching to it in the air, are
+    # TEMPORARILY_REJECTED (on the ground the switch is accepted).
     rc_modes = ("MANUAL", "ALTCTL", "POSCTL")
     # Fitted to PX4 SIH's 0x0D23 step and ramp responses (tests/autopilots/response_replay.py).
-    velocity_loop = VelocityLoop(kp_per_s=1.235, ki_per_s2=0.227, ff_gain=0.804, drag_per_s=0.699, lag_s=0.305)
+    velocity_loop = VelocityLoop(kp_per_s=1.235, ki_per_s2=0.227, ff_gain=0.804, drag_per_s=0.699,
+                                 lag_s=0.305)
     land_speed_mps = 0.7
     sink_speed_mps = 0.8
 
@@ -519,7 +521,8 @@ class ArduPilotCopter(Personality):
     sysid_param = "MAV_SYSID"
     streams_position_unasked = False  # measured on ArduCopter SITL's serial0
     # Fitted to ArduCopter SITL's 0x0C07 and 0x0C3F step and ramp responses (response_replay.py).
-    velocity_loop = VelocityLoop(kp_per_s=3.095, ki_per_s2=0.0, ff_gain=0.765, drag_per_s=0.002, lag_s=0.422)
+    velocity_loop = VelocityLoop(kp_per_s=3.095, ki_per_s2=0.0, ff_gain=0.765, drag_per_s=0.002,
+                                 lag_s=0.422)
     land_speed_mps = 0.5
 
     MODE_NUMBERS: dict[str, int] = {  # noqa: RUF012

@@ -28,6 +28,7 @@ from fcs_companion.errors import FcsError, MissionError
 from fcs_companion.mission import load_mission, with_count
 from sitl_harness.batch.cli import add_run_options
 from sitl_harness.batch.results import format_table, summarise, warn_if_unscored
+from sitl_harness.emulator.response import RESPONSES
 from sitl_harness.metrics import glossary_lines
 from sitl_harness.radio import NetemConfig
 from sitl_harness.records import versions, write_json
@@ -67,7 +68,7 @@ def _cmd_swarm(args: Any) -> int:
         print(f"fcs-sitl swarm: {exc}", file=sys.stderr)
         return 2
     options = SwarmOptions(personality=args.personality, realtime=args.realtime, speed=args.speed,
-                           from_ground=args.from_ground, netem=netem)
+                           from_ground=args.from_ground, netem=netem, response=args.response)
     duration = mission.sim.duration_s if args.duration is None else args.duration
     warn_if_unscored("fcs-sitl swarm", duration, mission.sim.warmup_s)
     out = Path(args.out) if args.out else Path("runs") / f"swarm-{mission.name}"
@@ -111,6 +112,10 @@ def register(sub: Any) -> None:
                    help="simulated seconds after start-up (default: the mission's sim.duration_s)")
     p.add_argument("--personality", choices=sorted(CONTROLLED_MODE), default="px4",
                    help="emulated autopilot")
+    p.add_argument("--response", choices=RESPONSES, default="plant",
+                   help="how the emulated vehicles follow setpoints: plant = Eq. 2-3 exactly, as the batch "
+                        "engine; autopilot = the firmware's velocity loop as measured on PX4 SIH / "
+                        "ArduCopter SITL, with the firmware's default speed limits (default: plant)")
     p.add_argument("--realtime", action="store_true", help="wall-clock pacing instead of lock-step")
     p.add_argument("--speed", type=positive_float, default=1.0, metavar="X",
                    help="with --realtime: simulated seconds per wall-clock second")

@@ -46,7 +46,7 @@ import numpy as np
 from fcs_companion.mavlink.link import mavlink
 from fcs_companion.mission import Mission, ResolvedMission, resolve
 from sitl_harness.batch.results import RunResult
-from sitl_harness.emulator import ManualClock, SpawnState, VehicleConfig, VehicleHost
+from sitl_harness.emulator import ManualClock, SpawnState, VehicleConfig, VehicleHost, personality_by_name
 from sitl_harness.radio import NetemConfig, SwarmNetwork
 from sitl_harness.swarm.companions import (
     Companions,
@@ -80,12 +80,25 @@ class SwarmOptions:
     """With ``realtime``: simulated seconds per wall second."""
     from_ground: bool = False
     """Arm, take off and engage from the ground instead of starting airborne and navigating."""
+    response: str = "plant"
+    """How the emulated vehicles follow setpoints: ``plant`` (Eq. 2-3 exactly, the batch engine's)
+    or ``autopilot`` (the firmware's measured velocity loop, with its speed and acceleration
+    parameters at the firmware's defaults as on a real vehicle, not the mission's Vmax and Amax)."""
     netem: NetemConfig = field(default_factory=NetemConfig)
     """Swarm radio: range, loss, latency, jitter."""
     deadline_s: float = 5.0
     """Wall seconds a lock-step tick waits for relays and setpoints before going on without them."""
     startup_timeout_s: float = 120.0
     """Wall seconds for every companion to come up and start navigating."""
+
+
+def _firmware_limits(options: SwarmOptions) -> dict[str, float]:
+    """With the ``autopilot`` response, the firmware's default speed and acceleration limits."""
+    if options.response == "plant":
+        return {}
+    personality = personality_by_name(options.personality)
+    defaults = personality.default_params()
+    return {"vmax_mps": defaults[personality.speed_param], "amax_mps2": defaults[personality.accel_param]}
 
 
 @dataclass
@@ -131,13 +144,15 @@ class SwarmRun:
                              mode=None if options.from_ground else CONTROLLED_MODE[options.personality],
                              armed=not options.from_ground) for v in vs]
         config = VehicleConfig(rate_hz=m.rate_hz, disturbance=m.sim.disturbance,
-                               takeoff_alt_m=max(v.altitude_m for v in vs))
+                               takeoff_alt_m=max(v.altitude_m for v in vs), response=options.response,
+                               **_firmware_limits(options))
         self.host = VehicleHost.create(n, options.personality, frame=resolved.frame, config=config,
                                        spawns=spawns, sysids=[v.sysid for v in vs], seed=resolved.seed,
                                        clock=self.clock,
                                        base_port=self._base_port, gcs_port=None, tap=self.tlog)
-        for veh, spec in zip(self.host.vehicles, vs, strict=True):
-            veh.set_limits(spec.vmax_mps, spec.amax_mps2)
+        if options.response == "plant":  # the batch engine's vehicles: the mission's own limits
+            for veh, spec in zip(self.host.vehicles, vs, strict=True):
+                veh.set_limits(spec.vmax_mps, spec.amax_mps2)
         # What an operator's ground station sends (take-off, task-controller updates) comes from here.
         self._gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         self.referee = Referee(resolved, vs, self.host, self._gcs, self.clock)
@@ -351,7 +366,7 @@ class SwarmRun:
         o = self.options
         return {"mission": self.mission.name, "seed": self.resolved.seed, "n_vehicles": len(self.vehicles),
                 "duration_s": duration_s, "dt_s": self.dt, "engine": "swarm", "lockstep": not o.realtime,
-                "personality": o.personality, "from_ground": o.from_ground,
+                "personality": o.personality, "from_ground": o.from_ground, "response": o.response,
                 "netem": dataclasses.asdict(o.netem), "startup_s": startup_s,
                 "missed_relays": missed[0], "missed_setpoints": missed[1],
                 "netem_stats": self.net.stats.as_dict(), "task_updates_sent": self.referee.updates_sent,

@@ -7,7 +7,10 @@ Shared by the conformance battery and the response probe, so both fly every targ
 from __future__ import annotations
 
 import math
+import statistics
 import time
+from dataclasses import dataclass
+from typing import Any
 
 from autopilot_link import (
     MAV_CMD_COMPONENT_ARM_DISARM,
@@ -96,13 +99,38 @@ def auto_disarm_delay_s(target: Target, link: Link) -> float:
     return 1.0  # Copter's LAND mode disarms once the land detector is sure (about 1 s)
 
 
-def land_and_auto_disarm(link: Link) -> tuple[float, float]:
-    """NAV_LAND, then wait for touchdown and the disarm nobody asked for: (touchdown seen [s since
-    the command], disarm seen after touchdown [s])."""
+@dataclass
+class Landing:
+    """What a landing showed: touchdown seen [s after NAV_LAND], the auto-disarm seen [s after
+    touchdown], and the median descent rate [m/s] while more than 0.5 m below where the descent
+    began and more than 0.3 m above the ground (None: no such GLOBAL_POSITION_INT)."""
+
+    touchdown_s: float
+    disarm_after_s: float
+    descent_mps: float | None
+
+
+def land_and_auto_disarm(link: Link) -> Landing:
+    """NAV_LAND, then wait for touchdown and the disarm nobody asked for."""
     t0 = time.monotonic()
     assert link.command(MAV_CMD_NAV_LAND) == MAV_RESULT_ACCEPTED
-    link.wait("EXTENDED_SYS_STATE", lambda m: m.landed_state == MAV_LANDED_STATE_ON_GROUND, timeout_s=90,
-              what="landed_state ON_GROUND")
+    start_m = link.relative_alt_m()
+    rates: list[float] = []
+
+    def on_ground(msg: Any) -> bool:
+        return bool(msg.landed_state == MAV_LANDED_STATE_ON_GROUND)
+
+    end = t0 + 90.0
+    while time.monotonic() < end:
+        msg = link.poll(0.1)
+        if msg is None:
+            continue
+        if msg.get_type() == "GLOBAL_POSITION_INT" and 0.3 < msg.relative_alt / 1000 < start_m - 0.5:
+            rates.append(msg.vz / 100.0)
+        if msg.get_type() == "EXTENDED_SYS_STATE" and on_ground(msg):
+            break
+    else:
+        raise AssertionError(f"{link.address}: no landed_state ON_GROUND within 90 s of NAV_LAND")
     t_ground = time.monotonic()
     t_disarm = link.wait_disarmed(timeout_s=30)
-    return t_ground - t0, t_disarm - t_ground
+    return Landing(t_ground - t0, t_disarm - t_ground, statistics.median(rates) if rates else None)

@@ -156,8 +156,9 @@ def emulated(personality: str) -> Target:
         ports = ["--ports", "ardupilot", "--serial0-port", str(port), "--base-port", "0", "--gcs-port", "0",
                  "--home=" + ",".join(ARDUCOPTER_HOME.split(",")[:3])]
         address = f"tcp:127.0.0.1:{port}"
+    # The battery holds the emulator to the real autopilots, so it flies the autopilot response.
     proc = _popen([sys.executable, "-m", "sitl_harness.cli", "vehicles", "--count", "1",
-                   "--personality", personality, "--seed", "1", *ports], cwd=None)
+                   "--personality", personality, "--seed", "1", "--response", "autopilot", *ports], cwd=None)
     if personality == "ardupilot":
         _wait_tcp(port, proc, 30.0)
     return Target(f"emulated-{personality}", personality, False, address, 1, 10.0, proc)

@@ -172,8 +172,9 @@ def _descent(link: Link) -> dict[str, Any]:
             "samples": len(rates)}
 
 
-def probe(target: Target) -> dict[str, Any]:
-    """Every layout's response and the landing descent of one target (started, not yet armed)."""
+def probe(target: Target, land: bool = True) -> dict[str, Any]:
+    """Every layout's response and (``land``) the landing descent of one target (on the ground,
+    disarmed)."""
     link = target.link
     specs = personality_by_name(target.personality).param_specs
     params = {spec.name: link.param(spec.name) for spec in specs}
@@ -189,7 +190,7 @@ def probe(target: Target) -> dict[str, Any]:
         traces[f"0x{mask:04X}"] = _resample(rows, duration_s, mask)
     _settle(link, MASK_PX4 if target.personality == "px4" else MASK_COPTER_VEL_ACC)
     return {"personality": target.personality, "params": params, "probe_alt_m": PROBE_ALT_M, "traces": traces,
-            "land": _descent(link)}
+            "land": _descent(link) if land else None}
 
 
 def start(name: str, tmp: Path) -> Target:

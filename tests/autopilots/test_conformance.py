@@ -15,9 +15,11 @@ from typing import TypeVar
 
 import pytest
 from autopilot_link import (
+    MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
     MAV_CMD_REQUEST_MESSAGE,
     MAV_RESULT_ACCEPTED,
+    MSG_AUTOPILOT_VERSION,
     MSG_GLOBAL_POSITION_INT,
     MSG_HEARTBEAT,
     MSG_HOME_POSITION,
@@ -30,10 +32,13 @@ from autopilot_steps import (
     PX4_POSCTL,
     auto_disarm_delay_s,
     land_and_auto_disarm,
+    px4_mode,
     take_off,
 )
 from autopilot_targets import ARDUCOPTER_HOME, PX4_TAKEOFF_ALT_M, Target
 from pymavlink import mavutil
+from response_probe import probe
+from response_replay import MAX_TOLERANCE_MPS, RMS_TOLERANCE_MPS, errors_mps
 
 from sitl_harness.emulator import personality_by_name
 
@@ -47,6 +52,10 @@ VEL_ONLY = 0x0DC7
 HOMES = {"px4": (47.397742, 8.545594), "ardupilot": tuple(float(x) for x in ARDUCOPTER_HOME.split(",")[:2])}
 #: Slack for a fact seen over the link against the autopilot's own timer: message periods and load.
 SLACK_S = 3.0
+#: How far a measured landing descent may be from the emulated land speed [m/s].
+LAND_SPEED_TOLERANCE_MPS = 0.2
+#: How far PX4's sink in POSCTL without RC may be from the emulated one [m/s] (it ramps up at first).
+SINK_TOLERANCE_MPS = 0.3
 
 
 def _px4_only(target: Target, why: str) -> None:
@@ -55,6 +64,36 @@ def _px4_only(target: Target, why: str) -> None:
 
 
 # ---------------------------------------------------------------------- the battery
+def test_boot_mode_and_what_is_streamed_unasked(target: Target, measured: Callable[[str], None]) -> None:
+    """Before anyone asks for anything: the mode the autopilot boots in (PX4: Hold, AUTO.LOITER;
+    Copter: STABILIZE), and whether it streams positions (PX4 does; ArduCopter's serial0 does not).
+    The first test of the module, so nothing has been requested yet."""
+    link = target.link
+    personality = personality_by_name(target.personality)
+    hb = link.wait("HEARTBEAT", timeout_s=5)
+    assert personality.mode_from_custom(int(hb.custom_mode)) == personality.default_mode(airborne=False)
+    seen: dict[str, int] = {}
+    end = time.monotonic() + 3.0
+    while time.monotonic() < end:
+        msg = link.poll(0.1)
+        if msg is not None:
+            seen[msg.get_type()] = seen.get(msg.get_type(), 0) + 1
+    measured(f"boot mode {personality.mode_from_custom(int(hb.custom_mode))}; unasked in 3 s: {seen}")
+    assert ("GLOBAL_POSITION_INT" in seen) == personality.streams_position_unasked
+    assert ("LOCAL_POSITION_NED" in seen) == personality.streams_position_unasked
+
+
+def test_firmware_version(target: Target) -> None:
+    """AUTOPILOT_VERSION's flight_sw_version is the emulated personality's (ArduCopter: 4.8.0-dev)."""
+    if target.personality == "px4":
+        pytest.skip("the PX4 SIH build tested reports v0.0.0 (built without its release tags); the "
+                    "emulated PX4 reports a release")
+    link = target.link
+    assert link.command(MAV_CMD_REQUEST_MESSAGE, MSG_AUTOPILOT_VERSION) == MAV_RESULT_ACCEPTED
+    version = link.last.get("AUTOPILOT_VERSION") or link.wait("AUTOPILOT_VERSION", timeout_s=5)
+    assert version.flight_sw_version == personality_by_name(target.personality).flight_sw_version
+
+
 def test_heartbeat_and_global_position(target: Target) -> None:
     link = target.link
     assert link.sysid == target.sysid
@@ -98,6 +137,22 @@ def test_home_position_on_request(target: Target) -> None:
     assert home.longitude / 1e7 == pytest.approx(lon, abs=1e-4)
 
 
+def test_px4_without_rc_does_not_arm_in_posctl(target: Target) -> None:
+    """On the ground PX4 takes POSCTL, but without RC arming in it is TEMPORARILY_REJECTED; in Hold it
+    arms (the operator's way, which ``ready_and_armed`` follows). After the home-position test, so a
+    real PX4 is ready to arm and the refusal is the mode's."""
+    _px4_only(target, "POSCTL and its RC rule are PX4's")
+    link = target.link
+    try:
+        assert px4_mode(link, 3) == MAV_RESULT_ACCEPTED
+        link.wait_custom_mode(lambda m: m == PX4_POSCTL, timeout_s=5, what="POSCTL")
+        assert link.command(MAV_CMD_COMPONENT_ARM_DISARM, 1) == MAV_RESULT_TEMPORARILY_REJECTED
+        assert not link.armed()
+    finally:
+        px4_mode(link, 4, 3)
+    link.wait_custom_mode(lambda m: m == PX4_AUTO_LOITER, timeout_s=5, what="AUTO.LOITER")
+
+
 def test_takeoff_land_auto_disarm(target: Target, measured: Callable[[str], None]) -> None:
     link = target.link
     link.set_interval(MSG_HEARTBEAT, 0.1)  # finer timing where the autopilot allows it
@@ -105,10 +160,14 @@ def test_takeoff_land_auto_disarm(target: Target, measured: Callable[[str], None
     alt_m = take_off(target, link)
     took_off_s = time.monotonic() - t0
     delay_s = auto_disarm_delay_s(target, link)
-    landed_s, disarm_after_s = land_and_auto_disarm(link)
-    measured(f"armed and climbed to {alt_m:g} m in {took_off_s:.1f} s, landed in {landed_s:.1f} s, "
-             f"auto-disarm seen {disarm_after_s:.2f} s after ON_GROUND (delay {delay_s:g} s)")
-    assert disarm_after_s <= delay_s + SLACK_S, f"auto-disarm {disarm_after_s:.2f} s after touchdown"
+    landing = land_and_auto_disarm(link)
+    land_mps = personality_by_name(target.personality).land_speed_mps
+    measured(f"armed and climbed to {alt_m:g} m in {took_off_s:.1f} s, landed in {landing.touchdown_s:.1f} s "
+             f"descending at {landing.descent_mps} m/s (emulated {land_mps:g}), auto-disarm seen "
+             f"{landing.disarm_after_s:.2f} s after ON_GROUND (delay {delay_s:g} s)")
+    assert landing.disarm_after_s <= delay_s + SLACK_S, f"auto-disarm {landing.disarm_after_s:.2f} s late"
+    assert landing.descent_mps is not None
+    assert landing.descent_mps == pytest.approx(land_mps, abs=LAND_SPEED_TOLERANCE_MPS)
 
 
 def test_offboard_loss_falls_back_and_acceptance_is_by_recency(target: Target,
@@ -123,6 +182,7 @@ def test_offboard_loss_falls_back_and_acceptance_is_by_recency(target: Target,
     assert loss_s is not None
     take_off(target, link)
     link.wait_custom_mode(lambda m: m == PX4_AUTO_LOITER, timeout_s=30, what="AUTO.LOITER after take-off")
+    assert px4_mode(link, 3) == MAV_RESULT_TEMPORARILY_REJECTED, "POSCTL without RC in the air"
 
     def offboard() -> int:
         return link.command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6)
@@ -143,7 +203,16 @@ def test_offboard_loss_falls_back_and_acceptance_is_by_recency(target: Target,
              f"to custom_mode {link.last['HEARTBEAT'].custom_mode:#x}")
     assert loss_s - 0.05 <= waited <= loss_s + SLACK_S, f"fell back {waited:.2f} s after the setpoint"
     assert link.last["HEARTBEAT"].custom_mode == PX4_POSCTL
-    land_and_auto_disarm(link)
+    # Without RC, POSCTL sinks to the ground (and the land detector disarms the vehicle there).
+    link.listen(0.5)
+    high_m, t_high = link.relative_alt_m(), time.monotonic()
+    link.listen(1.0)
+    low_m, t_low = link.relative_alt_m(), time.monotonic()
+    sink_mps = (high_m - low_m) / (t_low - t_high)
+    measured(f"in POSCTL without RC: sinking at {sink_mps:.2f} m/s from {high_m:.2f} m "
+             f"(emulated {personality_by_name('px4').sink_speed_mps:g})")
+    assert sink_mps == pytest.approx(personality_by_name("px4").sink_speed_mps, abs=SINK_TOLERANCE_MPS)
+    link.wait_disarmed(timeout_s=30)
 
 
 async def _first(gen: AsyncGenerator[T, None], predicate: Callable[[T], bool], timeout_s: float) -> T:
@@ -201,3 +270,21 @@ def test_mavsdk_set_one_setpoint_then_start(target: Target) -> None:
     target.release_link()  # MAVSDK listens on the port itself
     asyncio.run(asyncio.wait_for(_mavsdk_offboard(target), 280))
     target.check_alive()
+
+
+def test_setpoint_response_is_the_emulated_one(target: Target, measured: Callable[[str], None]) -> None:
+    """The step and ramp responses of every layout the companion uses, measured again on the real
+    autopilot, are the emulator's ``autopilot`` response within the tolerance test_response.py holds
+    the stored traces to. The last test of the module: it leaves the vehicle in the air."""
+    if not target.real:
+        pytest.skip("the emulated response is checked against the stored real traces (test_response.py); "
+                    "measuring it at 1x as well would only add a minute")
+    result = probe(target, land=False)
+    personality = personality_by_name(target.personality)
+    failures = []
+    for mask, trace in result["traces"].items():
+        rms, worst = errors_mps(personality, int(mask, 16), trace)
+        measured(f"{mask}: emulated against measured north velocity: rms {rms:.3f}, max {worst:.3f} m/s")
+        if not (rms <= RMS_TOLERANCE_MPS and worst <= MAX_TOLERANCE_MPS):
+            failures.append(f"{mask}: rms {rms:.3f}, max {worst:.3f} m/s")
+    assert not failures, f"{target.name}: {failures}"

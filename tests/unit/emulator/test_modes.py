@@ -130,17 +130,18 @@ def test_arming_is_said_and_announced_and_refused_while_landing(flight: Any) -> 
     assert f.announced == announced + 1
 
 
-def test_px4_without_rc_neither_arms_in_nor_switches_to_posctl(flight: Any) -> None:
-    """As PX4 SIH without RC: arming in POSCTL and a request for POSCTL are TEMPORARILY_REJECTED;
-    the offboard-loss failsafe still puts the vehicle there."""
+def test_px4_without_rc_does_not_arm_in_posctl_nor_switch_to_it_in_the_air(flight: Any) -> None:
+    """As PX4 SIH without RC: on the ground POSCTL is selected but arming in it is TEMPORARILY_REJECTED;
+    in the air a request for POSCTL is refused for now, and only the offboard-loss failsafe goes there."""
     f = flight("px4")
     assert f.modes.mode == "AUTO.LOITER"  # PX4 boots in Hold
-    assert f.modes.request_mode("POSCTL") is Answer.TRY_LATER and f.modes.mode == "AUTO.LOITER"
-    f.modes.override_mode("POSCTL")
+    assert f.modes.request_mode("POSCTL") is Answer.ACCEPTED and f.modes.mode == "POSCTL"
     assert f.modes.arm(force=False) is Answer.TRY_LATER and not f.modes.armed
     assert f.said[-1] == (MAV_SEVERITY_WARNING, "Arming refused: POSCTL needs manual control")
     assert f.modes.request_mode("AUTO.LOITER") is Answer.ACCEPTED
     assert f.modes.arm(force=False) is Answer.ACCEPTED
+    air = flight("px4", spawn=SpawnState(alt_m=10.0, airborne=True))
+    assert air.modes.request_mode("POSCTL") is Answer.TRY_LATER and air.modes.mode == "AUTO.LOITER"
 
 
 def test_force_disarm_drops_the_vehicle_where_it_is(flight: Any) -> None:
