@@ -401,7 +401,7 @@ class Px4(Personality):
     velocity_loop = VelocityLoop(kp_per_s=1.235, ki_per_s2=0.227, ff_gain=0.804, drag_per_s=0.699,
                                  lag_s=0.305)
     land_speed_mps = 0.7
-    sink_speed_mps = 0.8
+    sink_speed_mps = 0.7
 
     #: name -> (main_mode, sub_mode) (PX4 px4_custom_mode.h).
     MODE_NUMBERS: dict[str, tuple[int, int]] = {  # noqa: RUF012 (read-only table)

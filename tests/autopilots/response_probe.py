@@ -115,30 +115,30 @@ def _stream(link: Link, mask: int, duration_s: float, z_m: float, profile: bool)
     return rec.rows
 
 
-def _climb_px4(link: Link) -> None:
+def _climb_px4(link: Link, alt_m: float) -> None:
     """OFFBOARD at rest, z position to the probe altitude (PX4 takes off to MIS_TAKEOFF_ALT first)."""
     assert link.command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"),
                         float("nan")) == MAV_RESULT_ACCEPTED
     link.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 2000, timeout_s=60, what="the take-off")
-    _stream(link, MASK_PX4, 1.0, -PROBE_ALT_M, profile=False)
+    _stream(link, MASK_PX4, 1.0, -alt_m, profile=False)
     assert px4_mode(link, 6) == MAV_RESULT_ACCEPTED
     link.wait_custom_mode(lambda m: m == PX4_OFFBOARD, timeout_s=5, what="OFFBOARD")
-    _settle(link, MASK_PX4)
+    _settle(link, MASK_PX4, alt_m)
 
 
-def _climb_copter(link: Link) -> None:
+def _climb_copter(link: Link, alt_m: float) -> None:
     assert link.command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, float("nan"), float("nan"), float("nan"),
-                        PROBE_ALT_M) == MAV_RESULT_ACCEPTED
-    link.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 950 * PROBE_ALT_M, timeout_s=60,
+                        alt_m) == MAV_RESULT_ACCEPTED
+    link.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 950 * alt_m, timeout_s=60,
               what="the take-off")
-    _settle(link, MASK_COPTER_VEL_ACC)
+    _settle(link, MASK_COPTER_VEL_ACC, alt_m)
 
 
-def _settle(link: Link, mask: int) -> None:
+def _settle(link: Link, mask: int, alt_m: float) -> None:
     """Rest at the probe altitude until the vehicle is still (at most 25 s)."""
     for _ in range(25):
-        rows = _stream(link, mask, 1.0, -PROBE_ALT_M, profile=False)
-        if rows and all(abs(r[1]) < 0.15 and abs(r[3]) < 0.15 and abs(r[4] + PROBE_ALT_M) < 0.5
+        rows = _stream(link, mask, 1.0, -alt_m, profile=False)
+        if rows and all(abs(r[1]) < 0.15 and abs(r[3]) < 0.15 and abs(r[4] + alt_m) < 0.5
                         for r in rows[-5:]):
             return
 
@@ -172,25 +172,30 @@ def _descent(link: Link) -> dict[str, Any]:
             "samples": len(rates)}
 
 
-def probe(target: Target, land: bool = True) -> dict[str, Any]:
-    """Every layout's response and (``land``) the landing descent of one target (on the ground,
-    disarmed)."""
+def probe(target: Target, land: bool = True, alt_m: float = PROBE_ALT_M) -> dict[str, Any]:
+    """Every layout's response at ``alt_m`` and, with ``land``, the landing descent of one target
+    (on the ground, disarmed). Without ``land`` the vehicle is left in the air, still."""
     link = target.link
     specs = personality_by_name(target.personality).param_specs
     params = {spec.name: link.param(spec.name) for spec in specs}
     link.set_interval(MSG_LOCAL_POSITION_NED, SEND_PERIOD_S)
     link.set_interval(MSG_GLOBAL_POSITION_INT, 0.1)
     ready_and_armed(target, link)
-    (_climb_px4 if target.personality == "px4" else _climb_copter)(link)
+    (_climb_px4 if target.personality == "px4" else _climb_copter)(link, alt_m)
+    rest = MASK_PX4 if target.personality == "px4" else MASK_COPTER_VEL_ACC
     traces = {}
-    for mask in MASKS[target.personality]:
-        _settle(link, MASK_PX4 if mask == MASK_PX4 else MASK_COPTER_VEL_ACC)
+    for k, mask in enumerate(MASKS[target.personality]):
+        if k:
+            _settle(link, rest, alt_m)
         duration_s = profile_duration_s(mask)
-        rows = _stream(link, mask, duration_s + 0.5, -PROBE_ALT_M, profile=True)
+        rows = _stream(link, mask, duration_s + 0.5, -alt_m, profile=True)
         traces[f"0x{mask:04X}"] = _resample(rows, duration_s, mask)
-    _settle(link, MASK_PX4 if target.personality == "px4" else MASK_COPTER_VEL_ACC)
-    return {"personality": target.personality, "params": params, "probe_alt_m": PROBE_ALT_M, "traces": traces,
-            "land": _descent(link) if land else None}
+    result = {"personality": target.personality, "params": params, "probe_alt_m": alt_m, "traces": traces,
+              "land": None}
+    if land:
+        _settle(link, rest, alt_m)
+        result["land"] = _descent(link)
+    return result
 
 
 def start(name: str, tmp: Path) -> Target:

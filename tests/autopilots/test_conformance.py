@@ -52,8 +52,12 @@ VEL_ONLY = 0x0DC7
 HOMES = {"px4": (47.397742, 8.545594), "ardupilot": tuple(float(x) for x in ARDUCOPTER_HOME.split(",")[:2])}
 #: Slack for a fact seen over the link against the autopilot's own timer: message periods and load.
 SLACK_S = 3.0
-#: How far a measured landing descent may be from the emulated land speed [m/s].
-LAND_SPEED_TOLERANCE_MPS = 0.2
+#: How far a measured landing descent may be from the emulated land speed [m/s] (PX4 SIH landed at
+#: 0.56 to 0.87 m/s in four flights).
+LAND_SPEED_TOLERANCE_MPS = 0.25
+#: The response is measured again at the take-off altitudes, without a climb (the stored traces
+#: are from 10 m; SITL has no ground effect).
+RESPONSE_PROBE_ALT_M = 3.0
 #: How far PX4's sink in POSCTL without RC may be from the emulated one [m/s] (it ramps up at first).
 SINK_TOLERANCE_MPS = 0.3
 
@@ -274,12 +278,12 @@ def test_mavsdk_set_one_setpoint_then_start(target: Target) -> None:
 
 def test_setpoint_response_is_the_emulated_one(target: Target, measured: Callable[[str], None]) -> None:
     """The step and ramp responses of every layout the companion uses, measured again on the real
-    autopilot, are the emulator's ``autopilot`` response within the tolerance test_response.py holds
-    the stored traces to. The last test of the module: it leaves the vehicle in the air."""
+    autopilot, are the emulator's ``autopilot`` response within the tolerance test_response_traces.py
+    holds the stored traces to. The last test of the module: it leaves the vehicle in the air."""
     if not target.real:
-        pytest.skip("the emulated response is checked against the stored real traces (test_response.py); "
-                    "measuring it at 1x as well would only add a minute")
-    result = probe(target, land=False)
+        pytest.skip("the emulated response is checked against the stored real traces "
+                    "(test_response_traces.py); measuring it at 1x as well would only add a minute")
+    result = probe(target, land=False, alt_m=RESPONSE_PROBE_ALT_M)
     personality = personality_by_name(target.personality)
     failures = []
     for mask, trace in result["traces"].items():

@@ -35,6 +35,7 @@ MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_NAV_LAND = 21
 PX4_OFFBOARD = 6 << 16
 PX4_POSCTL = 3 << 16
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
 PX4_LOITER = (3 << 24) | (4 << 16)
 
 
@@ -127,6 +128,8 @@ class Gcs:
         return self.wait("GLOBAL_POSITION_INT", timeout_s=timeout_s)
 
     def arm_and_take_off(self, takeoff_alt_param7: float) -> None:
+        # A ground station asks for positions: ArduCopter streams them only once asked for.
+        assert self.command(MAV_CMD_SET_MESSAGE_INTERVAL, 33, 100_000) == 0
         assert self.command(MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
         self.wait("HEARTBEAT", lambda m: m.base_mode & 128, timeout_s=3)
         assert self.command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, takeoff_alt_param7) == 0
@@ -259,7 +262,7 @@ def test_px4_offboard_by_setpoint_recency_and_loss_failsafe(px4: Gcs) -> None:
     last_sent = gcs.stream(1.5, lambda: gcs.setpoint(0x0C07, vel=(1.5, 0.0, 0.0), acc=(0.0, 0.0, 0.0)))
     assert gcs.gpi().vx == pytest.approx(150, abs=5)
 
-    # Stop streaming: after COM_OF_LOSS_T = 1 s the vehicle falls back to POSCTL and brakes.
+    # Stop streaming: after COM_OF_LOSS_T = 1 s the vehicle falls back to POSCTL, brakes and (no RC) sinks.
     gcs.wait("HEARTBEAT", lambda m: m.custom_mode == PX4_POSCTL, timeout_s=4)
     waited = time.monotonic() - last_sent
     assert 0.9 < waited < 1.7, waited

@@ -2,7 +2,7 @@
 
 :class:`~sitl_harness.emulator.response.VelocityFollower` is tested on its own; then whole vehicles fly
 the ``autopilot`` response through their byte seam. How close each loop comes to the real autopilot's
-measured response is tested in tests/autopilots/test_response.py.
+measured response is tested in tests/autopilots/test_response_traces.py.
 """
 
 from __future__ import annotations
