@@ -16,8 +16,12 @@ def test_cli_registers_vehicles_subcommand() -> None:
     args = build_parser().parse_args(["vehicles", "--count", "3", "--personality", "ardupilot",
                                       "--home", "47.0,8.0,400", "--disturbance", "0.05"])
     assert args.count == 3 and args.home == LocalFrame(47.0, 8.0, 400.0) and callable(args.func)
+    assert args.response == "plant"
+    assert build_parser().parse_args(["vehicles", "--response", "autopilot"]).response == "autopilot"
     with pytest.raises(SystemExit):
         build_parser().parse_args(["vehicles", "--home", "nonsense"])
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["vehicles", "--response", "kinder"])
 
 
 def test_ports_that_do_not_fit_are_a_clear_error(capsys: pytest.CaptureFixture[str]) -> None:
