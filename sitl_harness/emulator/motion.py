@@ -156,9 +156,10 @@ class Motion:
         return hold_accelerations(body.vel_ne_mps, amax, dt_s)
 
     def _autopilot_accel(self, cmd: SetpointCommand, amax: float, vmax: float, dt_s: float) -> FloatArray:
-        """The firmware's answer to the setpoint: acceleration targets flown as given (limited to
-        Amax; the speed limit is the plant step's), velocity and position targets through the
-        measured velocity loop, the setpoint limited to Vmax as the firmware limits it."""
+        """The firmware's answer to the setpoint: acceleration targets limited to Amax and flown
+        through the airframe's lag (the speed limit is the plant step's), velocity and position
+        targets through the measured velocity loop, the setpoint limited to Vmax as the firmware
+        limits it."""
         assert self._follower is not None
         body = self._body
         if cmd.horizontal is HorizontalSetpoint.ACCELERATION:
