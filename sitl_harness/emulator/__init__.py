@@ -14,6 +14,8 @@ Modules by job:
 - :mod:`~sitl_harness.emulator.params` - the parameter set and the parameter protocol;
 - :mod:`~sitl_harness.emulator.setpoints` - the companion's setpoint stream;
 - :mod:`~sitl_harness.emulator.motion` - setpoint following and the plant step (Eq. 2-3);
+- :mod:`~sitl_harness.emulator.response` - the ``plant`` and ``autopilot`` responses to a setpoint
+  (the firmware's measured velocity loop);
 - :mod:`~sitl_harness.emulator.telemetry` - the message streams and their builders;
 - :mod:`~sitl_harness.emulator.companion` - the own companion's phase and escape count;
 - :mod:`~sitl_harness.emulator.personalities` - what PX4 and ArduPilot Copter do differently;
