@@ -46,7 +46,7 @@ def _phases_of(entry: dict[str, Any], sysid: int) -> list[str]:
 
 @pytest.mark.timeout(300)
 def test_kill_restart_and_mode_override_in_lock_step(tmp_path: Path) -> None:
-    result, run = _fly(tmp_path, 3, 14.0, ["kill:1@3s", "restart:1@6s", "mode-override:2=POSCTL@3s"], "px4")
+    result, run = _fly(tmp_path, 3, 14.0, ["kill:1@3s", "restart:1@6s", "mode-override:2=LOITER@3s"], "px4")
     assert result.ticks == 140  # the run went on to its end
     # The death is recorded with its time, vehicle and exit status.
     assert result.settings["companion_exits"] == [
@@ -61,11 +61,12 @@ def test_kill_restart_and_mode_override_in_lock_step(tmp_path: Path) -> None:
     phases = _phases_of(restart, 1)
     assert phases[-1] == "ENGAGE" and "NAVIGATE" not in phases and "LOST" not in phases
     assert run.host.vehicles[0].mode == "POSCTL"
-    # The ground station's POSCTL: OVERRIDDEN within a tick, no setpoint and no mode request after it.
-    override = _fault(result, "mode-override:2=POSCTL@3s")
+    # The ground station's Hold (AUTO.LOITER; PX4 without RC refuses POSCTL in the air): OVERRIDDEN
+    # within a tick, no setpoint and no mode request after it.
+    override = _fault(result, "mode-override:2=LOITER@3s")
     assert override["phase_changes"] == [{"t_s": 3.1, "sysid": 2, "from": "NAVIGATE", "to": "OVERRIDDEN"}]
     assert override["max_setpoint_gap_s"]["2"] >= 9.8  # to the end of the fault's window (13 s)
-    assert run.host.vehicles[1].mode == "POSCTL"
+    assert run.host.vehicles[1].mode == "AUTO.LOITER"
     # The others flew on, in step: the barrier never waited for the faulted rows.
     assert result.settings["missed_relays"] == 0 and result.settings["missed_setpoints"] == 0
     assert result.metrics.collisions == 0
