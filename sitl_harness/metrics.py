@@ -25,7 +25,10 @@ the engine's to report: a run in which some tick came without them has no
 escape count (``None``, "not measured"), never a 0 that nobody measured.
 
 Nearest distances and contacts come from a k-d tree (never a dense N x N
-matrix); pairs are identified by int64 keys ``i * N + j`` with ``i < j``.
+matrix), or, in the batch engine, from the exact cut of neighbour pairs it
+makes at the tick's positions for the FCM's next tick (the same distances bit
+for bit: the tree computes them with the same two products and sum); pairs are
+identified by int64 keys ``i * N + j`` with ``i < j``.
 """
 
 from __future__ import annotations
@@ -39,7 +42,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import cKDTree
 
-from fcs_companion.core.neighbours import position_tree
+from fcs_companion.core.neighbours import ExactPairs, position_tree
 
 __all__ = [
     "GLOSSARY",
@@ -260,6 +263,45 @@ def _tree(pos: FloatArray, rows: IntArray) -> cKDTree | None:
     return position_tree(pos[rows]) if len(rows) >= 2 else None
 
 
+def _close_from_cut(cut: ExactPairs, within_m: float) -> _ClosePairs:
+    """The pairs of ``cut`` closer than ``within_m`` (at most its radius), as :func:`_close_pairs`
+    finds them: only rows whose nearest is that close have any, so no pass over every pair."""
+    present, starts = cut.pairs.segments()
+    pad2 = (within_m * (1.0 + _TREE_PAD)) ** 2
+    near = np.flatnonzero(cut.nearest_d2[present] <= pad2)
+    if len(near) == 0:
+        empty = np.zeros(0, dtype=np.int64)
+        return _ClosePairs(empty, empty, np.zeros(0), within_m)
+    ends = np.append(starts, len(cut.d2))[near + 1]
+    counts = ends - starts[near]
+    at = np.arange(int(counts.sum())) + np.repeat(starts[near] - (np.cumsum(counts) - counts), counts)
+    a, b, d2 = np.repeat(present[near], counts), cut.pairs.other[at], cut.d2[at]
+    keep = (a < b) & (d2 <= pad2)  # each pair once, lower row first, as query_pairs gives them
+    return _ClosePairs(a[keep], b[keep], np.sqrt(d2[keep]), within_m)
+
+
+def _nearest_from_cut(cut: ExactPairs, close: _ClosePairs, pos: FloatArray, rows: IntArray,
+                      n: int) -> tuple[FloatArray, IntArray]:
+    """MD for all n vehicles from the cut's per-row nearest; the nearest index (lowest of
+    equally near ones) where MD is within ``close.within_m``, the only rows whose contact test
+    needs it, -1 elsewhere. Rows without a pair in the cut take the tree's k-nearest query."""
+    md = np.full(n, np.nan)
+    nearest = np.full(n, -1, dtype=np.int64)
+    md_l = np.sqrt(cut.nearest_d2)  # sqrt is monotonic and correctly rounded: the nearest's distance
+    _, nb_l = _nearest_among_pairs(close, len(rows))
+    lone = np.flatnonzero(np.isinf(md_l))
+    if len(lone) and len(rows) >= 2:
+        d, idx = position_tree(pos[rows]).query(pos[rows[lone]], k=2)
+        col = np.where(idx[:, 0] == lone, 1, 0)
+        pick = np.arange(len(lone))
+        md_l[lone] = d[pick, col]
+        nb_l[lone] = idx[pick, col]
+    md[rows] = md_l
+    known = nb_l >= 0
+    nearest[rows[known]] = rows[nb_l[known]]
+    return md, nearest
+
+
 def nearest_distances(pos_ne_m: ArrayLike, active: ArrayLike | None = None) -> tuple[FloatArray, IntArray]:
     """``MD_i(t) = min_j d_ij(t)`` over every other active vehicle, any formation (Table 2).
 
@@ -476,6 +518,7 @@ class MetricsAccumulator:
         active: ArrayLike | None,
         in_window: bool,
         escaped: ArrayLike | None = None,
+        cut: ExactPairs | None = None,
     ) -> None:
         """Score one tick.
 
@@ -489,6 +532,9 @@ class MetricsAccumulator:
             in_window: whether this tick is in the analysed window.
             escaped: (N,) escape events this tick (bool or count per vehicle); None: not
                 measured, and the run then has no escape count.
+            cut: optional exact cut of the active vehicles' pairs at ``pos_ne_m``
+                (:meth:`fcs_companion.core.NeighbourList.within`, rows in the order of the
+                active vehicles); used instead of a k-d tree when its radius covers the contacts.
 
         Collision and escape events are counted on every tick; the per-(i, t)
         means only on ticks in the window.
@@ -499,10 +545,16 @@ class MetricsAccumulator:
             raise ValueError(f"expected {n} vehicles, got {len(pos)}")
         rows = _active_rows(active, n)
         radius = _per_vehicle(radius_m, n, "radius_m")
-        tree = _tree(pos, rows)
-        # One pair query for the contacts and, in the window, most nearest neighbours.
         reach = _contact_reach(radius, rows)
-        close = _close_pairs(tree, pos[rows], max(reach, self._md_within_m) if in_window else reach)
+        if cut is not None and (cut.pairs.n_rows != len(rows) or cut.radius_m < reach):
+            cut = None
+        tree = None
+        if cut is not None:
+            close = _close_from_cut(cut, reach)
+        else:
+            # One pair query for the contacts and, in the window, most nearest neighbours.
+            tree = _tree(pos, rows)
+            close = _close_pairs(tree, pos[rows], max(reach, self._md_within_m) if in_window else reach)
 
         # A pair entering contact is one event; it stays one until the pair separates.
         contacts = _contacts(close, rows, radius, n)
@@ -520,7 +572,10 @@ class MetricsAccumulator:
         if not in_window:
             return
 
-        md_all, nearest_all = _nearest_in_tree(tree, pos, rows, n, close)
+        if cut is not None:
+            md_all, nearest_all = _nearest_from_cut(cut, close, pos, rows, n)
+        else:
+            md_all, nearest_all = _nearest_in_tree(tree, pos, rows, n, close)
         md = md_all[rows]
         nearest = nearest_all[rows]
         # Next tick, about 95 % of the vehicles will have their nearest this close.
@@ -534,10 +589,13 @@ class MetricsAccumulator:
 
         vcr = np.hypot(*(vel - prev).T) / (amax * self.dt_s)
         vir = 1.0 - np.hypot(*vel.T) / vmax
-        has_other = nearest >= 0
+        has_other = np.isfinite(md)  # inf: no other active vehicle
         within = md <= self.escape_radius_m  # inf <= Re is False
+        # A nearest index is known wherever the contact test can hold (MD within twice the
+        # largest radius); elsewhere the vehicle is not in contact whichever is nearest.
+        known = nearest >= 0
         colliding = np.zeros(len(rows), dtype=bool)
-        colliding[has_other] = md[has_other] < radius[rows][has_other] + radius[nearest[has_other]]
+        colliding[known] = md[known] < radius[rows][known] + radius[nearest[known]]
 
         m = len(rows)
         m_md = int(np.count_nonzero(has_other))

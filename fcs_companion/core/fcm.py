@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fcs_companion.core.neighbours import NeighbourList, NeighbourPairs, neighbour_pairs
+from fcs_companion.core.neighbours import NeighbourList, NeighbourPairs, exact_pairs, neighbour_pairs
 from fcs_companion.core.params import FcsParams
 from fcs_companion.core.plant import plant_rollout
 from fcs_companion.errors import ParameterError
 
-__all__ = ["compute_accelerations", "unit"]
+__all__ = ["compute_accelerations", "search_radius_m", "unit"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -64,12 +64,6 @@ class _Segments:
         out = np.zeros(self.n_rows)
         if len(self.present):
             out[self.present] = np.add.reduceat(values, self.starts)
-        return out
-
-    def min(self, values: FloatArray) -> FloatArray:
-        out = np.full(self.n_rows, np.inf)
-        if len(self.present):
-            out[self.present] = np.minimum.reduceat(values, self.starts)
         return out
 
     def mean(self, mask: NDArray[Any] | None, x: FloatArray, y: FloatArray,
@@ -112,26 +106,17 @@ def _row_min(pairs: NeighbourPairs, values: FloatArray) -> FloatArray:
     return out
 
 
-def _within(pairs: NeighbourPairs, idx: IntArray, pn: FloatArray, pe: FloatArray,
-            cut: float) -> tuple[_Segments, IntArray, FloatArray, FloatArray, FloatArray]:
-    """Keep exactly the pairs with d^2 <= cut^2: their runs, neighbours, P_i - P_j and d^2.
+def search_radius_m(params: FcsParams, speed_max_mps: float, vmax_max_mps: float) -> float:
+    """The radius within which the FCM takes pairs: the largest interaction radius, or the
+    escape horizon's reach when that is larger (docs/algorithm.md).
 
-    The tree search pads its radius, so it may return a hair more. The per-row
-    sums run over every kept pair, masked terms adding 0.0, and numpy's
-    pairwise summation depends on each term's position in the row: so the kept
-    set is decided by this one arithmetic, the same for one row or all rows.
+    Args:
+        speed_max_mps: the largest |V| among the vehicles.
+        vmax_max_mps: the largest Vmax among them.
     """
-    seg = _Segments(pairs)
-    j = pairs.other
-    dn = seg.spread(pn[idx]) - pn.take(j)  # P_i - P_j
-    de = seg.spread(pe[idx]) - pe.take(j)
-    d2 = dn * dn + de * de
-    keep = d2 <= cut * cut
-    at = np.flatnonzero(keep)
-    if len(at) == len(keep):
-        return seg, j, dn, de, d2
-    kept = pairs.take(at, keep)
-    return _Segments(kept), kept.other, dn.take(at), de.take(at), d2.take(at)
+    p = params
+    reach = p.escape_radius_m + p.escape_steps * p.dt_s * (4.0 * vmax_max_mps + 2.0 * speed_max_mps)
+    return max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m, reach)
 
 
 def _check_inputs(arrays: dict[str, NDArray[np.generic]], n: int, rows: IntArray) -> None:
@@ -197,16 +182,13 @@ def compute_accelerations(
 
     p = params
     speed = np.hypot(vel[:, 0], vel[:, 1])
-    speed_max = float(np.max(speed, initial=0.0))
-    reach = p.escape_radius_m + p.escape_steps * p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
-    cut = max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m, reach)
+    cut = search_radius_m(p, float(np.max(speed, initial=0.0)), float(vmax.max()))
     if full and neighbours is not None:
-        pairs = neighbours.pairs(pos, cut)
+        near = neighbours.within(pos, cut)  # the caller's cut at these positions, if it made one
     else:
-        pairs = neighbour_pairs(pos, idx, cut, full=full)
-    pn, pe = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
-    seg, j, dn, de, d2 = _within(pairs, idx, pn, pe, cut)
-    nearest_d2 = seg.min(d2)  # +inf for rows without pairs
+        near = exact_pairs(neighbour_pairs(pos, idx, cut, full=full), pos, None if full else idx, cut)
+    seg, j, dn, de, d2 = _Segments(near.pairs), near.pairs.other, near.dn, near.de, near.d2
+    nearest_d2 = near.nearest_d2  # +inf for rows without pairs
     closest = float(nearest_d2.min())
     # Coincident vehicles have no direction to each other; the row minima tell whether any are.
     apart = None if closest > 0.0 else d2 > 0.0

@@ -11,8 +11,11 @@ engine's).
 A :class:`NeighbourList` (a Verlet list) lets a caller that computes every row
 each tick skip the tree search on most ticks: it keeps the pairs within the
 radius plus a skin and reuses them while no vehicle can have come closer than
-that skin allows. The FCM keeps only the pairs within its exact radius, so the
-pairs it sums over, and their order, are the same either way.
+that skin allows. :func:`exact_pairs` keeps only the pairs within the exact
+radius, so the pairs the FCM sums over, and their order, are the same either
+way. The list remembers its last exact cut: the batch engine cuts once at the
+positions a tick ends with, scores that tick's metrics from the cut, and the
+FCM of the next tick, handed the same positions, reuses it.
 """
 
 from __future__ import annotations
@@ -23,9 +26,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
-__all__ = ["NeighbourList", "NeighbourPairs", "neighbour_pairs", "position_tree"]
+__all__ = ["ExactPairs", "NeighbourList", "NeighbourPairs", "exact_pairs", "neighbour_pairs", "position_tree"]
 
 IntArray = NDArray[np.int64]
+FloatArray = NDArray[np.float64]
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,6 +75,66 @@ class NeighbourPairs:
             return self.row, np.zeros(0, dtype=np.int64)
         starts = np.flatnonzero(np.concatenate(([True], self.row[1:] != self.row[:-1])))
         return self.row[starts], starts
+
+
+@dataclass(frozen=True, slots=True)
+class ExactPairs:
+    """The pairs within exactly ``radius_m``, canonical, with their geometry (read-only arrays).
+
+    Attributes:
+        pairs: the kept pairs, with their runs.
+        dn, de: P_i - P_j of each pair, north and east [m].
+        d2: |P_i - P_j|^2 of each pair [m^2], computed as ``dn * dn + de * de``.
+        nearest_d2: each row's smallest ``d2``, +inf for a row without pairs.
+        radius_m: the radius of the cut [m].
+    """
+
+    pairs: NeighbourPairs
+    dn: FloatArray
+    de: FloatArray
+    d2: FloatArray
+    nearest_d2: FloatArray
+    radius_m: float
+
+
+def _read_only(*arrays: NDArray[np.generic]) -> None:
+    for arr in arrays:
+        arr.setflags(write=False)  # shared by the FCM and the metrics: nobody may change them
+
+
+def exact_pairs(pairs: NeighbourPairs, pos_ne_m: NDArray[np.float64], rows: IntArray | None,
+                radius_m: float) -> ExactPairs:
+    """Keep exactly the pairs with d^2 <= radius_m^2, with P_i - P_j and d^2.
+
+    ``rows`` are the vehicles the pairs' rows stand for, None for every vehicle in order.
+
+    The tree search and the Verlet list return a superset. The FCM's per-row
+    sums run over every kept pair, masked terms adding 0.0, and numpy's pairwise
+    summation depends on each term's position in the row: so the kept set is
+    decided by this one arithmetic, the same for one row or all rows.
+    """
+    pn, pe = np.ascontiguousarray(pos_ne_m[:, 0]), np.ascontiguousarray(pos_ne_m[:, 1])
+    present, starts = pairs.segments()
+    counts = np.diff(np.append(starts, len(pairs.row)))
+    j = pairs.other
+    own_n, own_e = (pn, pe) if rows is None else (pn[rows], pe[rows])
+    dn = np.repeat(own_n[present], counts)  # each pair's own row as a repeat: cheaper than a gather
+    dn -= pn.take(j)
+    de = np.repeat(own_e[present], counts)
+    de -= pe.take(j)
+    d2 = dn * dn
+    d2 += de * de
+    keep = d2 <= radius_m * radius_m
+    at = np.flatnonzero(keep)
+    if len(at) < len(keep):
+        pairs = pairs.take(at, keep)
+        dn, de, d2 = dn.take(at), de.take(at), d2.take(at)
+        present, starts = pairs.segments()
+    nearest = np.full(pairs.n_rows, np.inf)
+    if len(present):
+        nearest[present] = np.minimum.reduceat(d2, starts)
+    _read_only(dn, de, d2, nearest)
+    return ExactPairs(pairs, dn, de, d2, nearest, float(radius_m))
 
 
 def position_tree(points: NDArray[np.float64]) -> cKDTree:
@@ -171,6 +235,7 @@ class NeighbourList:
         self._radius0 = 0.0
         self._pairs: NeighbourPairs | None = None
         self._within_groups: tuple[bytes, bool] | None = None
+        self._cut: tuple[NDArray[np.float64], ExactPairs] | None = None
 
     def pairs(self, pos_ne_m: NDArray[np.float64], radius_m: float) -> NeighbourPairs:
         """A canonical superset of every pair within ``radius_m`` of ``pos_ne_m``, all rows."""
@@ -181,7 +246,19 @@ class NeighbourList:
             self._pos0 = np.array(pos_ne_m, dtype=np.float64)
             self.builds += 1
             self._within_groups = None
+            self._cut = None
         return self._pairs
+
+    def within(self, pos_ne_m: NDArray[np.float64], radius_m: float) -> ExactPairs:
+        """:func:`exact_pairs` of every row at ``pos_ne_m``; the last answer again for the same
+        positions (bit for bit) and radius, without a pass over the pairs."""
+        cut = self._cut
+        if (cut is not None and cut[1].radius_m == radius_m and cut[0].shape == pos_ne_m.shape
+                and np.array_equal(cut[0], pos_ne_m)):
+            return cut[1]
+        exact = exact_pairs(self.pairs(pos_ne_m, radius_m), pos_ne_m, None, radius_m)
+        self._cut = (np.array(pos_ne_m, dtype=np.float64), exact)
+        return exact
 
     def within_groups(self, group: NDArray[np.integer]) -> bool:
         """Whether every listed pair joins two vehicles of the same group (``group`` by row).

@@ -22,11 +22,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion.core import (
+    ExactPairs,
     FcsParams,
     GuidePathSet,
     NeighbourList,
     compute_accelerations,
     plant_step,
+    search_radius_m,
     velocity_disturbance,
 )
 from fcs_companion.mission import ResolvedMission, resolve
@@ -173,11 +175,29 @@ class BatchEngine:
         self.t = self.tick * self.dt
         self._measure(prev_vel, escaped)
 
+    def _next_cut(self) -> ExactPairs | None:
+        """The exact cut of the active vehicles' pairs at the positions just flown, or None.
+
+        The metrics of this tick score from it, and the FCM of the next tick finds it again
+        in the neighbour list (same positions and radius, bit for bit), so one pass over the
+        pairs serves both. Only when the FCM will compute all rows from these very states: one
+        parameter set and exact observation (a wire-faithful view sees other positions).
+        """
+        if self.neighbours is None or len(self.param_sets) != 1 or self.wire:
+            return None
+        act = np.flatnonzero(self.active)
+        if len(act) < 2:
+            return None
+        vel = self.vel[act]
+        speed_max = float(np.max(np.hypot(vel[:, 0], vel[:, 1]), initial=0.0))  # as the FCM computes it
+        radius = search_radius_m(self.param_sets[0], speed_max, float(self.vmax[act].max()))
+        return self.neighbours.within(self.pos[act], radius)
+
     def _measure(self, prev_vel: FloatArray, escaped: BoolArray) -> None:
         in_window = in_analysed_window(self.mission.sim, self.t, self.first_finish_s)
         if self.acc is not None:
             self.acc.add_tick(self.t, self.pos, self.vel, prev_vel, self.vmax, self.amax, self.radius,
-                              self.active, in_window, escaped)
+                              self.active, in_window, escaped, cut=self._next_cut())
             if in_window:
                 self.max_dev = max(self.max_dev, path_deviation(self.path_set, self.pos, self.path,
                                                                 self.active & ~self.finished))
