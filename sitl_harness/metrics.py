@@ -163,6 +163,8 @@ def _active_rows(active: ArrayLike | None, n: int) -> IntArray:
 
 
 def _per_vehicle(value: ArrayLike, n: int, name: str) -> FloatArray:
+    if isinstance(value, np.ndarray) and value.dtype == np.float64 and value.shape == (n,):
+        return value  # the engines' own arrays, every tick: no broadcast needed
     arr = np.asarray(value, dtype=np.float64)
     try:
         return np.broadcast_to(arr, (n,))
@@ -564,7 +566,8 @@ class MetricsAccumulator:
         self._ticks += 1
         if escaped is not None:
             self._escape_ticks += 1
-            k = int(np.sum(np.asarray(escaped, dtype=np.int64)))
+            esc = np.asarray(escaped)
+            k = int(np.count_nonzero(esc)) if esc.dtype == np.bool_ else int(np.sum(esc.astype(np.int64)))
             if k:
                 self._escapes += k
                 self._escape_times.extend([float(t_s)] * k)

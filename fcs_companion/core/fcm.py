@@ -60,12 +60,6 @@ class _Segments:
         """The value of each pair's row, for every pair (a repeat: cheaper than a gather)."""
         return np.repeat(per_row[self.present], self.counts)
 
-    def sum(self, values: FloatArray) -> FloatArray:
-        out = np.zeros(self.n_rows)
-        if len(self.present):
-            out[self.present] = np.add.reduceat(values, self.starts)
-        return out
-
     def mean(self, mask: NDArray[Any] | None, x: FloatArray, y: FloatArray,
              premasked: bool = False) -> tuple[FloatArray, FloatArray]:
         """Mean of (x, y) over the pairs where ``mask`` (bool, or 0.0/1.0) holds; zero vector
@@ -80,7 +74,10 @@ class _Segments:
             count[self.present] = np.add.reduceat(mask, self.starts, dtype=np.float64)
             if not premasked:
                 x, y = x * mask, y * mask
-        total = np.stack([self.sum(x), self.sum(y)], axis=1)
+        total = np.zeros((self.n_rows, 2))
+        if len(self.present):
+            total[self.present, 0] = np.add.reduceat(x, self.starts)
+            total[self.present, 1] = np.add.reduceat(y, self.starts)
         mean = np.divide(total, count[:, None], out=np.zeros_like(total), where=count[:, None] > 0)
         return mean, count
 
@@ -209,7 +206,7 @@ def compute_accelerations(
         a_lin = np.ones(m)
     # Eq. 8: guidance towards the current trigger point.
     f_gui = target[idx] - pos[idx]
-    terms = p.w_separation * a_lin[:, None] * unit(f_sep) + p.w_guidance * unit(f_gui)
+    forces = [f_sep, f_gui]
     if p.local_interaction:
         # Alignment and cohesion only count the own formation; no test when no pair mixes two.
         mixed = form.min() != form.max() and not (full and neighbours is not None
@@ -236,7 +233,12 @@ def compute_accelerations(
         coh = _and(_and(same, apart), within_rc)
         mean_rel, n_coh = seg.mean(coh, dn, de)  # mean of P_i - P_j: negate for P_j - P_i
         f_coh = np.where(n_coh[:, None] > 0, -mean_rel - own_v, 0.0)
-        terms = terms + p.w_alignment * unit(f_ali) + p.w_cohesion * unit(f_coh)
+        forces += [f_ali, f_coh]
+    # Every hat(F) in one call: unit() works row by row, so stacking changes no value.
+    hats = unit(np.concatenate(forces)).reshape(len(forces), m, 2)
+    terms = p.w_separation * a_lin[:, None] * hats[0] + p.w_guidance * hats[1]
+    if p.local_interaction:
+        terms = terms + p.w_alignment * hats[2] + p.w_cohesion * hats[3]
     # Eq. 13: weighted, normalised, scaled to the vehicle's own Amax.
     accel = amax[idx, None] * terms / p.weight_sum
     escaped = np.zeros(m, dtype=bool)
@@ -291,7 +293,8 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
     near = near.select(straight < p.escape_radius_m + stray[near.row] + 1e-6)
     if len(near.row):
         # Only rows with a pair left are predicted, through the plant tick by tick.
-        rows, first = np.unique(near.row, return_index=True)
+        first = _run_starts(near.row)  # the pairs are canonical: rows ascending
+        rows = near.row[first]
         own = plant_rollout(pos[idx[rows]], vel[idx[rows]], accel[rows], vmax[idx[rows]], p.dt_s, steps)
         slot = np.repeat(np.arange(len(rows)), np.diff(np.append(first, len(near.row))))
         own_n, own_e = np.ascontiguousarray(own[..., 0]), np.ascontiguousarray(own[..., 1])
@@ -333,9 +336,10 @@ def _closest_time(rel_n: FloatArray, rel_e: FloatArray, closing_n: FloatArray, c
 
 def _pairs_of(seg: _Segments, rows: IntArray) -> NeighbourPairs:
     """The pairs of the ascending ``rows``, cut from their runs (no pass over every pair)."""
+    if len(seg.present) == 0:
+        return NeighbourPairs(seg.pairs.other[:0], seg.pairs.other[:0], seg.n_rows)
     k = np.searchsorted(seg.present, rows)
-    k = k[k < len(seg.present)]
-    k = k[np.isin(seg.present[k], rows)]
+    k = k[(k < len(seg.present)) & (seg.present[np.minimum(k, len(seg.present) - 1)] == rows)]
     counts = seg.counts[k]
     firsts = np.cumsum(counts) - counts
     at = np.arange(int(counts.sum())) + np.repeat(seg.starts[k] - firsts, counts)
@@ -435,9 +439,17 @@ def _first_min(slot: IntArray, values: FloatArray, n_slots: int) -> IntArray:
     """For each slot 0..n_slots-1 (every one has an entry; ``slot`` ascending), the index of
     its first entry with the slot's smallest value."""
     low = np.full(n_slots, np.inf)
-    np.minimum.at(low, slot, values)
+    starts = _run_starts(slot)
+    low[slot[starts]] = np.minimum.reduceat(values, starts)
     at = np.flatnonzero(values == low[slot])
-    return at[np.unique(slot[at], return_index=True)[1]]
+    return at[_run_starts(slot[at])]
+
+
+def _run_starts(sorted_keys: IntArray) -> IntArray:
+    """Index of the first entry of each run of equal values in an ascending array."""
+    if len(sorted_keys) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1])))
 
 
 def _closest_gaps(path_n: FloatArray, path_e: FloatArray, pos: FloatArray, vel: FloatArray, t: FloatArray,
@@ -458,7 +470,9 @@ def _uncertain_entries(low: FloatArray, stray: FloatArray, known: FloatArray, sl
     Returns the pair and heading indices of those entries, pairs ascending."""
     reach = (known + stray).max(axis=1)  # a pair farther than this is no heading's candidate
     pairs = np.flatnonzero(low < reach[slot] + 1e-6)
-    pairs = pairs[~np.isin(pairs, done)]
+    if len(done):
+        at_done = np.searchsorted(done, pairs)  # both ascending
+        pairs = pairs[done[np.minimum(at_done, len(done) - 1)] != pairs]
     mask = low[pairs, None] - stray[slot[pairs]] < known[slot[pairs]] + 1e-6
     at, h = np.nonzero(mask)
     return pairs[at], h

@@ -244,10 +244,14 @@ class GuidePathSet:
         n, base = self._n[path], self._offset[path]
         hi = _usable_end(n, k, self._loop[path])
         cols = k[:, None] + np.arange(_WINDOW)
-        g = base[:, None] + np.minimum(cols, n[:, None] - 1)
+        # Most ticks every window lies inside its usable range: no clamp and no mask needed.
+        inside = bool(np.all(k + (_WINDOW - 1) < hi))
+        g = base[:, None] + (cols if inside else np.minimum(cols, n[:, None] - 1))
         dn = pos[:, 0, None] - self._pn[g]
         de = pos[:, 1, None] - self._pe[g]
-        d2 = np.where(cols < hi[:, None], dn * dn + de * de, np.inf)
+        d2 = dn * dn + de * de
+        if not inside:
+            d2[cols >= hi[:, None]] = np.inf
         r2 = trigger_radius_m * trigger_radius_m
         furthest = np.where(d2 <= r2, cols, -1).max(axis=1)
         k_new = np.where(furthest >= 0, furthest + 1, k)

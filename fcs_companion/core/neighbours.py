@@ -256,6 +256,7 @@ class NeighbourList:
         if (cut is not None and cut[1].radius_m == radius_m and cut[0].shape == pos_ne_m.shape
                 and np.array_equal(cut[0], pos_ne_m)):
             return cut[1]
+        self._cut = None  # let the old cut's arrays go before the new ones are made (peak memory)
         exact = exact_pairs(self.pairs(pos_ne_m, radius_m), pos_ne_m, None, radius_m)
         self._cut = (np.array(pos_ne_m, dtype=np.float64), exact)
         return exact

@@ -437,6 +437,37 @@ def test_nearest_search_radius_is_only_a_speed_hint(within_m: float) -> None:
     np.testing.assert_array_equal(nearest[rows], rows[d.argmin(axis=1)])
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_scoring_from_the_exact_cut_is_the_tree_scoring_bit_for_bit(seed: int) -> None:
+    """The batch engine hands the accumulator its exact cut of the neighbour pairs instead of
+    a k-d tree: MD, contacts, collisions and every mean come out the same bit for bit, with
+    touching and coincident vehicles, non-uniform radii, inactive rows, a vehicle with no pair
+    in the cut (the tree's k-nearest query) and ticks outside the window."""
+    from fcs_companion.core import NeighbourList
+
+    rng = np.random.default_rng(seed)
+    n = 120
+    pos = np.concatenate([rng.uniform(0.0, 30.0, (n - 2, 2)), [[400.0, 400.0], [2000.0, 0.0]]])
+    pos[1] = pos[0]  # coincident
+    pos[3] = pos[2] + [0.9, 0.0]  # in contact
+    radius = rng.uniform(0.3, 1.2, n)
+    with_cut, plain = MetricsAccumulator(n, RE, DT), MetricsAccumulator(n, RE, DT)
+    nlist = NeighbourList(skin_m=2.0)
+    prev = vel = rng.normal(0.0, 3.0, (n, 2))
+    for k in range(12):
+        active = rng.random(n) < 0.95
+        active[[0, 1, 2, 3, n - 1]] = True
+        cut = nlist.within(pos[active], 60.0 if k != 5 else 1.0)  # too short a cut is not used
+        args = (k * DT, pos, vel, prev, 9.0, 4.0, radius, active, k % 4 != 1, active)
+        with_cut.add_tick(*args, cut=cut)
+        plain.add_tick(*args)
+        prev, vel = vel, vel + rng.normal(0.0, 0.5, (n, 2))
+        pos = pos + vel * DT
+    a, b = with_cut.result(), plain.result()
+    assert a.as_dict() == b.as_dict() and a.series == b.series
+    assert a.collisions >= 1 and a.samples > 0
+
+
 # --------------------------------------------------------------------------- glossary and formatting
 
 
