@@ -459,7 +459,26 @@ def _closest_gaps(path_n: FloatArray, path_e: FloatArray, pos: FloatArray, vel: 
     lead = (len(others),) + (1,) * (path_n.ndim - 2) + (len(t),)
     dn = path_n - (pos[others, 0, None] + vel[others, 0, None] * t).reshape(lead)
     de = path_e - (pos[others, 1, None] + vel[others, 1, None] * t).reshape(lead)
-    return np.hypot(dn, de).min(axis=-1)
+    return _min_hypot(dn, de)
+
+
+def _min_hypot(dn: FloatArray, de: FloatArray) -> FloatArray:
+    """``np.hypot(dn, de).min(axis=-1)``, the same bits, with hypot (slow: correctly rounded)
+    taken only where it can be the minimum.
+
+    ``dn * dn + de * de`` is within a few ulps of the true square and hypot within one ulp
+    of the true norm, so an entry whose square exceeds the row's smallest by more than a
+    relative 1e-12 has a larger hypot than that one; below 1e-200 (underflow) every entry
+    is a candidate.
+    """
+    if dn.size == 0:
+        return np.zeros(dn.shape[:-1])
+    sq = dn * dn
+    sq += de * de
+    bound = np.maximum(sq.min(axis=-1, keepdims=True) * (1.0 + 1e-12), 1e-200)
+    at = np.flatnonzero(sq <= bound)  # ascending, at least one entry of every row
+    h = np.hypot(dn.reshape(-1)[at], de.reshape(-1)[at])
+    return np.minimum.reduceat(h, _run_starts(at // dn.shape[-1])).reshape(dn.shape[:-1])
 
 
 def _uncertain_entries(low: FloatArray, stray: FloatArray, known: FloatArray, slot: IntArray,
