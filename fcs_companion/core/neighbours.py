@@ -242,11 +242,11 @@ class NeighbourList:
         if self._pairs is None or not self._holds(pos_ne_m, radius_m):
             n = len(pos_ne_m)
             self._radius0 = radius_m + self.skin_m
+            self._pairs = self._cut = None  # the old lists go before the new one is built (peak memory)
             self._pairs = neighbour_pairs(pos_ne_m, np.arange(n, dtype=np.int64), self._radius0, full=True)
             self._pos0 = np.array(pos_ne_m, dtype=np.float64)
             self.builds += 1
             self._within_groups = None
-            self._cut = None
         return self._pairs
 
     def within(self, pos_ne_m: NDArray[np.float64], radius_m: float) -> ExactPairs:
