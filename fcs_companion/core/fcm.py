@@ -205,14 +205,14 @@ def compute_accelerations(
     else:
         a_lin = np.ones(m)
     # Eq. 8: guidance towards the current trigger point.
-    f_gui = target[idx] - pos[idx]
+    f_gui = target.take(idx, axis=0) - pos.take(idx, axis=0)  # take: cheaper than fancy indexing
     forces = [f_sep, f_gui]
     if p.local_interaction:
         # Alignment and cohesion only count the own formation; no test when no pair mixes two.
         mixed = form.min() != form.max() and not (full and neighbours is not None
                                                    and neighbours.within_groups(form))
         same = _unless_all(seg.spread(form[idx]) == form[j]) if mixed else None
-        own_v = vel[idx]
+        own_v = vel.take(idx, axis=0)
         # Eq. 9-10: alignment with same-formation vehicles in the ring Rs < d <= Ra.
         # Rs <= Ra (FcsParams), so within Ra minus within Rs is 0.0 or 1.0.
         if p.alignment_radius_m >= cut:
@@ -240,7 +240,7 @@ def compute_accelerations(
     if p.local_interaction:
         terms = terms + p.w_alignment * hats[2] + p.w_cohesion * hats[3]
     # Eq. 13: weighted, normalised, scaled to the vehicle's own Amax.
-    accel = amax[idx, None] * terms / p.weight_sum
+    accel = amax.take(idx)[:, None] * terms / p.weight_sum
     escaped = np.zeros(m, dtype=bool)
     if p.escape:
         accel, escaped = _escape(pos, vel, speed, vmax, amax, idx, seg, d2, accel, p)
@@ -295,10 +295,12 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
         # Only rows with a pair left are predicted, through the plant tick by tick.
         first = _run_starts(near.row)  # the pairs are canonical: rows ascending
         rows = near.row[first]
-        own = plant_rollout(pos[idx[rows]], vel[idx[rows]], accel[rows], vmax[idx[rows]], p.dt_s, steps)
+        own_rows = idx[rows]
+        own = plant_rollout(pos.take(own_rows, axis=0), vel.take(own_rows, axis=0), accel.take(rows, axis=0),
+                            vmax.take(own_rows), p.dt_s, steps)
         slot = np.repeat(np.arange(len(rows)), np.diff(np.append(first, len(near.row))))
         own_n, own_e = np.ascontiguousarray(own[..., 0]), np.ascontiguousarray(own[..., 1])
-        gap = _closest_gaps(own_n[slot], own_e[slot], pos, vel, t, near.other)
+        gap = _closest_gaps(own_n.take(slot, axis=0), own_e.take(slot, axis=0), pos, vel, t, near.other)
         escaped = _row_min(near, gap) < p.escape_radius_m
     if not escaped.any():
         return accel, escaped
@@ -403,6 +405,7 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     # North and east apart, (2, E, K, S): the gap arithmetic then runs on contiguous rows.
     cand = np.ascontiguousarray(np.moveaxis(cand_p.reshape(e_n, k_n, steps, 2), -1, 0))
     stray = _strayed(cand, pos[ve], vel[ve], t)  # (E, K)
+    cand_n, cand_e = cand[0].reshape(e_n * k_n, steps), cand[1].reshape(e_n * k_n, steps)
     mine = _pairs_of(seg, rows)
     slot = np.searchsorted(rows, mine.row)  # each pair's escaping row, 0..E-1
     me, other = idx[mine.row], mine.other
@@ -421,8 +424,9 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     for a in range(0, len(entry_pair), chunk):
         at, h = entry_pair[a:a + chunk], entry_heading[a:a + chunk]
         e = slot[at]
-        gap = _closest_gaps(cand[0, e, h], cand[1, e, h], pos, vel, t, other[at])
-        np.minimum.at(flat, e * k_n + h, gap)
+        eh = e * k_n + h  # rows of the (E * K, S) candidate paths: a take, not a 2-D fancy index
+        gap = _closest_gaps(cand_n.take(eh, axis=0), cand_e.take(eh, axis=0), pos, vel, t, other[at])
+        np.minimum.at(flat, eh, gap)
     if p.escape_right_preference > 0.0:
         # Two vehicles that see each other alike (head-on, equal speeds) would pick the same
         # heading, stay on a collision course and dance; preferring the right of the own
@@ -457,8 +461,9 @@ def _closest_gaps(path_n: FloatArray, path_e: FloatArray, pos: FloatArray, vel: 
     """Closest predicted gap min_k |path[i, ..., k] - (P_j + V_j t_k)|, j = others[i], over the
     ticks (last axis) of the north and east components of predicted paths (R, ..., S)."""
     lead = (len(others),) + (1,) * (path_n.ndim - 2) + (len(t),)
-    dn = path_n - (pos[others, 0, None] + vel[others, 0, None] * t).reshape(lead)
-    de = path_e - (pos[others, 1, None] + vel[others, 1, None] * t).reshape(lead)
+    # Gathers by take from 1-D columns: much cheaper than fancy indexing of (N, 2) rows.
+    dn = path_n - (pos[:, 0].take(others)[:, None] + vel[:, 0].take(others)[:, None] * t).reshape(lead)
+    de = path_e - (pos[:, 1].take(others)[:, None] + vel[:, 1].take(others)[:, None] * t).reshape(lead)
     return _min_hypot(dn, de)
 
 

@@ -247,8 +247,8 @@ class GuidePathSet:
         # Most ticks every window lies inside its usable range: no clamp and no mask needed.
         inside = bool(np.all(k + (_WINDOW - 1) < hi))
         g = base[:, None] + (cols if inside else np.minimum(cols, n[:, None] - 1))
-        dn = pos[:, 0, None] - self._pn[g]
-        de = pos[:, 1, None] - self._pe[g]
+        dn = pos[:, 0, None] - self._pn.take(g)
+        de = pos[:, 1, None] - self._pe.take(g)
         d2 = dn * dn + de * de
         if not inside:
             d2[cols >= hi[:, None]] = np.inf

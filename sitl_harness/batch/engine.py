@@ -136,7 +136,9 @@ class BatchEngine:
         escaped = np.zeros(self.n, dtype=bool)
         if len(act) == 0:
             return accel, escaped
-        sub = (obs_pos[act], obs_vel[act], self.formation[act], self.vmax[act], self.amax[act], target[act])
+        # Rows by take: the same values as fancy indexing, several times cheaper for (N, 2) arrays.
+        sub = (obs_pos.take(act, axis=0), obs_vel.take(act, axis=0), self.formation.take(act),
+               self.vmax.take(act), self.amax.take(act), target.take(act, axis=0))
         groups = self.param_group[act]
         for g in np.unique(groups):
             rows = None if len(self.param_sets) == 1 else np.flatnonzero(groups == g)
