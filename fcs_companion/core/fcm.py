@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from fcs_companion.core.neighbours import NeighbourList, NeighbourPairs, neighbour_pairs
+from fcs_companion.core.neighbours import NeighbourList, NeighbourPairs, exact_pairs, neighbour_pairs
 from fcs_companion.core.params import FcsParams
 from fcs_companion.core.plant import plant_rollout
 from fcs_companion.errors import ParameterError
 
-__all__ = ["compute_accelerations", "unit"]
+__all__ = ["compute_accelerations", "search_radius_m", "unit"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -60,18 +60,6 @@ class _Segments:
         """The value of each pair's row, for every pair (a repeat: cheaper than a gather)."""
         return np.repeat(per_row[self.present], self.counts)
 
-    def sum(self, values: FloatArray) -> FloatArray:
-        out = np.zeros(self.n_rows)
-        if len(self.present):
-            out[self.present] = np.add.reduceat(values, self.starts)
-        return out
-
-    def min(self, values: FloatArray) -> FloatArray:
-        out = np.full(self.n_rows, np.inf)
-        if len(self.present):
-            out[self.present] = np.minimum.reduceat(values, self.starts)
-        return out
-
     def mean(self, mask: NDArray[Any] | None, x: FloatArray, y: FloatArray,
              premasked: bool = False) -> tuple[FloatArray, FloatArray]:
         """Mean of (x, y) over the pairs where ``mask`` (bool, or 0.0/1.0) holds; zero vector
@@ -86,7 +74,10 @@ class _Segments:
             count[self.present] = np.add.reduceat(mask, self.starts, dtype=np.float64)
             if not premasked:
                 x, y = x * mask, y * mask
-        total = np.stack([self.sum(x), self.sum(y)], axis=1)
+        total = np.zeros((self.n_rows, 2))
+        if len(self.present):
+            total[self.present, 0] = np.add.reduceat(x, self.starts)
+            total[self.present, 1] = np.add.reduceat(y, self.starts)
         mean = np.divide(total, count[:, None], out=np.zeros_like(total), where=count[:, None] > 0)
         return mean, count
 
@@ -112,26 +103,17 @@ def _row_min(pairs: NeighbourPairs, values: FloatArray) -> FloatArray:
     return out
 
 
-def _within(pairs: NeighbourPairs, idx: IntArray, pn: FloatArray, pe: FloatArray,
-            cut: float) -> tuple[_Segments, IntArray, FloatArray, FloatArray, FloatArray]:
-    """Keep exactly the pairs with d^2 <= cut^2: their runs, neighbours, P_i - P_j and d^2.
+def search_radius_m(params: FcsParams, speed_max_mps: float, vmax_max_mps: float) -> float:
+    """The radius within which the FCM takes pairs: the largest interaction radius, or the
+    escape horizon's reach when that is larger (docs/algorithm.md).
 
-    The tree search pads its radius, so it may return a hair more. The per-row
-    sums run over every kept pair, masked terms adding 0.0, and numpy's
-    pairwise summation depends on each term's position in the row: so the kept
-    set is decided by this one arithmetic, the same for one row or all rows.
+    Args:
+        speed_max_mps: the largest |V| among the vehicles.
+        vmax_max_mps: the largest Vmax among them.
     """
-    seg = _Segments(pairs)
-    j = pairs.other
-    dn = seg.spread(pn[idx]) - pn.take(j)  # P_i - P_j
-    de = seg.spread(pe[idx]) - pe.take(j)
-    d2 = dn * dn + de * de
-    keep = d2 <= cut * cut
-    at = np.flatnonzero(keep)
-    if len(at) == len(keep):
-        return seg, j, dn, de, d2
-    kept = pairs.take(at, keep)
-    return _Segments(kept), kept.other, dn.take(at), de.take(at), d2.take(at)
+    p = params
+    reach = p.escape_radius_m + p.escape_steps * p.dt_s * (4.0 * vmax_max_mps + 2.0 * speed_max_mps)
+    return max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m, reach)
 
 
 def _check_inputs(arrays: dict[str, NDArray[np.generic]], n: int, rows: IntArray) -> None:
@@ -197,16 +179,13 @@ def compute_accelerations(
 
     p = params
     speed = np.hypot(vel[:, 0], vel[:, 1])
-    speed_max = float(np.max(speed, initial=0.0))
-    reach = p.escape_radius_m + p.escape_steps * p.dt_s * (4.0 * float(vmax.max()) + 2.0 * speed_max)
-    cut = max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m, reach)
+    cut = search_radius_m(p, float(np.max(speed, initial=0.0)), float(vmax.max()))
     if full and neighbours is not None:
-        pairs = neighbours.pairs(pos, cut)
+        near = neighbours.within(pos, cut)  # the caller's cut at these positions, if it made one
     else:
-        pairs = neighbour_pairs(pos, idx, cut, full=full)
-    pn, pe = np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1])
-    seg, j, dn, de, d2 = _within(pairs, idx, pn, pe, cut)
-    nearest_d2 = seg.min(d2)  # +inf for rows without pairs
+        near = exact_pairs(neighbour_pairs(pos, idx, cut, full=full), pos, None if full else idx, cut)
+    seg, j, dn, de, d2 = _Segments(near.pairs), near.pairs.other, near.dn, near.de, near.d2
+    nearest_d2 = near.nearest_d2  # +inf for rows without pairs
     closest = float(nearest_d2.min())
     # Coincident vehicles have no direction to each other; the row minima tell whether any are.
     apart = None if closest > 0.0 else d2 > 0.0
@@ -226,14 +205,14 @@ def compute_accelerations(
     else:
         a_lin = np.ones(m)
     # Eq. 8: guidance towards the current trigger point.
-    f_gui = target[idx] - pos[idx]
-    terms = p.w_separation * a_lin[:, None] * unit(f_sep) + p.w_guidance * unit(f_gui)
+    f_gui = target.take(idx, axis=0) - pos.take(idx, axis=0)  # take: cheaper than fancy indexing
+    forces = [f_sep, f_gui]
     if p.local_interaction:
         # Alignment and cohesion only count the own formation; no test when no pair mixes two.
         mixed = form.min() != form.max() and not (full and neighbours is not None
                                                    and neighbours.within_groups(form))
         same = _unless_all(seg.spread(form[idx]) == form[j]) if mixed else None
-        own_v = vel[idx]
+        own_v = vel.take(idx, axis=0)
         # Eq. 9-10: alignment with same-formation vehicles in the ring Rs < d <= Ra.
         # Rs <= Ra (FcsParams), so within Ra minus within Rs is 0.0 or 1.0.
         if p.alignment_radius_m >= cut:
@@ -254,9 +233,14 @@ def compute_accelerations(
         coh = _and(_and(same, apart), within_rc)
         mean_rel, n_coh = seg.mean(coh, dn, de)  # mean of P_i - P_j: negate for P_j - P_i
         f_coh = np.where(n_coh[:, None] > 0, -mean_rel - own_v, 0.0)
-        terms = terms + p.w_alignment * unit(f_ali) + p.w_cohesion * unit(f_coh)
+        forces += [f_ali, f_coh]
+    # Every hat(F) in one call: unit() works row by row, so stacking changes no value.
+    hats = unit(np.concatenate(forces)).reshape(len(forces), m, 2)
+    terms = p.w_separation * a_lin[:, None] * hats[0] + p.w_guidance * hats[1]
+    if p.local_interaction:
+        terms = terms + p.w_alignment * hats[2] + p.w_cohesion * hats[3]
     # Eq. 13: weighted, normalised, scaled to the vehicle's own Amax.
-    accel = amax[idx, None] * terms / p.weight_sum
+    accel = amax.take(idx)[:, None] * terms / p.weight_sum
     escaped = np.zeros(m, dtype=bool)
     if p.escape:
         accel, escaped = _escape(pos, vel, speed, vmax, amax, idx, seg, d2, accel, p)
@@ -309,11 +293,14 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
     near = near.select(straight < p.escape_radius_m + stray[near.row] + 1e-6)
     if len(near.row):
         # Only rows with a pair left are predicted, through the plant tick by tick.
-        rows, first = np.unique(near.row, return_index=True)
-        own = plant_rollout(pos[idx[rows]], vel[idx[rows]], accel[rows], vmax[idx[rows]], p.dt_s, steps)
+        first = _run_starts(near.row)  # the pairs are canonical: rows ascending
+        rows = near.row[first]
+        own_rows = idx[rows]
+        own = plant_rollout(pos.take(own_rows, axis=0), vel.take(own_rows, axis=0), accel.take(rows, axis=0),
+                            vmax.take(own_rows), p.dt_s, steps)
         slot = np.repeat(np.arange(len(rows)), np.diff(np.append(first, len(near.row))))
         own_n, own_e = np.ascontiguousarray(own[..., 0]), np.ascontiguousarray(own[..., 1])
-        gap = _closest_gaps(own_n[slot], own_e[slot], pos, vel, t, near.other)
+        gap = _closest_gaps(own_n.take(slot, axis=0), own_e.take(slot, axis=0), pos, vel, t, near.other)
         escaped = _row_min(near, gap) < p.escape_radius_m
     if not escaped.any():
         return accel, escaped
@@ -351,9 +338,10 @@ def _closest_time(rel_n: FloatArray, rel_e: FloatArray, closing_n: FloatArray, c
 
 def _pairs_of(seg: _Segments, rows: IntArray) -> NeighbourPairs:
     """The pairs of the ascending ``rows``, cut from their runs (no pass over every pair)."""
+    if len(seg.present) == 0:
+        return NeighbourPairs(seg.pairs.other[:0], seg.pairs.other[:0], seg.n_rows)
     k = np.searchsorted(seg.present, rows)
-    k = k[k < len(seg.present)]
-    k = k[np.isin(seg.present[k], rows)]
+    k = k[(k < len(seg.present)) & (seg.present[np.minimum(k, len(seg.present) - 1)] == rows)]
     counts = seg.counts[k]
     firsts = np.cumsum(counts) - counts
     at = np.arange(int(counts.sum())) + np.repeat(seg.starts[k] - firsts, counts)
@@ -417,6 +405,7 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     # North and east apart, (2, E, K, S): the gap arithmetic then runs on contiguous rows.
     cand = np.ascontiguousarray(np.moveaxis(cand_p.reshape(e_n, k_n, steps, 2), -1, 0))
     stray = _strayed(cand, pos[ve], vel[ve], t)  # (E, K)
+    cand_n, cand_e = cand[0].reshape(e_n * k_n, steps), cand[1].reshape(e_n * k_n, steps)
     mine = _pairs_of(seg, rows)
     slot = np.searchsorted(rows, mine.row)  # each pair's escaping row, 0..E-1
     me, other = idx[mine.row], mine.other
@@ -435,8 +424,9 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     for a in range(0, len(entry_pair), chunk):
         at, h = entry_pair[a:a + chunk], entry_heading[a:a + chunk]
         e = slot[at]
-        gap = _closest_gaps(cand[0, e, h], cand[1, e, h], pos, vel, t, other[at])
-        np.minimum.at(flat, e * k_n + h, gap)
+        eh = e * k_n + h  # rows of the (E * K, S) candidate paths: a take, not a 2-D fancy index
+        gap = _closest_gaps(cand_n.take(eh, axis=0), cand_e.take(eh, axis=0), pos, vel, t, other[at])
+        np.minimum.at(flat, eh, gap)
     if p.escape_right_preference > 0.0:
         # Two vehicles that see each other alike (head-on, equal speeds) would pick the same
         # heading, stay on a collision course and dance; preferring the right of the own
@@ -453,9 +443,17 @@ def _first_min(slot: IntArray, values: FloatArray, n_slots: int) -> IntArray:
     """For each slot 0..n_slots-1 (every one has an entry; ``slot`` ascending), the index of
     its first entry with the slot's smallest value."""
     low = np.full(n_slots, np.inf)
-    np.minimum.at(low, slot, values)
+    starts = _run_starts(slot)
+    low[slot[starts]] = np.minimum.reduceat(values, starts)
     at = np.flatnonzero(values == low[slot])
-    return at[np.unique(slot[at], return_index=True)[1]]
+    return at[_run_starts(slot[at])]
+
+
+def _run_starts(sorted_keys: IntArray) -> IntArray:
+    """Index of the first entry of each run of equal values in an ascending array."""
+    if len(sorted_keys) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.flatnonzero(np.concatenate(([True], sorted_keys[1:] != sorted_keys[:-1])))
 
 
 def _closest_gaps(path_n: FloatArray, path_e: FloatArray, pos: FloatArray, vel: FloatArray, t: FloatArray,
@@ -463,9 +461,29 @@ def _closest_gaps(path_n: FloatArray, path_e: FloatArray, pos: FloatArray, vel: 
     """Closest predicted gap min_k |path[i, ..., k] - (P_j + V_j t_k)|, j = others[i], over the
     ticks (last axis) of the north and east components of predicted paths (R, ..., S)."""
     lead = (len(others),) + (1,) * (path_n.ndim - 2) + (len(t),)
-    dn = path_n - (pos[others, 0, None] + vel[others, 0, None] * t).reshape(lead)
-    de = path_e - (pos[others, 1, None] + vel[others, 1, None] * t).reshape(lead)
-    return np.hypot(dn, de).min(axis=-1)
+    # Gathers by take from 1-D columns: much cheaper than fancy indexing of (N, 2) rows.
+    dn = path_n - (pos[:, 0].take(others)[:, None] + vel[:, 0].take(others)[:, None] * t).reshape(lead)
+    de = path_e - (pos[:, 1].take(others)[:, None] + vel[:, 1].take(others)[:, None] * t).reshape(lead)
+    return _min_hypot(dn, de)
+
+
+def _min_hypot(dn: FloatArray, de: FloatArray) -> FloatArray:
+    """``np.hypot(dn, de).min(axis=-1)``, the same bits, with hypot (slow: correctly rounded)
+    taken only where it can be the minimum.
+
+    ``dn * dn + de * de`` is within a few ulps of the true square and hypot within one ulp
+    of the true norm, so an entry whose square exceeds the row's smallest by more than a
+    relative 1e-12 has a larger hypot than that one; below 1e-200 (underflow) every entry
+    is a candidate.
+    """
+    if dn.size == 0:
+        return np.zeros(dn.shape[:-1])
+    sq = dn * dn
+    sq += de * de
+    bound = np.maximum(sq.min(axis=-1, keepdims=True) * (1.0 + 1e-12), 1e-200)
+    at = np.flatnonzero(sq <= bound)  # ascending, at least one entry of every row
+    h = np.hypot(dn.reshape(-1)[at], de.reshape(-1)[at])
+    return np.minimum.reduceat(h, _run_starts(at // dn.shape[-1])).reshape(dn.shape[:-1])
 
 
 def _uncertain_entries(low: FloatArray, stray: FloatArray, known: FloatArray, slot: IntArray,
@@ -476,7 +494,9 @@ def _uncertain_entries(low: FloatArray, stray: FloatArray, known: FloatArray, sl
     Returns the pair and heading indices of those entries, pairs ascending."""
     reach = (known + stray).max(axis=1)  # a pair farther than this is no heading's candidate
     pairs = np.flatnonzero(low < reach[slot] + 1e-6)
-    pairs = pairs[~np.isin(pairs, done)]
+    if len(done):
+        at_done = np.searchsorted(done, pairs)  # both ascending
+        pairs = pairs[done[np.minimum(at_done, len(done) - 1)] != pairs]
     mask = low[pairs, None] - stray[slot[pairs]] < known[slot[pairs]] + 1e-6
     at, h = np.nonzero(mask)
     return pairs[at], h
