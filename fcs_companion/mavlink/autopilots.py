@@ -17,6 +17,7 @@ from fcs_companion.mavlink.link import mavlink
 from fcs_companion.mavlink.packets import Setpoint, command_long
 
 __all__ = [
+    "ARDUPILOT_LAYOUTS",
     "ARDUPILOT_MASK_ACCEL",
     "ARDUPILOT_MASK_VELOCITY",
     "ARDUPILOT_MASK_VELOCITY_ACCEL",
@@ -29,6 +30,9 @@ __all__ = [
 ]
 
 EndAction = Literal["hold", "land", "rtl", "mission"]
+ArduPilotLayout = Literal["velocity-accel", "velocity-accel-z", "accel"]
+ARDUPILOT_LAYOUTS: tuple[str, ...] = ("velocity-accel", "velocity-accel-z", "accel")
+"""The ArduPilot setpoint layouts, the default first (docs/mavlink.md, "Setpoints")."""
 
 # type_mask bits: 1 means *ignore* (MAVLink POSITION_TARGET_TYPEMASK).
 _X, _Y, _Z = 0x001, 0x002, 0x004
@@ -155,9 +159,9 @@ class ArduPilotGuided(AutopilotStrategy):
     GUIDED = 4
     AUTO = 3
 
-    def __init__(self, layout: Literal["accel", "velocity-accel"] = "accel", alt_gain_per_s: float = 1.0,
+    def __init__(self, layout: ArduPilotLayout = "velocity-accel", alt_gain_per_s: float = 1.0,
                  max_climb_mps: float = 2.0) -> None:
-        if layout not in ("accel", "velocity-accel"):
+        if layout not in ARDUPILOT_LAYOUTS:
             raise ValueError(f"unknown ArduPilot setpoint layout {layout!r}")
         self.layout = layout
         self.alt_gain_per_s = alt_gain_per_s
@@ -183,7 +187,8 @@ class ArduPilotGuided(AutopilotStrategy):
 
     @property
     def type_mask(self) -> int:
-        return ARDUPILOT_MASK_ACCEL if self.layout == "accel" else ARDUPILOT_MASK_VELOCITY_ACCEL
+        return {"accel": ARDUPILOT_MASK_ACCEL, "velocity-accel": ARDUPILOT_MASK_VELOCITY_ACCEL,
+                "velocity-accel-z": PX4_MASK_VELOCITY_ACCEL_Z}[self.layout]
 
     def setpoint(self, *, alt_target_m: float, alt_m: float | None, vel_next_ne_mps: tuple[float, float],
                  accel_ne_mps2: tuple[float, float]) -> Setpoint:
@@ -196,8 +201,7 @@ class ArduPilotGuided(AutopilotStrategy):
                         afx=accel_ne_mps2[0], afy=accel_ne_mps2[1], afz=0.0)
 
 
-def detect(autopilot: int, ardupilot_layout: Literal["accel", "velocity-accel"] = "accel"
-           ) -> AutopilotStrategy | None:
+def detect(autopilot: int, ardupilot_layout: ArduPilotLayout = "velocity-accel") -> AutopilotStrategy | None:
     """The strategy for a HEARTBEAT.autopilot value (12 PX4, 3 ArduPilotMega), None if unsupported."""
     if autopilot == mavlink.MAV_AUTOPILOT_PX4:
         return Px4Offboard()

@@ -26,6 +26,7 @@ from typing import Any
 from fcs_companion import __version__
 from fcs_companion.cli_args import OneLineParser, add_verbose, add_version, int_in, positive_float, seed
 from fcs_companion.errors import FcsError, LinkError, MissionError
+from fcs_companion.mavlink.autopilots import ARDUPILOT_LAYOUTS
 from fcs_companion.mavlink.connection import connection_arg
 
 __all__ = ["build_parser", "main", "run", "setup_logging"]
@@ -70,8 +71,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated time from SYSTEM_TIME on the autopilot link (SITL harness)")
     p.add_argument("--no-engage", action="store_true",
                    help="never request OFFBOARD/GUIDED; wait for the operator to switch (FCS_ENGAGE=0)")
-    p.add_argument("--ardupilot-setpoint", choices=("accel", "velocity-accel"), default="accel",
-                   help="ArduPilot setpoint layout: accel-only 0x0C3F (4.2+) or velocity+accel 0x0C07")
+    p.add_argument("--ardupilot-setpoint", choices=ARDUPILOT_LAYOUTS, default=ARDUPILOT_LAYOUTS[0],
+                   help="ArduPilot setpoint layout: velocity+accel 0x0C07 with the companion's altitude "
+                        "loop (default), the same with z position 0x0D23, or accel-only 0x0C3F")
     p.add_argument("--position-timeout", type=positive_float, default=1.0, metavar="S",
                    help="own/peer positions older than this are stale [s]")
     p.add_argument("--heartbeat-timeout", type=positive_float, default=3.0, metavar="S",

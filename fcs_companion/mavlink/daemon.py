@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import dataclasses
 import enum
 import logging
 import math
@@ -36,9 +37,10 @@ from typing import Any, Literal
 import numpy as np
 
 from fcs_companion.clock import Clock, ManualClock, WallClock
-from fcs_companion.core import compute_accelerations, hold_accelerations, plant_step
+from fcs_companion.core import FcsParams, compute_accelerations, hold_accelerations, plant_step, saturate
+from fcs_companion.core.reference import ReferenceVelocity, resync_ticks, velocity_tracking_accel
 from fcs_companion.errors import MissionError
-from fcs_companion.mavlink.autopilots import AutopilotStrategy, detect
+from fcs_companion.mavlink.autopilots import ArduPilotLayout, AutopilotStrategy, detect
 from fcs_companion.mavlink.limits import SourceBuckets
 from fcs_companion.mavlink.link import Channel, mavlink
 from fcs_companion.mavlink.packets import (
@@ -102,6 +104,7 @@ class Phase(enum.IntEnum):
     OVERRIDDEN = 6
 
 
+_ESS_RATE_HZ = 2.0  # EXTENDED_SYS_STATE, asked for by the daemon itself
 _LATENCY_SAMPLES = 10_000  # the last ~17 minutes of own-position-triggered ticks at 10 Hz
 # One read of the swarm link takes at most this many bytes and this share of a control period,
 # so a flood of swarm traffic cannot hold up the next own position and setpoint.
@@ -114,6 +117,14 @@ _OTHERS_PER_S = 20.0
 _CHANNEL_COUNTERS = ("bad_data", "bad_prefix", "bad_crc", "bad_flags", "truncated", "unknown_message",
                      "read_cut", "shed", "unsigned_rejected", "bad_signature", "old_timestamp",
                      "future_timestamp", "streams_full")
+
+# The finished vehicle's hold (docs/mavlink.md, "Hold"): it keeps clear of vehicles closer than
+# HOLD_SEPARATION_RADII escape radii (the FCM's separation with that radius, and its escape system),
+# and otherwise brakes, then flies back to the point where it stopped with a proportional loop.
+HOLD_SEPARATION_RADII = 2.0
+HOLD_GAIN_PER_S = 0.5  # position error to velocity [1/s]
+HOLD_SPEED_MPS = 0.5  # fastest return to the hold point [m/s]
+HOLD_LATCH_SPEED_MPS = 0.2  # the hold point is taken once V_ref is 0 and the vehicle slower [m/s]
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -140,8 +151,8 @@ class DaemonConfig:
     """Period of re-sent requests (mode, message interval, end action) [s]."""
     end_action_retries: int = 5
     """End-action commands sent before giving up and holding."""
-    ardupilot_layout: Literal["accel", "velocity-accel"] = "accel"
-    """ArduPilot setpoint layout (0x0C3F or 0x0C07)."""
+    ardupilot_layout: ArduPilotLayout = "velocity-accel"
+    """ArduPilot setpoint layout: 0x0C07 (default) or accel-only 0x0C3F."""
     max_speed_mps: float | None = None
     """Physical maximum speed for plausibility checks; default 1.5 x the mission's largest Vmax + 5."""
     stats_period_s: float = 10.0
@@ -228,7 +239,16 @@ class Daemon:
         # navigation
         self.trigger_index = 0
         self.laps = 0
-        self._v_est = np.zeros(2)
+        self.vref = ReferenceVelocity(1, resync_ticks(self.dt_s))
+        """The own reference velocity V_ref, sent as the velocity setpoint (core/reference.py)."""
+        self._fcm_last_tick = False
+        """The last tick sent the FCM's setpoint: V_ref restarts from the measured velocity otherwise."""
+        self._hold_point_ne_m: np.ndarray | None = None
+        """Where a finished vehicle holds (None: braking, or pushed aside by a peer)."""
+        self._hold_params: FcsParams | None = None
+        self._wait_reason = ""
+        self._ess_seen = False
+        self._ess_tries = 0
         self.engaged_once = False
         self.start_in_flight = StartInFlight(mission.companion.reengage_after_restart)
         self._stale = False
@@ -461,6 +481,7 @@ class Daemon:
         elif mtype == "COMMAND_ACK":
             self._on_command_ack(msg)
         elif mtype == "EXTENDED_SYS_STATE":
+            self._ess_seen = True
             self.start_in_flight.on_extended_sys_state(int(msg.landed_state))
         elif mtype == "STATUSTEXT":
             log.debug("autopilot: %s", getattr(msg, "text", ""))
@@ -658,13 +679,21 @@ class Daemon:
         self.peers.prune(now)
 
     def _request_interval(self, now: float) -> None:
-        """Ask for GLOBAL_POSITION_INT at the control rate until acknowledged, and whenever it is stale."""
+        """Ask for GLOBAL_POSITION_INT at the control rate until acknowledged, and whenever it is stale;
+        and for EXTENDED_SYS_STATE (the landed state engaging waits for) until one arrives."""
+        if now < self._interval_next_s:
+            return
         unacked = not self._interval_acked and self._interval_tries < 10
-        if (unacked or not self._position_fresh(now)) and now >= self._interval_next_s:
+        if unacked or not self._position_fresh(now):
             self.autopilot.send(set_message_interval(self.sysid, mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
                                                      1.0 / self.dt_s), COMPANION_COMPID)
             self._interval_next_s = now + self.config.retry_s
             self._interval_tries += 1
+        if not self._ess_seen and self._ess_tries < 10:
+            self.autopilot.send(set_message_interval(self.sysid, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+                                                     _ESS_RATE_HZ), COMPANION_COMPID)
+            self._interval_next_s = now + self.config.retry_s
+            self._ess_tries += 1
 
     def _update_phase(self, now: float) -> None:
         cfg = self.config
@@ -684,13 +713,15 @@ class Daemon:
                 self._set_phase(Phase.ENGAGE, self._engage_reason())
             return
         if phase == Phase.ENGAGE:
-            if self.in_mode:
+            waiting = self._flight_wait()
+            self._say_wait(waiting)
+            if self.in_mode and not waiting:
                 self.engaged_once = True
                 self._stale = False
                 self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
             elif (self.tc.state.engage and not self.engaged_once and self.strategy is not None
-                  and not self.start_in_flight.holds_back and not self.watchdog.tripped
-                  and now >= self._mode_next_s and self._at_altitude()):
+                  and not self.in_mode and not self.start_in_flight.holds_back and not self.watchdog.tripped
+                  and now >= self._mode_next_s and not waiting):
                 self.autopilot.send(self.strategy.mode_request(self.sysid), COMPANION_COMPID)
                 self.counters["mode_requests"] += 1
                 self._mode_next_s = now + cfg.retry_s
@@ -708,6 +739,20 @@ class Daemon:
             return
         if phase == Phase.FINISHED:
             self._advance_end_action(now)
+
+    def _flight_wait(self) -> str:
+        """What the vehicle must still do before it may be navigated ("": nothing): be armed, in the
+        air and done with its take-off (docs/mavlink.md, "Engaging")."""
+        return self.start_in_flight.wait_for_flight(self._at_altitude())
+
+    def _say_wait(self, waiting: str) -> None:
+        """Tell the operator once what ENGAGE waits for, whenever that changes."""
+        if waiting == self._wait_reason:
+            return
+        self._wait_reason = waiting
+        if waiting:
+            log.info("engage waits for %s", waiting)
+            self._status(f"FCS ENGAGE: waiting for {waiting}")
 
     def _engage_reason(self) -> str:
         """The ENGAGE STATUSTEXT; the first time, judge whether the vehicle was already flying."""
@@ -729,6 +774,7 @@ class Daemon:
 
     def _finish(self, now: float) -> None:
         self.end_action = self._formation_end_action()
+        self._hold_point_ne_m = None
         self._handed_off = False
         self._end_tries = 0
         self._end_next_s = -math.inf
@@ -759,78 +805,156 @@ class Daemon:
         phase = self.phase
         if self.strategy is None:
             return
+        fcm = False
         if phase in (Phase.PRESTREAM, Phase.ENGAGE):
-            self._send_setpoint(self._hold_setpoint(now))
+            # In its own mode but not yet flying (ArduCopter GUIDED on the ground or taking off):
+            # any setpoint would replace the autopilot's take-off, so nothing is sent.
+            if not (self.in_mode and self._flight_wait()):
+                self._send_setpoint(self._brake_setpoint(now))
         elif phase == Phase.NAVIGATE:
             if self._position_fresh(now) and not self.watchdog.tripped:
                 sp = self._fcm_setpoint(now)
                 if sp is None:  # the path was finished this tick
                     self._finish(now)
                     if self.phase == Phase.FINISHED and not self._handed_off:
-                        self._send_setpoint(self._hold_setpoint(now))
+                        self._send_setpoint(self._finished_setpoint(now))
                     return
                 self._send_setpoint(sp)
+                fcm = True
             else:
-                self._send_setpoint(self._hold_setpoint(now))
+                self._send_setpoint(self._stale_setpoint(now))
         elif phase == Phase.FINISHED and not self._handed_off:
             # hold, or keep the vehicle steady until the autopilot takes the end action
-            self._send_setpoint(self._hold_setpoint(now))
+            self._send_setpoint(self._finished_setpoint(now))
+        self._fcm_last_tick = fcm
 
-    def _hold_setpoint(self, now: float) -> Setpoint:
-        """Brake towards hover as fast as Amax allows; velocity = the plant model's next one.
+    def _amax_hold(self) -> float:
+        """Amax of a brake: the larger of the task controller's and the mission's, so a hold (the end
+        action, a failsafe) brakes as the vehicle can, whatever FCS_AMAX a ground station tuned down."""
+        return max(self.tc.state.amax_mps2, self.spec.amax_mps2)
 
-        Amax is the larger of the task controller's and the mission's: a hold (the end action,
-        a failsafe) brakes as the vehicle can, whatever FCS_AMAX a ground station tuned down."""
+    def _vmax_hold(self) -> float:
+        return max(self.tc.state.vmax_mps, self.spec.vmax_mps)
+
+    def _vref_setpoint(self, vel_next: np.ndarray, alt_m: float | None) -> Setpoint:
+        """V_ref(t+1) with the acceleration its step applied as the feed-forward."""
+        return self._setpoint(vel_next, self.vref.applied_accel_ne_mps2[0], alt_m)
+
+    def _setpoint(self, vel_next: np.ndarray, accel: np.ndarray, alt_m: float | None) -> Setpoint:
         assert self.strategy is not None
-        st = self.tc.state
-        fresh = self._position_fresh(now) and self.own is not None
-        vel = np.asarray(self.own.vel_ne_mps if fresh and self.own else self._v_est, dtype=np.float64)
-        amax = max(st.amax_mps2, self.spec.amax_mps2)
-        accel = hold_accelerations(vel[None, :], amax, self.dt_s)
-        _, vel_next = plant_step(np.zeros((1, 2)), vel[None, :], accel, max(st.vmax_mps, self.spec.vmax_mps),
-                                 self.dt_s)
-        self._v_est = vel_next[0]
-        return self.strategy.setpoint(alt_target_m=self.altitude_target_m,
-                                      alt_m=self.own.alt_m if fresh and self.own else None,
-                                      vel_next_ne_mps=(float(vel_next[0, 0]), float(vel_next[0, 1])),
-                                      accel_ne_mps2=(float(accel[0, 0]), float(accel[0, 1])))
+        return self.strategy.setpoint(alt_target_m=self.altitude_target_m, alt_m=alt_m,
+                                      vel_next_ne_mps=(float(vel_next[0]), float(vel_next[1])),
+                                      accel_ne_mps2=(float(accel[0]), float(accel[1])))
 
-    def _fcm_setpoint(self, now: float) -> Setpoint | None:
-        """The FCM row of this vehicle (Eq. 4-17) from its own state and the fresh peers."""
-        assert self.strategy is not None and self.own is not None
+    def _brake_setpoint(self, now: float) -> Setpoint:
+        """Before the vehicle is ours (PRESTREAM, ENGAGE): brake its measured velocity towards hover,
+        so that the autopilot, once it switches, starts from a setpoint close to what it flies."""
+        fresh = self._position_fresh(now) and self.own is not None
+        vel = np.asarray(self.own.vel_ne_mps if fresh and self.own else (0.0, 0.0), dtype=np.float64)
+        accel = hold_accelerations(vel[None, :], self._amax_hold(), self.dt_s)
+        _, vel_next = plant_step(np.zeros((1, 2)), vel[None, :], accel, self._vmax_hold(), self.dt_s)
+        self.vref.reset()
+        return self._setpoint(vel_next[0], accel[0], self.own.alt_m if fresh and self.own else None)
+
+    def _brake_vref(self, vel_meas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One tick of braking V_ref towards zero at Amax (never re-synchronised to a vehicle that does
+        not slow down: a hold never asks for more than the brake's decay)."""
+        vref = self.vref.vref_ne_mps[0]
+        base = vel_meas if np.isnan(vref[0]) else vref
+        accel = hold_accelerations(base[None, :], self._amax_hold(), self.dt_s)
+        vel_next = self.vref.step(vel_meas[None, :], accel, self._vmax_hold(), self.dt_s, resync=False)
+        return vel_next[0], accel[0]
+
+    def _stale_setpoint(self, now: float) -> Setpoint:
+        """Own position stale or a tick-watchdog hold: brake to hover, from the measured velocity when
+        it is fresh at the hold's first tick, else from V_ref (with no fresh position the best estimate
+        of what the vehicle flies), and on from V_ref."""
+        meas = np.asarray(self.own.vel_ne_mps if self.own is not None else (0.0, 0.0), dtype=np.float64)
+        if self._fcm_last_tick and self._position_fresh(now):
+            self.vref.reset()
+        vel_next, _ = self._brake_vref(meas)
+        self._hold_point_ne_m = None
+        return self._vref_setpoint(vel_next, None)
+
+    def _finished_setpoint(self, now: float) -> Setpoint:
+        """FINISHED: brake, then hold the point where the vehicle stopped; a peer that comes closer
+        than the hold's separation radius (or an escape) pushes it aside, and it stops again there."""
+        if not self._position_fresh(now) or self.own is None or self.watchdog.tripped:
+            return self._stale_setpoint(now)
+        pos = np.asarray(self.own.pos_ne_m, dtype=np.float64)
+        vel = np.asarray(self.own.vel_ne_mps, dtype=np.float64)
+        push, escaped = self._fcm_row(now, pos, vel, np.full(2, np.nan), self._hold_fcs_params())
+        if escaped or np.any(push != 0.0):
+            self._hold_point_ne_m = None
+            vel_next = self.vref.step(vel[None, :], push[None, :], self._vmax_hold(), self.dt_s, resync=False)
+            return self._vref_setpoint(vel_next[0], self.own.alt_m)
+        vref = self.vref.vref_ne_mps[0]
+        at_rest = not np.isnan(vref[0]) and not np.any(vref != 0.0)
+        if self._hold_point_ne_m is None and at_rest and math.hypot(*vel) < HOLD_LATCH_SPEED_MPS:
+            self._hold_point_ne_m = pos
+            log.info("holding at (%.1f, %.1f) m", pos[0], pos[1])
+        if self._hold_point_ne_m is None:
+            vel_next, _ = self._brake_vref(vel)
+            return self._vref_setpoint(vel_next, self.own.alt_m)
+        # Back to the hold point: V_ref follows the proportional loop's velocity as Amax allows.
+        want = saturate(HOLD_GAIN_PER_S * (self._hold_point_ne_m - pos), HOLD_SPEED_MPS)
+        accel = velocity_tracking_accel(want, vref, self._amax_hold(), self.dt_s)
+        vel_next = self.vref.step(vel[None, :], accel[None, :], self._vmax_hold(), self.dt_s, resync=False)
+        return self._vref_setpoint(vel_next[0], self.own.alt_m)
+
+    def _hold_fcs_params(self) -> FcsParams:
+        """The FCM of a holding vehicle: separation within HOLD_SEPARATION_RADII escape radii (not the
+        formation's spacing Rs, which would spread the finished formation) and the escape system."""
+        p = self.tc.state.params
+        if self._hold_params is None or self._hold_params.escape_radius_m != p.escape_radius_m:
+            rs = min(p.separation_radius_m, HOLD_SEPARATION_RADII * p.escape_radius_m)
+            self._hold_params = dataclasses.replace(p, separation_radius_m=rs, local_interaction=False)
+        return self._hold_params
+
+    def _fcm_row(self, now: float, pos: np.ndarray, vel: np.ndarray, target: np.ndarray,
+                 params: FcsParams) -> tuple[np.ndarray, bool]:
+        """The FCM's acceleration of this vehicle (Eq. 4-17) from its state and the fresh peers."""
         st = self.tc.state
-        path = self._path()
-        pos = np.array([self.own.pos_ne_m], dtype=np.float64)
-        vel = np.array([self.own.vel_ne_mps], dtype=np.float64)
-        k, laps, target = path.update(pos, [self.trigger_index], [self.laps], st.params.trigger_radius_m)
-        if int(k[0]) != self.trigger_index:
-            log.debug("trigger points consumed: next %d of %d", int(k[0]), path.n_points)
-        self.trigger_index, self.laps = int(k[0]), int(laps[0])
-        if path.finished(k)[0]:
-            return None
         peers = self.peers.fresh(now)
         # Rows in sysid order, as the batch engine keeps them: the FCM then sums every
         # neighbour in the same order, so this row equals the batch engine's bit for bit.
         # (The peers come sorted by sysid; the own row goes in between.)
         r = int(np.searchsorted(peers.sysid, self.sysid))
-        all_pos = np.concatenate([peers.pos_ne_m[:r], pos, peers.pos_ne_m[r:]])
-        all_vel = np.concatenate([peers.vel_ne_mps[:r], vel, peers.vel_ne_mps[r:]])
+        all_pos = np.concatenate([peers.pos_ne_m[:r], pos[None, :], peers.pos_ne_m[r:]])
+        all_vel = np.concatenate([peers.vel_ne_mps[:r], vel[None, :], peers.vel_ne_mps[r:]])
         formation = np.insert(peers.formation, r, st.formation)
         # Mission limits by sysid; a peer the mission does not list gets ours.
         limits = self._limits_by_sysid[peers.sysid]
         limits = np.where(np.isnan(limits), (st.vmax_mps, st.amax_mps2), limits)
         limits = np.insert(limits, r, (st.vmax_mps, st.amax_mps2), axis=0)
         targets = np.full((len(all_pos), 2), np.nan)
-        targets[r] = target[0]
+        targets[r] = target
         accel, escaped = compute_accelerations(all_pos, all_vel, formation, limits[:, 0], limits[:, 1],
-                                               targets, st.params, rows=[r])
+                                               targets, params, rows=[r])
         if bool(escaped[0]):
             self._on_escape(now)
-        _, vel_next = plant_step(pos, vel, accel, st.vmax_mps, self.dt_s)
-        self._v_est = vel_next[0]
-        return self.strategy.setpoint(alt_target_m=self.altitude_target_m, alt_m=self.own.alt_m,
-                                      vel_next_ne_mps=(float(vel_next[0, 0]), float(vel_next[0, 1])),
-                                      accel_ne_mps2=(float(accel[0, 0]), float(accel[0, 1])))
+        return accel[0], bool(escaped[0])
+
+    def _fcm_setpoint(self, now: float) -> Setpoint | None:
+        """The FCM row of this vehicle (Eq. 4-17) from its measured state and the fresh peers, flown
+        as V_ref (core/reference.py) with the FCM's acceleration as feed-forward."""
+        assert self.strategy is not None and self.own is not None
+        st = self.tc.state
+        path = self._path()
+        pos = np.asarray(self.own.pos_ne_m, dtype=np.float64)
+        vel = np.asarray(self.own.vel_ne_mps, dtype=np.float64)
+        k, laps, target = path.update(pos[None, :], [self.trigger_index], [self.laps],
+                                      st.params.trigger_radius_m)
+        if int(k[0]) != self.trigger_index:
+            log.debug("trigger points consumed: next %d of %d", int(k[0]), path.n_points)
+        self.trigger_index, self.laps = int(k[0]), int(laps[0])
+        if path.finished(k)[0]:
+            return None
+        accel, _ = self._fcm_row(now, pos, vel, target[0], st.params)
+        if not self._fcm_last_tick:  # engaging, or after a hold: start from what the vehicle flies
+            self.vref.reset()
+        vel_next = self.vref.step(vel[None, :], accel[None, :], st.vmax_mps, self.dt_s)
+        return self._vref_setpoint(vel_next[0], self.own.alt_m)
 
     # ------------------------------------------------------------------ stats
 
@@ -846,6 +970,8 @@ class Daemon:
         out["tc_accepted"] = self.tc.accepted
         out["tc_foreign"] = self.tc.foreign
         out["tc_list_limited"] = self.tc.list_limited
+        out["vref_resyncs"] = self.vref.resyncs
+        out["vref_gap_max_cms"] = round(self.vref.gap_max_mps * 100.0)
         out["tick_overruns"] = self.watchdog.overruns
         out["tick_gap_max_ms"] = round(self.watchdog.worst_gap_s * 1000.0)
         for key, samples in (("latency", self._latency_s), ("latency_cpu", self._latency_cpu_s)):

@@ -11,6 +11,10 @@ mission's ``companion.reengage_after_restart`` allows it or the operator writes 
 operator's take-off under way, which a normal start waits out anyway). An autopilot that sends no
 EXTENDED_SYS_STATE is judged by the HEARTBEAT's armed flag and the altitude: armed and near the
 formation altitude is flying.
+
+The same facts decide when a normal start may navigate (:meth:`StartInFlight.wait_for_flight`): armed,
+``landed_state`` IN_AIR (ArduCopter and PX4 report TAKEOFF until their take-off is complete), or, from an
+autopilot that sends no EXTENDED_SYS_STATE, near the formation altitude.
 """
 
 from __future__ import annotations
@@ -57,6 +61,22 @@ class StartInFlight:
         if self._reports_landed_state:
             return self.landed_state in AIRBORNE_LANDED_STATES
         return at_altitude
+
+    def wait_for_flight(self, at_altitude: bool) -> str:
+        """What the vehicle must still do before the companion may navigate it, for the operator's
+        STATUSTEXT ("" when nothing: armed, in the air and its take-off complete)."""
+        if not self.armed:
+            return "arming"
+        if not self._reports_landed_state:
+            return "" if at_altitude else "formation altitude"
+        state = self.landed_state
+        if state == mavlink.MAV_LANDED_STATE_IN_AIR:
+            return ""
+        if state == mavlink.MAV_LANDED_STATE_TAKEOFF:
+            return "take-off to complete"
+        if state == mavlink.MAV_LANDED_STATE_LANDING:
+            return "landing to end"
+        return "take-off"
 
     def judge(self, at_altitude: bool) -> bool:
         """Judge once (later calls return the first answer): was the vehicle flying at start?"""

@@ -206,6 +206,13 @@ class FlightModes:
         if fallback is not None:
             self.enter(fallback)
 
+    def abort_takeoff(self) -> None:
+        """A companion's setpoint replaced the take-off (Copter GUIDED): no more climbing, the
+        vehicle holds the altitude it has (on the ground it stays there)."""
+        self.takeoff_target_m = None
+        self.alt_target_m = self._body.alt_m
+        self._log.info("take-off ended by a setpoint at %.1f m", self._body.alt_m)
+
     def takeoff_reached(self, alt_m: float) -> None:
         """The take-off altitude ``alt_m`` is reached: hold it, in the firmware's next mode."""
         self.takeoff_target_m = None

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion.core.plant import saturate
+from fcs_companion.core.reference import velocity_tracking_accel
 
 __all__ = [
     "PERSONALITIES",
@@ -135,7 +136,7 @@ class SetpointCommand:
             assert self.pos_ne_m is not None
             err = np.asarray(self.pos_ne_m, dtype=np.float64) - pos_ne_m
             vel_sp = saturate(POSITION_GAIN_PER_S * err, vmax_mps)
-        return saturate((vel_sp - vel_ne_mps) / dt_s, amax_mps2)
+        return velocity_tracking_accel(vel_sp, vel_ne_mps, amax_mps2, dt_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -185,6 +186,10 @@ class Personality(ABC):
     keeps_setpoint_on_entry: bool = False
     #: Whether the SET_MODE message is answered with a COMMAND_ACK (command = 11), as Copter does.
     acks_set_mode_message: bool = False
+    #: Whether a setpoint taken during a take-off in the external mode ends the take-off where the
+    #: vehicle is (Copter GUIDED: measured on ArduCopter 4.8 SITL, one setpoint at 5 m of a 20 m
+    #: take-off left it at 8.5 m; on the ground it never lifts off).
+    setpoint_aborts_takeoff: bool = False
     #: The parameter holding the MAVLink system id.
     sysid_param: str
 
@@ -484,6 +489,7 @@ class ArduPilotCopter(Personality):
     land_mode = "LAND"
     rtl_mode = "RTL"
     acks_set_mode_message = True
+    setpoint_aborts_takeoff = True
     sysid_param = "MAV_SYSID"
 
     MODE_NUMBERS: dict[str, int] = {  # noqa: RUF012

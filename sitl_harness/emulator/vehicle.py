@@ -119,7 +119,11 @@ class EmulatedVehicle:
         self.telemetry.emit(MSG_HEARTBEAT)
 
     def _on_setpoint(self, msg: Any) -> None:
+        taken = self.stats.setpoints - self.stats.rejected_setpoints
         self.setpoints.receive(msg, self.modes.mode)
+        if (self.stats.setpoints - self.stats.rejected_setpoints > taken
+                and self.modes.takeoff_target_m is not None and self.personality.setpoint_aborts_takeoff):
+            self.modes.abort_takeoff()
 
     # ------------------------------------------------------------------ state access
     @property

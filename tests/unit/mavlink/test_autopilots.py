@@ -97,9 +97,11 @@ def test_setpoint_layouts():
     kw = dict(alt_target_m=30.0, alt_m=28.0, vel_next_ne_mps=(1.5, -0.5), accel_ne_mps2=(2.0, 1.0))
     p = Px4Offboard().setpoint(**kw)
     assert (p.type_mask, p.z, p.vx, p.vy, p.afx, p.afy) == (0x0D23, -30.0, 1.5, -0.5, 2.0, 1.0)
-    a = ArduPilotGuided().setpoint(**kw)
+    a = ArduPilotGuided("accel").setpoint(**kw)
     assert (a.type_mask, a.afx, a.afy, a.afz) == (0x0C3F, 2.0, 1.0, 0.0)
-    v = ArduPilotGuided("velocity-accel").setpoint(**kw)
+    z = ArduPilotGuided("velocity-accel-z").setpoint(**kw)
+    assert (z.type_mask, z.z, z.vx, z.afx) == (0x0D23, -30.0, 1.5, 2.0)
+    v = ArduPilotGuided().setpoint(**kw)  # the default
     assert v.type_mask == 0x0C07 and (v.vx, v.vy) == (1.5, -0.5)
     assert v.vz == pytest.approx(-2.0)  # 2 m low: climb (NED negative), limited to 2 m/s
     assert ArduPilotGuided("velocity-accel").setpoint(**{**kw, "alt_m": 30.5}).vz == pytest.approx(0.5)
@@ -134,6 +136,8 @@ class Rig:
         self.landed_state = landed_state
         self.takeoff_ms = takeoff_ms
         self.custom = PX4_POSCTL if autopilot == PX4 else APM_LOITER
+        self.landed: int | None = None
+        """An EXTENDED_SYS_STATE landed_state to send instead of the one of ``airborne``."""
         self.pos, self.vel, self.alt = (0.0, 0.0), (0.0, 0.0), 20.0
         self.tb = 0
         self.ap_rx: list = []
@@ -153,6 +157,7 @@ class Rig:
         self.ap.send(mavlink.MAVLink_heartbeat_message(2, self.autopilot, base, self.custom, 4, 3))
         if self.landed_state:
             landed = mavlink.MAV_LANDED_STATE_IN_AIR if self.airborne else mavlink.MAV_LANDED_STATE_ON_GROUND
+            landed = landed if self.landed is None else self.landed
             self.ap.send(mavlink.MAVLink_extended_sys_state_message(0, landed))
 
     def position(self):
@@ -196,7 +201,7 @@ def _engage(rig):
     return msgs
 
 
-@pytest.mark.parametrize("autopilot,mask,param2", [(PX4, 0x0D23, 6), (APM, 0x0C3F, 4)])
+@pytest.mark.parametrize("autopilot,mask,param2", [(PX4, 0x0D23, 6), (APM, 0x0C07, 4)])
 def test_daemon_prestreams_then_requests_mode_then_navigates(autopilot, mask, param2):
     rig = Rig(autopilot)
     try:
@@ -223,15 +228,29 @@ def test_daemon_prestreams_then_requests_mode_then_navigates(autopilot, mask, pa
         rig.close()
 
 
-def test_velocity_is_the_plant_models_next_velocity():
+def test_velocity_is_the_reference_velocity_stepped_by_the_plant_model():
+    """V_ref(t+1) = sat(V_ref(t) + A dt, Vmax): from the measured velocity when navigation starts, then
+    from the last setpoint whatever the measured velocity says, until the two diverge by more than
+    2 m/s for 2 s (20 ticks) in a row; then from the measured velocity again."""
+    dt = 0.1
     rig = Rig(PX4)
     try:
-        _engage(rig)
+        rig.step(n=25)
         rig.vel = (2.0, 0.0)
-        sp = rig.setpoints(rig.step())[-1]
-        dt = 0.1
-        vx_pred = min(2.0 + sp.afx * dt, 8.0)  # Eq. 2 with Vmax 8 (the east component is ~0 here)
-        assert sp.vx == pytest.approx(vx_pred, abs=1e-4)
+        rig.custom = rig.controlled
+        first = rig.setpoints(rig.step())[-1]
+        assert rig.daemon.phase == Phase.NAVIGATE
+        assert first.vx == pytest.approx(2.0 + first.afx * dt, abs=1e-4)  # engaging: from the measured
+        rig.vel = (first.vx - 0.1, 0.0)  # the vehicle lags a little: no matter
+        sps = rig.setpoints(rig.step(n=3))
+        prev = first
+        for sp in sps:
+            assert sp.vx == pytest.approx(min(prev.vx + sp.afx * dt, 8.0), abs=1e-4)
+            prev = sp
+        rig.vel = (-0.5, 0.0)  # the vehicle does not follow at all: 20 divergent ticks, then re-synced
+        held = rig.setpoints(rig.step(n=20))
+        assert held[18].vx > 2.5 and held[19].vx == pytest.approx(-0.5 + held[19].afx * dt, abs=1e-4)
+        assert rig.daemon.stats()["vref_resyncs"] == 1
     finally:
         rig.close()
 

@@ -1,0 +1,133 @@
+"""When the companion may start navigating (armed, in the air, take-off complete) and how a finished
+vehicle holds (brake, hold the point, keep clear of peers): in-process daemon, in-memory links."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import pytest
+from test_autopilots import APM, APM_GUIDED, PX4, Rig
+
+from fcs_companion.geodesy import LocalFrame
+from fcs_companion.mavlink.daemon import HOLD_SPEED_MPS, Phase
+from fcs_companion.mavlink.link import Channel, mavlink
+from fcs_companion.mavlink.packets import encode_global_position
+
+ON_GROUND, IN_AIR, TAKEOFF = (mavlink.MAV_LANDED_STATE_ON_GROUND, mavlink.MAV_LANDED_STATE_IN_AIR,
+                              mavlink.MAV_LANDED_STATE_TAKEOFF)
+DT = 0.1
+AMAX = 5.0  # the unit mission's
+
+
+def _interval_requests(msgs, msg_id):
+    return [m for m in msgs if m.get_type() == "COMMAND_LONG" and m.command == 511 and m.param1 == msg_id]
+
+
+def test_guided_on_the_ground_sends_nothing_until_the_take_off_is_complete():
+    """The operator selects GUIDED on the ground, arms and takes off: any setpoint would end
+    ArduCopter's take-off, so none goes out until EXTENDED_SYS_STATE says IN_AIR; each wait is said."""
+    rig = Rig(APM, takeoff_ms=10**9)
+    rig.custom = APM_GUIDED
+    rig.alt = 0.0
+    try:
+        msgs = rig.step(n=30)
+        assert _interval_requests(msgs, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)  # asked for by itself
+        assert rig.daemon.phase == Phase.ENGAGE and "FCS ENGAGE: waiting for arming" in rig.daemon.statustexts
+        rig.airborne, rig.landed = True, ON_GROUND  # armed on the ground
+        msgs += rig.step(n=10)
+        assert "FCS ENGAGE: waiting for take-off" in rig.daemon.statustexts
+        rig.landed, rig.alt = TAKEOFF, 19.5  # climbing, already near the formation altitude
+        msgs += rig.step(n=10)
+        assert "FCS ENGAGE: waiting for take-off to complete" in rig.daemon.statustexts
+        assert rig.setpoints(msgs) == [] and rig.mode_requests(msgs) == []
+        assert rig.daemon.phase == Phase.ENGAGE
+        rig.landed = IN_AIR
+        nav = rig.setpoints(rig.step(n=3))
+        assert rig.daemon.phase == Phase.NAVIGATE and len(nav) >= 2
+    finally:
+        rig.close()
+
+
+def test_px4_is_asked_for_offboard_only_after_its_take_off():
+    """PX4 takes off in AUTO.TAKEOFF (landed_state TAKEOFF), where setpoints change nothing: the
+    stream runs, but OFFBOARD is requested only once it reports IN_AIR."""
+    rig = Rig(PX4, airborne=True)
+    rig.landed = TAKEOFF
+    try:
+        msgs = rig.step(n=30)
+        assert rig.mode_requests(msgs) == [] and len(rig.setpoints(msgs)) > 10
+        rig.landed = IN_AIR
+        assert rig.mode_requests(rig.step(n=12))
+    finally:
+        rig.close()
+
+
+def _navigate_at(rig: Rig, vel: tuple[float, float], ticks: int = 10) -> None:
+    rig.step(n=25)
+    rig.custom = rig.controlled
+    rig.vel = vel
+    rig.step(n=ticks)
+    assert rig.daemon.phase == Phase.NAVIGATE
+
+
+def _finish_by_trigger_radius(rig: Rig) -> None:
+    gcs = Channel(rig.ap_b, 255, 190)
+    gcs.send(mavlink.MAVLink_param_set_message(1, 191, b"FCS_RTP", 500.0, 9))
+
+
+def test_finished_means_the_end_actions_setpoints_whatever_ends_the_path():
+    """FCS_RTP = 500 (its maximum) consumes every trigger point of the 400 m path at once: FINISHED,
+    and the setpoints brake to a standstill at Amax even while the vehicle reports 5.9 m/s."""
+    rig = Rig(PX4)
+    try:
+        _navigate_at(rig, (5.9, 0.0))
+        _finish_by_trigger_radius(rig)
+        sps = rig.setpoints(rig.step(n=20))
+        assert rig.daemon.phase == Phase.FINISHED
+        speeds = [math.hypot(s.vx, s.vy) for s in sps]
+        assert all(b <= a + 1e-6 for a, b in itertools.pairwise(speeds))  # never speeds up
+        stop = math.ceil(8.0 / (AMAX * DT)) + 1  # from at most Vmax
+        assert speeds[stop:] == [0.0] * len(speeds[stop:])
+        assert all(abs(s.afx) < 1e-6 for s in sps[stop:])
+    finally:
+        rig.close()
+
+
+def test_a_finished_vehicle_holds_the_point_where_it_stopped(caplog: pytest.LogCaptureFixture):
+    caplog.set_level("INFO", logger="fcs_companion.mavlink.daemon")
+    rig = Rig(PX4)
+    try:
+        _navigate_at(rig, (0.0, 0.0), ticks=2)
+        _finish_by_trigger_radius(rig)
+        rig.step(n=10)
+        assert rig.daemon.phase == Phase.FINISHED
+        rig.pos = (rig.pos[0] + 3.0, rig.pos[1])  # blown 3 m north of where it stopped
+        back = rig.setpoints(rig.step(n=10))[-1]
+        assert back.vx == pytest.approx(-HOLD_SPEED_MPS, abs=1e-4) and abs(back.vy) < 1e-6
+        assert "holding at (0.0, 0.0) m" in caplog.text.replace("-0.0", "0.0")
+    finally:
+        rig.close()
+
+
+def test_a_passing_peer_pushes_a_holding_vehicle_aside():
+    """The hold keeps the FCM's separation (within two escape radii) and its escape system: a peer
+    4.5 m east pushes the held vehicle west; it stays an obstacle itself (its positions are relayed)."""
+    rig = Rig(PX4)
+    peer = Channel(rig.sw_b, 2, 1)
+    frame: LocalFrame = rig.frame
+    try:
+        _navigate_at(rig, (0.0, 0.0), ticks=2)
+        _finish_by_trigger_radius(rig)
+        rig.step(n=10)
+        relays = len(rig.sw_rx)
+        pushed = []
+        for k in range(5):
+            peer.send(encode_global_position(frame, 10_000 + 100 * k, (0.0, 4.5), 20.0, (0.0, 0.0)))
+            pushed += rig.setpoints(rig.step())
+        assert rig.daemon.phase == Phase.FINISHED
+        assert all(s.vy < 0.0 and s.afy < 0.0 for s in pushed[1:])
+        gpi = [m for m in rig.sw_rx[relays:] if m.get_type() == "GLOBAL_POSITION_INT"]
+        assert len(gpi) >= 5
+    finally:
+        rig.close()
