@@ -15,7 +15,10 @@ that follows its setpoints flies V_ref, so the two agree and A is what it flies.
 When they disagree for long (the vehicle cannot follow: wind, an autopilot speed limit below Vmax,
 a vehicle held by someone else), V_ref is re-synchronised to the measured velocity, so it never
 winds up away from what the FCM's escape prediction starts from: the gap must exceed
-:data:`RESYNC_GAP_MPS` for :data:`RESYNC_AFTER_S` of consecutive ticks. The daemon also starts V_ref from
+:data:`RESYNC_GAP_MPS` for :data:`RESYNC_AFTER_S` of consecutive ticks. A position report that
+has not changed at all since the last tick (a vehicle that does not move: held on the ground, an
+estimate that froze, the SITL harness's frozen start-up) re-synchronises at once: whatever V_ref
+integrated meanwhile was never flown. The daemon also starts V_ref from
 the measured velocity at every event that begins a stretch of FCM setpoints (engaging, resuming
 after a stale position or a tick-watchdog hold, a new task after a hold).
 
@@ -63,6 +66,8 @@ class ReferenceVelocity:
         self.vref_ne_mps: FloatArray = np.full((n, 2), np.nan)
         """The last velocity setpoint per row (NaN: none yet, the next step starts from the measured
         velocity) [m/s]."""
+        self.last_pos_ne_m: FloatArray = np.full((n, 2), np.nan)
+        """The measured position of the last step per row [m]."""
         self.applied_accel_ne_mps2: FloatArray = np.zeros((n, 2))
         """(V_ref(t+1) - V_ref(t)) / dt of the last step per row, the feed-forward [m/s^2]."""
         self.divergent_ticks = np.zeros(n, dtype=np.int64)
@@ -78,12 +83,14 @@ class ReferenceVelocity:
         self.vref_ne_mps[rows] = np.nan
         self.divergent_ticks[rows] = 0
 
-    def step(self, vel_meas_ne_mps: ArrayLike, accel_ne_mps2: ArrayLike, vmax_mps: ArrayLike, dt_s: float,
-             rows: ArrayLike | slice = slice(None), resync: bool = True) -> FloatArray:
+    def step(self, pos_meas_ne_m: ArrayLike, vel_meas_ne_mps: ArrayLike, accel_ne_mps2: ArrayLike,
+             vmax_mps: ArrayLike, dt_s: float, rows: ArrayLike | slice = slice(None),
+             resync: bool = True) -> FloatArray:
         """V_ref(t+1) of ``rows`` from their measured velocity and the FCM's A; stored and returned.
 
         Args:
-            vel_meas_ne_mps: the measured velocities of those rows, (M, 2) [m/s].
+            pos_meas_ne_m: the measured positions of those rows, (M, 2) [m].
+            vel_meas_ne_mps: their measured velocities, (M, 2) [m/s].
             accel_ne_mps2: their commanded accelerations, (M, 2) [m/s^2].
             vmax_mps: their speed limits, (M,) or scalar [m/s].
             dt_s: tick length [s].
@@ -92,13 +99,16 @@ class ReferenceVelocity:
                 more than its own decay, whatever the vehicle flies).
         """
         meas = np.asarray(vel_meas_ne_mps, dtype=np.float64)
+        pos = np.asarray(pos_meas_ne_m, dtype=np.float64)
+        still = np.all(pos == self.last_pos_ne_m[rows], axis=1)
+        self.last_pos_ne_m[rows] = pos
         vref = self.vref_ne_mps[rows]
         fresh = np.isnan(vref[:, 0])
         gap = np.where(fresh, 0.0, np.hypot(vref[:, 0] - meas[:, 0], vref[:, 1] - meas[:, 1]))
         if len(gap):
             self.gap_max_mps = max(self.gap_max_mps, float(gap.max()))
         count = np.where(gap > self.gap_mps, self.divergent_ticks[rows] + 1, 0)
-        again = (count >= self.ticks) & resync
+        again = ((count >= self.ticks) | still) & resync
         self.resyncs += int(again.sum())
         base = np.where((fresh | again)[:, None], meas, vref)
         _, nxt = plant_step(np.zeros_like(base), base, accel_ne_mps2, vmax_mps, dt_s)

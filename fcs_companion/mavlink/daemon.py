@@ -862,7 +862,9 @@ class Daemon:
         vref = self.vref.vref_ne_mps[0]
         base = vel_meas if np.isnan(vref[0]) else vref
         accel = hold_accelerations(base[None, :], self._amax_hold(), self.dt_s)
-        vel_next = self.vref.step(vel_meas[None, :], accel, self._vmax_hold(), self.dt_s, resync=False)
+        pos = self.vref.last_pos_ne_m[0]  # a brake takes no position (it may be stale)
+        vel_next = self.vref.step(pos[None, :], vel_meas[None, :], accel, self._vmax_hold(), self.dt_s,
+                                  resync=False)
         return vel_next[0], accel[0]
 
     def _stale_setpoint(self, now: float) -> Setpoint:
@@ -886,7 +888,8 @@ class Daemon:
         push, escaped = self._fcm_row(now, pos, vel, np.full(2, np.nan), self._hold_fcs_params())
         if escaped or np.any(push != 0.0):
             self._hold_point_ne_m = None
-            vel_next = self.vref.step(vel[None, :], push[None, :], self._vmax_hold(), self.dt_s, resync=False)
+            vel_next = self.vref.step(pos[None, :], vel[None, :], push[None, :], self._vmax_hold(), self.dt_s,
+                                      resync=False)
             return self._vref_setpoint(vel_next[0], self.own.alt_m)
         vref = self.vref.vref_ne_mps[0]
         at_rest = not np.isnan(vref[0]) and not np.any(vref != 0.0)
@@ -899,7 +902,8 @@ class Daemon:
         # Back to the hold point: V_ref follows the proportional loop's velocity as Amax allows.
         want = saturate(HOLD_GAIN_PER_S * (self._hold_point_ne_m - pos), HOLD_SPEED_MPS)
         accel = velocity_tracking_accel(want, vref, self._amax_hold(), self.dt_s)
-        vel_next = self.vref.step(vel[None, :], accel[None, :], self._vmax_hold(), self.dt_s, resync=False)
+        vel_next = self.vref.step(pos[None, :], vel[None, :], accel[None, :], self._vmax_hold(), self.dt_s,
+                                  resync=False)
         return self._vref_setpoint(vel_next[0], self.own.alt_m)
 
     def _hold_fcs_params(self) -> FcsParams:
@@ -953,7 +957,7 @@ class Daemon:
         accel, _ = self._fcm_row(now, pos, vel, target[0], st.params)
         if not self._fcm_last_tick:  # engaging, or after a hold: start from what the vehicle flies
             self.vref.reset()
-        vel_next = self.vref.step(vel[None, :], accel[None, :], st.vmax_mps, self.dt_s)
+        vel_next = self.vref.step(pos[None, :], vel[None, :], accel[None, :], st.vmax_mps, self.dt_s)
         return self._vref_setpoint(vel_next[0], self.own.alt_m)
 
     # ------------------------------------------------------------------ stats

@@ -162,7 +162,8 @@ class BatchEngine:
         if self.finished.any() and not np.isfinite(self.first_finish_s):
             self.first_finish_s = self.t
         accel, escaped = self._accelerations(obs_pos, obs_vel, target)
-        accel = self.obs.command(accel, self.amax, self.vmax, obs_vel, self.vel, self.active, self.dt)
+        accel = self.obs.command(accel, self.amax, self.vmax, obs_pos, obs_vel, self.vel, self.active,
+                                 self.dt)
         noise = self._disturbance()
         prev_vel = self.vel
         new_pos, new_vel = plant_step(self.pos, self.vel, accel, self.vmax, self.dt, noise)

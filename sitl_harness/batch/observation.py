@@ -33,8 +33,8 @@ class Observation:
         raise NotImplementedError
 
     def command(self, accel_ne_mps2: FloatArray, amax_mps2: FloatArray, vmax_mps: FloatArray,
-                obs_vel_ne_mps: FloatArray, vel_ne_mps: FloatArray, active: NDArray[np.bool_],
-                dt_s: float) -> FloatArray:
+                obs_pos_ne_m: FloatArray, obs_vel_ne_mps: FloatArray, vel_ne_mps: FloatArray,
+                active: NDArray[np.bool_], dt_s: float) -> FloatArray:
         """The acceleration the plant receives, from the FCM's, the limits, the observed and the
         true velocities, and which rows fly."""
         raise NotImplementedError
@@ -48,8 +48,8 @@ class ExactObservation(Observation):
         return pos_ne_m, vel_ne_mps
 
     def command(self, accel_ne_mps2: FloatArray, amax_mps2: FloatArray, vmax_mps: FloatArray,
-                obs_vel_ne_mps: FloatArray, vel_ne_mps: FloatArray, active: NDArray[np.bool_],
-                dt_s: float) -> FloatArray:
+                obs_pos_ne_m: FloatArray, obs_vel_ne_mps: FloatArray, vel_ne_mps: FloatArray,
+                active: NDArray[np.bool_], dt_s: float) -> FloatArray:
         return accel_ne_mps2
 
 
@@ -69,8 +69,8 @@ class WireObservation(Observation):
         return pos[:, :2].copy(), vel[:, :2].copy()
 
     def command(self, accel_ne_mps2: FloatArray, amax_mps2: FloatArray, vmax_mps: FloatArray,
-                obs_vel_ne_mps: FloatArray, vel_ne_mps: FloatArray, active: NDArray[np.bool_],
-                dt_s: float) -> FloatArray:
+                obs_pos_ne_m: FloatArray, obs_vel_ne_mps: FloatArray, vel_ne_mps: FloatArray,
+                active: NDArray[np.bool_], dt_s: float) -> FloatArray:
         if self.vref is None:
             self.vref = ReferenceVelocity(len(accel_ne_mps2), resync_ticks(dt_s))
         # A row that does not fly starts from its measured velocity when it does (the daemon's
@@ -78,7 +78,8 @@ class WireObservation(Observation):
         self.vref.reset(~active)
         rows = np.flatnonzero(active)
         out = np.zeros_like(accel_ne_mps2)
-        vsp = self.vref.step(obs_vel_ne_mps[rows], accel_ne_mps2[rows], vmax_mps[rows], dt_s, rows=rows)
+        vsp = self.vref.step(obs_pos_ne_m[rows], obs_vel_ne_mps[rows], accel_ne_mps2[rows], vmax_mps[rows],
+                             dt_s, rows=rows)
         # The float32 fields of SET_POSITION_TARGET_LOCAL_NED, then the autopilot's velocity loop.
         vsp32 = vsp.astype(np.float32).astype(np.float64)
         out[rows] = velocity_tracking_accel(vsp32, vel_ne_mps[rows], amax_mps2[rows], dt_s)

@@ -183,6 +183,33 @@ def test_takeoff_land_auto_disarm(target: Target, measured: Callable[[str], None
     assert disarm_after_s <= delay_s + SLACK_S, f"auto-disarm {disarm_after_s:.2f} s after touchdown"
 
 
+def test_a_setpoint_in_guided_ends_copters_take_off(target: Target, measured: Callable[[str], None]) -> None:
+    """What the companion must not do while an operator's GUIDED take-off climbs: a single velocity
+    setpoint ends the take-off where the vehicle is (so the companion sends none before IN_AIR)."""
+    if target.personality != "ardupilot":
+        pytest.skip("PX4 takes off in AUTO.TAKEOFF, which takes no setpoint")
+    link = target.link
+    link.set_interval(MSG_EXTENDED_SYS_STATE, 0.2)
+    link.set_interval(MSG_GLOBAL_POSITION_INT, 0.1)
+    _ready_and_armed(target, link)
+    target_m = 2.0 * COPTER_TAKEOFF_ALT_M
+    result = link.command(MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, target_m)
+    assert result == MAV_RESULT_ACCEPTED, f"NAV_TAKEOFF: result {result}"
+    link.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 1000, timeout_s=30, what="a climb above 1 m")
+    link.setpoint(0x0C07)  # velocity + acceleration, all zero: what a hold setpoint looks like
+    top_m = 0.0
+    end = time.monotonic() + 5.0
+    while time.monotonic() < end:
+        msg = link.poll(0.1)
+        if msg is not None and msg.get_type() == "GLOBAL_POSITION_INT":
+            top_m = max(top_m, msg.relative_alt / 1000.0)
+    state = link.wait("EXTENDED_SYS_STATE", timeout_s=5).landed_state
+    measured(f"one setpoint above 1 m of a {target_m:g} m take-off: stopped at {top_m:.2f} m, "
+             f"landed_state {state}")
+    assert top_m < 0.8 * target_m and state == MAV_LANDED_STATE_IN_AIR
+    _land_and_auto_disarm(target, link)
+
+
 def test_offboard_loss_falls_back_and_acceptance_is_by_recency(target: Target,
                                                                measured: Callable[[str], None]) -> None:
     """PX4 accepts OFFBOARD while its latest setpoint is younger than COM_OF_LOSS_T (one setpoint is

@@ -69,6 +69,20 @@ def test_ardupilot_guided_takeoff_needs_guided(bench: Any) -> None:
     assert b.v.mode == "GUIDED" and b.v.alt_m == pytest.approx(5.0, abs=0.2)
 
 
+def test_a_setpoint_ends_copters_guided_takeoff_where_it_is(bench: Any) -> None:
+    """As ArduCopter 4.8 SITL does: one setpoint in GUIDED during the take-off climb ends it."""
+    b = bench("ardupilot")
+    assert b.command(400, 1) == ACCEPTED
+    b.send(b.gcs.set_mode_encode(1, 1, 4))
+    assert b.command(22, 0, 0, 0, 0, 0, 0, 20.0) == ACCEPTED
+    b.tick(30)
+    assert b.v.landed_state is LandedState.TAKEOFF and 1.0 < b.v.alt_m < 15.0
+    b.setpoint(0x0C07)  # velocity + acceleration, all zero
+    stopped_m = b.v.alt_m
+    b.tick(50)
+    assert b.v.landed_state is LandedState.IN_AIR and b.v.alt_m == pytest.approx(stopped_m, abs=0.5)
+
+
 def test_px4_offboard_by_setpoint_recency_and_loss(bench: Any) -> None:
     b = bench("px4")
     b.fly()
