@@ -30,8 +30,8 @@ __all__ = [
 ]
 
 EndAction = Literal["hold", "land", "rtl", "mission"]
-ArduPilotLayout = Literal["velocity-accel", "velocity-accel-z", "accel"]
-ARDUPILOT_LAYOUTS: tuple[str, ...] = ("velocity-accel", "velocity-accel-z", "accel")
+ArduPilotLayout = Literal["velocity-accel", "accel"]
+ARDUPILOT_LAYOUTS: tuple[str, ...] = ("velocity-accel", "accel")
 """The ArduPilot setpoint layouts, the default first (docs/mavlink.md, "Setpoints")."""
 
 # type_mask bits: 1 means *ignore* (MAVLink POSITION_TARGET_TYPEMASK).
@@ -50,6 +50,8 @@ ARDUPILOT_MASK_VELOCITY = _X | _Y | _Z | _AX | _AY | _AZ | _YAW | _YAW_RATE
 """0x0DC7: velocity only (every ArduCopter version)."""
 
 _CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # 1
+ALT_DEADBAND_M = 0.1
+"""ArduPilot ``velocity-accel``: altitude errors up to this are left to the autopilot [m]."""
 
 
 class AutopilotStrategy(ABC):
@@ -187,14 +189,17 @@ class ArduPilotGuided(AutopilotStrategy):
 
     @property
     def type_mask(self) -> int:
-        return {"accel": ARDUPILOT_MASK_ACCEL, "velocity-accel": ARDUPILOT_MASK_VELOCITY_ACCEL,
-                "velocity-accel-z": PX4_MASK_VELOCITY_ACCEL_Z}[self.layout]
+        return ARDUPILOT_MASK_ACCEL if self.layout == "accel" else ARDUPILOT_MASK_VELOCITY_ACCEL
 
     def setpoint(self, *, alt_target_m: float, alt_m: float | None, vel_next_ne_mps: tuple[float, float],
                  accel_ne_mps2: tuple[float, float]) -> Setpoint:
         vz = 0.0
         if self.layout == "velocity-accel" and alt_m is not None:
-            vz = -self.alt_gain_per_s * (alt_target_m - alt_m)  # NED: climb is negative vz
+            # A dead band: within it the autopilot holds its altitude by itself (vz = 0), so the
+            # loop does not chase GPS noise and the quantisation of the reported altitude.
+            err = alt_target_m - alt_m
+            beyond = err - max(-ALT_DEADBAND_M, min(ALT_DEADBAND_M, err))
+            vz = -self.alt_gain_per_s * beyond  # NED: climb is negative vz
             vz = max(-self.max_climb_mps, min(self.max_climb_mps, vz))
         return Setpoint(type_mask=self.type_mask, z=-alt_target_m,
                         vx=vel_next_ne_mps[0], vy=vel_next_ne_mps[1], vz=vz,

@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="never request OFFBOARD/GUIDED; wait for the operator to switch (FCS_ENGAGE=0)")
     p.add_argument("--ardupilot-setpoint", choices=ARDUPILOT_LAYOUTS, default=ARDUPILOT_LAYOUTS[0],
                    help="ArduPilot setpoint layout: velocity+accel 0x0C07 with the companion's altitude "
-                        "loop (default), the same with z position 0x0D23, or accel-only 0x0C3F")
+                        "loop (default) or accel-only 0x0C3F")
     p.add_argument("--position-timeout", type=positive_float, default=1.0, metavar="S",
                    help="own/peer positions older than this are stale [s]")
     p.add_argument("--heartbeat-timeout", type=positive_float, default=3.0, metavar="S",

@@ -99,12 +99,12 @@ def test_setpoint_layouts():
     assert (p.type_mask, p.z, p.vx, p.vy, p.afx, p.afy) == (0x0D23, -30.0, 1.5, -0.5, 2.0, 1.0)
     a = ArduPilotGuided("accel").setpoint(**kw)
     assert (a.type_mask, a.afx, a.afy, a.afz) == (0x0C3F, 2.0, 1.0, 0.0)
-    z = ArduPilotGuided("velocity-accel-z").setpoint(**kw)
-    assert (z.type_mask, z.z, z.vx, z.afx) == (0x0D23, -30.0, 1.5, 2.0)
     v = ArduPilotGuided().setpoint(**kw)  # the default
     assert v.type_mask == 0x0C07 and (v.vx, v.vy) == (1.5, -0.5)
-    assert v.vz == pytest.approx(-2.0)  # 2 m low: climb (NED negative), limited to 2 m/s
-    assert ArduPilotGuided("velocity-accel").setpoint(**{**kw, "alt_m": 30.5}).vz == pytest.approx(0.5)
+    assert v.vz == pytest.approx(-1.9)  # 2 m low: climb (NED negative) for the 1.9 m beyond the dead band
+    assert ArduPilotGuided("velocity-accel").setpoint(**{**kw, "alt_m": 30.5}).vz == pytest.approx(0.4)
+    assert ArduPilotGuided("velocity-accel").setpoint(**{**kw, "alt_m": 29.95}).vz == 0.0  # within 0.1 m
+    assert ArduPilotGuided().setpoint(**{**kw, "alt_m": 20.0}).vz == pytest.approx(-2.0)  # limited to 2 m/s
 
 
 # ------------------------------------------------------------------ the daemon, in-process
@@ -228,6 +228,17 @@ def test_daemon_prestreams_then_requests_mode_then_navigates(autopilot, mask, pa
         rig.close()
 
 
+def _fly(rig, vel, n=1):
+    """n ticks with the vehicle reporting ``vel`` and moving by it (a vehicle that does not move is
+    re-synchronised at once); the setpoints sent."""
+    out = []
+    for _ in range(n):
+        rig.vel = vel
+        rig.pos = (rig.pos[0] + vel[0] * 0.1, rig.pos[1] + vel[1] * 0.1)
+        out += rig.setpoints(rig.step())
+    return out
+
+
 def test_velocity_is_the_reference_velocity_stepped_by_the_plant_model():
     """V_ref(t+1) = sat(V_ref(t) + A dt, Vmax): from the measured velocity when navigation starts, then
     from the last setpoint whatever the measured velocity says, until the two diverge by more than
@@ -236,19 +247,15 @@ def test_velocity_is_the_reference_velocity_stepped_by_the_plant_model():
     rig = Rig(PX4)
     try:
         rig.step(n=25)
-        rig.vel = (2.0, 0.0)
         rig.custom = rig.controlled
-        first = rig.setpoints(rig.step())[-1]
+        first = _fly(rig, (2.0, 0.0))[-1]
         assert rig.daemon.phase == Phase.NAVIGATE
         assert first.vx == pytest.approx(2.0 + first.afx * dt, abs=1e-4)  # engaging: from the measured
-        rig.vel = (first.vx - 0.1, 0.0)  # the vehicle lags a little: no matter
-        sps = rig.setpoints(rig.step(n=3))
         prev = first
-        for sp in sps:
+        for sp in _fly(rig, (first.vx - 0.1, 0.0), n=3):  # the vehicle lags a little: no matter
             assert sp.vx == pytest.approx(min(prev.vx + sp.afx * dt, 8.0), abs=1e-4)
             prev = sp
-        rig.vel = (-0.5, 0.0)  # the vehicle does not follow at all: 20 divergent ticks, then re-synced
-        held = rig.setpoints(rig.step(n=20))
+        held = _fly(rig, (-0.5, 0.0), n=20)  # it does not follow at all: 20 divergent ticks, re-synced
         assert held[18].vx > 2.5 and held[19].vx == pytest.approx(-0.5 + held[19].afx * dt, abs=1e-4)
         assert rig.daemon.stats()["vref_resyncs"] == 1
     finally:
