@@ -307,7 +307,7 @@ def test_ardupilot_mask_stale_position_hold_and_heartbeat_loss(mission_file: Pat
         assert (req.msg.param1, req.msg.param2) == (1, 4)
         _engaged(ap)
         time.sleep(0.5)
-        assert all(r.msg.type_mask == 0x0C3F for r in ap.of_type("SET_POSITION_TARGET_LOCAL_NED"))
+        assert all(r.msg.type_mask == 0x0C07 for r in ap.of_type("SET_POSITION_TARGET_LOCAL_NED"))
         # own position goes stale: hold setpoints keep streaming (brake and hover)
         ap.send_position = False
         t_stale = time.monotonic()
