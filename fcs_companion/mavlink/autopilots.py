@@ -17,6 +17,7 @@ from fcs_companion.mavlink.link import mavlink
 from fcs_companion.mavlink.packets import Setpoint, command_long
 
 __all__ = [
+    "ARDUPILOT_LAYOUTS",
     "ARDUPILOT_MASK_ACCEL",
     "ARDUPILOT_MASK_VELOCITY",
     "ARDUPILOT_MASK_VELOCITY_ACCEL",
@@ -29,6 +30,9 @@ __all__ = [
 ]
 
 EndAction = Literal["hold", "land", "rtl", "mission"]
+ArduPilotLayout = Literal["velocity-accel", "accel"]
+ARDUPILOT_LAYOUTS: tuple[str, ...] = ("velocity-accel", "accel")
+"""The ArduPilot setpoint layouts, the default first (docs/mavlink.md, "Setpoints")."""
 
 # type_mask bits: 1 means *ignore* (MAVLink POSITION_TARGET_TYPEMASK).
 _X, _Y, _Z = 0x001, 0x002, 0x004
@@ -46,6 +50,8 @@ ARDUPILOT_MASK_VELOCITY = _X | _Y | _Z | _AX | _AY | _AZ | _YAW | _YAW_RATE
 """0x0DC7: velocity only (every ArduCopter version)."""
 
 _CUSTOM = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED  # 1
+ALT_DEADBAND_M = 0.1
+"""ArduPilot ``velocity-accel``: altitude errors up to this are left to the autopilot [m]."""
 
 
 class AutopilotStrategy(ABC):
@@ -155,9 +161,9 @@ class ArduPilotGuided(AutopilotStrategy):
     GUIDED = 4
     AUTO = 3
 
-    def __init__(self, layout: Literal["accel", "velocity-accel"] = "accel", alt_gain_per_s: float = 1.0,
+    def __init__(self, layout: ArduPilotLayout = "velocity-accel", alt_gain_per_s: float = 1.0,
                  max_climb_mps: float = 2.0) -> None:
-        if layout not in ("accel", "velocity-accel"):
+        if layout not in ARDUPILOT_LAYOUTS:
             raise ValueError(f"unknown ArduPilot setpoint layout {layout!r}")
         self.layout = layout
         self.alt_gain_per_s = alt_gain_per_s
@@ -189,15 +195,18 @@ class ArduPilotGuided(AutopilotStrategy):
                  accel_ne_mps2: tuple[float, float]) -> Setpoint:
         vz = 0.0
         if self.layout == "velocity-accel" and alt_m is not None:
-            vz = -self.alt_gain_per_s * (alt_target_m - alt_m)  # NED: climb is negative vz
+            # A dead band: within it the autopilot holds its altitude by itself (vz = 0), so the
+            # loop does not chase GPS noise and the quantisation of the reported altitude.
+            err = alt_target_m - alt_m
+            beyond = err - max(-ALT_DEADBAND_M, min(ALT_DEADBAND_M, err))
+            vz = -self.alt_gain_per_s * beyond  # NED: climb is negative vz
             vz = max(-self.max_climb_mps, min(self.max_climb_mps, vz))
         return Setpoint(type_mask=self.type_mask, z=-alt_target_m,
                         vx=vel_next_ne_mps[0], vy=vel_next_ne_mps[1], vz=vz,
                         afx=accel_ne_mps2[0], afy=accel_ne_mps2[1], afz=0.0)
 
 
-def detect(autopilot: int, ardupilot_layout: Literal["accel", "velocity-accel"] = "accel"
-           ) -> AutopilotStrategy | None:
+def detect(autopilot: int, ardupilot_layout: ArduPilotLayout = "velocity-accel") -> AutopilotStrategy | None:
     """The strategy for a HEARTBEAT.autopilot value (12 PX4, 3 ArduPilotMega), None if unsupported."""
     if autopilot == mavlink.MAV_AUTOPILOT_PX4:
         return Px4Offboard()

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from fcs_companion.core.plant import saturate
+from fcs_companion.core.reference import velocity_tracking_accel
 from sitl_harness.emulator.response import VelocityLoop
 
 __all__ = [
@@ -129,8 +130,7 @@ class SetpointCommand:
         """
         if self.horizontal is HorizontalSetpoint.ACCELERATION:
             return saturate(self.accel_feedforward(), amax_mps2)
-        vel_sp = self.velocity_target(pos_ne_m, vmax_mps)
-        return saturate((vel_sp - vel_ne_mps) / dt_s, amax_mps2)
+        return velocity_tracking_accel(self.velocity_target(pos_ne_m, vmax_mps), vel_ne_mps, amax_mps2, dt_s)
 
     def velocity_target(self, pos_ne_m: FloatArray, vmax_mps: float) -> FloatArray:
         """The horizontal velocity a velocity or position target asks for [m/s]: the velocity as
@@ -196,6 +196,10 @@ class Personality(ABC):
     keeps_setpoint_on_entry: bool = False
     #: Whether the SET_MODE message is answered with a COMMAND_ACK (command = 11), as Copter does.
     acks_set_mode_message: bool = False
+    #: Whether a setpoint taken during a take-off in the external mode ends the take-off where the
+    #: vehicle is (Copter GUIDED: measured on ArduCopter 4.8 SITL, one setpoint at 5 m of a 20 m
+    #: take-off left it at 8.5 m; on the ground it never lifts off).
+    setpoint_aborts_takeoff: bool = False
     #: The parameter holding the MAVLink system id.
     sysid_param: str
     #: Whether GLOBAL_POSITION_INT and LOCAL_POSITION_NED are streamed before anyone asks (PX4 does;
@@ -518,6 +522,7 @@ class ArduPilotCopter(Personality):
     land_mode = "LAND"
     rtl_mode = "RTL"
     acks_set_mode_message = True
+    setpoint_aborts_takeoff = True
     sysid_param = "MAV_SYSID"
     streams_position_unasked = False  # measured on ArduCopter SITL's serial0
     # Fitted to ArduCopter SITL's 0x0C07 and 0x0C3F step and ramp responses (response_replay.py).

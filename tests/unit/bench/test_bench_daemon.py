@@ -62,7 +62,7 @@ def test_junk_on_the_swarm_link_is_counted_and_the_ticks_go_on() -> None:
     assert row["junk_hz"] == 2000.0
     assert row["swarm_bad_data"] > 2000  # it arrived (about 2,000 a second for the whole run) and was dropped
     assert row["setpoint_rate_hz"] > 5 and row["peer_table"] == 5 and row["peers_rejected"] == 0
-    assert 0 < row["rss_start_mb"] and math.isfinite(row["rss_end_mb"])
+    assert row["rss_start_mb"] > 0 and math.isfinite(row["rss_end_mb"])
     pool = bench_daemon.junk_datagrams(64)
     assert len(pool) == 64 and all(2 <= len(d) <= 1024 for d in pool)
 
