@@ -41,6 +41,8 @@ ALLOWED: dict[str, set[str]] = {
     "sitl_harness.bench": {"fcs_companion.base", "fcs_companion.core", "fcs_companion.mission",
                            "fcs_companion.mavlink", "sitl_harness.batch", "sitl_harness.swarm",
                            "sitl_harness.records", "sitl_harness.allocator"},
+    "sitl_harness.autopilots": {"fcs_companion.base", "fcs_companion.mission", "sitl_harness.radio",
+                                "sitl_harness.swarm", "sitl_harness.batch", "sitl_harness.records"},
     "sitl_harness.cli": {"fcs_companion.base", "sitl_harness.allocator"},  # the rest by name, lazily
 }
 # Third-party modules a package must never import.
@@ -51,7 +53,7 @@ FORBIDDEN_EXTERNAL = {
     "sitl_harness.metrics": {"pymavlink", "mavsdk", "matplotlib"},
 }
 _SUBPACKAGES = {"fcs_companion": {"core", "mission", "mavlink", "mission_files"},
-                "sitl_harness": {"batch", "emulator", "swarm", "experiments", "bench"}}
+                "sitl_harness": {"batch", "emulator", "swarm", "experiments", "bench", "autopilots"}}
 
 
 def package_of(module: str) -> str:

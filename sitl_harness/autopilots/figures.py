@@ -1,0 +1,215 @@
+"""The figures of a companion-in-the-loop flight, each against its target.
+
+Windows, per vehicle, from the companion's own log: *navigating* is from its first NAVIGATE to its
+FINISHED; *engaged* is from its first NAVIGATE to the end of the recording (hold included).
+
+| figure | definition | target |
+|---|---|---|
+| cruise speed | 95th percentile of the ground speed while navigating, the largest vehicle's | <= 1.05 Vmax |
+| mean speed | mean ground speed while navigating, over the vehicles, against the batch engine's for the same mission and start positions (each vehicle from t = 0 to its finish) | >= 0.90 |
+| cross-track | largest lateral distance while navigating from the track the batch engine flies for the same vehicle (at the same distance along the path); with one vehicle, the guide path | <= 2 m |
+| altitude | largest deviation from the formation's altitude while engaged | <= 1 m |
+| stop after finishing | time from FINISHED until the speed stays below 0.3 m/s to the end of the recording, the slowest vehicle's | <= 5 s |
+| separation | smallest horizontal distance between any two vehicles over the whole recording | >= Re |
+| take-offs aborted | vehicles whose take-off, commanded by the operator, never reached 90 % of the formation altitude | 0 |
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from fcs_companion.mission import resolve
+from sitl_harness.autopilots.flight import FlightRecord, VehicleRecord
+from sitl_harness.batch.engine import BatchEngine
+
+__all__ = ["BatchReference", "Figure", "batch_reference", "flight_figures"]
+
+STOP_SPEED_MPS = 0.3
+STOP_WITHIN_S = 5.0
+
+
+@dataclass(frozen=True, slots=True)
+class Figure:
+    """One measured figure and its target."""
+
+    name: str
+    value: float | None
+    unit: str
+    target: str
+    ok: bool | None
+    """None: not measurable in this flight (the reason is in ``note``)."""
+    note: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass
+class BatchReference:
+    """The batch engine's flight of the same mission from the vehicles' homes."""
+
+    t_s: np.ndarray
+    pos_ne_m: np.ndarray
+    """(T, N, 2), vehicles in sysid order."""
+    active: np.ndarray
+    mean_speed_mps: float
+
+
+def batch_reference(rec: FlightRecord) -> BatchReference:
+    """Fly the flight's mission with the batch engine, every vehicle starting at rest at its home."""
+    resolved = resolve(rec.mission, rec.settings.seed)
+    homes = {v.sysid: v.home_ne_m for v in rec.vehicles}
+    vehicles = tuple(dataclasses.replace(v, spawn_pos_ne_m=homes.get(v.sysid, v.spawn_pos_ne_m),
+                                         spawn_vel_ne_mps=(0.0, 0.0), join_s=0.0) for v in resolved.vehicles)
+    engine = BatchEngine(dataclasses.replace(resolved, vehicles=vehicles), record=True, metrics=False)
+    result = engine.run()
+    assert result.trajectory is not None
+    arr = result.trajectory.arrays()
+    speed = np.hypot(arr["vel_ne_mps"][..., 0], arr["vel_ne_mps"][..., 1])
+    means = [float(speed[arr["active"][:, k], k].mean()) for k in range(speed.shape[1])
+             if arr["active"][:, k].any()]
+    return BatchReference(arr["t_s"], arr["pos_ne_m"].astype(np.float64), arr["active"],
+                          float(np.mean(means)) if means else math.nan)
+
+
+def _window(v: VehicleRecord, start: str, end: str | None) -> np.ndarray:
+    t0 = v.phase_time(start)
+    if t0 is None or len(v.t_s) == 0:
+        return np.zeros(len(v.t_s), dtype=bool)
+    t1 = v.phase_time(end) if end is not None else None
+    return (v.t_s >= t0) & (v.t_s <= (t1 if t1 is not None else math.inf))
+
+
+def _speed(v: VehicleRecord) -> np.ndarray:
+    return np.hypot(v.vel_ne_mps[:, 0], v.vel_ne_mps[:, 1]) if len(v.t_s) else np.zeros(0)
+
+
+def _fig(name: str, value: float | None, unit: str, target: str, ok: bool | None, note: str = "") -> Figure:
+    if value is not None and not math.isfinite(value):
+        value, ok = None, None
+    return Figure(name, None if value is None else round(float(value), 3), unit, target, ok, note)
+
+
+def _cruise(rec: FlightRecord) -> Figure:
+    vmax = rec.settings.vmax_mps
+    values = [float(np.percentile(_speed(v)[w], 95)) for v in rec.vehicles if (w := _window(v, "NAVIGATE", "FINISHED")).any()]
+    value = max(values) if values else None
+    return _fig("cruise speed", value, "m/s", f"<= {1.05 * vmax:.2f} (Vmax {vmax:g} + 5 %)",
+                None if value is None else value <= 1.05 * vmax, "" if values else "no vehicle navigated")
+
+
+def _mean_speed(rec: FlightRecord, ref: BatchReference) -> Figure:
+    values = [float(_speed(v)[w].mean()) for v in rec.vehicles if (w := _window(v, "NAVIGATE", "FINISHED")).any()]
+    if not values or not math.isfinite(ref.mean_speed_mps):
+        return _fig("mean speed / batch", None, "", ">= 0.90", None, "no vehicle navigated")
+    ratio = float(np.mean(values)) / ref.mean_speed_mps
+    return _fig("mean speed / batch", ratio, "", ">= 0.90", ratio >= 0.90,
+                f"{np.mean(values):.2f} m/s against the batch engine's {ref.mean_speed_mps:.2f} m/s")
+
+
+def _cross_track(rec: FlightRecord, ref: BatchReference) -> Figure:
+    worst: float | None = None
+    for k, v in enumerate(sorted(rec.vehicles, key=lambda x: x.sysid)):
+        w = _window(v, "NAVIGATE", "FINISHED")
+        if not w.any():
+            continue
+        if len(rec.vehicles) == 1:
+            lateral = np.abs(v.pos_ne_m[w, 1])  # the guide path runs north along east = 0
+        else:
+            act = ref.active[:, k]
+            north, east = ref.pos_ne_m[act, k, 0], ref.pos_ne_m[act, k, 1]
+            order = np.argsort(north, kind="stable")
+            lateral = np.abs(v.pos_ne_m[w, 1] - np.interp(v.pos_ne_m[w, 0], north[order], east[order]))
+        worst = max(worst or 0.0, float(lateral.max()))
+    ref_text = "the guide path" if len(rec.vehicles) == 1 else "the batch engine's track"
+    return _fig("cross-track", worst, "m", "<= 2", None if worst is None else worst <= 2.0, f"from {ref_text}")
+
+
+def _altitude(rec: FlightRecord) -> Figure:
+    alt = rec.settings.altitude_m
+    values = [float(np.abs(v.alt_m[w] - alt).max()) for v in rec.vehicles if (w := _window(v, "NAVIGATE", None)).any()]
+    value = max(values) if values else None
+    return _fig("altitude deviation", value, "m", "<= 1", None if value is None else value <= 1.0,
+                f"from {alt:g} m while engaged")
+
+
+def _stop_time(v: VehicleRecord) -> float:
+    t_fin = v.phase_time("FINISHED")
+    if t_fin is None:
+        return math.nan
+    after = v.t_s >= t_fin
+    fast = np.flatnonzero(after & (_speed(v) >= STOP_SPEED_MPS))
+    if len(fast) == 0:
+        return 0.0
+    if fast[-1] == len(v.t_s) - 1:
+        return math.inf  # still moving at the end of the recording
+    return float(v.t_s[fast[-1] + 1] - t_fin)
+
+
+def _stop(rec: FlightRecord) -> Figure:
+    values = [_stop_time(v) for v in rec.vehicles]
+    finished = [x for x in values if not math.isnan(x)]
+    if not finished:
+        return _fig("stop after finishing", None, "s", f"<= {STOP_WITHIN_S:g}", None, "no vehicle finished")
+    value = max(finished)
+    note = f"speed < {STOP_SPEED_MPS:g} m/s for the rest of the {rec.settings.hold_s:g} s hold"
+    if math.isinf(value):
+        return Figure("stop after finishing", None, "s", f"<= {STOP_WITHIN_S:g}", False,
+                      f"still >= {STOP_SPEED_MPS:g} m/s at the end of the hold")
+    return _fig("stop after finishing", value, "s", f"<= {STOP_WITHIN_S:g}", value <= STOP_WITHIN_S
+                and len(finished) == len(values), note)
+
+
+def min_separation_m(vehicles: list[VehicleRecord], rate_hz: float = 10.0) -> float | None:
+    """Smallest horizontal distance between two vehicles, tracks interpolated on a common grid."""
+    tracks = [v for v in vehicles if len(v.t_s) > 1]
+    if len(tracks) < 2:
+        return None
+    t0 = max(v.t_s[0] for v in tracks)
+    t1 = min(v.t_s[-1] for v in tracks)
+    if t1 <= t0:
+        return None
+    grid = np.arange(t0, t1, 1.0 / rate_hz)
+    pos = np.stack([np.column_stack([np.interp(grid, v.t_s, v.pos_ne_m[:, 0]),
+                                     np.interp(grid, v.t_s, v.pos_ne_m[:, 1])]) for v in tracks])
+    best = math.inf
+    for a in range(len(tracks)):
+        for b in range(a + 1, len(tracks)):
+            best = min(best, float(np.hypot(*(pos[a] - pos[b]).T).min()))
+    return best
+
+
+def _separation(rec: FlightRecord) -> Figure:
+    re_m = rec.mission.fcs.escape_radius_m
+    value = min_separation_m(rec.vehicles)
+    return _fig("separation", value, "m", f">= {re_m:g} (Re)", None if value is None else value >= re_m,
+                "" if value is not None else "one vehicle")
+
+
+def takeoffs_aborted(rec: FlightRecord) -> int:
+    """Vehicles never at 90 % of the formation altitude after the operator's take-off."""
+    alt = rec.settings.altitude_m
+    aborted = 0
+    for v in rec.vehicles:
+        if v.takeoff_s is None:
+            aborted += 1
+            continue
+        after = v.t_s >= v.takeoff_s
+        if not (after.any() and v.alt_m[after].max() >= 0.9 * alt):
+            aborted += 1
+    return aborted
+
+
+def flight_figures(rec: FlightRecord, ref: BatchReference) -> list[Figure]:
+    """Every figure of one flight."""
+    aborted = takeoffs_aborted(rec)
+    figures = [_cruise(rec), _mean_speed(rec, ref), _cross_track(rec, ref), _altitude(rec), _stop(rec)]
+    if len(rec.vehicles) > 1:
+        figures.append(_separation(rec))
+    figures.append(_fig("take-offs aborted", aborted, "", "0", aborted == 0, f"of {len(rec.vehicles)}"))
+    return figures
