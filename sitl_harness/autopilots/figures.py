@@ -8,7 +8,7 @@ FINISHED; *engaged* is from its first NAVIGATE to the end of the recording (hold
 | cruise speed | 95th percentile of the ground speed while navigating, the largest vehicle's | <= 1.05 Vmax |
 | mean speed | mean ground speed while navigating, over the vehicles, against the batch engine's for the same mission and start positions (each vehicle from t = 0 to its finish) | >= 0.90 |
 | cross-track | largest lateral distance while navigating from the track the batch engine flies for the same vehicle (at the same distance along the path); with one vehicle, the guide path | <= 2 m |
-| altitude | largest deviation from the formation's altitude while engaged | <= 1 m |
+| altitude | largest deviation from the formation's altitude, from the time the engaged vehicle first came within 1 m of it to the end (the companion may engage up to its engage tolerance below, and finish the climb) | <= 1 m |
 | stop after finishing | time from FINISHED until the speed stays below 0.3 m/s to the end of the recording, the slowest vehicle's | <= 5 s |
 | separation | smallest horizontal distance between any two vehicles over the whole recording | >= Re |
 | take-offs aborted | vehicles whose take-off, commanded by the operator, never reached 90 % of the formation altitude | 0 |
@@ -27,7 +27,8 @@ from fcs_companion.mission import resolve
 from sitl_harness.autopilots.flight import FlightRecord, VehicleRecord
 from sitl_harness.batch.engine import BatchEngine
 
-__all__ = ["BatchReference", "Figure", "batch_reference", "flight_figures"]
+__all__ = ["BatchReference", "Figure", "altitude_deviation_m", "batch_reference", "flight_figures",
+           "min_separation_m", "takeoffs_aborted"]
 
 STOP_SPEED_MPS = 0.3
 STOP_WITHIN_S = 5.0
@@ -130,12 +131,31 @@ def _cross_track(rec: FlightRecord, ref: BatchReference) -> Figure:
     return _fig("cross-track", worst, "m", "<= 2", None if worst is None else worst <= 2.0, f"from {ref_text}")
 
 
+def altitude_deviation_m(v: VehicleRecord, alt_m: float) -> tuple[float | None, float | None]:
+    """(largest distance from ``alt_m`` once the engaged vehicle first came within 1 m of it, distance
+    when the companion engaged) [m]; None where the vehicle never got there."""
+    engaged = _window(v, "NAVIGATE", None)
+    if not engaged.any():
+        return None, None
+    dz = np.abs(v.alt_m - alt_m)
+    at_engage = float(dz[engaged][0])
+    inside = np.flatnonzero(engaged & (dz <= 1.0))
+    return (float(dz[inside[0]:].max()) if len(inside) else None), at_engage
+
+
 def _altitude(rec: FlightRecord) -> Figure:
     alt = rec.settings.altitude_m
-    values = [float(np.abs(v.alt_m[w] - alt).max()) for v in rec.vehicles if (w := _window(v, "NAVIGATE", None)).any()]
-    value = max(values) if values else None
-    return _fig("altitude deviation", value, "m", "<= 1", None if value is None else value <= 1.0,
-                f"from {alt:g} m while engaged")
+    pairs = [altitude_deviation_m(v, alt) for v in rec.vehicles]
+    engaged = [a for _, a in pairs if a is not None]
+    if not engaged:
+        return _fig("altitude deviation", None, "m", "<= 1", None, "no vehicle engaged")
+    never = [d for d, a in pairs if a is not None and d is None]
+    value = max((d for d, _ in pairs if d is not None), default=None)
+    note = f"from {alt:g} m once there; engaged up to {max(engaged):.2f} m off it"
+    if never:
+        return Figure("altitude deviation", None, "m", "<= 1", False,
+                      f"{len(never)} vehicle(s) never within 1 m of {alt:g} m; {note}")
+    return _fig("altitude deviation", value, "m", "<= 1", None if value is None else value <= 1.0, note)
 
 
 def _stop_time(v: VehicleRecord) -> float:

@@ -53,8 +53,9 @@ class FlightSettings:
     spacing_m: float = 8.0
     """The vehicles' homes, this far apart east-west, centred on the path's start [m]."""
     rate_hz: float = 10.0
-    trigger_radius_m: float = 10.0
-    """Rtp: a vehicle finishes this close to the path's end [m]."""
+    trigger_radius_m: float = 15.0
+    """Rtp: a vehicle finishes this close to the path's end [m] (wide enough for three abreast, the
+    first to finish holding near the end)."""
     end_action: str = "hold"
     hold_s: float = 10.0
     """How long the flight goes on after the last vehicle finished [s]."""
@@ -271,7 +272,7 @@ def wait_until(pred: Callable[[], bool], timeout_s: float, alive: Callable[[], s
     return pred()
 
 
-def _vehicle_record(link: VehicleLink, swarm: Swarm, t0: float, takeoff: float | None) -> VehicleRecord:
+def vehicle_record(link: VehicleLink, swarm: Swarm, t0: float, takeoff: float | None) -> VehicleRecord:
     samples: list[Sample] = list(link.record.samples)
     t = np.array([s.t_s - t0 for s in samples])
     return VehicleRecord(
@@ -313,7 +314,7 @@ def fly(target: Target, n: int, settings: FlightSettings, workdir: Path, *,
         say(f"{len(takeoffs)}/{n} take-off(s) commanded; companions flying")
         _fly_to_the_end(swarm, instances, settings, errors, say)
     finally:
-        records = [_vehicle_record(link, swarm, t0, takeoffs.get(link.sysid)) for link in links] if swarm else []
+        records = [vehicle_record(link, swarm, t0, takeoffs.get(link.sysid)) for link in links] if swarm else []
         for link in links:
             link.close()
         if swarm is not None:

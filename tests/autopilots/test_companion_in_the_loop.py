@@ -1,0 +1,310 @@
+"""Companion in the loop: real ``fcs-companion`` processes fly three vehicles of every target (emulated
+PX4, emulated ArduPilot, real PX4 SIH, real ArduCopter SITL when found), the test being the operator.
+
+One flight per target, in stages that follow each other (the autopilots are started once per target
+and reused, so each test starts where the one before left the vehicles):
+
+1. the operator takes off all three (PX4: NAV_TAKEOFF; ArduCopter: GUIDED, arm, NAV_TAKEOFF) while the
+   companions run; every take-off reaches the altitude and every companion engages;
+2. the three fly a short straight path, finish and hold: stopped within 5 s, at the formation
+   altitude, never closer than Re;
+3. the operator overrides vehicle 1 (ArduCopter BRAKE, PX4 POSCTL): its companion stops at once and
+   never takes it back;
+4. vehicle 2's companion is killed (``kill -9``), the operator holds the vehicle (LOITER / AUTO.LOITER)
+   and the companion is restarted: it waits for the operator, who selects GUIDED / OFFBOARD again;
+5. vehicle 3's companion is restarted with a mission that allows re-engagement and ends in ``land``:
+   it takes the vehicle back by itself, flies its path alone and lands it.
+
+Altitude 8 m and paths of about 25 m keep every target's flight near a minute. Real targets carry the
+``autopilot`` marker; a real target not found is skipped, saying what to set.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from autopilot_targets import SHARED_AUTOPILOTS
+
+from fcs_companion.mission import Mission
+from sitl_harness.autopilots.figures import altitude_deviation_m, min_separation_m, takeoffs_aborted
+from sitl_harness.autopilots.flight import (
+    FlightRecord,
+    FlightSettings,
+    Swarm,
+    vehicle_record,
+    connect,
+    flight_mission,
+    take_off_all,
+)
+from sitl_harness.autopilots.instances import (
+    TARGETS,
+    AutopilotInstance,
+    AutopilotNotFoundError,
+    find_arducopter,
+    find_px4,
+    start_instances,
+)
+from sitl_harness.autopilots.operator import VehicleLink
+from sitl_harness.swarm.companions import write_companion_mission
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
+
+ORDER = ("emulated-px4", "emulated-ardupilot", "px4-sih", "arducopter-sitl")
+SETTINGS = FlightSettings(path_length_m=40.0, altitude_m=8.0, trigger_radius_m=15.0, spacing_m=8.0, hold_s=0.0)
+N = 3
+OVERRIDE = {"px4": "POSCTL", "ardupilot": "BRAKE"}
+HOLD = {"px4": "AUTO.LOITER", "ardupilot": "LOITER"}
+CONTROLLED = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
+
+
+@dataclass
+class Flight:
+    """One target's three autopilots, the operator's links and the companions."""
+
+    name: str
+    personality: str
+    instances: list[AutopilotInstance]
+    links: list[VehicleLink] = field(default_factory=list)
+    swarm: Swarm | None = None
+    mission: Mission | None = None
+    workdir: Path = Path()
+    t0: float = field(default_factory=time.monotonic)
+    failed: list[str] = field(default_factory=list)
+
+    def record(self) -> FlightRecord:
+        assert self.swarm is not None and self.mission is not None
+        vehicles = [vehicle_record(link, self.swarm, self.t0, None) for link in self.links]
+        return FlightRecord(self.name, self.personality, TARGETS[self.name].real, self.mission, SETTINGS, vehicles)
+
+    def phase(self, k: int) -> str | None:
+        assert self.swarm is not None
+        return self.swarm.phase(self.links[k].sysid)
+
+    def wait_phase(self, k: int, phases: tuple[str, ...], timeout_s: float) -> float:
+        """Until vehicle ``k``'s companion is in one of ``phases``; the time it entered it [s, monotonic]."""
+        assert self.swarm is not None
+        end = time.monotonic() + timeout_s
+        sysid = self.links[k].sysid
+        while time.monotonic() < end:
+            entered = [t for t, p in self.swarm.phases(sysid) if p in phases]
+            if entered and self.phase(k) in phases:
+                return entered[-1]
+            self.check_alive()
+            time.sleep(0.2)
+        raise AssertionError(f"{self.name} sysid {sysid}: companion not in {phases} within {timeout_s:g} s "
+                             f"(phases {self.swarm.phases(sysid)[-4:]}; texts "
+                             f"{[t for _, t in self.links[k].record.texts[-4:]]})")
+
+    def check_alive(self) -> None:
+        for inst in self.instances:
+            assert inst.alive(), f"{self.name} sysid {inst.sysid} exited: {inst.console_tail(800)}"
+
+    def mode_requests(self, k: int, since: float) -> int:
+        """How many times vehicle ``k``'s companion logged that it requests the mode after ``since``."""
+        assert self.swarm is not None
+        import json
+
+        count = 0
+        for line in self.swarm.log_path(self.links[k].sysid).read_text(errors="replace").splitlines():
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if str(rec.get("msg", "")).startswith("requesting") and rec["time"] - self.swarm.t0_wall >= since:
+                count += 1
+        return count
+
+    def stop(self) -> None:
+        for link in self.links:
+            link.close()
+        if self.swarm is not None:
+            self.swarm.stop()
+        for inst in self.instances:
+            inst.stop()
+
+
+def _binaries(name: str) -> dict[str, object]:
+    try:
+        if name == "arducopter-sitl":
+            default = SHARED_AUTOPILOTS / "arducopter" / "arducopter"
+            return {"arducopter": find_arducopter(os.environ.get("ARDUCOPTER_SITL") or default)}
+        if name == "px4-sih":
+            return {"px4": find_px4(os.environ.get("PX4_SITL") or SHARED_AUTOPILOTS / "px4")}
+    except AutopilotNotFoundError as exc:
+        pytest.skip(f"{exc} (or provide {SHARED_AUTOPILOTS})")
+    return {}
+
+
+def _start(name: str, tmp: Path) -> Flight:
+    instances = start_instances(TARGETS[name], SETTINGS.homes_ne_m(N), tmp, vmax_mps=SETTINGS.vmax_mps,
+                                amax_mps2=SETTINGS.amax_mps2, takeoff_alt_m=SETTINGS.altitude_m,
+                                **_binaries(name))  # type: ignore[arg-type]
+    flight = Flight(name, TARGETS[name].personality, instances, workdir=tmp)
+    try:
+        flight.mission = flight_mission(SETTINGS, TARGETS[name], [i.sysid for i in instances])
+        flight.links = connect(instances, flight.mission, 60.0)
+    except BaseException:
+        flight.stop()
+        raise
+    return flight
+
+
+@pytest.fixture(scope="module")
+def _early(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object]]:
+    """ArduCopter's instances booted when the module starts (their EKF needs ~41 s), if selected."""
+    started: dict[str, object] = {}
+    wanted = any(getattr(item, "callspec", None) is not None and item.module is request.module
+                 and item.callspec.params.get("flight") == "arducopter-sitl"  # type: ignore[attr-defined]
+                 for item in request.session.items)
+    if wanted:
+        try:
+            started["arducopter-sitl"] = _start("arducopter-sitl", tmp_path_factory.mktemp("arducopter"))
+        except BaseException as exc:  # skips and failures are raised in the tests that want it
+            started["arducopter-sitl"] = exc
+    try:
+        yield started
+    finally:
+        for value in started.values():
+            if isinstance(value, Flight):
+                value.stop()
+
+
+@pytest.fixture(scope="module", params=[pytest.param(n, marks=[pytest.mark.autopilot] if TARGETS[n].real else [])
+                                        for n in ORDER])
+def flight(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory,
+           _early: dict[str, object]) -> Iterator[Flight]:
+    name = request.param
+    early = _early.get(name)
+    if isinstance(early, BaseException):
+        raise early
+    f = early if isinstance(early, Flight) else _start(name, tmp_path_factory.mktemp(name))
+    try:
+        yield f
+    finally:
+        if not isinstance(early, Flight):
+            f.stop()
+
+
+@pytest.fixture
+def stage(flight: Flight, request: pytest.FixtureRequest) -> Iterator[Flight]:
+    """The flight, if every earlier stage passed (a stage starts where the one before left it)."""
+    if flight.failed:
+        pytest.skip(f"an earlier stage failed: {flight.failed[0]}")
+    failed_before = request.session.testsfailed
+    yield flight
+    if request.session.testsfailed > failed_before:
+        flight.failed.append(request.node.name)
+
+
+# ---------------------------------------------------------------------- the stages
+def test_1_takeoff_while_the_companions_run_then_engage(stage: Flight) -> None:
+    f = stage
+    assert f.mission is not None
+    mission_file = write_companion_mission(f.mission, f.workdir / "hold")
+    f.swarm = Swarm(mission_file, f.instances, f.workdir / "logs", SETTINGS.seed)
+    f.swarm.start_all()
+    for k in range(N):
+        f.wait_phase(k, ("ENGAGE",), 30.0)  # up and waiting, the vehicle on the ground
+    errors: list[str] = []
+    takeoffs = take_off_all(f.links, SETTINGS.altitude_m, TARGETS[f.name].ready_timeout_s, errors)
+    assert not errors and len(takeoffs) == N, errors
+    for k in range(N):
+        f.wait_phase(k, ("NAVIGATE", "FINISHED"), 60.0)
+    # The companion may engage a little below the altitude and finish the climb itself.
+    end = time.monotonic() + 20.0
+    while time.monotonic() < end and any(not (s := link.latest()) or s.alt_m < 0.9 * SETTINGS.altitude_m
+                                         for link in f.links):
+        time.sleep(0.2)
+    rec = f.record()
+    for v in rec.vehicles:
+        v.takeoff_s = takeoffs[v.sysid] - f.t0
+    assert takeoffs_aborted(rec) == 0, [(v.sysid, float(v.alt_m.max()) if len(v.alt_m) else None)
+                                        for v in rec.vehicles]
+
+
+def test_2_three_fly_the_path_finish_and_hold(stage: Flight) -> None:
+    f = stage
+    finished = [f.wait_phase(k, ("FINISHED",), 60.0) for k in range(N)]
+    time.sleep(max(0.0, max(finished) + 6.0 - time.monotonic()))
+    rec = f.record()
+    re_m = f.mission.fcs.escape_radius_m if f.mission else 3.0
+    separation = min_separation_m(rec.vehicles)
+    assert separation is not None and separation >= re_m, f"two vehicles {separation} m apart (Re {re_m:g} m)"
+    for v, t_fin in zip(rec.vehicles, finished, strict=True):
+        assert v.pos_ne_m[-1, 0] >= SETTINGS.path_length_m - 2 * SETTINGS.trigger_radius_m, v.pos_ne_m[-1]
+        held = v.t_s >= t_fin - f.t0 + 5.0  # record times count from f.t0
+        speed = abs(v.vel_ne_mps[held]).max()
+        assert held.any() and speed < 0.3, f"sysid {v.sysid}: {speed:.2f} m/s 5 s after finishing"
+        dz, at_engage = altitude_deviation_m(v, SETTINGS.altitude_m)
+        assert dz is not None and dz <= 1.0, \
+            f"sysid {v.sysid}: {dz} m off the formation altitude once there (engaged {at_engage} m off)"
+
+
+def test_3_override_stops_the_companion_and_it_stays_out(stage: Flight) -> None:
+    f = stage
+    link = f.links[0]
+    mode = OVERRIDE[f.personality]
+    t_cmd = time.monotonic()
+    assert link.set_mode(mode) == 0, f"{mode} refused"
+    link.wait(lambda: link.in_mode(mode), 5.0, mode)
+    t_over = f.wait_phase(0, ("OVERRIDDEN",), 5.0)
+    assert t_over - t_cmd < 1.5, f"OVERRIDDEN {t_over - t_cmd:.2f} s after the command"
+    time.sleep(3.0)
+    assert link.in_mode(mode), f"mode now {link.custom_mode}, not the operator's {mode}"
+    assert f.phase(0) == "OVERRIDDEN"
+    assert f.mode_requests(0, t_cmd) == 0
+
+
+def test_4_kill_9_and_restart_waits_for_the_operator(stage: Flight) -> None:
+    f = stage
+    assert f.swarm is not None
+    k, link = 1, f.links[1]
+    os.kill(f.swarm.procs[link.sysid].pid, signal.SIGKILL)
+    f.swarm.procs[link.sysid].wait(5.0)
+    assert link.set_mode(HOLD[f.personality]) == 0  # the operator holds the vehicle
+    link.wait(lambda: link.in_mode(HOLD[f.personality]), 5.0, HOLD[f.personality])
+    t_restart = time.monotonic()
+    f.swarm.start(k)
+    f.wait_phase(k, ("ENGAGE",), 30.0)
+    time.sleep(3.0)
+    assert f.mode_requests(k, t_restart) == 0, "the restarted companion requested the mode itself"
+    assert link.in_mode(HOLD[f.personality]), f"mode now {link.custom_mode}"
+    assert f.phase(k) == "ENGAGE"
+    assert link.set_mode(CONTROLLED[f.personality]) == 0, "the operator's GUIDED/OFFBOARD refused"
+    t_nav = f.wait_phase(k, ("NAVIGATE", "FINISHED"), 10.0)
+    assert t_nav >= t_restart
+
+
+def test_5_reengaging_restart_flies_alone_and_lands(stage: Flight) -> None:
+    f = stage
+    assert f.swarm is not None and f.mission is not None
+    k, link = 2, f.links[2]
+    east_m = SETTINGS.homes_ne_m(N)[k][1]
+    north_m = link.latest().pos_ne_m[0] if link.latest() else SETTINGS.path_length_m
+    data = f.mission.model_dump(mode="json")
+    data["guide_paths"][0]["points_ne_m"] = [[north_m, east_m], [north_m - 30.0, east_m]]
+    data["formations"][0].update(end_action="land", vehicles={**data["formations"][0]["vehicles"],
+                                                              "sysids": [link.sysid]})
+    data["companion"] = {"reengage_after_restart": True}
+    land_file = write_companion_mission(Mission.model_validate(data), f.workdir / "land")
+    proc = f.swarm.procs[link.sysid]
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait(5.0)
+    assert link.set_mode(HOLD[f.personality]) == 0
+    link.wait(lambda: link.in_mode(HOLD[f.personality]), 5.0, HOLD[f.personality])
+    t_restart = time.monotonic()
+    f.swarm.mission_file = land_file
+    f.swarm.start(k)
+    f.wait_phase(k, ("NAVIGATE",), 30.0)
+    assert f.mode_requests(k, t_restart) >= 1, "re-engaged without asking for the mode"
+    f.wait_phase(k, ("FINISHED",), 40.0)
+    link.wait(lambda: not link.armed, 60.0, "the landing and disarm")
+    landed_at = link.latest()
+    assert landed_at is not None and landed_at.alt_m < 1.0, landed_at
+    assert landed_at.pos_ne_m[0] < north_m - 30.0 + SETTINGS.trigger_radius_m + 3.0, landed_at
