@@ -22,6 +22,8 @@ package         what it is                                                  may 
                 figures, ``fcs-sitl experiment``                            records, progress
 ``bench``       speed and memory benchmarks, ``fcs-sitl bench`` and         batch, swarm,
                 ``bench-daemon``                                            records, allocator
+``autopilots``  real companions against real ArduCopter SITL / PX4 SIH     swarm, radio, batch,
+                (or the emulator, as a process), ``fcs-sitl autopilots``    records
 ``cli``         the ``fcs-sitl`` command line                               allocator; the
                                                                             commands by name
 ==============  ==========================================================  =====================

@@ -51,7 +51,8 @@ def register(subparsers: Any) -> None:
         "autopilots", help="fly companions against real ArduCopter SITL / PX4 SIH and the emulator",
         description="Fly real fcs-companion processes against the real ArduCopter SITL and PX4 SIH at 1x and "
                     "against the emulated personalities (a straight guide path, with 1 and with 3 vehicles, "
-                    "taken off by the operator while the companions run), and write the figures side by side: "
+                    "taken off by the operator while the companions run), and write the figures side by "
+                    "side: "
                     "results.json, one PNG per autopilot and vehicle count, and a Markdown page.")
     p.add_argument("--arducopter", metavar="PATH", default=None,
                    help="the arducopter SITL binary (default: $ARDUCOPTER_SITL)")
@@ -97,8 +98,8 @@ def _say(label: str, start: float) -> Any:
 def _fly_one(name: str, n: int, settings: FlightSettings, out: Path, found: dict[str, Any],
              say: Any) -> Outcome:
     try:
-        rec = fly(TARGETS[name], n, settings, out / "flights" / f"{name}-{n}", arducopter=found.get("arducopter"),
-                  px4=found.get("px4"), say=say)
+        rec = fly(TARGETS[name], n, settings, out / "flights" / f"{name}-{n}",
+                  arducopter=found.get("arducopter"), px4=found.get("px4"), say=say)
     except (InstanceError, OperatorError, OSError) as exc:
         say(f"could not be flown: {exc}")
         return Outcome(name, n, skipped=f"could not be flown: {exc}")
@@ -128,11 +129,12 @@ def run_autopilots(args: argparse.Namespace) -> int:
     plots = {}
     for personality, (label, real_name, emu_name) in AUTOPILOTS.items():
         for n in args.vehicles:
-            pair = [o for o in outcomes if o.n == n and o.target in (real_name, emu_name) and o.record is not None]
+            pair = [o for o in outcomes
+                    if o.n == n and o.target in (real_name, emu_name) and o.record is not None]
             if pair:
                 plots[(personality, n)] = out / f"{personality}-{n}.png"
-                plot_pair(plots[(personality, n)], f"{label}, {n} vehicle(s): real (solid), emulated (dashed)",
-                          pair, settings)
+                plot_pair(plots[(personality, n)],
+                          f"{label}, {n} vehicle(s): real (solid), emulated (dashed)", pair, settings)
     binaries = {k: str(v if not isinstance(v, tuple) else v[0].parent.parent) for k, v in found.items()}
     write_results(out / "results.json", outcomes, settings, binaries)
     write_page(doc, outcomes, settings, plots, binaries,

@@ -3,15 +3,21 @@
 Windows, per vehicle, from the companion's own log: *navigating* is from its first NAVIGATE to its
 FINISHED; *engaged* is from its first NAVIGATE to the end of the recording (hold included).
 
-| figure | definition | target |
-|---|---|---|
-| cruise speed | 95th percentile of the ground speed while navigating, the largest vehicle's | <= 1.05 Vmax |
-| mean speed | mean ground speed while navigating, over the vehicles, against the batch engine's for the same mission and start positions (each vehicle from t = 0 to its finish) | >= 0.90 |
-| cross-track | largest lateral distance while navigating from the track the batch engine flies for the same vehicle (at the same distance along the path); with one vehicle, the guide path | <= 2 m |
-| altitude | largest deviation from the formation's altitude, from the time the engaged vehicle first came within 1 m of it to the end (the companion may engage up to its engage tolerance below, and finish the climb) | <= 1 m |
-| stop after finishing | time from FINISHED until the speed stays below 0.3 m/s to the end of the recording, the slowest vehicle's | <= 5 s |
-| separation | smallest horizontal distance between any two vehicles over the whole recording | >= Re |
-| take-offs aborted | vehicles whose take-off, commanded by the operator, never reached 90 % of the formation altitude | 0 |
+- cruise speed (<= 1.05 Vmax): 95th percentile of the ground speed while navigating, the fastest
+  vehicle's;
+- mean speed (>= 0.90 of the batch engine's): mean ground speed while navigating, over the vehicles,
+  against the batch engine's for the same mission and start positions (each vehicle from t = 0 to
+  its finish);
+- cross-track (<= 2 m): largest lateral distance while navigating from the track the batch engine
+  flies for the same vehicle, at the same distance along the path (one vehicle: the guide path);
+- altitude (<= 1 m): largest deviation from the formation's altitude, from the time the engaged
+  vehicle first came within 1 m of it to the end (the companion may engage up to its engage
+  tolerance below it and finish the climb);
+- stop after finishing (<= 5 s): from FINISHED until the speed stays below 0.3 m/s to the end of
+  the recording, the slowest vehicle's;
+- separation (>= Re): smallest horizontal distance between two vehicles over the whole recording;
+- take-offs aborted (0): vehicles whose take-off, commanded by the operator, never reached 90 % of
+  the formation altitude.
 """
 
 from __future__ import annotations
@@ -98,14 +104,16 @@ def _fig(name: str, value: float | None, unit: str, target: str, ok: bool | None
 
 def _cruise(rec: FlightRecord) -> Figure:
     vmax = rec.settings.vmax_mps
-    values = [float(np.percentile(_speed(v)[w], 95)) for v in rec.vehicles if (w := _window(v, "NAVIGATE", "FINISHED")).any()]
+    values = [float(np.percentile(_speed(v)[w], 95)) for v in rec.vehicles
+              if (w := _window(v, "NAVIGATE", "FINISHED")).any()]
     value = max(values) if values else None
     return _fig("cruise speed", value, "m/s", f"<= {1.05 * vmax:.2f} (Vmax {vmax:g} + 5 %)",
                 None if value is None else value <= 1.05 * vmax, "" if values else "no vehicle navigated")
 
 
 def _mean_speed(rec: FlightRecord, ref: BatchReference) -> Figure:
-    values = [float(_speed(v)[w].mean()) for v in rec.vehicles if (w := _window(v, "NAVIGATE", "FINISHED")).any()]
+    values = [float(_speed(v)[w].mean()) for v in rec.vehicles
+              if (w := _window(v, "NAVIGATE", "FINISHED")).any()]
     if not values or not math.isfinite(ref.mean_speed_mps):
         return _fig("mean speed / batch", None, "", ">= 0.90", None, "no vehicle navigated")
     ratio = float(np.mean(values)) / ref.mean_speed_mps
@@ -128,7 +136,8 @@ def _cross_track(rec: FlightRecord, ref: BatchReference) -> Figure:
             lateral = np.abs(v.pos_ne_m[w, 1] - np.interp(v.pos_ne_m[w, 0], north[order], east[order]))
         worst = max(worst or 0.0, float(lateral.max()))
     ref_text = "the guide path" if len(rec.vehicles) == 1 else "the batch engine's track"
-    return _fig("cross-track", worst, "m", "<= 2", None if worst is None else worst <= 2.0, f"from {ref_text}")
+    return _fig("cross-track", worst, "m", "<= 2", None if worst is None else worst <= 2.0,
+                f"from {ref_text}")
 
 
 def altitude_deviation_m(v: VehicleRecord, alt_m: float) -> tuple[float | None, float | None]:

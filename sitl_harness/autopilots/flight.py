@@ -82,7 +82,8 @@ def flight_mission(settings: FlightSettings, target: Target, sysids: list[int]) 
             "name": "alpha", "altitude_m": settings.altitude_m, "guide_path": "straight",
             "end_action": settings.end_action,
             "vehicles": {"sysids": sysids, "vmax_mps": settings.vmax_mps, "amax_mps2": settings.amax_mps2},
-            "spawn": {"center_ne_m": [0, 0], "radius_m": settings.spacing_m * len(sysids), "speed_mps": [0, 0]},
+            "spawn": {"center_ne_m": [0, 0], "radius_m": settings.spacing_m * len(sysids),
+                      "speed_mps": [0, 0]},
         }],
         "fcs": {"trigger_radius_m": settings.trigger_radius_m},
         "sim": {"duration_s": settings.flight_timeout_s(), "warmup_s": 0, "seed": settings.seed},
@@ -214,7 +215,8 @@ class Swarm:
 
 
 # ---------------------------------------------------------------------- connecting
-def connect(instances: list[AutopilotInstance], mission: Mission, connect_timeout_s: float) -> list[VehicleLink]:
+def connect(instances: list[AutopilotInstance], mission: Mission,
+            connect_timeout_s: float) -> list[VehicleLink]:
     """The operator's links; for ArduCopter the first client of serial0, after which serial1 (the
     companion's) is up."""
     from fcs_companion.geodesy import LocalFrame
@@ -309,12 +311,14 @@ def fly(target: Target, n: int, settings: FlightSettings, workdir: Path, *,
         links = connect(instances, mission, 60.0)
         swarm = Swarm(mission_file, instances, workdir / "logs", settings.seed)
         swarm.start_all()
-        say(f"{n} companion(s) up; operator taking off (autopilots ready within {target.ready_timeout_s:g} s)")
+        say(f"{n} companion(s) up; operator taking off "
+            f"(autopilots ready within {target.ready_timeout_s:g} s)")
         takeoffs = take_off_all(links, settings.altitude_m, target.ready_timeout_s, errors)
         say(f"{len(takeoffs)}/{n} take-off(s) commanded; companions flying")
         _fly_to_the_end(swarm, instances, settings, errors, say)
     finally:
-        records = [vehicle_record(link, swarm, t0, takeoffs.get(link.sysid)) for link in links] if swarm else []
+        records = ([vehicle_record(link, swarm, t0, takeoffs.get(link.sysid)) for link in links]
+                   if swarm else [])
         for link in links:
             link.close()
         if swarm is not None:
@@ -341,12 +345,14 @@ def _fly_to_the_end(swarm: Swarm, instances: list[AutopilotInstance], settings: 
                 return f"companion sysid {s} exited with {p.returncode}"
         return None
 
-    navigating = wait_until(lambda: all(swarm.phase(s) in ("NAVIGATE", *TERMINAL) for s in sysids), 120.0, dead)
+    navigating = wait_until(lambda: all(swarm.phase(s) in ("NAVIGATE", *TERMINAL) for s in sysids),
+                            120.0, dead)
     if not navigating:
         errors.append(f"not every companion navigating after 120 s: "
                       f"{ {s: swarm.phase(s) for s in sysids} } {dead() or ''}")
     say("navigating" if navigating else "not every companion navigates; waiting for the rest")
-    ended = wait_until(lambda: all(swarm.phase(s) in TERMINAL for s in sysids), settings.flight_timeout_s(), dead)
+    ended = wait_until(lambda: all(swarm.phase(s) in TERMINAL for s in sysids),
+                       settings.flight_timeout_s(), dead)
     if not ended:
         errors.append(f"not every companion finished: { {s: swarm.phase(s) for s in sysids} } {dead() or ''}")
     say(f"finished ({ {s: swarm.phase(s) for s in sysids} }); holding {settings.hold_s:g} s")

@@ -205,7 +205,8 @@ def find_px4(path: str | Path | None = None) -> tuple[Path, Path]:
 
 # ---------------------------------------------------------------------- real ArduCopter SITL
 def _arducopter_instances(n: int) -> list[int]:
-    free = [i for i in range(5, 60) if all(port_free(5760 + 10 * i + k, socket.SOCK_STREAM) for k in (0, 2, 3))]
+    free = [i for i in range(5, 60)
+            if all(port_free(5760 + 10 * i + k, socket.SOCK_STREAM) for k in (0, 2, 3))]
     if len(free) < n:
         raise InstanceError(f"{n} ArduCopter instances wanted, {len(free)} have free TCP ports 5810..6353")
     return free[:n]
@@ -255,10 +256,25 @@ def _px4_bin_dir(binary: Path, into: Path) -> Path:
     return into
 
 
+def _px4_server_running(instance: int) -> bool:
+    """Whether a PX4 of this instance number serves its command socket: its start-up scripts' commands
+    (``px4-param --instance I``) would reach that one."""
+    path = f"/tmp/px4-sock-{instance}"
+    if not os.path.exists(path):
+        return False
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
+        try:
+            s.connect(path)
+        except OSError:
+            return False  # a dead instance's socket file: PX4 replaces it
+    return True
+
+
 def _px4_instances(n: int) -> list[int]:
-    # Above instance 9 PX4 sends every offboard link to 14549: keep to 0..9.
+    # Above instance 9 PX4 sends every offboard link to 14549: keep to 1..9.
     free = [i for i in range(1, 10) if port_free(14540 + i, socket.SOCK_DGRAM)
-            and port_free(14580 + i, socket.SOCK_DGRAM) and port_free(18570 + i, socket.SOCK_DGRAM)]
+            and port_free(14580 + i, socket.SOCK_DGRAM) and port_free(18570 + i, socket.SOCK_DGRAM)
+            and not _px4_server_running(i)]
     if len(free) < n:
         raise InstanceError(f"{n} PX4 instances wanted, {len(free)} have free UDP ports (instances 1..9)")
     return free[:n]
@@ -284,8 +300,8 @@ def _free_udp_block(n: int, step: int) -> int:
 
     for _ in range(100):
         base = free_port_range(1)
-        if all(port_free(base + step * k, socket.SOCK_DGRAM) and port_free(base + step * k, socket.SOCK_STREAM)
-               for k in range(n)):
+        if all(port_free(base + step * k, kind) for k in range(n)
+               for kind in (socket.SOCK_DGRAM, socket.SOCK_STREAM)):
             return base
     raise InstanceError(f"no {n} free ports {step} apart on 127.0.0.1")
 
@@ -326,13 +342,15 @@ def start_instances(target: Target, homes_ne_m: list[tuple[float, float]], workd
                     takeoff_alt_m: float = 20.0) -> list[AutopilotInstance]:
     """One autopilot per home, of ``target``'s kind, all booting at once."""
     if not target.real:
-        return start_emulated(target, homes_ne_m, vmax_mps, amax_mps2, takeoff_alt_m, workdir / "vehicles.log")
+        return start_emulated(target, homes_ne_m, vmax_mps, amax_mps2, takeoff_alt_m,
+                              workdir / "vehicles.log")
     started: list[AutopilotInstance] = []
     try:
         if target.personality == "ardupilot":
             assert arducopter is not None
             for k, i in enumerate(_arducopter_instances(len(homes_ne_m))):
-                started.append(start_arducopter(arducopter, workdir / f"arducopter-{i}", i, k + 1, homes_ne_m[k]))
+                started.append(start_arducopter(arducopter, workdir / f"arducopter-{i}", i, k + 1,
+                                                homes_ne_m[k]))
         else:
             assert px4 is not None
             for k, i in enumerate(_px4_instances(len(homes_ne_m))):

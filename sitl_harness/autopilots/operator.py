@@ -13,6 +13,7 @@ import os
 
 os.environ["MAVLINK20"] = "1"
 
+import contextlib
 import math
 import threading
 import time
@@ -72,7 +73,8 @@ class VehicleLink:
         connect_timeout_s: how long to wait for its first HEARTBEAT.
     """
 
-    def __init__(self, instance: AutopilotInstance, frame: LocalFrame, connect_timeout_s: float = 30.0) -> None:
+    def __init__(self, instance: AutopilotInstance, frame: LocalFrame,
+                 connect_timeout_s: float = 30.0) -> None:
         self.instance = instance
         self.sysid = instance.sysid
         self.frame = frame
@@ -89,7 +91,8 @@ class VehicleLink:
         self._thread = threading.Thread(target=self._run, name=f"operator-{self.sysid}", daemon=True)
         self._thread.start()
         try:
-            self.wait(lambda: self._custom_mode is not None, connect_timeout_s, "the autopilot's first HEARTBEAT")
+            self.wait(lambda: self._custom_mode is not None, connect_timeout_s,
+                      "the autopilot's first HEARTBEAT")
         except BaseException:
             self.close()
             raise
@@ -111,10 +114,8 @@ class VehicleLink:
             now = time.monotonic()
             if now >= next_hb:
                 next_hb = now + 1.0
-                try:
+                with contextlib.suppress(OSError):
                     self._send_heartbeat()
-                except OSError:
-                    pass
             if msg is not None and msg.get_srcSystem() == self.sysid:
                 self._on(msg, now)
 
@@ -129,7 +130,8 @@ class VehicleLink:
                                       (msg.vx / 100.0, msg.vy / 100.0)))
             return
         with self._lock:
-            if mtype == "HEARTBEAT" and msg.get_srcComponent() == 1 and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+            if (mtype == "HEARTBEAT" and msg.get_srcComponent() == 1
+                    and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
                 armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
                 if (int(msg.custom_mode), armed) != (self._custom_mode, self._armed):
                     rec.modes.append((now, int(msg.custom_mode), armed))
@@ -237,7 +239,8 @@ class VehicleLink:
         """NAV_TAKEOFF to ``alt_m`` above home: PX4 climbs to MIS_TAKEOFF_ALT (set first), ArduCopter
         to param7 in GUIDED."""
         if self.instance.target.personality == "px4":
-            result = self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+            nan = math.nan  # PX4: NaN yaw and position, and MIS_TAKEOFF_ALT for the altitude
+            result = self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan)
         else:
             result = self.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt_m)
         if result != mavlink.MAV_RESULT_ACCEPTED:

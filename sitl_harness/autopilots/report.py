@@ -27,7 +27,8 @@ class Outcome:
     def __init__(self, target: str, n: int, record: FlightRecord | None = None,
                  figures: list[Figure] | None = None, ref: BatchReference | None = None,
                  skipped: str | None = None) -> None:
-        self.target, self.n, self.record, self.figures, self.ref, self.skipped = target, n, record, figures, ref, skipped
+        self.target, self.n, self.record = target, n, record
+        self.figures, self.ref, self.skipped = figures, ref, skipped
 
     def as_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"target": self.target, "n_vehicles": self.n}
@@ -112,9 +113,9 @@ def _by_name(o: Outcome | None) -> dict[str, Figure]:
 def _table(real: Outcome | None, emulated: Outcome | None) -> list[str]:
     names: list[str] = []
     for o in (real, emulated):
-        for f in (o.figures or []) if o is not None else []:
-            if f.name not in names:
-                names.append(f.name)
+        for fig in (o.figures or []) if o is not None else []:
+            if fig.name not in names:
+                names.append(fig.name)
     r, e = _by_name(real), _by_name(emulated)
     rows = ["| figure | target | real | emulated | note (real) |", "|---|---|---|---|---|"]
     for name in names:
@@ -135,8 +136,8 @@ def _flown_with(o: Outcome | None) -> str:
     return f"flown in {o.record.wall_s:.0f} s" + (f"; problems: {errors}" if errors else "")
 
 
-def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings, plots: dict[tuple[str, int], Path],
-               binaries: dict[str, str], rerun: str) -> None:
+def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
+               plots: dict[tuple[str, int], Path], binaries: dict[str, str], rerun: str) -> None:
     """The Markdown page: per autopilot and vehicle count, the figures of the real autopilot beside
     the emulated personality's, the plot, and how to fly it all again."""
     lines = ["# Real autopilots: the companion against ArduCopter SITL and PX4 SIH", "",
@@ -177,7 +178,8 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings, pl
         for n in ns:
             real, emu = index.get((real_name, n)), index.get((emu_name, n))
             lines += [f"## {label}, {n} vehicle{'s' if n > 1 else ''}", "",
-                      f"Real ({real_name}): {_flown_with(real)}. Emulated ({emu_name}): {_flown_with(emu)}.", ""]
+                      f"Real ({real_name}): {_flown_with(real)}. "
+                      f"Emulated ({emu_name}): {_flown_with(emu)}.", ""]
             lines += _table(real, emu)
             plot = plots.get((personality, n))
             if plot is not None:
@@ -190,8 +192,8 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings, pl
               rerun, "```", "",
               "`--arducopter` (or `ARDUCOPTER_SITL`) is the `arducopter` binary, with ArduPilot's "
               "`Tools/autotest/default_params/copter.parm` beside it if it is to be the defaults; `--px4` "
-              "(or `PX4_SITL`) is the build folder holding `bin/px4` and `etc/`. A real autopilot that is not "
-              "found is skipped and the page says so. Every flight runs at 1x on the wall clock: the whole "
-              "set takes about 15 minutes.", ""]
+              "(or `PX4_SITL`) is the build folder holding `bin/px4` and `etc/`. A real autopilot that is "
+              "not found is skipped and the page says so. Every flight runs at 1x on the wall clock: the "
+              "whole set takes about 15 minutes.", ""]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines), encoding="utf-8")

@@ -37,10 +37,10 @@ from sitl_harness.autopilots.flight import (
     FlightRecord,
     FlightSettings,
     Swarm,
-    vehicle_record,
     connect,
     flight_mission,
     take_off_all,
+    vehicle_record,
 )
 from sitl_harness.autopilots.instances import (
     TARGETS,
@@ -56,7 +56,8 @@ from sitl_harness.swarm.companions import write_companion_mission
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(240)]
 
 ORDER = ("emulated-px4", "emulated-ardupilot", "px4-sih", "arducopter-sitl")
-SETTINGS = FlightSettings(path_length_m=40.0, altitude_m=8.0, trigger_radius_m=15.0, spacing_m=8.0, hold_s=0.0)
+SETTINGS = FlightSettings(path_length_m=40.0, altitude_m=8.0, trigger_radius_m=15.0, spacing_m=8.0,
+                          hold_s=0.0)
 N = 3
 OVERRIDE = {"px4": "POSCTL", "ardupilot": "BRAKE"}
 HOLD = {"px4": "AUTO.LOITER", "ardupilot": "LOITER"}
@@ -80,7 +81,8 @@ class Flight:
     def record(self) -> FlightRecord:
         assert self.swarm is not None and self.mission is not None
         vehicles = [vehicle_record(link, self.swarm, self.t0, None) for link in self.links]
-        return FlightRecord(self.name, self.personality, TARGETS[self.name].real, self.mission, SETTINGS, vehicles)
+        return FlightRecord(self.name, self.personality, TARGETS[self.name].real, self.mission, SETTINGS,
+                            vehicles)
 
     def phase(self, k: int) -> str | None:
         assert self.swarm is not None
@@ -156,7 +158,8 @@ def _start(name: str, tmp: Path) -> Flight:
 
 
 @pytest.fixture(scope="module")
-def _early(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object]]:
+def _early(request: pytest.FixtureRequest,
+           tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object]]:
     """ArduCopter's instances booted when the module starts (their EKF needs ~41 s), if selected."""
     started: dict[str, object] = {}
     wanted = any(getattr(item, "callspec", None) is not None and item.module is request.module
@@ -175,8 +178,8 @@ def _early(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFact
                 value.stop()
 
 
-@pytest.fixture(scope="module", params=[pytest.param(n, marks=[pytest.mark.autopilot] if TARGETS[n].real else [])
-                                        for n in ORDER])
+@pytest.fixture(scope="module", params=[
+    pytest.param(n, marks=[pytest.mark.autopilot] if TARGETS[n].real else []) for n in ORDER])
 def flight(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory,
            _early: dict[str, object]) -> Iterator[Flight]:
     name = request.param
@@ -224,8 +227,8 @@ def test_1_takeoff_while_the_companions_run_then_engage(stage: Flight) -> None:
     rec = f.record()
     for v in rec.vehicles:
         v.takeoff_s = takeoffs[v.sysid] - f.t0
-    assert takeoffs_aborted(rec) == 0, [(v.sysid, float(v.alt_m.max()) if len(v.alt_m) else None)
-                                        for v in rec.vehicles]
+    assert takeoffs_aborted(rec) == 0, "take-off aborted; highest altitude by sysid: " + str(
+        [(v.sysid, round(float(v.alt_m.max()), 2) if len(v.alt_m) else None) for v in rec.vehicles])
 
 
 def test_2_three_fly_the_path_finish_and_hold(stage: Flight) -> None:
