@@ -66,7 +66,9 @@ def register(subparsers: Any) -> None:
                    help="length of the straight guide path [m] (default 300)")
     p.add_argument("--seed", type=seed, default=1, help="the mission's and the companions' seed")
     p.add_argument("-o", "--out", type=Path, default=Path("runs/autopilots"), metavar="DIR",
-                   help="results.json, plots and the flights' logs (default: runs/autopilots)")
+                   help="results.json and the plots (default: runs/autopilots)")
+    p.add_argument("--logs", type=Path, default=None, metavar="DIR",
+                   help="each flight's autopilot consoles and companion logs (default: OUT/flights)")
     p.add_argument("--doc", type=Path, default=None, metavar="FILE",
                    help="the Markdown page (default: DIR/real-autopilots.md)")
     p.set_defaults(func=run_autopilots)
@@ -95,10 +97,10 @@ def _say(label: str, start: float) -> Any:
     return say
 
 
-def _fly_one(name: str, n: int, settings: FlightSettings, out: Path, found: dict[str, Any],
+def _fly_one(name: str, n: int, settings: FlightSettings, logs: Path, found: dict[str, Any],
              say: Any) -> Outcome:
     try:
-        rec = fly(TARGETS[name], n, settings, out / "flights" / f"{name}-{n}",
+        rec = fly(TARGETS[name], n, settings, logs / f"{name}-{n}",
                   arducopter=found.get("arducopter"), px4=found.get("px4"), say=say)
     except (InstanceError, OperatorError, OSError) as exc:
         say(f"could not be flown: {exc}")
@@ -125,7 +127,7 @@ def run_autopilots(args: argparse.Namespace) -> int:
             say(f"skipped: {skip[name]}")
             outcomes.append(Outcome(name, n, skipped=skip[name]))
             continue
-        outcomes.append(_fly_one(name, n, settings, out, found, say))
+        outcomes.append(_fly_one(name, n, settings, args.logs or out / "flights", found, say))
     plots = {}
     for personality, (label, real_name, emu_name) in AUTOPILOTS.items():
         for n in args.vehicles:
@@ -135,9 +137,11 @@ def run_autopilots(args: argparse.Namespace) -> int:
                 plots[(personality, n)] = out / f"{personality}-{n}.png"
                 plot_pair(plots[(personality, n)],
                           f"{label}, {n} vehicle(s): real (solid), emulated (dashed)", pair, settings)
-    binaries = {k: str(v if not isinstance(v, tuple) else v[0].parent.parent) for k, v in found.items()}
-    write_results(out / "results.json", outcomes, settings, binaries)
-    write_page(doc, outcomes, settings, plots, binaries,
+    # What the real autopilots say they are (their AUTOPILOT_VERSION), not where they were found.
+    autopilots = {o.target: o.record.autopilot_version or "version not reported" for o in outcomes
+                  if o.record is not None and o.record.real}
+    write_results(out / "results.json", outcomes, settings, autopilots)
+    write_page(doc, outcomes, settings, plots, autopilots,
                "fcs-sitl autopilots --arducopter PATH/arducopter --px4 PATH/build/px4_sitl_default "
                f"--seed {settings.seed} --out DIR")
     misses = sum(1 for o in outcomes for f in (o.figures or []) if f.ok is False)

@@ -56,6 +56,8 @@ class FlightSettings:
     trigger_radius_m: float = 15.0
     """Rtp: a vehicle finishes this close to the path's end [m] (wide enough for three abreast, the
     first to finish holding near the end)."""
+    separation_radius_m: float = 50.0
+    """Rs (the mission format's default unless a caller narrows it)."""
     end_action: str = "hold"
     hold_s: float = 10.0
     """How long the flight goes on after the last vehicle finished [s]."""
@@ -85,7 +87,8 @@ def flight_mission(settings: FlightSettings, target: Target, sysids: list[int]) 
             "spawn": {"center_ne_m": [0, 0], "radius_m": settings.spacing_m * len(sysids),
                       "speed_mps": [0, 0]},
         }],
-        "fcs": {"trigger_radius_m": settings.trigger_radius_m},
+        "fcs": {"trigger_radius_m": settings.trigger_radius_m,
+                "separation_radius_m": settings.separation_radius_m},
         "sim": {"duration_s": settings.flight_timeout_s(), "warmup_s": 0, "seed": settings.seed},
     }
     return Mission.model_validate(data)
@@ -124,6 +127,8 @@ class FlightRecord:
     vehicles: list[VehicleRecord]
     errors: list[str] = field(default_factory=list)
     wall_s: float = 0.0
+    autopilot_version: str | None = None
+    """What the autopilot says it is (AUTOPILOT_VERSION), the first vehicle's."""
 
 
 # ---------------------------------------------------------------------- the swarm's processes
@@ -328,8 +333,9 @@ def fly(target: Target, n: int, settings: FlightSettings, workdir: Path, *,
             if id(inst.proc) not in stopped:
                 stopped.add(id(inst.proc))
                 inst.stop()
+    version = next((link.version for link in links if link.version), None)
     return FlightRecord(target.name, target.personality, target.real, mission, settings, records, errors,
-                        time.monotonic() - t0)
+                        time.monotonic() - t0, version)
 
 
 def _fly_to_the_end(swarm: Swarm, instances: list[AutopilotInstance], settings: FlightSettings,
@@ -365,6 +371,6 @@ def record_payload(rec: FlightRecord) -> dict[str, Any]:
     """The settings of a flight as results.json keeps them."""
     return {"target": rec.target, "personality": rec.personality, "real": rec.real,
             "n_vehicles": len(rec.vehicles), "sysids": [v.sysid for v in rec.vehicles],
-            "wall_s": round(rec.wall_s, 1), "errors": rec.errors,
+            "wall_s": round(rec.wall_s, 1), "errors": rec.errors, "autopilot_version": rec.autopilot_version,
             "mission": rec.mission.model_dump(mode="json")}
 

@@ -34,7 +34,12 @@ __all__ = [
     "Target",
     "find_arducopter",
     "find_px4",
+    "kill_group",
+    "popen",
+    "port_free",
+    "px4_bin_dir",
     "start_instances",
+    "wait_listening",
 ]
 
 ARDUCOPTER_HOME = LocalFrame(-35.363261, 149.165230, 584.0)
@@ -239,20 +244,24 @@ def start_arducopter(binary: Path, workdir: Path, instance: int, sysid: int,
 
 
 # ---------------------------------------------------------------------- real PX4 SIH
-def _px4_bin_dir(binary: Path, into: Path) -> Path:
+def px4_bin_dir(binary: Path, into: Path) -> Path:
     """A writable copy of PX4's bin folder with its ``px4-<command>`` links (the start-up scripts call
     the commands through them; a read-only or copied build may have lost them)."""
+    if (into / "px4-alias.sh").exists():
+        return into  # made for an earlier instance, whose shell may be reading it now: never rewrite it
     into.mkdir(parents=True, exist_ok=True)
     if not (into / "px4").exists():
         shutil.copy2(binary, into / "px4")
     alias = binary.parent / "px4-alias.sh"
     if alias.is_file():
-        shutil.copy2(alias, into / "px4-alias.sh")
         for line in alias.read_text().splitlines():
             if line.startswith("alias ") and "='px4-" in line:
                 link = into / line.split("='", 1)[1].split()[0]
                 if not link.exists():
                     link.symlink_to("px4")
+        # The alias file last: its presence says the folder is complete.
+        shutil.copy2(alias, into / "px4-alias.sh.part")
+        (into / "px4-alias.sh.part").rename(into / "px4-alias.sh")
     return into
 
 
@@ -283,7 +292,7 @@ def _px4_instances(n: int) -> list[int]:
 def start_px4(binary: Path, etc: Path, workdir: Path, instance: int,
               home_ne_m: tuple[float, float]) -> AutopilotInstance:
     """Boot one PX4 SIH instance (sysid instance + 1) at 1x, its home set through PX4_HOME_*."""
-    bindir = _px4_bin_dir(binary, workdir.parent / "px4-bin")
+    bindir = px4_bin_dir(binary, workdir.parent / "px4-bin")
     workdir.mkdir(parents=True, exist_ok=True)
     lat, lon, alt = _home_of(PX4_HOME, home_ne_m)
     env = dict(os.environ, PX4_SIM_MODEL="sihsim_quadx", PX4_SIMULATOR="sihsim",

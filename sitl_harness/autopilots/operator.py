@@ -38,6 +38,18 @@ PX4_MODES = {"OFFBOARD": 6 << 16, "POSCTL": 3 << 16, "AUTO.LOITER": (4 << 16) | 
 COPTER_MODES = {"GUIDED": 4, "LOITER": 5, "BRAKE": 17, "LAND": 9}
 
 
+_VERSION_TYPES = {0: "-dev", 64: "-alpha", 128: "-beta", 192: "-rc", 255: ""}
+
+
+def _version_text(msg: Any) -> str:
+    """AUTOPILOT_VERSION's flight software version and git hash as text."""
+    v = int(msg.flight_sw_version)
+    kind = _VERSION_TYPES.get(v & 0xFF, f"-type{v & 0xFF}")
+    git = bytes(int(b) & 0xFF for b in msg.flight_custom_version).split(b"\0", 1)[0]
+    text = f"{v >> 24}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}{kind}"
+    return text + (f" git {git.decode('ascii', 'replace')}" if git else "")
+
+
 class OperatorError(FcsError, RuntimeError):
     """The autopilot did not do what the operator asked within the time allowed."""
 
@@ -85,6 +97,8 @@ class VehicleLink:
         self._custom_mode: int | None = None
         self._armed = False
         self._stop = threading.Event()
+        self.version: str | None = None
+        """The autopilot's AUTOPILOT_VERSION as text (``4.8.0-dev git 531699d0``), once answered."""
         self.conn: Any = mavutil.mavlink_connection(instance.operator_address, source_system=GCS_SYSID,
                                                     source_component=GCS_COMPID, autoreconnect=False)
         self._send_heartbeat()  # PX4's ground-station link answers whoever spoke to it last
@@ -141,6 +155,8 @@ class VehicleLink:
                     rec.landed.append((now, int(msg.landed_state)))
             elif mtype == "STATUSTEXT" and msg.get_srcComponent() == 1:
                 rec.texts.append((now, str(msg.text)))
+            elif mtype == "AUTOPILOT_VERSION":
+                self.version = _version_text(msg)
             elif mtype == "COMMAND_ACK":
                 self._acks[int(msg.command)] = int(msg.result)
             elif mtype == "PARAM_VALUE":
@@ -214,9 +230,10 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ the operator's take-off
     def prepare(self, rate_hz: float) -> None:
-        """Ask for positions at ``rate_hz`` and the landed state at 2 Hz."""
+        """Ask for positions at ``rate_hz``, the landed state at 2 Hz and the autopilot's version."""
         self.set_interval(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate_hz)
         self.set_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
+        self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
 
     def arm_when_ready(self, timeout_s: float) -> float:
         """Arm as soon as the autopilot allows it (ArduCopter: in GUIDED, which it enters once its EKF

@@ -42,9 +42,9 @@ class Outcome:
 
 
 def write_results(path: Path, outcomes: list[Outcome], settings: FlightSettings,
-                  binaries: dict[str, str]) -> None:
+                  autopilots: dict[str, str]) -> None:
     write_json(path, {"command": "fcs-sitl autopilots", "settings": asdict(settings), "seed": settings.seed,
-                      "versions": versions(), "autopilots": binaries,
+                      "versions": versions(), "autopilots": autopilots,
                       "flights": [o.as_dict() for o in outcomes]})
 
 
@@ -137,7 +137,7 @@ def _flown_with(o: Outcome | None) -> str:
 
 
 def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
-               plots: dict[tuple[str, int], Path], binaries: dict[str, str], rerun: str) -> None:
+               plots: dict[tuple[str, int], Path], autopilots: dict[str, str], rerun: str) -> None:
     """The Markdown page: per autopilot and vehicle count, the figures of the real autopilot beside
     the emulated personality's, the plot, and how to fly it all again."""
     lines = ["# Real autopilots: the companion against ArduCopter SITL and PX4 SIH", "",
@@ -152,7 +152,8 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
              f"{settings.trigger_radius_m:g} m, Re 3 m; the vehicles' homes {settings.spacing_m:g} m apart "
              f"east-west across the path's start; seed {settings.seed}. Every figure and setting is in "
              "`results.json` beside the plots.", "",
-             "Autopilots flown: " + "; ".join(f"{k}: {v}" for k, v in binaries.items()) + ".", "",
+             "Real autopilots flown (as their AUTOPILOT_VERSION reports them): "
+             + ("; ".join(f"{k} {v}" for k, v in autopilots.items()) or "none") + ".", "",
              "## How the figures are measured", "",
              "Times come from each companion's log (its phases) and positions from the operator's own "
              "link to each autopilot (GLOBAL_POSITION_INT at 10 Hz). *Navigating* is a vehicle's time "

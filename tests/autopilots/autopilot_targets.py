@@ -3,11 +3,8 @@ is found, started, reached and stopped (the fixtures that hand them to the tests
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -18,6 +15,14 @@ from pathlib import Path
 import pytest
 from autopilot_link import Link
 
+from sitl_harness.autopilots.instances import (
+    InstanceError,
+    kill_group,
+    popen,
+    port_free,
+    px4_bin_dir,
+    wait_listening,
+)
 from sitl_harness.swarm.companions import free_port_range
 
 PROJECT_ROOT = Path(__file__).resolve().parents[2]
@@ -83,45 +88,7 @@ class Target:
 
 
 # ---------------------------------------------------------------------- processes and ports
-def _die_with_parent() -> None:  # in the child between fork and exec
-    with contextlib.suppress(Exception):
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-
-
-def _popen(argv: list[str], cwd: Path | None, env: dict[str, str] | None = None) -> subprocess.Popen[bytes]:
-    """A process in its own process group (PX4 runs shell scripts and clients under it), output to
-    ``cwd/console.log`` (or discarded), killed if the test process dies."""
-    out: int | object = subprocess.DEVNULL
-    if cwd is not None:
-        out = (cwd / "console.log").open("wb")
-    try:
-        return subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=out,
-                                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
-    finally:
-        if cwd is not None:
-            out.close()  # type: ignore[union-attr]
-
-
-def _kill_group(proc: subprocess.Popen[bytes]) -> None:
-    """SIGTERM to the process group, SIGKILL after 5 s; always reaped."""
-    for sig, grace_s in ((signal.SIGTERM, 5.0), (signal.SIGKILL, 10.0)):
-        if proc.poll() is not None:
-            break
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, sig)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout=grace_s)
-    with contextlib.suppress(ProcessLookupError):  # what the group left behind (PX4's shell)
-        os.killpg(proc.pid, signal.SIGKILL)
-
-
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
+_popen, _kill_group, _free = popen, kill_group, port_free
 
 
 def _free_tcp_port() -> int:
@@ -133,16 +100,11 @@ def _free_tcp_port() -> int:
 
 
 def _wait_tcp(port: int, proc: subprocess.Popen[bytes], timeout_s: float) -> None:
-    """Wait until something listens on TCP ``port`` (without connecting: ArduCopter's serial0 takes
-    its first client as the one to serve)."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise AssertionError(f"process exited with {proc.returncode} before listening on {port}")
-        if not _free(port, socket.SOCK_STREAM):
-            return
-        time.sleep(0.1)
-    raise AssertionError(f"nothing listens on TCP {port} after {timeout_s:g} s")
+    """Wait until something listens on TCP ``port`` without connecting (an AssertionError if not)."""
+    try:
+        wait_listening(port, proc, timeout_s)
+    except InstanceError as exc:
+        raise AssertionError(str(exc)) from exc
 
 
 # ---------------------------------------------------------------------- emulated targets
@@ -175,30 +137,13 @@ def _px4_build() -> tuple[Path, Path] | None:
     return None
 
 
-def _px4_bin_dir(binary: Path, into: Path) -> Path:
-    """A writable copy of PX4's bin folder with its ``px4-<command>`` links (the start-up scripts call
-    the commands through them; a read-only or copied build may have lost them)."""
-    into.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(binary, into / "px4")
-    alias = binary.parent / "px4-alias.sh"
-    if alias.is_file():
-        shutil.copy2(alias, into / "px4-alias.sh")
-        for line in alias.read_text().splitlines():
-            if line.startswith("alias ") and "='px4-" in line:
-                command = line.split("='", 1)[1].split()[0]
-                link = into / command
-                if not link.exists():
-                    link.symlink_to("px4")
-    return into
-
-
 def real_px4(tmp: Path) -> Target:
     build = _px4_build()
     if build is None:
         pytest.skip("real PX4 SIH not found: set PX4_SITL to a px4_sitl_default build folder "
                     f"(bin/px4, etc/) or provide {SHARED_AUTOPILOTS / 'px4'}")
     binary, etc = build
-    bindir = _px4_bin_dir(binary, tmp / "px4-bin")
+    bindir = px4_bin_dir(binary, tmp / "px4-bin")
     instance = next((i for i in range(5, 30) if _free(14540 + i, socket.SOCK_DGRAM)
                      and _free(14580 + i, socket.SOCK_DGRAM) and _free(18570 + i, socket.SOCK_DGRAM)), None)
     if instance is None:

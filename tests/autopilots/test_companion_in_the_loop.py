@@ -15,7 +15,7 @@ and reused, so each test starts where the one before left the vehicles):
 5. vehicle 3's companion is restarted with a mission that allows re-engagement and ends in ``land``:
    it takes the vehicle back by itself, flies its path alone and lands it.
 
-Altitude 8 m and paths of about 25 m keep every target's flight near a minute. Real targets carry the
+Altitude 8 m and paths of 25 to 40 m keep every target's flight near a minute. Real targets carry the
 ``autopilot`` marker; a real target not found is skipped, saying what to set.
 """
 
@@ -240,7 +240,7 @@ def test_2_three_fly_the_path_finish_and_hold(stage: Flight) -> None:
     separation = min_separation_m(rec.vehicles)
     assert separation is not None and separation >= re_m, f"two vehicles {separation} m apart (Re {re_m:g} m)"
     for v, t_fin in zip(rec.vehicles, finished, strict=True):
-        assert v.pos_ne_m[-1, 0] >= SETTINGS.path_length_m - 2 * SETTINGS.trigger_radius_m, v.pos_ne_m[-1]
+        assert v.pos_ne_m[-1, 0] >= SETTINGS.path_length_m - SETTINGS.trigger_radius_m - 3.0, v.pos_ne_m[-1]
         held = v.t_s >= t_fin - f.t0 + 5.0  # record times count from f.t0
         speed = abs(v.vel_ne_mps[held]).max()
         assert held.any() and speed < 0.3, f"sysid {v.sysid}: {speed:.2f} m/s 5 s after finishing"
@@ -258,7 +258,7 @@ def test_3_override_stops_the_companion_and_it_stays_out(stage: Flight) -> None:
     link.wait(lambda: link.in_mode(mode), 5.0, mode)
     t_over = f.wait_phase(0, ("OVERRIDDEN",), 5.0)
     assert t_over - t_cmd < 1.5, f"OVERRIDDEN {t_over - t_cmd:.2f} s after the command"
-    time.sleep(3.0)
+    time.sleep(2.0)
     assert link.in_mode(mode), f"mode now {link.custom_mode}, not the operator's {mode}"
     assert f.phase(0) == "OVERRIDDEN"
     assert f.mode_requests(0, t_cmd) == 0
@@ -275,7 +275,7 @@ def test_4_kill_9_and_restart_waits_for_the_operator(stage: Flight) -> None:
     t_restart = time.monotonic()
     f.swarm.start(k)
     f.wait_phase(k, ("ENGAGE",), 30.0)
-    time.sleep(3.0)
+    time.sleep(2.0)
     assert f.mode_requests(k, t_restart) == 0, "the restarted companion requested the mode itself"
     assert link.in_mode(HOLD[f.personality]), f"mode now {link.custom_mode}"
     assert f.phase(k) == "ENGAGE"
@@ -291,7 +291,7 @@ def test_5_reengaging_restart_flies_alone_and_lands(stage: Flight) -> None:
     east_m = SETTINGS.homes_ne_m(N)[k][1]
     north_m = link.latest().pos_ne_m[0] if link.latest() else SETTINGS.path_length_m
     data = f.mission.model_dump(mode="json")
-    data["guide_paths"][0]["points_ne_m"] = [[north_m, east_m], [north_m - 30.0, east_m]]
+    data["guide_paths"][0]["points_ne_m"] = [[north_m, east_m], [north_m - 25.0, east_m]]
     data["formations"][0].update(end_action="land", vehicles={**data["formations"][0]["vehicles"],
                                                               "sysids": [link.sysid]})
     data["companion"] = {"reengage_after_restart": True}
@@ -310,4 +310,4 @@ def test_5_reengaging_restart_flies_alone_and_lands(stage: Flight) -> None:
     link.wait(lambda: not link.armed, 60.0, "the landing and disarm")
     landed_at = link.latest()
     assert landed_at is not None and landed_at.alt_m < 1.0, landed_at
-    assert landed_at.pos_ne_m[0] < north_m - 30.0 + SETTINGS.trigger_radius_m + 3.0, landed_at
+    assert landed_at.pos_ne_m[0] < north_m - 25.0 + SETTINGS.trigger_radius_m + 3.0, landed_at

@@ -1,0 +1,97 @@
+"""The figures of a companion-in-the-loop flight (sitl_harness/autopilots/figures.py) on made-up
+recordings whose answers are known, and the command line's refusals."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from sitl_harness.autopilots.figures import (
+    altitude_deviation_m,
+    batch_reference,
+    flight_figures,
+    min_separation_m,
+    takeoffs_aborted,
+)
+from sitl_harness.autopilots.flight import FlightRecord, FlightSettings, VehicleRecord, flight_mission
+from sitl_harness.autopilots.instances import TARGETS
+from sitl_harness.cli import build_parser
+
+SETTINGS = FlightSettings(path_length_m=60.0, altitude_m=20.0, hold_s=10.0)
+
+
+def _vehicle(sysid: int, east_m: float, speed_mps: float = 5.0, stop_after_s: float = 2.0,
+             alt_m: float = 20.0) -> VehicleRecord:
+    """Climb 0-10 s, navigate north at ``speed_mps`` 10-20 s, brake to rest within ``stop_after_s``,
+    hold to 30 s; 10 Hz."""
+    t = np.arange(0.0, 30.0, 0.1)
+    braking = (t >= 20) & (t < 20 + stop_after_s)
+    speed = np.where((t >= 10) & (t < 20), speed_mps,
+                     np.where(braking, speed_mps * (1 - (t - 20) / stop_after_s), 0.0))
+    north = np.concatenate([[0.0], np.cumsum(speed[:-1] * 0.1)])
+    alt = np.where(t < 10, alt_m * t / 10, alt_m)
+    return VehicleRecord(sysid, (0.0, east_m), t, np.column_stack([north, np.full_like(t, east_m)]), alt,
+                         np.column_stack([speed, np.zeros_like(t)]),
+                         [(1.0, "ENGAGE"), (10.0, "NAVIGATE"), (20.0, "FINISHED")], [], [], 0.5)
+
+
+def _record(vehicles: list[VehicleRecord]) -> FlightRecord:
+    mission = flight_mission(SETTINGS, TARGETS["emulated-px4"], [v.sysid for v in vehicles])
+    return FlightRecord("emulated-px4", "px4", False, mission, SETTINGS, vehicles)
+
+
+def test_a_clean_flight_meets_every_target() -> None:
+    rec = _record([_vehicle(1, -8.0), _vehicle(2, 0.0), _vehicle(3, 8.0)])
+    figures = {f.name: f for f in flight_figures(rec, batch_reference(rec))}
+    assert figures["cruise speed"].value == pytest.approx(5.0)
+    assert figures["stop after finishing"].value == pytest.approx(2.0, abs=0.11)
+    assert figures["separation"].value == pytest.approx(8.0)
+    assert figures["take-offs aborted"].value == 0
+    assert figures["altitude deviation"].value == pytest.approx(0.0)
+    for name in ("cruise speed", "stop after finishing", "separation", "take-offs aborted",
+                 "altitude deviation"):
+        assert figures[name].ok is True, figures[name]
+
+
+def test_misses_are_reported_as_misses() -> None:
+    fast = _vehicle(1, 0.0, speed_mps=7.0, stop_after_s=8.0, alt_m=22.0)
+    rec = _record([fast, _vehicle(2, 2.0)])
+    figures = {f.name: f for f in flight_figures(rec, batch_reference(rec))}
+    assert figures["cruise speed"].ok is False  # 7 m/s against Vmax 6 + 5 %
+    assert figures["stop after finishing"].ok is False  # 8 s
+    assert figures["separation"].ok is False and figures["separation"].value == pytest.approx(2.0)
+    assert figures["altitude deviation"].ok is False  # never within 1 m of 20 m
+    assert altitude_deviation_m(fast, 20.0) == (None, pytest.approx(2.0))
+
+
+def test_a_take_off_that_never_reached_the_altitude_is_aborted() -> None:
+    grounded = _vehicle(2, 8.0, alt_m=0.1)
+    rec = _record([_vehicle(1, 0.0), grounded])
+    assert takeoffs_aborted(rec) == 1
+    grounded.takeoff_s = None
+    assert takeoffs_aborted(rec) == 1
+
+
+def test_separation_interpolates_tracks_on_a_common_grid() -> None:
+    a, b = _vehicle(1, 0.0), _vehicle(2, 5.0)
+    b.t_s = b.t_s + 0.05  # sampled half a period later
+    assert min_separation_m([a, b]) == pytest.approx(5.0, abs=1e-6)
+    assert min_separation_m([a]) is None
+
+
+def test_a_vehicle_still_moving_at_the_end_misses_the_stop() -> None:
+    rec = _record([_vehicle(1, 0.0, stop_after_s=20.0)])
+    stop = next(f for f in flight_figures(rec, batch_reference(rec)) if f.name == "stop after finishing")
+    assert stop.ok is False and stop.value is None and "end of the hold" in stop.note
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["autopilots", "--targets", "px4"], "choose from"),
+    (["autopilots", "--vehicles", "0"], "vehicle counts 1..5"),
+    (["autopilots", "--vehicles", "a"], "vehicle counts 1..5"),
+])
+def test_bad_options_are_refused_with_one_line(argv: list[str], message: str,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        build_parser().parse_args(argv)
+    assert exc.value.code == 2 and message in capsys.readouterr().err
