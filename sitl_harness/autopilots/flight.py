@@ -27,7 +27,13 @@ from typing import Any
 import numpy as np
 
 from fcs_companion.mission import Mission
-from sitl_harness.autopilots.instances import AutopilotInstance, Target, start_instances, wait_listening
+from sitl_harness.autopilots.instances import (
+    AutopilotInstance,
+    Target,
+    die_with_parent,
+    start_instances,
+    wait_listening,
+)
 from sitl_harness.autopilots.operator import OperatorError, Sample, VehicleLink
 from sitl_harness.radio import NetemConfig, SwarmNetwork
 from sitl_harness.swarm.companions import write_companion_mission, write_swarm_key
@@ -178,7 +184,7 @@ class Swarm:
         log_file = self.log_path(inst.sysid)
         with log_file.open("ab") as out:
             proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=out, stderr=subprocess.STDOUT,
-                                    start_new_session=True)
+                                    start_new_session=True, preexec_fn=die_with_parent)
         self.procs[inst.sysid] = proc
         return proc
 

@@ -32,6 +32,7 @@ __all__ = [
     "AutopilotNotFoundError",
     "InstanceError",
     "Target",
+    "die_with_parent",
     "find_arducopter",
     "find_px4",
     "kill_group",
@@ -120,7 +121,7 @@ class AutopilotInstance:
 
 
 # ---------------------------------------------------------------------- processes and ports
-def _die_with_parent() -> None:  # in the child between fork and exec
+def die_with_parent() -> None:  # in the child between fork and exec
     with contextlib.suppress(Exception):
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
@@ -133,7 +134,7 @@ def popen(argv: list[str], cwd: Path | None, env: dict[str, str] | None = None,
     out = log.open("wb") if log is not None else subprocess.DEVNULL
     try:
         return subprocess.Popen(argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=out,
-                                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=_die_with_parent)
+                                stderr=subprocess.STDOUT, start_new_session=True, preexec_fn=die_with_parent)
     finally:
         if log is not None:
             out.close()  # type: ignore[union-attr]

@@ -2,7 +2,9 @@
 PX4, emulated ArduPilot, real PX4 SIH, real ArduCopter SITL when found), the test being the operator.
 
 One flight per target, in stages that follow each other (the autopilots are started once per target
-and reused, so each test starts where the one before left the vehicles):
+and reused, so each stage starts where the one before left the vehicles). The targets fly at the same
+time, each on its own thread; each test reports one stage of one target, and a stage after a failed
+one is skipped with that reason:
 
 1. the operator takes off all three (PX4: NAV_TAKEOFF; ArduCopter: GUIDED, arm, NAV_TAKEOFF) while the
    companions run; every take-off reaches the altitude and every companion engages;
@@ -23,7 +25,9 @@ from __future__ import annotations
 
 import os
 import signal
+import threading
 import time
+import traceback
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -76,7 +80,6 @@ class Flight:
     mission: Mission | None = None
     workdir: Path = Path()
     t0: float = field(default_factory=time.monotonic)
-    failed: list[str] = field(default_factory=list)
 
     def record(self) -> FlightRecord:
         assert self.swarm is not None and self.mission is not None
@@ -157,57 +160,101 @@ def _start(name: str, tmp: Path) -> Flight:
     return flight
 
 
-@pytest.fixture(scope="module")
-def _early(request: pytest.FixtureRequest,
-           tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, object]]:
-    """ArduCopter's instances booted when the module starts (their EKF needs ~41 s), if selected."""
-    started: dict[str, object] = {}
-    wanted = any(getattr(item, "callspec", None) is not None and item.module is request.module
-                 and item.callspec.params.get("flight") == "arducopter-sitl"  # type: ignore[attr-defined]
-                 for item in request.session.items)
-    if wanted:
+STAGES = ("takeoff", "path", "override", "kill", "reengage")
+
+
+@dataclass
+class StageResult:
+    outcome: str
+    """``passed``, ``failed`` or ``skipped``."""
+    message: str = ""
+    seconds: float = 0.0
+
+
+class Scenario(threading.Thread):
+    """One target's whole flight, stage after stage, on its own thread: the targets fly at the same
+    time (the suite pays for the longest, not for their sum), and each test reports its stage."""
+
+    def __init__(self, name: str, tmp: Path) -> None:
+        super().__init__(name=f"scenario-{name}", daemon=True)
+        self.target, self.tmp = name, tmp
+        self.results: dict[str, StageResult] = {}
+        self.done = {stage: threading.Event() for stage in STAGES}
+
+    def _end(self, stage: str, result: StageResult) -> None:
+        self.results[stage] = result
+        self.done[stage].set()
+
+    def _end_all(self, outcome: str, message: str) -> None:
+        for stage in STAGES:
+            if stage not in self.results:
+                self._end(stage, StageResult(outcome, message))
+
+    def run(self) -> None:
         try:
-            started["arducopter-sitl"] = _start("arducopter-sitl", tmp_path_factory.mktemp("arducopter"))
-        except BaseException as exc:  # skips and failures are raised in the tests that want it
-            started["arducopter-sitl"] = exc
+            flight = _start(self.target, self.tmp)
+        except pytest.skip.Exception as exc:
+            self._end_all("skipped", str(exc.msg))
+            return
+        except BaseException as exc:
+            self._end_all("failed", f"{self.target} could not be started: {_describe(exc)}")
+            return
+        try:
+            for stage in STAGES:
+                t0 = time.monotonic()
+                try:
+                    BODIES[stage](flight)
+                except BaseException as exc:
+                    self._end(stage, StageResult("failed", _describe(exc), time.monotonic() - t0))
+                    self._end_all("skipped", f"{self.target}: stage {stage} failed before this one")
+                    return
+                self._end(stage, StageResult("passed", "", time.monotonic() - t0))
+        finally:
+            flight.stop()
+
+
+def _describe(exc: BaseException) -> str:
+    """The exception and where in this module it was raised."""
+    frames = [f for f in traceback.extract_tb(exc.__traceback__) if f.filename == __file__]
+    where = f" (line {frames[-1].lineno}: {frames[-1].line})" if frames else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+@pytest.fixture(scope="module")
+def scenarios(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory,
+              ) -> Iterator[dict[str, Scenario]]:
+    """Every selected target's scenario, all started at once."""
+    wanted = [name for name in ORDER if any(
+        getattr(item, "callspec", None) is not None and item.module is request.module
+        and item.callspec.params.get("target") == name for item in request.session.items)]  # type: ignore[attr-defined]
+    running = {name: Scenario(name, tmp_path_factory.mktemp(name)) for name in wanted}
+    for scenario in running.values():
+        scenario.start()
     try:
-        yield started
+        yield running
     finally:
-        for value in started.values():
-            if isinstance(value, Flight):
-                value.stop()
+        for scenario in running.values():
+            scenario.join(timeout=120.0)
 
 
-@pytest.fixture(scope="module", params=[
-    pytest.param(n, marks=[pytest.mark.autopilot] if TARGETS[n].real else []) for n in ORDER])
-def flight(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory,
-           _early: dict[str, object]) -> Iterator[Flight]:
-    name = request.param
-    early = _early.get(name)
-    if isinstance(early, BaseException):
-        raise early
-    f = early if isinstance(early, Flight) else _start(name, tmp_path_factory.mktemp(name))
-    try:
-        yield f
-    finally:
-        if not isinstance(early, Flight):
-            f.stop()
+@pytest.fixture(params=[pytest.param(n, marks=[pytest.mark.autopilot] if TARGETS[n].real else [])
+                        for n in ORDER])
+def target(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
 
 
-@pytest.fixture
-def stage(flight: Flight, request: pytest.FixtureRequest) -> Iterator[Flight]:
-    """The flight, if every earlier stage passed (a stage starts where the one before left it)."""
-    if flight.failed:
-        pytest.skip(f"an earlier stage failed: {flight.failed[0]}")
-    failed_before = request.session.testsfailed
-    yield flight
-    if request.session.testsfailed > failed_before:
-        flight.failed.append(request.node.name)
+def _report(scenarios: dict[str, Scenario], target: str, stage: str, timeout_s: float = 220.0) -> None:
+    scenario = scenarios[target]
+    assert scenario.done[stage].wait(timeout_s), f"{target}: stage {stage} not over after {timeout_s:g} s"
+    result = scenario.results[stage]
+    if result.outcome == "skipped":
+        pytest.skip(result.message)
+    if result.outcome == "failed":
+        pytest.fail(f"{target}: {result.message}", pytrace=False)
 
 
 # ---------------------------------------------------------------------- the stages
-def test_1_takeoff_while_the_companions_run_then_engage(stage: Flight) -> None:
-    f = stage
+def _takeoff(f: Flight) -> None:
     assert f.mission is not None
     mission_file = write_companion_mission(f.mission, f.workdir / "hold")
     f.swarm = Swarm(mission_file, f.instances, f.workdir / "logs", SETTINGS.seed)
@@ -231,9 +278,9 @@ def test_1_takeoff_while_the_companions_run_then_engage(stage: Flight) -> None:
         [(v.sysid, round(float(v.alt_m.max()), 2) if len(v.alt_m) else None) for v in rec.vehicles])
 
 
-def test_2_three_fly_the_path_finish_and_hold(stage: Flight) -> None:
-    f = stage
-    finished = [f.wait_phase(k, ("FINISHED",), 60.0) for k in range(N)]
+def _path(f: Flight) -> None:
+    end = time.monotonic() + 90.0
+    finished = [f.wait_phase(k, ("FINISHED",), max(1.0, end - time.monotonic())) for k in range(N)]
     time.sleep(max(0.0, max(finished) + 6.0 - time.monotonic()))
     rec = f.record()
     re_m = f.mission.fcs.escape_radius_m if f.mission else 3.0
@@ -249,8 +296,7 @@ def test_2_three_fly_the_path_finish_and_hold(stage: Flight) -> None:
             f"sysid {v.sysid}: {dz} m off the formation altitude once there (engaged {at_engage} m off)"
 
 
-def test_3_override_stops_the_companion_and_it_stays_out(stage: Flight) -> None:
-    f = stage
+def _override(f: Flight) -> None:
     link = f.links[0]
     mode = OVERRIDE[f.personality]
     t_cmd = time.monotonic()
@@ -264,8 +310,7 @@ def test_3_override_stops_the_companion_and_it_stays_out(stage: Flight) -> None:
     assert f.mode_requests(0, t_cmd) == 0
 
 
-def test_4_kill_9_and_restart_waits_for_the_operator(stage: Flight) -> None:
-    f = stage
+def _kill(f: Flight) -> None:
     assert f.swarm is not None
     k, link = 1, f.links[1]
     os.kill(f.swarm.procs[link.sysid].pid, signal.SIGKILL)
@@ -284,8 +329,7 @@ def test_4_kill_9_and_restart_waits_for_the_operator(stage: Flight) -> None:
     assert t_nav >= t_restart
 
 
-def test_5_reengaging_restart_flies_alone_and_lands(stage: Flight) -> None:
-    f = stage
+def _reengage(f: Flight) -> None:
     assert f.swarm is not None and f.mission is not None
     k, link = 2, f.links[2]
     east_m = SETTINGS.homes_ne_m(N)[k][1]
@@ -311,3 +355,27 @@ def test_5_reengaging_restart_flies_alone_and_lands(stage: Flight) -> None:
     landed_at = link.latest()
     assert landed_at is not None and landed_at.alt_m < 1.0, landed_at
     assert landed_at.pos_ne_m[0] < north_m - 25.0 + SETTINGS.trigger_radius_m + 3.0, landed_at
+
+
+BODIES = {"takeoff": _takeoff, "path": _path, "override": _override, "kill": _kill, "reengage": _reengage}
+
+
+# ---------------------------------------------------------------------- the tests, one per stage
+def test_1_takeoff_while_the_companions_run_then_engage(scenarios: dict[str, Scenario], target: str) -> None:
+    _report(scenarios, target, "takeoff")
+
+
+def test_2_three_fly_the_path_finish_and_hold(scenarios: dict[str, Scenario], target: str) -> None:
+    _report(scenarios, target, "path")
+
+
+def test_3_override_stops_the_companion_and_it_stays_out(scenarios: dict[str, Scenario], target: str) -> None:
+    _report(scenarios, target, "override")
+
+
+def test_4_kill_9_and_restart_waits_for_the_operator(scenarios: dict[str, Scenario], target: str) -> None:
+    _report(scenarios, target, "kill")
+
+
+def test_5_reengaging_restart_flies_alone_and_lands(scenarios: dict[str, Scenario], target: str) -> None:
+    _report(scenarios, target, "reengage")
