@@ -198,13 +198,21 @@ class VehicleLink:
     # ------------------------------------------------------------------ commands
     def command(self, command: int, *params: float, timeout_s: float = 10.0) -> int:
         """COMMAND_LONG with params 1..7 (0 where unused: ArduCopter SITL traps a NaN it converts to an
-        integer, and dies of it); the COMMAND_ACK's result."""
+        integer, and dies of it), resent with a rising confirmation; the COMMAND_ACK's result."""
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        with self._lock:
-            self._acks.pop(command, None)
-        self.conn.mav.command_long_send(self.sysid, 1, command, 0, *p)
-        self.wait(lambda: command in self._acks, timeout_s, f"COMMAND_ACK for command {command}")
-        return self._acks[command]
+        # Sent up to three times, as ground stations do: a datagram or its ack may be lost.
+        for attempt in range(3):
+            with self._lock:
+                self._acks.pop(command, None)
+            self.conn.mav.command_long_send(self.sysid, 1, command, attempt, *p)
+            try:
+                self.wait(lambda: command in self._acks, timeout_s / 3, f"COMMAND_ACK for command {command}")
+            except OperatorError:
+                if attempt == 2 or not self.instance.alive():
+                    raise
+                continue
+            return self._acks[command]
+        raise AssertionError("unreachable")
 
     def set_interval(self, msg_id: int, rate_hz: float) -> int:
         return self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / rate_hz, 0, 0, 0, 0, 0)

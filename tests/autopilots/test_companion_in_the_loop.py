@@ -3,16 +3,17 @@ PX4, emulated ArduPilot, real PX4 SIH, real ArduCopter SITL when found), the tes
 
 One flight per target, in stages that follow each other (the autopilots are started once per target
 and reused, so each stage starts where the one before left the vehicles). The targets fly at the same
-time, each on its own thread; each test reports one stage of one target, and a stage after a failed
-one is skipped with that reason:
+time, each on its own thread; each test reports one stage of one target. A failed check does not stop
+the stages after it unless it left the vehicles where those cannot fly (then they are skipped with
+that reason):
 
 1. the operator takes off all three (PX4: NAV_TAKEOFF; ArduCopter: GUIDED, arm, NAV_TAKEOFF) while the
    companions run; every take-off reaches the altitude and every companion engages;
 2. the three fly a short straight path, finish and hold: stopped within 5 s, at the formation
    altitude, never closer than Re;
-3. the operator overrides vehicle 1 (ArduCopter BRAKE, PX4 POSCTL): its companion stops at once and
-   never takes it back;
-4. vehicle 2's companion is killed (``kill -9``), the operator holds the vehicle (LOITER / AUTO.LOITER)
+3. the operator overrides vehicle 1 (ArduCopter BRAKE, PX4 AUTO.LOITER): its companion stops at once
+   and never takes it back;
+4. vehicle 2's companion is killed (``kill -9``), the operator holds the vehicle (BRAKE / AUTO.LOITER)
    and the companion is restarted: it waits for the operator, who selects GUIDED / OFFBOARD again;
 5. vehicle 3's companion is restarted with a mission that allows re-engagement and ends in ``land``:
    it takes the vehicle back by itself, flies its path alone and lands it.
@@ -63,8 +64,10 @@ ORDER = ("emulated-px4", "emulated-ardupilot", "px4-sih", "arducopter-sitl")
 SETTINGS = FlightSettings(path_length_m=40.0, altitude_m=8.0, trigger_radius_m=15.0, spacing_m=8.0,
                           hold_s=0.0)
 N = 3
-OVERRIDE = {"px4": "POSCTL", "ardupilot": "BRAKE"}
-HOLD = {"px4": "AUTO.LOITER", "ardupilot": "LOITER"}
+# The operator's override and hold: modes that hold the vehicle without sticks (PX4 refuses POSCTL
+# without RC; ArduCopter's LOITER follows the throttle stick, which SITL leaves low: it sinks).
+OVERRIDE = {"px4": "AUTO.LOITER", "ardupilot": "BRAKE"}
+HOLD = {"px4": "AUTO.LOITER", "ardupilot": "BRAKE"}
 CONTROLLED = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 
 
@@ -80,6 +83,9 @@ class Flight:
     mission: Mission | None = None
     workdir: Path = Path()
     t0: float = field(default_factory=time.monotonic)
+    usable: bool = False
+    """Whether the stages after a failed one can still be flown (a stage says so once its
+    vehicles are where the next stages need them)."""
 
     def record(self) -> FlightRecord:
         assert self.swarm is not None and self.mission is not None
@@ -202,12 +208,15 @@ class Scenario(threading.Thread):
         try:
             for stage in STAGES:
                 t0 = time.monotonic()
+                flight.usable = False
                 try:
                     BODIES[stage](flight)
                 except BaseException as exc:
                     self._end(stage, StageResult("failed", _describe(exc), time.monotonic() - t0))
-                    self._end_all("skipped", f"{self.target}: stage {stage} failed before this one")
-                    return
+                    if not flight.usable or not isinstance(exc, AssertionError):
+                        self._end_all("skipped", f"{self.target}: stage {stage} failed before this one")
+                        return
+                    continue
                 self._end(stage, StageResult("passed", "", time.monotonic() - t0))
         finally:
             flight.stop()
@@ -266,6 +275,7 @@ def _takeoff(f: Flight) -> None:
     assert not errors and len(takeoffs) == N, errors
     for k in range(N):
         f.wait_phase(k, ("NAVIGATE", "FINISHED"), 60.0)
+    f.usable = True
     # The companion may engage a little below the altitude and finish the climb itself.
     end = time.monotonic() + 20.0
     while time.monotonic() < end and any(not (s := link.latest()) or s.alt_m < 0.9 * SETTINGS.altitude_m
@@ -282,6 +292,7 @@ def _path(f: Flight) -> None:
     end = time.monotonic() + 90.0
     finished = [f.wait_phase(k, ("FINISHED",), max(1.0, end - time.monotonic())) for k in range(N)]
     time.sleep(max(0.0, max(finished) + 6.0 - time.monotonic()))
+    f.usable = True  # all three finished: what follows does not depend on how well they held
     rec = f.record()
     re_m = f.mission.fcs.escape_radius_m if f.mission else 3.0
     separation = min_separation_m(rec.vehicles)
@@ -297,6 +308,7 @@ def _path(f: Flight) -> None:
 
 
 def _override(f: Flight) -> None:
+    f.usable = True  # vehicle 1 only: the stages after it fly vehicles 2 and 3
     link = f.links[0]
     mode = OVERRIDE[f.personality]
     t_cmd = time.monotonic()
@@ -311,6 +323,7 @@ def _override(f: Flight) -> None:
 
 
 def _kill(f: Flight) -> None:
+    f.usable = True  # vehicle 2 only: the stage after it flies vehicle 3
     assert f.swarm is not None
     k, link = 1, f.links[1]
     os.kill(f.swarm.procs[link.sysid].pid, signal.SIGKILL)
