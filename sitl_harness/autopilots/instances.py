@@ -18,7 +18,7 @@ import socket
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from fcs_companion.errors import FcsError
@@ -106,7 +106,6 @@ class AutopilotInstance:
     home_ne_m: tuple[float, float]
     proc: subprocess.Popen[bytes]
     workdir: Path | None = None
-    _shared: bool = field(default=False, repr=False)
 
     def alive(self) -> bool:
         return self.proc.poll() is None
@@ -338,7 +337,7 @@ def start_emulated(target: Target, homes_ne_m: list[tuple[float, float]], vmax_m
                   "--spacing", f"{spacing_m:g}", "--vmax", f"{vmax_mps:g}", "--amax", f"{amax_mps2:g}",
                   "--takeoff-alt", f"{takeoff_alt_m:g}", "--seed", "1", *ports], cwd=None, log=log)
     insts = [AutopilotInstance(target, k + 1, companion[k], f"udpin:{LOOPBACK}:{gcs + 10 * k}", homes_ne_m[k],
-                               proc, None, _shared=k > 0) for k in range(n)]
+                               proc, None) for k in range(n)]
     if target.personality == "ardupilot":
         for k in range(n):
             wait_listening(int(companion[k].rsplit(":", 1)[1]), proc, 30.0)

@@ -46,6 +46,8 @@ def _version_text(msg: Any) -> str:
     v = int(msg.flight_sw_version)
     kind = _VERSION_TYPES.get(v & 0xFF, f"-type{v & 0xFF}")
     git = bytes(int(b) & 0xFF for b in msg.flight_custom_version).split(b"\0", 1)[0]
+    if not v >> 8:
+        return "untagged build (version 0.0.0)" + (f" git {git.decode('ascii', 'replace')}" if git else "")
     text = f"{v >> 24}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}{kind}"
     return text + (f" git {git.decode('ascii', 'replace')}" if git else "")
 

@@ -166,7 +166,9 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
              "| cross-track | largest lateral distance while navigating from the guide path (1 vehicle) or "
              "from the track the batch engine flies for the same vehicle at the same distance along "
              "the path (3 vehicles: the formation spreads by design) |",
-             "| altitude deviation | largest distance from the formation's altitude while engaged |",
+             "| altitude deviation | largest distance from the formation's altitude, from the moment the "
+             "engaged vehicle first came within 1 m of it to the end of the hold (the companion may engage "
+             "a little below it and finish the climb; the note says how far off it engaged) |",
              "| stop after finishing | from FINISHED until the ground speed stays below 0.3 m/s for the "
              "rest of the hold, the slowest vehicle's |",
              "| separation | smallest horizontal distance between two vehicles over the whole flight "

@@ -148,7 +148,7 @@ def _binaries(name: str) -> dict[str, object]:
         if name == "px4-sih":
             return {"px4": find_px4(os.environ.get("PX4_SITL") or SHARED_AUTOPILOTS / "px4")}
     except AutopilotNotFoundError as exc:
-        pytest.skip(f"{exc} (or provide {SHARED_AUTOPILOTS})")
+        pytest.skip(str(exc))
     return {}
 
 
