@@ -28,10 +28,11 @@ class ClockRate:
 
     Args:
         window_s: the wall time the estimate spans [s]; no verdict before it is covered.
-        tolerance: the largest relative difference still taken as the same clock (0.2: 0.8x to 1.25x).
+        tolerance: the largest relative difference still taken as the same clock (0.3: 0.7x to 1.43x; a loaded
+            machine runs a 1x SITL a little slow, a speed-up of 2 or more is refused).
     """
 
-    def __init__(self, window_s: float = 5.0, tolerance: float = 0.2) -> None:
+    def __init__(self, window_s: float = 5.0, tolerance: float = 0.3) -> None:
         if not window_s > 0.0 or not 0.0 < tolerance < 1.0:
             raise ValueError("window_s must be > 0 and tolerance in (0, 1)")
         self.window_s = window_s

@@ -41,6 +41,7 @@ from fcs_companion.core import FcsParams, compute_accelerations, hold_accelerati
 from fcs_companion.core.reference import ReferenceVelocity, resync_ticks, velocity_tracking_accel
 from fcs_companion.errors import MissionError
 from fcs_companion.mavlink.autopilots import ArduPilotLayout, AutopilotStrategy, detect
+from fcs_companion.mavlink.clockrate import ClockRate
 from fcs_companion.mavlink.limits import SourceBuckets
 from fcs_companion.mavlink.link import Channel, mavlink
 from fcs_companion.mavlink.packets import (
@@ -270,6 +271,8 @@ class Daemon:
         self._last_tick_s = -math.inf
         self._last_tick_by_timer = False
         self.watchdog = TickWatchdog(self.dt_s, enabled=not config.lockstep)
+        self.clock_rate = ClockRate()
+        """The autopilot clock's rate against ours (wall clock only): a sped-up SITL is not flown."""
         self._own_arrived = False
         """An own position has arrived that no tick has used yet."""
         self._arrival_wake_s = 0.0
@@ -568,12 +571,33 @@ class Daemon:
         self.own = state
         self.own_rx_s = now
         self._own_arrived = True
+        if not self.config.lockstep:
+            self._judge_clock(state.time_boot_ms, now)
         # Relay at once (lock-step relies on it: the harness forwards before SYSTEM_TIME).
         if self.config.lockstep or now - self._last_relay_s >= 0.5 * self.dt_s:
             self.swarm.send(relay_global_position(msg), AUTOPILOT_COMPID)
             self._last_relay_s = now
             self.counters["relays"] += 1
         self._update_phase(now)
+
+    def _judge_clock(self, boot_ms: int, now: float) -> None:
+        """Track the autopilot clock's rate; say when it starts or stops running off ours."""
+        rate = self.clock_rate
+        was = rate.mismatched
+        rate.on_stamp(boot_ms, now)
+        if rate.mismatched and not was:
+            log.warning("the autopilot's clock runs at %.2fx ours (a sped-up simulator?): holding, no mode "
+                        "request; a companion on the wall clock cannot follow it (run it with --lockstep)",
+                        rate.rate)
+            self._status(f"FCS autopilot clock {rate.rate:.1f}x ours: holding", mavlink.MAV_SEVERITY_WARNING)
+        elif was and not rate.mismatched:
+            log.info("the autopilot's clock runs with ours again")
+            self._status("FCS autopilot clock matches ours again")
+
+    @property
+    def _holding(self) -> bool:
+        """Navigation is held back: the tick watchdog tripped, or the autopilot's clock runs off ours."""
+        return self.watchdog.tripped or self.clock_rate.mismatched
 
     def _on_system_time(self, msg: Any) -> None:
         ms = int(msg.time_boot_ms)
@@ -673,6 +697,8 @@ class Daemon:
 
     def status_line(self) -> str:
         """The phase, and the tick watchdog's hold if any (systemd's STATUS=)."""
+        if self.clock_rate.mismatched:
+            return self.phase.name + " (autopilot clock off ours: holding)"
         return self.phase.name + (" (tick overrun: holding)" if self.watchdog.tripped else "")
 
     def _second(self, now: float) -> None:
@@ -732,7 +758,7 @@ class Daemon:
                 self._stale = False
                 self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
             elif (self.tc.state.engage and not self.engaged_once and self.strategy is not None
-                  and not self.in_mode and not self.start_in_flight.holds_back and not self.watchdog.tripped
+                  and not self.in_mode and not self.start_in_flight.holds_back and not self._holding
                   and now >= self._mode_next_s and not waiting):
                 self.autopilot.send(self.strategy.mode_request(self.sysid), COMPANION_COMPID)
                 self.counters["mode_requests"] += 1
@@ -824,7 +850,7 @@ class Daemon:
             if not (self.in_mode and self._flight_wait()):
                 self._send_setpoint(self._brake_setpoint(now))
         elif phase == Phase.NAVIGATE:
-            if self._position_fresh(now) and not self.watchdog.tripped:
+            if self._position_fresh(now) and not self._holding:
                 sp = self._fcm_setpoint(now)
                 if sp is None:  # the path was finished this tick
                     self._finish(now)
@@ -893,7 +919,7 @@ class Daemon:
     def _finished_setpoint(self, now: float) -> Setpoint:
         """FINISHED: brake, then hold the point where the vehicle stopped; a peer that comes closer
         than the hold's separation radius (or an escape) pushes it aside, and it stops again there."""
-        if not self._position_fresh(now) or self.own is None or self.watchdog.tripped:
+        if not self._position_fresh(now) or self.own is None or self._holding:
             return self._stale_setpoint(now)
         pos = np.asarray(self.own.pos_ne_m, dtype=np.float64)
         vel = np.asarray(self.own.vel_ne_mps, dtype=np.float64)

@@ -53,3 +53,33 @@ def test_bad_settings_are_refused():
         ClockRate(window_s=0.0)
     with pytest.raises(ValueError):
         ClockRate(tolerance=1.0)
+
+
+def test_a_daemon_holds_a_vehicle_whose_autopilot_runs_three_times_faster():
+    """On the wall clock, an autopilot whose time_boot_ms runs 3x ours (a sped-up SITL): the daemon
+    stops navigating (brakes and holds), says so, and navigates again once the clocks agree."""
+    from test_autopilots import Rig, _engage
+
+    from fcs_companion.mavlink.daemon import Phase
+
+    rig = Rig()
+    try:
+        _engage(rig)
+        rig.step(n=60)
+        assert rig.daemon.phase == Phase.NAVIGATE and not rig.daemon.clock_rate.mismatched
+        for _ in range(70):  # 7 s of ours, 21 s of the autopilot's
+            rig.tb += 200
+            rig.step()
+        assert rig.daemon.clock_rate.mismatched and "holding" in rig.daemon.status_line()
+        texts = [m.text for m in rig.ap_rx if m.get_type() == "STATUSTEXT"]
+        said = [t for t in texts if t.startswith("FCS autopilot clock") and t.endswith("x ours: holding")]
+        assert said, texts
+        assert rig.daemon.clock_rate.rate == pytest.approx(3.0, rel=0.05)
+        held = rig.setpoints(rig.step(n=20))
+        assert held and all(abs(m.afx) < 1e-6 and abs(m.vx) < 0.05 for m in held)  # a hover, no path
+        rig.step(n=80)  # the clocks agree again for longer than the window
+        assert not rig.daemon.clock_rate.mismatched
+        resumed = rig.setpoints(rig.step(n=20))
+        assert resumed[-1].afx > 1.0  # navigating along the path again (this fake vehicle never moves)
+    finally:
+        rig.close()
