@@ -93,6 +93,7 @@ _MODE_COMMANDS = frozenset({176, 22, 21, 20})  # DO_SET_MODE, NAV_TAKEOFF, NAV_L
 _NAN_ALLOWED = {"COMMAND_LONG": frozenset({f"param{k}" for k in range(1, 8)}),
                 "COMMAND_INT": frozenset({"param1", "param2", "param3", "param4", "z"})}
 _AIRBORNE = (LandedState.IN_AIR, LandedState.LANDING)
+_STARTING_PHASES = (0, 1, 2)  # the daemon's WAIT_AUTOPILOT, PRESTREAM, ENGAGE: before it flies the vehicle
 _STARTED_TEXT = ": companion up"  # the daemon's first STATUSTEXT, "FCS WAIT_AUTOPILOT: companion up"
 _ENGAGE_PARAM = "FCS_ENGAGE"
 
@@ -235,6 +236,7 @@ class SafetyMonitor:
         self._companion_seen = False
         self._window = False  # engagement window: off-mode hold setpoints allowed
         self._engaged = False  # the companion's vehicle entered its mode since the window opened
+        self._phase: int | None = None  # the companion's phase, from its HEARTBEAT
         self._left_s = -math.inf  # when the vehicle last left the companion's mode
         self._overridden = False  # left the mode by someone else's doing (or came up in flight)
         self._handling_companion = False
@@ -290,7 +292,19 @@ class SafetyMonitor:
             self._setpoint(msg, now)
         elif mtype == MSG_SET_MODE or (mtype in _COMMANDS and int(msg.command) in _MODE_COMMANDS):
             self._mode_request(msg, now)
+        elif mtype == "HEARTBEAT":
+            self._companion_phase(int(msg.custom_mode))
         self._handling_companion = True
+
+    def _companion_phase(self, phase: int) -> None:
+        """The companion's phase (its HEARTBEAT's custom_mode). Back at a starting phase from a later
+        one, it is a new process (whose first STATUSTEXT a listening link may have lost) or one re-armed
+        by an FCS_ENGAGE the vehicle never saw (written over the swarm link): it has engaged nothing
+        yet, so its window opens. The override rule is left as it stands."""
+        if phase in _STARTING_PHASES and self._phase is not None and self._phase not in _STARTING_PHASES:
+            self._window = True
+            self._engaged = False
+        self._phase = phase
 
     def engage_written(self, msg: Any) -> None:
         """A PARAM_SET seen on its way to the companion: FCS_ENGAGE = 1 re-arms it."""
