@@ -55,6 +55,7 @@ from fcs_companion.mavlink.packets import AUTOPILOT_COMPID, COMPANION_COMPID, en
 from fcs_companion.mavlink.params import PARAM_NAMES
 from fcs_companion.mavlink.signing import signing_timestamp
 from fcs_companion.mission import Mission, resolve
+from sitl_harness.emulator.invariants import Allowances
 from sitl_harness.emulator.personalities import personality_by_name
 from sitl_harness.emulator.state import SpawnState
 from sitl_harness.emulator.vehicle import EmulatedVehicle
@@ -413,6 +414,8 @@ class FuzzRig:
                                        spawn=SpawnState(pos_ne_m=spec.spawn_pos_ne_m, alt_m=_ALT_M,
                                                         airborne=True),
                                        rng=np.random.default_rng(seed), clock=self.clock)
+        # The mission lets the companion engage a vehicle already flying; the safety checker knows.
+        self.vehicle.safety.allow = Allowances(reengage_after_restart=True)
         ap_daemon, self._ap = memory_pair("autopilot", "vehicle")
         probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         probe.bind(("127.0.0.1", 0))
