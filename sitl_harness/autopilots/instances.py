@@ -217,10 +217,8 @@ def _arducopter_instances(n: int) -> list[int]:
     return free[:n]
 
 
-def start_arducopter(binary: Path, workdir: Path, instance: int, sysid: int,
-                     home_ne_m: tuple[float, float]) -> AutopilotInstance:
-    """Boot one ArduCopter SITL instance at 1x; the operator is to connect to serial0 first (the
-    instance waits for it), the companion to serial1."""
+def arducopter_defaults(binary: Path, workdir: Path, sysid: int) -> list[str]:
+    """Write an instance's parameter files into ``workdir``; the ``--defaults`` list naming them."""
     workdir.mkdir(parents=True, exist_ok=True)
     defaults = ["extra.parm"]
     parm = binary.parent / "copter.parm"
@@ -229,6 +227,14 @@ def start_arducopter(binary: Path, workdir: Path, instance: int, sysid: int,
         defaults.insert(0, "copter.parm")
     # ArduCopter 4.7+ names the system id MAV_SYSID (SYSID_THISMAV is ignored).
     (workdir / "extra.parm").write_text(f"MAV_SYSID {sysid}\n")
+    return defaults
+
+
+def start_arducopter(binary: Path, workdir: Path, instance: int, sysid: int,
+                     home_ne_m: tuple[float, float]) -> AutopilotInstance:
+    """Boot one ArduCopter SITL instance at 1x; the operator is to connect to serial0 first (the
+    instance waits for it), the companion to serial1."""
+    defaults = arducopter_defaults(binary, workdir, sysid)
     lat, lon, alt = _home_of(ARDUCOPTER_HOME, home_ne_m)
     proc = popen([str(binary), "--model", "+", "--speedup", "1", "--defaults", ",".join(defaults),
                   "--home", f"{lat:.7f},{lon:.7f},{alt:.2f},0", "-I", str(instance), "-w"], cwd=workdir)

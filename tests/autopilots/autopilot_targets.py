@@ -4,7 +4,6 @@ is found, started, reached and stopped (the fixtures that hand them to the tests
 from __future__ import annotations
 
 import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -17,6 +16,7 @@ from autopilot_link import Link
 
 from sitl_harness.autopilots.instances import (
     InstanceError,
+    arducopter_defaults,
     kill_group,
     popen,
     port_free,
@@ -181,14 +181,7 @@ def _start_arducopter(tmp: Path) -> Target:
     if instance is None:
         pytest.fail("no free ArduCopter instance: TCP 5810..6050 are all taken")
     workdir = tmp / f"arducopter-{instance}"
-    workdir.mkdir(parents=True)
-    defaults = ["extra.parm"]
-    parm = binary.parent / "copter.parm"
-    if parm.is_file():
-        shutil.copy2(parm, workdir / "copter.parm")
-        defaults.insert(0, "copter.parm")
-    # ArduCopter 4.7+ names the system id MAV_SYSID (SYSID_THISMAV is ignored).
-    (workdir / "extra.parm").write_text(f"MAV_SYSID {ARDUCOPTER_SYSID}\n")
+    defaults = arducopter_defaults(binary, workdir, ARDUCOPTER_SYSID)
     proc = _popen([str(binary), "--model", "+", "--speedup", "1", "--defaults", ",".join(defaults),
                    "--home", ARDUCOPTER_HOME, "-I", str(instance), "-w"], cwd=workdir)
     port = 5760 + 10 * instance

@@ -1,9 +1,10 @@
-"""Issue 4, item 5: a cell of each experiment flown by the real MAVLink swarm.
+"""A cell of each experiment flown by the real MAVLink swarm.
 
 Each cell is flown once through ``fcs-sitl swarm`` (lock-step, one companion
 process per vehicle) and its metrics must lie within the spread of the batch
-engine's repetitions of the same cell: the experiments exercise the real
-daemon, not only the batch engine.
+engine's repetitions of the same cell, flown as the companions fly it
+(``--wire``): the experiments exercise the real daemon, not only the batch
+engine.
 """
 
 from __future__ import annotations
@@ -50,7 +51,9 @@ CELLS = {
 @pytest.mark.parametrize("name", list(CELLS))
 def test_a_swarm_run_lies_within_the_batch_engines_spread(name: str, tmp_path: Path) -> None:
     mission = CELLS[name]
-    batch = [run_batch(mission, seed=s).metrics.as_dict() for s in BATCH_SEEDS]
+    # The batch engine as the companions fly: GLOBAL_POSITION_INT's resolution, V_ref setpoints and the
+    # autopilot's velocity loop, which rejects a disturbance the exact engine lets the velocity keep.
+    batch = [run_batch(mission, seed=s, wire=True).metrics.as_dict() for s in BATCH_SEEDS]
     swarm = run_swarm(mission, tmp_path, seed=1, options=SwarmOptions(personality="ardupilot"),
                       record=False).metrics.as_dict()
     for key in ("AMD", "AVIR", "AWR", "AVCR"):

@@ -90,7 +90,10 @@ def test_events_reach_the_companions_as_task_controller_updates(tmp_path: Path) 
         "formations": [
             {"name": "A", "altitude_m": 30, "guide_path": "p", "vehicles": {"count": 5},
              "spawn": {"radius_m": 25}},
-            {"name": "B", "altitude_m": 40, "guide_path": "q", "vehicles": {"count": 3},
+            # One altitude for both: batch --wire has no vertical model, and a climb to another
+            # formation's altitude moves the horizontal decoding of GLOBAL_POSITION_INT by millimetres
+            # (the tangent plane at another height), which the exact comparison below would see.
+            {"name": "B", "altitude_m": 30, "guide_path": "q", "vehicles": {"count": 3},
              "spawn": {"center_ne_m": [0, 200], "radius_m": 20}}],
         "events": [
             {"at_s": 8, "select": {"sysids": [1, 2]}, "set": {"formation": "B", "guide_path": "q"}},
