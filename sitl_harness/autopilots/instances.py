@@ -341,7 +341,9 @@ def start_emulated(target: Target, homes_ne_m: list[tuple[float, float]], vmax_m
     proc = popen([sys.executable, "-m", "sitl_harness.cli", "vehicles", "--count", str(n),
                   "--personality", target.personality, f"--home={lat:.7f},{lon:.7f},{alt:.2f}",
                   "--spacing", f"{spacing_m:g}", "--vmax", f"{vmax_mps:g}", "--amax", f"{amax_mps2:g}",
-                  "--takeoff-alt", f"{takeoff_alt_m:g}", "--seed", "1", *ports], cwd=None, log=log)
+                  "--takeoff-alt", f"{takeoff_alt_m:g}", "--seed", "1", *ports,
+                  # one stage restarts companions whose mission lets them take the vehicle back
+                  "--reengage-after-restart"], cwd=None, log=log)
     insts = [AutopilotInstance(target, k + 1, companion[k], f"udpin:{LOOPBACK}:{gcs + 10 * k}", homes_ne_m[k],
                                proc, None) for k in range(n)]
     if target.personality == "ardupilot":

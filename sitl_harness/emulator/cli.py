@@ -17,7 +17,7 @@ from fcs_companion.cli_args import fraction, int_in, nonneg_float, positive_floa
 from fcs_companion.errors import ParameterError
 from fcs_companion.geodesy import LocalFrame
 from sitl_harness.emulator.host import PORT_SCHEMES, VehicleHost
-from sitl_harness.emulator.invariants import write_report_at_exit
+from sitl_harness.emulator.invariants import Allowances, write_report_at_exit
 from sitl_harness.emulator.response import RESPONSES
 from sitl_harness.emulator.state import SpawnState, VehicleConfig
 
@@ -72,6 +72,9 @@ def register(subparsers: Any) -> None:
                    help="takeoff altitude when a takeoff command gives none [m]")
     p.add_argument("--duration", type=positive_float, default=None,
                    help="stop after this many seconds (default: run until Ctrl-C)")
+    p.add_argument("--reengage-after-restart", action="store_true",
+                   help="the companions' mission allows a restarted companion to take its flying vehicle "
+                        "back by itself (companion.reengage_after_restart): the safety checker allows it")
     p.set_defaults(func=run_vehicles)
 
 
@@ -99,6 +102,9 @@ def run_vehicles(args: argparse.Namespace) -> int:
     except (ParameterError, OSError) as exc:
         print(f"fcs-sitl vehicles: {exc}", file=sys.stderr)
         return 2
+    allow = Allowances(reengage_after_restart=args.reengage_after_restart)
+    for veh in host.vehicles:
+        veh.safety.allow = allow
     stop = threading.Event()
 
     def _stop(signum: int, frame: FrameType | None) -> None:
