@@ -24,6 +24,7 @@ Altitude 8 m and paths of 25 to 40 m keep every target's flight near a minute. R
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import threading
@@ -97,13 +98,15 @@ class Flight:
         assert self.swarm is not None
         return self.swarm.phase(self.links[k].sysid)
 
-    def wait_phase(self, k: int, phases: tuple[str, ...], timeout_s: float) -> float:
-        """Until vehicle ``k``'s companion is in one of ``phases``; the time it entered it [s, monotonic]."""
+    def wait_phase(self, k: int, phases: tuple[str, ...], timeout_s: float,
+                   since: float = -math.inf) -> float:
+        """Until vehicle ``k``'s companion is in one of ``phases``, entered at ``since`` or later (a
+        restarted companion: not its predecessor's); the time it entered it [s, monotonic]."""
         assert self.swarm is not None
         end = time.monotonic() + timeout_s
         sysid = self.links[k].sysid
         while time.monotonic() < end:
-            entered = [t for t, p in self.swarm.phases(sysid) if p in phases]
+            entered = [t for t, p in self.swarm.phases(sysid) if p in phases and t >= since]
             if entered and self.phase(k) in phases:
                 return entered[-1]
             self.check_alive()
@@ -332,13 +335,13 @@ def _kill(f: Flight) -> None:
     link.wait(lambda: link.in_mode(HOLD[f.personality]), 5.0, HOLD[f.personality])
     t_restart = time.monotonic()
     f.swarm.start(k)
-    f.wait_phase(k, ("ENGAGE",), 30.0)
+    f.wait_phase(k, ("ENGAGE",), 30.0, since=t_restart)
     time.sleep(2.0)
     assert f.mode_requests(k, t_restart) == 0, "the restarted companion requested the mode itself"
     assert link.in_mode(HOLD[f.personality]), f"mode now {link.custom_mode}"
     assert f.phase(k) == "ENGAGE"
     assert link.set_mode(CONTROLLED[f.personality]) == 0, "the operator's GUIDED/OFFBOARD refused"
-    t_nav = f.wait_phase(k, ("NAVIGATE", "FINISHED"), 10.0)
+    t_nav = f.wait_phase(k, ("NAVIGATE", "FINISHED"), 10.0, since=t_restart)
     assert t_nav >= t_restart
 
 
