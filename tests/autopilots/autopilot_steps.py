@@ -99,11 +99,16 @@ def auto_disarm_delay_s(target: Target, link: Link) -> float:
     return 1.0  # Copter's LAND mode disarms once the land detector is sure (about 1 s)
 
 
+LAND_CRAWL_ABOVE_M = 1.2
+"""The descent rate is measured above this height: PX4's land crawl below about 1 m is not emulated."""
+
+
 @dataclass
 class Landing:
     """What a landing showed: touchdown seen [s after NAV_LAND], the auto-disarm seen [s after
     touchdown], and the median descent rate [m/s] while more than 0.5 m below where the descent
-    began and more than 0.3 m above the ground (None: no such GLOBAL_POSITION_INT)."""
+    began and more than 1.2 m above the ground (None: no such GLOBAL_POSITION_INT). Lower down PX4
+    crawls (MPC_LAND_CRWL, 0.3 m/s below MPC_LAND_ALT3, 1 m), which the emulator does not model."""
 
     touchdown_s: float
     disarm_after_s: float
@@ -125,7 +130,8 @@ def land_and_auto_disarm(link: Link) -> Landing:
         msg = link.poll(0.1)
         if msg is None:
             continue
-        if msg.get_type() == "GLOBAL_POSITION_INT" and 0.3 < msg.relative_alt / 1000 < start_m - 0.5:
+        alt_m = msg.relative_alt / 1000 if msg.get_type() == "GLOBAL_POSITION_INT" else None
+        if alt_m is not None and LAND_CRAWL_ABOVE_M < alt_m < start_m - 0.5:
             rates.append(msg.vz / 100.0)
         if msg.get_type() == "EXTENDED_SYS_STATE" and on_ground(msg):
             break
