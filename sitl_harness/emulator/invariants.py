@@ -304,6 +304,8 @@ class SafetyMonitor:
         if phase in _STARTING_PHASES and self._phase is not None and self._phase not in _STARTING_PHASES:
             self._window = True
             self._engaged = False
+            if self.allow.reengage_after_restart:  # a restart the mission lets take the vehicle back
+                self._overridden = False
         self._phase = phase
 
     def engage_written(self, msg: Any) -> None:
