@@ -72,6 +72,7 @@ from fcs_companion.mavlink.watchdog import (
     Verdict,
 )
 from fcs_companion.mission import ResolvedMission
+from fcs_companion.mission.model import sysid_ranges
 
 __all__ = ["Clock", "Daemon", "DaemonConfig", "ManualClock", "Phase", "SimClock", "WallClock", "serve"]
 
@@ -201,7 +202,7 @@ class Daemon:
         try:
             self.spec = resolved.vehicle(config.sysid)
         except KeyError:
-            known = _sysid_ranges(v.sysid for v in resolved.vehicles)
+            known = sysid_ranges(v.sysid for v in resolved.vehicles)
             raise MissionError([f"sysid {config.sysid} is not a vehicle of mission {mission.name!r} "
                                 f"(its sysids: {known})"]) from None
         if config.lockstep and not isinstance(clock, SimClock):
@@ -1040,19 +1041,6 @@ class Daemon:
         nonzero = " ".join(f"{k}={v}" for k, v in s.items() if v)
         log.info("%s: phase %s, trigger %d/%d, %s", what, self.phase.name, self.trigger_index,
                  self._path().n_points, nonzero)
-
-
-def _sysid_ranges(ids: Any) -> str:
-    s = sorted(set(ids))
-    parts: list[str] = []
-    i = 0
-    while i < len(s):
-        j = i
-        while j + 1 < len(s) and s[j + 1] == s[j] + 1:
-            j += 1
-        parts.append(str(s[i]) if i == j else f"{s[i]}-{s[j]}")
-        i = j + 1
-    return ", ".join(parts)
 
 
 def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None = None,

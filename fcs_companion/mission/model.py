@@ -52,6 +52,7 @@ __all__ = [
     "TriggerCondition",
     "VehicleOverride",
     "Vehicles",
+    "sysid_ranges",
 ]
 
 
@@ -586,3 +587,17 @@ class Mission(_Model):
     def formation_index(self, name: str) -> int:
         """Index of a formation by name (the task controller's FCS_FORM value)."""
         return [f.name for f in self.formations].index(name)
+
+
+def sysid_ranges(sysids: Any, sep: str = ", ") -> str:
+    """Sysids as runs for messages: ``1-3, 7`` for (1, 2, 3, 7) (``1-3,7`` with ``sep=","``)."""
+    ids = sorted(set(sysids))
+    parts: list[str] = []
+    i = 0
+    while i < len(ids):
+        j = i
+        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
+            j += 1
+        parts.append(str(ids[i]) if i == j else f"{ids[i]}-{ids[j]}")
+        i = j + 1
+    return sep.join(parts)

@@ -47,7 +47,7 @@ import numpy as np
 from fastcrc import crc16
 
 import fcs_companion.mavlink.daemon as daemon_module
-from fcs_companion.cli_args import add_json, nonneg_float, positive_float, positive_int
+from fcs_companion.cli_args import add_json, fraction, positive_float, positive_int, seed
 from fcs_companion.clock import ManualClock
 from fcs_companion.mavlink.daemon import Daemon, DaemonConfig, Phase
 from fcs_companion.mavlink.link import Channel, mavlink, memory_pair, open_link
@@ -632,13 +632,6 @@ def _cmd_fuzz(args: argparse.Namespace) -> int:
     return 1 if report.failed else 0
 
 
-def _share(text: str) -> float:
-    value = nonneg_float(text)
-    if value > 1.0:
-        raise argparse.ArgumentTypeError(f"{text} is not a share between 0 and 1")
-    return value
-
-
 def register(sub: Any) -> None:
     """Add ``fcs-sitl fuzz``."""
     p = sub.add_parser(
@@ -650,12 +643,12 @@ def register(sub: Any) -> None:
                     "genuine peers. Reports crashes, hangs, memory growth and any non-finite number "
                     "reaching the FCM; exits 1 if there is any.")
     p.add_argument("--inputs", type=positive_int, default=100_000, metavar="N", help="number of inputs")
-    p.add_argument("--seed", type=int, default=1, help="seed of the inputs (a run repeats exactly for it)")
+    p.add_argument("--seed", type=seed, default=1, help="seed of the inputs (a run repeats exactly for it)")
     p.add_argument("--unsigned", action="store_true",
                    help="fuzz an unsigned swarm link (default: signed, a share of the inputs with the key)")
     p.add_argument("--per-tick", type=positive_int, default=20, metavar="N",
                    help="inputs per control period of 0.1 s")
-    p.add_argument("--noise-share", type=_share, default=0.05, metavar="F",
+    p.add_argument("--noise-share", type=fraction, default=0.05, metavar="F",
                    help="share of the inputs sent to the autopilot link as line noise")
     p.add_argument("--hang", type=positive_float, default=2.0, metavar="S",
                    help="a daemon call longer than this counts as a hang [s]")

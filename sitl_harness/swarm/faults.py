@@ -35,6 +35,7 @@ import numpy as np
 from fcs_companion.errors import FcsError
 from fcs_companion.mavlink.daemon import Phase
 from fcs_companion.mavlink.link import mavlink
+from fcs_companion.mission.model import sysid_ranges
 from sitl_harness.emulator import VehicleHost
 from sitl_harness.metrics import nearest_distances
 from sitl_harness.radio import SwarmNetwork
@@ -113,17 +114,8 @@ class Fault:
 
 
 def _compact(sysids: Sequence[int]) -> str:
-    """``1-3,7`` for (1, 2, 3, 7)."""
-    parts: list[str] = []
-    ids = sorted(sysids)
-    i = 0
-    while i < len(ids):
-        j = i
-        while j + 1 < len(ids) and ids[j + 1] == ids[j] + 1:
-            j += 1
-        parts.append(str(ids[i]) if i == j else f"{ids[i]}-{ids[j]}")
-        i = j + 1
-    return ",".join(parts)
+    """``1-3,7`` for (1, 2, 3, 7): the fault syntax's own way of writing vehicles."""
+    return sysid_ranges(sysids, ",")
 
 
 def _seconds(text: str, what: str) -> float:
