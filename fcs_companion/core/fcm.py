@@ -286,11 +286,12 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
     near = _could_reach(seg, d2, p.escape_radius_m + stray, vel, speed, idx, horizon)
     if len(near.row) == 0:
         return accel, escaped
-    pn, pe, vn, ve = pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]
-    me, other = idx[near.row], near.other
-    straight = _segment_closest(pn[me] - pn[other], pe[me] - pe[other],
-                                vn[me] - vn[other], ve[me] - ve[other], t[0], horizon)
-    near = near.select(straight < p.escape_radius_m + stray[near.row] + 1e-6)
+    # Gathers by take from contiguous columns: several times cheaper than fancy indexing.
+    pn, pe, vn, ve = (np.ascontiguousarray(c) for c in (pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]))
+    me, other = idx.take(near.row), near.other
+    straight = _segment_closest(pn.take(me) - pn.take(other), pe.take(me) - pe.take(other),
+                                vn.take(me) - vn.take(other), ve.take(me) - ve.take(other), t[0], horizon)
+    near = near.select(straight < p.escape_radius_m + stray.take(near.row) + 1e-6)
     if len(near.row):
         # Only rows with a pair left are predicted, through the plant tick by tick.
         first = _run_starts(near.row)  # the pairs are canonical: rows ascending
@@ -362,8 +363,8 @@ def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, vel: Floa
     micrometres keep rounding from dropping a pair on the boundary.
     """
     empty = np.zeros(0, dtype=np.int64)
-    centre = 0.5 * (vel.max(axis=0) + vel.min(axis=0))
-    dev = np.hypot(vel[:, 0] - centre[0], vel[:, 1] - centre[1])
+    vn, ve = vel[:, 0], vel[:, 1]  # column reductions: several times cheaper than axis=0 of (N, 2)
+    dev = np.hypot(vn - 0.5 * (vn.max() + vn.min()), ve - 0.5 * (ve.max() + ve.min()))
     if not dev.max() < speed.max():
         dev = speed
     drift = dev * horizon_s
@@ -373,11 +374,11 @@ def _could_reach(seg: _Segments, d2: FloatArray, within_m: FloatArray, vel: Floa
         return NeighbourPairs(empty, empty, seg.n_rows)
     at = np.flatnonzero(d2 <= coarse * coarse)
     row, other = seg.pairs.row.take(at), seg.pairs.other.take(at)
-    keep = np.flatnonzero(np.sqrt(d2.take(at)) < reach[row] + drift[other] + 2e-6)
+    keep = np.flatnonzero(np.sqrt(d2.take(at)) < reach.take(row) + drift.take(other) + 2e-6)
     return NeighbourPairs(row.take(keep), other.take(keep), seg.n_rows)
 
 
-_CHUNK_ELEMENTS = 1 << 20  # (pair, heading) entries x ticks per pass: bounds the candidates' memory
+_CHUNK_ELEMENTS = 1 << 15  # (pair, heading) entries x ticks per pass: 256 KB temporaries stay in cache
 
 
 def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArray,
@@ -408,9 +409,10 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     cand_n, cand_e = cand[0].reshape(e_n * k_n, steps), cand[1].reshape(e_n * k_n, steps)
     mine = _pairs_of(seg, rows)
     slot = np.searchsorted(rows, mine.row)  # each pair's escaping row, 0..E-1
-    me, other = idx[mine.row], mine.other
-    rn, re = pos[me, 0] - pos[other, 0], pos[me, 1] - pos[other, 1]
-    cn, ce = vel[me, 0] - vel[other, 0], vel[me, 1] - vel[other, 1]
+    me, other = idx.take(mine.row), mine.other
+    pn, pe, vn, vel_e = (np.ascontiguousarray(c) for c in (pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]))
+    rn, re = pn.take(me) - pn.take(other), pe.take(me) - pe.take(other)
+    cn, ce = vn.take(me) - vn.take(other), vel_e.take(me) - vel_e.take(other)
     low = _segment_closest(rn, re, cn, ce, float(t[0]), float(t[-1]))  # <= M_j
     tick = np.clip(np.rint(_closest_time(rn, re, cn, ce, float(t[0]), float(t[-1])) / p.dt_s) - 1,
                    0, steps - 1).astype(np.int64)
@@ -423,9 +425,8 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     chunk = max(1, _CHUNK_ELEMENTS // steps)
     for a in range(0, len(entry_pair), chunk):
         at, h = entry_pair[a:a + chunk], entry_heading[a:a + chunk]
-        e = slot[at]
-        eh = e * k_n + h  # rows of the (E * K, S) candidate paths: a take, not a 2-D fancy index
-        gap = _closest_gaps(cand_n.take(eh, axis=0), cand_e.take(eh, axis=0), pos, vel, t, other[at])
+        eh = slot.take(at) * k_n + h  # rows of the (E * K, S) candidate paths: a take, not a 2-D fancy index
+        gap = _closest_gaps(cand_n.take(eh, axis=0), cand_e.take(eh, axis=0), pos, vel, t, other.take(at))
         np.minimum.at(flat, eh, gap)
     if p.escape_right_preference > 0.0:
         # Two vehicles that see each other alike (head-on, equal speeds) would pick the same

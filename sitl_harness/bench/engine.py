@@ -12,7 +12,10 @@ the one-tick reading, 0.1 s), so the cost of looking further ahead is a ratio
 of the same run too.
 
 Figures: vehicle-steps per second, real-time factor (simulated seconds per
-wall second at the mission rate) and peak resident memory.
+wall second at the mission rate) and peak resident memory. A shared machine's
+speed drifts by tens of per cent within minutes, so every case runs
+``--repeats`` rounds, interleaved with the others, and the table gives each
+case's median with its range.
 """
 
 from __future__ import annotations
@@ -32,6 +35,7 @@ from fcs_companion.cli_args import (
     nonneg_int,
     positive_float,
     positive_float_list,
+    positive_int,
     positive_int_list,
     report_stream,
 )
@@ -135,33 +139,58 @@ def swarm_case(n: int, sim_s: float, personality: str = "ardupilot") -> dict[str
             "missed_setpoints": res.settings["missed_setpoints"]}
 
 
+def _median_case(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """One size and horizon over its repeats: the run of the median wall time, with the spread."""
+    ordered = sorted(runs, key=lambda r: r["wall_s"])
+    out = dict(ordered[(len(ordered) - 1) // 2])
+    out.update({"repeats": len(runs), "rtf_min": ordered[-1]["real_time_factor"],
+                "rtf_max": ordered[0]["real_time_factor"],
+                "peak_rss_mb": max(r["peak_rss_mb"] for r in runs)})
+    loops = [r for r in runs if "speedup" in r]
+    if loops:  # the baseline ran once per size, in the first repeat
+        out.update({k: loops[0][k] for k in ("loop_ticks", "loop_wall_s", "loop_vehicle_steps_per_s",
+                                             "loop_real_time_factor")})
+        out["speedup"] = out["vehicle_steps_per_s"] / out["loop_vehicle_steps_per_s"]
+    return out
+
+
 def _print_table(rows: list[dict[str, Any]], file: TextIO) -> None:
-    print(f"{'N':>7} {'H s':>5} {'ticks':>6} {'veh-steps/s':>12} {'RTF':>8} {'peak MB':>8} "
+    print(f"{'N':>7} {'H s':>5} {'ticks':>6} {'veh-steps/s':>12} {'RTF':>8} {'RTF range':>14} {'peak MB':>8} "
           f"{'loop veh-steps/s':>17} {'loop RTF':>9} {'speed-up':>9}", file=file)
     for r in rows:
         loop = (f"{r['loop_vehicle_steps_per_s']:>17.0f} {r['loop_real_time_factor']:>9.3f} "
                 f"{r['speedup']:>8.1f}x") if "speedup" in r else f"{'-':>17} {'-':>9} {'-':>9}"
+        spread = f"{r['rtf_min']:.2f}-{r['rtf_max']:.2f}"
         print(f"{r['n']:>7} {r['escape_horizon_s']:>5g} {r['ticks']:>6} {r['vehicle_steps_per_s']:>12.0f} "
-              f"{r['real_time_factor']:>8.2f} "
+              f"{r['real_time_factor']:>8.2f} {spread:>14} "
               f"{r['peak_rss_mb']:>8.0f} {loop}", file=file)
+
+
+def _run_cases(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """Every size at every horizon, ``--repeats`` rounds, interleaved, so that the machine's
+    drift over the run falls on every case alike; each case in a fresh process."""
+    runs: dict[tuple[int, float], list[dict[str, Any]]] = {}
+    for rep in range(args.repeats):
+        for n in args.sizes:
+            for k, horizon in enumerate(args.escape_horizons):
+                # The per-vehicle baseline once per size: it compares neither horizons nor repeats.
+                loop_ticks = args.loop_ticks if n <= args.loop_max_n and k == 0 and rep == 0 else 0
+                sim_s = args.duration if n < 10000 else min(args.duration, 10.0)
+                print(f"round {rep + 1}/{args.repeats}: N={n}, escape horizon {horizon:g} s: "
+                      f"{sim_s:.0f} simulated s, per-vehicle loop {loop_ticks} ticks ...",
+                      file=sys.stderr, flush=True)
+                cmd = [sys.executable, "-m", "sitl_harness.bench.engine", "--case", str(n),
+                       "--duration", str(sim_s), "--loop-ticks", str(loop_ticks),
+                       "--escape-horizons", str(horizon)]
+                cmd += ["--no-metrics"] if args.no_metrics else []
+                proc = subprocess.run(cmd, check=True, capture_output=True, text=True)
+                runs.setdefault((n, horizon), []).append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    return [_median_case(r) | {"runs": r} for r in runs.values()]
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     report = report_stream(args.json)
-    rows = []
-    for n in args.sizes:
-        for k, horizon in enumerate(args.escape_horizons):
-            # The per-vehicle baseline only once per size: it does not compare horizons.
-            loop_ticks = args.loop_ticks if n <= args.loop_max_n and k == 0 else 0
-            sim_s = args.duration if n < 10000 else min(args.duration, 10.0)
-            print(f"running N={n}, escape horizon {horizon:g} s: {sim_s:.0f} simulated s, "
-                  f"per-vehicle loop {loop_ticks} ticks ...", file=sys.stderr, flush=True)
-            cmd = [sys.executable, "-m", "sitl_harness.bench.engine", "--case", str(n),
-                   "--duration", str(sim_s), "--loop-ticks", str(loop_ticks),
-                   "--escape-horizons", str(horizon)]
-            cmd += ["--no-metrics"] if args.no_metrics else []
-            proc = subprocess.run(cmd, check=True, capture_output=True, text=True)
-            rows.append(json.loads(proc.stdout.strip().splitlines()[-1]))
+    rows = _run_cases(args)
     _print_table(rows, report)
     swarm_rows = []
     for n in args.swarm_sizes:
@@ -192,6 +221,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ticks of the per-vehicle-loop baseline")
     p.add_argument("--loop-max-n", type=nonneg_int, default=1000, metavar="N",
                    help="largest N that also runs the baseline")
+    p.add_argument("--repeats", type=positive_int, default=3, metavar="R",
+                   help="rounds of every case, interleaved; the table gives each case's median and range")
     p.add_argument("--no-metrics", action="store_true", help="time the engine without the metrics")
     p.add_argument("--escape-horizons", type=positive_float_list, default=[1.0, 0.1], metavar="H,H,...",
                    help="escape horizons to time each size at [s], comma-separated (0.1 = one tick)")
