@@ -15,6 +15,9 @@ over loopback UDP:
   the plausibility filter sees real motion), and each peer's ``FCS_FORM`` at
   1 Hz. With ``--junk HZ`` it also sends that many junk datagrams a second
   (random bytes, broken and truncated frames, 2 B to 1 KB) between them.
+  With ``--signed`` the peers sign their frames with a key made for the run
+  and the companion demands signing, as it does in flight (the junk is never
+  signed); without it both run unsigned, the companion's fast path.
 
 Figures over the measurement window (after NAVIGATE and a warm-up):
 
@@ -77,7 +80,9 @@ from fcs_companion.cli_args import add_json, nonneg_float, positive_float, posit
 from fcs_companion.geodesy import LocalFrame, encode_gpi
 from fcs_companion.mavlink.link import mavlink
 from fcs_companion.mavlink.packets import COMPANION_COMPID, FORMATION_NAME, encode_global_position
+from fcs_companion.mavlink.signing import load_signing_key, signing_timestamp
 from fcs_companion.mission.model import Mission
+from sitl_harness.swarm.companions import write_swarm_key
 
 __all__ = ["bench_mission", "cpu_seconds", "percentile_ms", "register", "run_case", "run_cases"]
 
@@ -377,9 +382,22 @@ def junk_datagrams(count: int = 512, seed: int = 7) -> list[bytes]:
     return pool
 
 
-def _swarm_main(peers: int, t0: float, until: float, rate_hz: float, junk_hz: float = 0.0) -> int:
+def _sign_with(encoders: list[Any], key: bytes) -> None:
+    """Sign every frame the encoders pack with ``key``, each encoder its own stream (as each peer
+    would), timestamps from now."""
+    stamp = signing_timestamp(time.time())
+    for enc in encoders:
+        enc.signing.secret_key = key
+        enc.signing.link_id = 0
+        enc.signing.timestamp = stamp
+        enc.signing.sign_outgoing = True
+
+
+def _swarm_main(peers: int, t0: float, until: float, rate_hz: float, junk_hz: float = 0.0,
+                key_file: str | None = None) -> int:
     """Stream P peers (and ``junk_hz`` junk datagrams a second) to the companion until ``until``
-    (monotonic); prints the bound port first."""
+    (monotonic); prints the bound port first. With ``key_file`` the peers' frames are signed (the
+    junk never is: an attacker has no key)."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((LOOPBACK, 0))
     sock.setblocking(False)
@@ -389,6 +407,8 @@ def _swarm_main(peers: int, t0: float, until: float, rate_hz: float, junk_hz: fl
     sysids = list(range(2, peers + 2))
     pos_enc = [mavlink.MAVLink(None, s, 1) for s in sysids]
     form_enc = [mavlink.MAVLink(None, s, COMPANION_COMPID) for s in sysids]
+    if key_file is not None:
+        _sign_with(pos_enc + form_enc, load_signing_key(key_file))
     offsets = peer_offsets(peers)
     phase = np.linspace(0.0, 2.0 * math.pi, peers, endpoint=False)
     omega = 2.0 * math.pi / WOBBLE_PERIOD_S
@@ -510,11 +530,13 @@ def _final_counters(log_text: str) -> dict[str, int]:
 
 def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockstep: bool = False,
              rate_hz: float = 10.0, startup_timeout_s: float = 30.0, floor: bool = False,
-             junk_hz: float = 0.0) -> dict[str, Any]:
+             junk_hz: float = 0.0, signed: bool = False) -> dict[str, Any]:
     """Run one companion with ``peers`` peers and measure it over ``duration_s`` after NAVIGATE + warm-up.
 
     ``floor``: run :mod:`sitl_harness.bench.io_floor` (the same traffic, no FCM) instead of the companion.
     ``junk_hz``: junk datagrams a second on the swarm link besides the peers (:func:`junk_datagrams`).
+    ``signed``: the peers sign their frames and the companion demands signing (its default); otherwise
+    both run unsigned (``--unsigned``, the fast path).
 
 
     Raises:
@@ -533,6 +555,7 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     mission_path = Path(workdir.name) / "mission.yaml"
     mission_path.write_text(yaml.safe_dump(bench_mission(peers, rate_hz), sort_keys=False))
     log_path = Path(workdir.name) / "companion.log"
+    key_file = write_swarm_key(Path(workdir.name) / "swarm.key") if signed else None
     ap = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     ap.bind((LOOPBACK, 0))
     ap.setblocking(False)
@@ -547,7 +570,8 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     try:
         swarm = subprocess.Popen([sys.executable, "-m", "sitl_harness.bench.daemon", "--swarm-child",
                                   "--peers", str(peers), "--t0", repr(t0), "--until", repr(hard_end),
-                                  "--rate", repr(rate_hz), "--junk", repr(junk_hz)],
+                                  "--rate", repr(rate_hz), "--junk", repr(junk_hz),
+                                  *(["--key-file", str(key_file)] if key_file else [])],
                                  stdout=subprocess.PIPE, text=True)
         swarm_port = _read_port(swarm, 20.0)
         log_file = log_path.open("wb")
@@ -556,9 +580,9 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
         if floor:
             cmd = [sys.executable, "-m", "sitl_harness.bench.io_floor", *links]
         else:
-            # The fake swarm sends bare frames: the figures are those of the unsigned fast path.
+            signing = ["--signing-key", str(key_file)] if key_file else ["--unsigned"]
             cmd = [sys.executable, "-m", "fcs_companion.mavlink.cli", "--mission", str(mission_path), *links,
-                   "--unsigned", "--prestream", "0.5", *(["--lockstep"] if lockstep else [])]
+                   *signing, "--prestream", "0.5", *(["--lockstep"] if lockstep else [])]
         daemon = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log_file)
         companion: tuple[str, int] | None = None
         custom_mode = PX4_POSCTL
@@ -666,7 +690,7 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     rejected = sum(v for key, v in counters.items() if key.startswith("rejected_"))
     return {
         "mode": "floor" if floor else "lockstep" if lockstep else "wall",
-        "peers": peers, "junk_hz": junk_hz, "duration_s": wall,
+        "peers": peers, "junk_hz": junk_hz, "signed": signed, "duration_s": wall,
         "rss_start_mb": rss0, "rss_end_mb": rss1, "swarm_bad_data": counters.get("swarm_bad_data", 0),
         "cpu_s": cpu1 - cpu0,
         "cpu_pct_one_core": 100.0 * (cpu1 - cpu0) / wall,
@@ -700,7 +724,7 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
 
 def run_cases(peer_counts: list[int], duration_s: float, warmup_s: float,
               lockstep: bool, inprocess: bool = True, floor: bool = False,
-              junk_hz: float = 0.0) -> list[dict[str, Any]]:
+              junk_hz: float = 0.0, signed: bool = False) -> list[dict[str, Any]]:
     """Every case in turn (wall clock, then lock-step and the I/O floor if asked), one fresh process each."""
     rows = []
     modes = ["wall"] + (["lockstep"] if lockstep else []) + (["floor"] if floor else [])
@@ -709,7 +733,7 @@ def run_cases(peer_counts: list[int], duration_s: float, warmup_s: float,
             print(f"running {mode}, {p} peers: {warmup_s:g} s warm-up + {duration_s:g} s ...",
                   file=sys.stderr, flush=True)
             row = run_case(p, duration_s, warmup_s, lockstep=mode == "lockstep", floor=mode == "floor",
-                           junk_hz=junk_hz)
+                           junk_hz=junk_hz, signed=signed and mode != "floor")
             if mode == "wall" and inprocess:
                 row.update({f"inproc_{k}": v for k, v in inprocess_costs(p).items()})
                 row.update({f"inproc_cold_{k}": v for k, v in inprocess_costs(p, sleep_s=0.05).items()})
@@ -766,7 +790,7 @@ def _cmd_bench_daemon(args: argparse.Namespace) -> int:
         floor = wake_overshoot(args.calibrate)
         echo = echo_round_trip(args.calibrate)
     rows = run_cases(args.peers, args.duration, args.warmup, args.lockstep, floor=args.floor,
-                     junk_hz=args.junk)
+                     junk_hz=args.junk, signed=args.signed)
     report = report_stream(args.json)
     print_table(rows, report)
     if floor is not None:
@@ -780,8 +804,8 @@ def _cmd_bench_daemon(args: argparse.Namespace) -> int:
     if args.json:
         from sitl_harness.records import versions, write_json
 
-        settings = {"peers": args.peers, "junk_hz": args.junk, "duration_s": args.duration,
-                    "warmup_s": args.warmup,
+        settings = {"peers": args.peers, "junk_hz": args.junk, "signed": args.signed,
+                    "duration_s": args.duration, "warmup_s": args.warmup,
                     "lockstep": args.lockstep, "floor": args.floor, "cpu_count": os.cpu_count(),
                     "versions": versions()}
         write_json(args.json, {"settings": settings, "wake_overshoot": floor, "echo_round_trip": echo,
@@ -808,6 +832,9 @@ def register(sub: Any) -> None:
     p.add_argument("--junk", type=nonneg_float, default=0.0, metavar="HZ",
                    help="also send this many junk datagrams a second on the swarm link (random bytes, "
                         "broken frames; 2 B to 1 KB), e.g. 10000")
+    p.add_argument("--signed", action="store_true",
+                   help="the peers sign their frames and the companion demands signing, as in flight "
+                        "(default: both unsigned, the fast path); the junk is never signed")
     p.add_argument("--calibrate", type=nonneg_float, default=5.0, metavar="S",
                    help="first measure this machine's idle wake-up latency for this long [s] (0: skip)")
     add_json(p, "the figures")
@@ -825,5 +852,6 @@ if __name__ == "__main__":  # the fake swarm (used by run_case) or the echo (ech
     ap_.add_argument("--until", type=float, required=True)
     ap_.add_argument("--rate", type=float, default=10.0)
     ap_.add_argument("--junk", type=float, default=0.0)
+    ap_.add_argument("--key-file")
     a = ap_.parse_args()
-    sys.exit(_swarm_main(a.peers, a.t0, a.until, a.rate, a.junk))
+    sys.exit(_swarm_main(a.peers, a.t0, a.until, a.rate, a.junk, a.key_file))

@@ -67,6 +67,17 @@ def test_junk_on_the_swarm_link_is_counted_and_the_ticks_go_on() -> None:
     assert len(pool) == 64 and all(2 <= len(d) <= 1024 for d in pool)
 
 
+def test_signed_peers_are_accepted_and_unsigned_junk_is_not() -> None:
+    """With --signed the companion demands signing: every peer's signed report is taken, and
+    the junk (never signed) is dropped without a peer lost."""
+    (row,) = bench_daemon.run_cases([5], duration_s=2.0, warmup_s=0.5, lockstep=False, inprocess=False,
+                                    junk_hz=500.0, signed=True)
+    assert row["signed"] is True
+    assert row["peer_table"] == 5 and row["peers_accepted"] > 5 * 10  # 10 Hz each for over a second
+    assert row["setpoint_rate_hz"] > 5 and row["tick_errors"] == 0
+    assert row["swarm_bad_data"] > 0
+
+
 def test_echo_round_trip_measures_a_real_echo() -> None:
     echo = bench_daemon.echo_round_trip(1.0, period_s=0.05)
     assert 15 <= echo["samples"] <= 21
