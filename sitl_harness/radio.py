@@ -12,7 +12,9 @@ replies there. A restarted companion sends from a new port: after
 next datagram, so the restart rejoins the swarm.
 
 :meth:`SwarmNetwork.partition` splits the radio into groups that do not hear
-each other (a fault a harness schedules), until it is called with None.
+each other (a fault a harness schedules), until it is called with None;
+:meth:`SwarmNetwork.inject` sends an outsider's datagram (a flood, a forger) to a
+member's companion from its member socket, as its radio would hand it over.
 
 The emulator never blocks: :meth:`SwarmNetwork.pump` reads what has arrived
 and schedules deliveries, :meth:`SwarmNetwork.deliver_due` sends what is due
@@ -85,6 +87,11 @@ class NetemStats:
     """Sender and receiver were in different groups of a partition."""
     forgotten: int = 0
     """Member addresses forgotten (a restarted companion, learned again from its next datagram)."""
+    injected: int = 0
+    """Datagrams from outside the swarm (a fault's attacker) sent to a member."""
+    injected_bytes: int = 0
+    dropped_inject_unknown: int = 0
+    """An attacker's datagram for a member whose address was not known yet."""
     send_errors: int = 0
 
     def as_dict(self) -> dict[str, int]:
@@ -189,6 +196,22 @@ class SwarmNetwork:
         if groups is not None and len(groups) != len(self._peer_addr):
             raise ParameterError("groups", len(groups), f"one group per member ({len(self._peer_addr)})")
         self._group = None if groups is None else list(groups)
+
+    def inject(self, member: int, data: bytes) -> bool:
+        """Send ``data`` to ``member``'s companion from its member socket, as a transmitter in range
+        of its radio would be heard (a fault's flood or forger); True if it was sent."""
+        addr = self._peer_addr[member]
+        if addr is None:
+            self.stats.dropped_inject_unknown += 1
+            return False
+        try:
+            self._socks[member].sendto(data, addr)
+        except OSError:  # a full socket buffer on the way: the datagram is lost, as over the air
+            self.stats.send_errors += 1
+            return False
+        self.stats.injected += 1
+        self.stats.injected_bytes += len(data)
+        return True
 
     def pump(self) -> int:
         """Read every datagram waiting on every member socket and schedule its deliveries.

@@ -11,7 +11,7 @@ Phases (docs/mavlink.md)::
 
     WAIT_AUTOPILOT -> PRESTREAM -> ENGAGE -> NAVIGATE -> FINISHED
          ^   |            (any of these, heartbeat lost > 3 s) -> LOST -> WAIT_AUTOPILOT
-         |   '-- (NAVIGATE / FINISHED(hold), mode changed by someone else) -> OVERRIDDEN
+         |   '-- (NAVIGATE / FINISHED(hold), mode changed by someone else or disarmed) -> OVERRIDDEN
 
 Lock-step (``lockstep=True``): the clock is a :class:`SimClock` advanced only
 by SYSTEM_TIME on the autopilot link; on each one the daemon drains both links,
@@ -547,11 +547,16 @@ class Daemon:
         if self.phase == Phase.LOST:
             self._set_phase(Phase.WAIT_AUTOPILOT, "autopilot heartbeat back")
         controlling = self.phase == Phase.NAVIGATE or (self.phase == Phase.FINISHED and not self._handed_off)
-        if controlling and not self.in_mode:
+        # A vehicle disarmed in flight (a ground station's forced disarm, the firmware's own) flies no
+        # more, whatever its mode still says: it is not ours to command, re-arm or take back.
+        disarmed = not base & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+        if controlling and (disarmed or not self.in_mode):
             if self.phase == Phase.FINISHED and self.end_action != "hold":
                 # The mode change the end action asked for (or one that ends our command anyway).
                 self._handed_off = True
                 self._status(f"FCS end action {self.end_action}: autopilot took over")
+            elif disarmed:
+                self._set_phase(Phase.OVERRIDDEN, "vehicle disarmed: not commanding it")
             else:
                 # Someone else (pilot, ground station, failsafe) took the vehicle: stop at once.
                 self._set_phase(Phase.OVERRIDDEN, f"mode now {self.strategy.describe_mode(base, custom)}")

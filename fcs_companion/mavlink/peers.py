@@ -11,7 +11,8 @@ and never raises (docs/mavlink.md "Peer table"):
 
 =================  ==============================================================
 ``bad_field``      NaN / out-of-range / unreadable fields
-``jump``           a move that would need more than the physical maximum speed
+``jump``           a move that would need more than the physical maximum speed (from
+                   the held report, fresh or stale, until it is forgotten)
 ``unknown_sysid``  a sysid that is not in the mission (closed swarm only)
 ``own_sysid``      our own sysid heard on the swarm link
 ``out_of_order``   ``time_boot_ms`` older than the one already held
@@ -304,15 +305,21 @@ class PeerTable:
     def _store(self, rows: NDArray[np.int64], slot: NDArray[np.int64], fields: NDArray[np.int64],
                approx: NDArray[np.float64], now_s: float) -> NDArray[np.int8]:
         """Order, duplicate and jump checks of rows with distinct sysids; store the good ones."""
-        # A stale entry is no reference: the peer may have rebooted (time_boot_ms
-        # restarts) or flown far while unheard, so a fresh start is accepted.
-        ref = self._have[slot] & (now_s - self._rx_s[slot] <= self.timeout_s)
+        # A stale entry is no reference for the peer's clock (it may have rebooted: time_boot_ms
+        # restarts), but still one for where it can be: it can have flown no farther than the
+        # physical maximum speed allows in the time we have not heard it. Without that, a position
+        # jumped far away (a GPS glitch, a forger) would be taken as a fresh start once the held one
+        # went stale, a second after the first rejection.
+        held = self._have[slot]
+        since_s = now_s - self._rx_s[slot]
+        ref = held & (since_s <= self.timeout_s)
         dt_ms = fields[rows, 0] - self._fields[slot, 0]
-        ahead = dt_ms > (now_s - self._rx_s[slot]) * 1000.0 + _TIME_SLACK_MS
+        ahead = dt_ms > since_s * 1000.0 + _TIME_SLACK_MS
         gap = approx[rows] - self._approx[slot]
-        too_far = np.hypot(gap[:, 0], gap[:, 1]) > self.max_speed_mps * dt_ms / 1000.0 + self.jump_slack_m
+        elapsed_s = np.where(ref, dt_ms / 1000.0, since_s)
+        too_far = np.hypot(gap[:, 0], gap[:, 1]) > self.max_speed_mps * elapsed_s + self.jump_slack_m
         code = np.zeros(len(rows), dtype=np.int8)
-        code[ref & too_far] = _CODE["jump"]
+        code[held & too_far] = _CODE["jump"]
         code[ref & ahead] = _CODE["time_ahead"]
         code[ref & (dt_ms < 0)] = _CODE["out_of_order"]
         same = ref & (dt_ms == 0)

@@ -89,6 +89,8 @@ class Telemetry:
         self._rng = rng
         self._boot_s = boot_s
         self.position_valid = True
+        self.position_offset_ne_m = np.zeros(2)
+        """Added to every reported position (a GPS glitch or drift the EKF takes for the truth) [m]."""
         """Whether the vehicle knows its position (False: a GPS loss; no position messages are sent)."""
         self._rep_pos_ned = np.array([body.pos_ne_m[0], body.pos_ne_m[1], -body.alt_m])
         self._rep_vel_ned = np.array([body.vel_ne_mps[0], body.vel_ne_mps[1], 0.0])
@@ -118,7 +120,8 @@ class Telemetry:
         b = self._body
         noise_pos = self._rng.normal(0.0, 1.0, 3) * self._config.gps_pos_noise_m
         noise_vel = self._rng.normal(0.0, 1.0, 3) * self._config.gps_vel_noise_mps
-        self._rep_pos_ned = np.array([b.pos_ne_m[0], b.pos_ne_m[1], -b.alt_m]) + noise_pos
+        north, east = b.pos_ne_m + self.position_offset_ne_m
+        self._rep_pos_ned = np.array([north, east, -b.alt_m]) + noise_pos
         self._rep_vel_ned = np.array([b.vel_ne_mps[0], b.vel_ne_mps[1], -b.vz_up_mps]) + noise_vel
         if b.on_ground:
             self._rep_vel_ned = np.zeros(3) + noise_vel
@@ -166,7 +169,8 @@ class Telemetry:
         return -1 if stream.interval_s is None else int(stream.interval_s * 1e6)
 
     # ------------------------------------------------------------------ builders
-    def _time_boot_ms(self) -> int:
+    def time_boot_ms(self) -> int:
+        """Milliseconds since boot, as every message of this autopilot stamps them."""
         return int((self._clock() - self._boot_s) * 1000.0) % (2**32)
 
     def heartbeat(self) -> mavlink2.MAVLink_message:
@@ -185,7 +189,7 @@ class Telemetry:
         if speed > 0.2:
             course_deg = math.degrees(math.atan2(self._rep_vel_ned[1], self._rep_vel_ned[0]))
             hdg = round(course_deg * 100) % 36000
-        return self._mav.global_position_int_encode(self._time_boot_ms(), int(f.lat), int(f.lon), int(f.alt),
+        return self._mav.global_position_int_encode(self.time_boot_ms(), int(f.lat), int(f.lon), int(f.alt),
                                                     int(f.relative_alt), int(f.vx), int(f.vy), int(f.vz), hdg)
 
     def local_position_ned(self) -> mavlink2.MAVLink_message:
@@ -193,7 +197,7 @@ class Telemetry:
         home = self._body.home_ne_m
         rel = self._rep_pos_ned - np.array([home[0], home[1], 0.0])
         v = self._rep_vel_ned
-        return self._mav.local_position_ned_encode(self._time_boot_ms(), float(rel[0]), float(rel[1]),
+        return self._mav.local_position_ned_encode(self.time_boot_ms(), float(rel[0]), float(rel[1]),
                                                    float(rel[2]), float(v[0]), float(v[1]), float(v[2]))
 
     def sys_status(self) -> mavlink2.MAVLink_message:

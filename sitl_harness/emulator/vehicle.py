@@ -262,6 +262,11 @@ class EmulatedVehicle:
         """Lose (False) or regain the own position, as on a GPS loss: no position messages meanwhile."""
         self.telemetry.position_valid = valid
 
+    def set_position_offset(self, offset_ne_m: tuple[float, float]) -> None:
+        """Report every position this far [m; north, east] from the truth (a GPS jump or drift; the
+        vehicle itself flies on its true state, which is what the referee scores)."""
+        self.telemetry.position_offset_ne_m = np.array(offset_ne_m, dtype=float)
+
     # ------------------------------------------------------------------ time
     def publish(self, dt_s: float) -> None:
         """Queue the telemetry that is due without moving the vehicle (a frozen start-up tick)."""

@@ -78,9 +78,13 @@ MSG_GLOBAL_POSITION_INT = 33
 MSG_NAMED_VALUE_INT = 251  # FCS_FORM membership
 PHASE_NAVIGATE = 3  # fcs_companion.mavlink.daemon.Phase
 _STEP_HIT = {"kill": (True, True), "restart": (True, True), "link-block": (True, True),
-             "gps-loss": (True, False), "mode-override": (False, True), "partition": (False, False)}
+             "gps-loss": (True, False), "mode-override": (False, True), "partition": (False, False),
+             "disarm": (False, True), "flood": (False, False), "forge": (False, False),
+             "gps-jump": (False, False), "gps-drift": (False, False)}
 """Per fault kind: whether it stops a row's (relays, setpoints) at the lock-step barrier (an
-overridden companion sends no setpoint; one without position relays none; a partition stops neither)."""
+overridden or disarmed vehicle's companion sends no setpoint; one without position relays none; a
+partition, an attack on the swarm link or a wrong position stops neither: the companion must keep
+answering, and a miss is counted)."""
 CONTROLLED_MODE = {"px4": "OFFBOARD", "ardupilot": "GUIDED"}
 """The flight mode each emulated autopilot flies the companion's setpoints in."""
 
@@ -188,8 +192,9 @@ class SwarmRun:
         for s in self.host.sockets() + self.net.sockets():
             self._sel.register(s, selectors.EVENT_READ)
         self.faults = FaultInjector(options.faults, self.sysid.tolist(), self.companions, self.host, self.net,
-                                    self._gcs)
-        self.observer = FaultObserver(options.faults, self.faults.rows, self.sysid.tolist(), self.net)
+                                    self._gcs, np.random.default_rng([resolved.seed, 7]))
+        self.observer = FaultObserver(options.faults, self.faults.rows, self.sysid.tolist(), self.net,
+                                      self.faults.sent)
         # The rows a lock-step barrier waits for (relays, setpoints): a fault takes a row out,
         # and it is back once it answers on time again.
         self._in_step_relay = np.ones(n, dtype=bool)
@@ -446,6 +451,8 @@ class SwarmRun:
         while t < duration_s - 1e-9:
             # A fault at time T is in effect from the step that reaches T on.
             self._apply_faults((ticks + 1) * self.dt)
+            # The step's attack datagrams, and the drift its position reports carry.
+            self.faults.send_due((ticks + 1) * self.dt)
             self._advance(move=True)
             ticks += 1
             t = ticks * self.dt

@@ -119,3 +119,35 @@ def test_a_ground_start_requests_the_mode_once_at_altitude():
         assert rig.mode_requests(rig.step(n=5))
     finally:
         rig.close()
+
+
+@pytest.mark.parametrize("autopilot", [PX4, APM])
+def test_a_vehicle_disarmed_in_flight_is_let_go(autopilot):
+    """A forced disarm keeps the mode (PX4 and ArduPilot alike) but stops the motors: the companion
+    stops commanding at once, says so, and neither re-arms the vehicle nor asks for the mode again,
+    not even when the operator writes FCS_ENGAGE (it then waits for them to arm)."""
+    rig = Rig(autopilot, airborne=True)
+    rig.custom = rig.controlled
+    gcs = Channel(rig.ap_b, 255, 190)
+    try:
+        rig.step(n=20)
+        assert rig.daemon.phase == Phase.NAVIGATE
+        rig.airborne, rig.takeoff_ms = False, 10**9  # disarmed, dropped to the ground
+        after = rig.step(n=30)
+        assert rig.daemon.phase == Phase.OVERRIDDEN
+        assert "FCS OVERRIDDEN: vehicle disarmed: not commanding it" in rig.daemon.statustexts
+        setpoints = [m for m in after if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+        assert len(setpoints) <= 1  # at most the one of the tick the heartbeat came in
+        assert _arm_or_mode(after) == []
+        gcs.send(mavlink.MAVLink_param_set_message(1, 191, b"FCS_ENGAGE", 1.0, 9))
+        later = rig.step(n=40)
+        assert _arm_or_mode(later) == []
+        assert rig.daemon.phase == Phase.ENGAGE and "FCS ENGAGE: waiting for arming" in rig.daemon.statustexts
+    finally:
+        rig.close()
+
+
+def _arm_or_mode(msgs):
+    """The commands among ``msgs`` that would arm the vehicle or change its mode."""
+    return [m for m in msgs if m.get_type() in ("COMMAND_LONG", "SET_MODE")
+            and getattr(m, "command", None) != mavlink.MAV_CMD_SET_MESSAGE_INTERVAL]

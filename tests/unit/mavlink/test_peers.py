@@ -83,9 +83,26 @@ def test_fast_but_physical_move_accepted():
 def test_stale_entry_accepts_a_restart():
     t = _table()
     t.on_global_position(_gpi(2, 50_000, (0.0, 0.0)), 0.0)
-    # the peer rebooted (time_boot_ms restarts) and was unheard for longer than the timeout
-    assert t.on_global_position(_gpi(2, 100, (300.0, 0.0)), 2.0)
+    # the peer rebooted (time_boot_ms restarts) and was unheard for longer than the timeout,
+    # flying as far as it can at 20 m/s in the 2 s
+    assert t.on_global_position(_gpi(2, 100, (40.0, 0.0)), 2.0)
     assert t.entries[2].state.time_boot_ms == 100
+
+
+def test_a_far_jump_stays_rejected_after_the_held_report_goes_stale():
+    """A 1 km jump (a GPS glitch, a forger) is rejected from the first report on, and still once the
+    held report is stale: only a position the peer could have reached since it was last heard is taken,
+    or any position once the entry is forgotten."""
+    t = _table()
+    for k in range(10):
+        assert t.on_global_position(_gpi(2, 1000 + 100 * k, (float(k), 0.0)), 0.1 * k)
+    for k in range(10, 60):  # 5 s of reports 1 km north
+        assert not t.on_global_position(_gpi(2, 1000 + 100 * k, (1000.0 + k, 0.0)), 0.1 * k)
+    assert t.rejected["jump"] == 50 and len(t.fresh(5.9)) == 0
+    assert t.on_global_position(_gpi(2, 7000, (60.0, 0.0)), 6.0)  # back where it can be: taken
+    t.prune(20.0)
+    assert 2 not in t.entries
+    assert t.on_global_position(_gpi(2, 20_000, (1000.0, 0.0)), 20.0)  # forgotten: a fresh start
 
 
 def test_formation_membership_updates_and_pending():
