@@ -3,9 +3,11 @@ run on the wall clock; each test asserts the fault's observed effect."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from fcs_companion.mission import load_mission, resolve, with_count
@@ -42,6 +44,14 @@ def _fault(result: RunResult, text: str) -> dict[str, Any]:
 
 def _phases_of(entry: dict[str, Any], sysid: int) -> list[str]:
     return [c["to"] for c in entry["phase_changes"] if c["sysid"] == sysid]
+
+
+def _final_counters(out: Path, sysid: int) -> dict[str, int]:
+    """A companion's counters from its log's last line (written as it stops): what its peer table
+    and its swarm link made of what they heard."""
+    log = (out / "logs" / f"companion_{sysid:03d}.log").read_text(encoding="utf-8")
+    (final,) = [json.loads(line)["msg"] for line in log.splitlines() if '"msg": "final: ' in line]
+    return {k: int(v) for k, _, v in (w.partition("=") for w in final.split()) if v.isdigit()}
 
 
 @pytest.mark.timeout(300)
@@ -105,3 +115,82 @@ def test_faults_on_the_wall_clock(tmp_path: Path) -> None:
     assert heard["across_during"] == 0 and heard["within_during"] > 20 and heard["across_after"] > 20
     # Silent once dead: only what was already on its way (a tick's relay, some 40 deliveries in 2 s alive).
     assert _fault(result, "kill:3@5s")["heard_from_hit"]["after"] <= 6
+
+
+@pytest.mark.timeout(300)
+def test_disarm_gps_jump_and_gps_drift_in_lock_step(tmp_path: Path) -> None:
+    faults = ["disarm:3@3s", "gps-jump:1=1000@4s+3s", "gps-drift:2=0.5@2s+6s"]
+    result, run = _fly(tmp_path, 3, 12.0, faults, "px4")
+    assert result.ticks == 120 and result.metrics.collisions == 0
+    # The forced disarm: the vehicle dropped, its companion let it go within a tick, said so, and sent
+    # it no command after it (the vehicle's only extra command is the ground station's disarm).
+    disarm = _fault(result, "disarm:3@3s")
+    assert disarm["phase_changes"] == [{"t_s": 3.1, "sysid": 3, "from": "NAVIGATE", "to": "OVERRIDDEN"}]
+    assert disarm["max_setpoint_gap_s"]["3"] >= 8.9  # none to the end of the run
+    victim, other = run.host.vehicles[2], run.host.vehicles[1]
+    assert not victim.armed and victim.on_ground
+    assert victim.stats.commands == other.stats.commands + 1
+    assert b"vehicle disarmed: not commanding it" in (tmp_path / "logs" / "companion_003.log").read_bytes()
+    # The 1 km jump: every one of its 30 reports (3 s at 10 Hz) rejected by both other companions, also
+    # once the held report went stale; the drift (3 m over 6 s, and back) none: peers cannot see it.
+    for sysid in (2, 3):
+        assert _final_counters(tmp_path, sysid)["rejected_jump"] == 30
+    jump = _fault(result, "gps-jump:1=1000@4s+3s")
+    assert jump["offset_north_m"] == 1000.0 and jump["min_separation_m"] > 5.0
+    # Its own companion believes its autopilot: 1 km north is past the straight path's end, so it
+    # finishes and holds (what an EKF would have gated is the autopilot's business).
+    assert _phases_of(jump, 1) == ["FINISHED"]
+    drift = _fault(result, "gps-drift:2=0.5@2s+6s")
+    assert drift["drift_north_mps"] == 0.5 and drift["phase_changes"] == []
+    assert drift["max_setpoint_gap_s"]["2"] <= 0.11
+
+
+@pytest.mark.timeout(300)
+def test_forge_and_floods_against_a_clean_run(tmp_path: Path) -> None:
+    clean, _ = _fly(tmp_path / "clean", 3, 8.0, [], "px4")
+    forged, _ = _fly(tmp_path / "forged", 3, 8.0, ["forge:2@2s+3s", "flood:3=2000xjunk@2s+2s"], "px4")
+    flooded, _ = _fly(tmp_path / "flooded", 3, 8.0, ["flood:1@2s+2s"], "px4")
+    assert clean.trajectory is not None and forged.trajectory is not None and flooded.trajectory is not None
+    calm = clean.trajectory.arrays()
+    # Forged frames and small junk change nothing: the flight is the clean run's, to the bit.
+    forged_arrays = forged.trajectory.arrays()
+    assert all(np.array_equal(calm[name], forged_arrays[name]) for name in calm)
+    # 1000 datagrams of 10-65 KB a second overrun the victim's socket and its bounded read: a genuine
+    # relay now and then comes a tick late, and the victim flies a few centimetres off the clean run.
+    off_m = np.abs(flooded.trajectory.arrays()["pos_ne_m"] - calm["pos_ne_m"]).max()
+    assert 0.0 < off_m < 1.0
+    for run in (forged, flooded):
+        assert run.settings["missed_relays"] == 0 and run.settings["missed_setpoints"] == 0
+    flood = _fault(flooded, "flood:1@2s+2s")
+    assert flood["sent"]["datagrams"] == 1900 and flood["sent"]["bytes"] > 1900 * 10_000
+    junk = _fault(forged, "flood:3=2000xjunk@2s+2s")
+    assert junk["sent"]["datagrams"] == 3800 and junk["size_b"] == "junk"
+    forge = _fault(forged, "forge:2@2s+3s")
+    assert forge["sent"]["datagrams"] == 290 and set(forge["sent"]["by_kind"].values()) == {29}
+    for entry in (flood, junk, forge):
+        assert entry["phase_changes"] == [] and max(entry["max_setpoint_gap_s"].values()) <= 0.11
+        assert min(entry["heard_by_hit"].values()) > 30  # the radio delivered the genuine peers throughout
+    # What the victims made of it: junk counted and dropped, every forged frame refused by signing (none
+    # reached the peer table or the task controller: no rejection of its own there, no parameter taken).
+    after = {s: _final_counters(tmp_path / "forged", s) for s in (1, 2, 3)}
+    assert after[3]["swarm_bad_data"] > 1000
+    assert _final_counters(tmp_path / "flooded", 1)["swarm_bad_data"] > 1000
+    assert after[2]["swarm_unsigned_rejected"] + after[2]["swarm_bad_signature"] == 290
+    for s in (1, 2, 3):
+        assert after[s]["peers"] == 2 and after[s]["accepted"] > 150
+        assert "tc_accepted" not in after[s] and not [k for k in after[s] if k.startswith("rejected_")]
+
+
+@pytest.mark.timeout(300)
+def test_attacks_and_a_disarm_on_the_wall_clock(tmp_path: Path) -> None:
+    faults = ["disarm:3@2s", "flood:1@2s+2s", "forge:2@2s+2s"]
+    result, run = _fly(tmp_path, 3, 6.0, faults, "ardupilot", realtime=True, speed=2.0)
+    assert result.settings["lockstep"] is False and result.ticks == 60 and result.metrics.collisions == 0
+    disarm = _fault(result, "disarm:3@2s")
+    assert _phases_of(disarm, 3) == ["OVERRIDDEN"] and disarm["phase_changes"][0]["t_s"] <= 2.5
+    assert not run.host.vehicles[2].armed and run.host.vehicles[2].mode == "GUIDED"  # a disarm keeps the mode
+    assert _fault(result, "flood:1@2s+2s")["sent"]["datagrams"] >= 1900
+    forge = _fault(result, "forge:2@2s+2s")
+    counters = _final_counters(tmp_path, 2)
+    assert counters["swarm_unsigned_rejected"] + counters["swarm_bad_signature"] == forge["sent"]["datagrams"]
+    assert "tc_accepted" not in counters
