@@ -25,6 +25,24 @@ def test_every_kind_parses() -> None:
     assert parse_fault("mode-override:3=loiter@20s").mode == "LOITER"
     split = parse_fault("partition:1-5/6-10@30s+20s")
     assert split.sysids == (1, 2, 3, 4, 5) and split.others == (6, 7, 8, 9, 10)
+    assert parse_fault("disarm:3@20s") == Fault("disarm:3@20s", "disarm", 20.0, None, (3,))
+
+
+def test_attack_and_gps_faults_read_their_figures() -> None:
+    flood = parse_fault("flood:3@20s+10s")
+    assert (flood.rate_hz, flood.size_b, flood.end_s) == (1000.0, (10_000, 65_507), 30.0)
+    assert parse_fault("flood:3=500x800@1s+1s").size_b == (800, 800)
+    ranged = parse_fault("flood:3=2000X10k-65k@1s+1s")
+    assert (ranged.rate_hz, ranged.size_b) == (2000.0, (10_000, 65_000))
+    junk = parse_fault("flood:1-2=2000xjunk@1s+1s")
+    assert junk.size_b is None and junk.sysids == (1, 2)
+    assert parse_fault("flood:3=250@1s+1s").size_b == (10_000, 65_507)  # the rate alone
+    assert parse_fault("forge:3@20s+10s").rate_hz == 100.0
+    assert parse_fault("forge:3=40@20s+10s").rate_hz == 40.0
+    assert parse_fault("gps-jump:3=1000@20s+5s").amount == 1000.0
+    assert parse_fault("gps-drift:3=0.5@20s+30s").amount == 0.5
+    assert parse_fault("gps-jump:3=1000@20s+5s").describe() == "gps-jump 3 by 1000 m north at 20 s for 5 s"
+    assert junk.describe() == "flood 1-2 (2000/s, junk frames) at 1 s for 1 s"
 
 
 @pytest.mark.parametrize(("text", "says"), [
@@ -42,6 +60,22 @@ def test_every_kind_parses() -> None:
     ("mode-override:3@20s", "mode-override needs the mode: VEHICLES=MODE"),
     ("partition:1-5@20s+5s", "partition needs two groups A/B"),
     ("partition:1-5/5-9@20s+5s", "vehicles 5 are in both groups"),
+    ("disarm:3@20s+5s", "disarm takes no duration"),
+    ("flood:3@20s", "flood needs a duration: add +DURATION, e.g. flood:3=1000x10k-65k@20s+10s"),
+    ("flood:3=@20s+1s", "nothing after '='"),
+    ("flood:3=fast@20s+1s", "flood rate 'fast' is not a number"),
+    ("flood:3=0@20s+1s", "flood rate 0 must be more than 0 and at most 20000 a second"),
+    ("flood:3=50000@20s+1s", "at most 20000 a second"),
+    ("flood:3=100x@20s+1s", "nothing after 'x'"),
+    ("flood:3=100x70k@20s+1s", "datagram size 70k must be 1 to 65507 bytes"),
+    ("flood:3=100x0@20s+1s", "datagram size 0 must be 1 to 65507 bytes"),
+    ("flood:3=100x9k-2k@20s+1s", "datagram sizes '9k-2k' run backwards"),
+    ("flood:3=100xbig@20s+1s", "datagram size 'big' is not a number of bytes"),
+    ("forge:3=-5@20s+1s", "forge rate '-5' is not a number"),
+    ("forge:3@20s", "forge needs a duration"),
+    ("gps-jump:3@20s+5s", "gps-jump needs how far: VEHICLES=METRES, e.g. gps-jump:3=1000@20s+5s"),
+    ("gps-drift:3=0@20s+5s", "gps-drift M/S must be more than 0"),
+    ("gps-drift:3=north@20s+5s", "gps-drift M/S 'north' is not a number"),
 ])
 def test_parse_errors_say_what_is_wrong(text: str, says: str) -> None:
     with pytest.raises(FaultError) as err:
@@ -55,6 +89,7 @@ def test_parse_errors_say_what_is_wrong(text: str, says: str) -> None:
     ("kill:3@60s", "starts at 60 s, not before the end of the run (60 s)"),
     ("mode-override:3=WARP@5s", "no flight mode 'WARP' on this autopilot (modes: MANUAL, ALTCTL, POSCTL"),
     ("mode-override:3=OFFBOARD@5s", "OFFBOARD is the mode the companion flies in, not an override"),
+    ("disarm:11@5s", "no vehicle with sysid 11 in the mission"),
 ])
 def test_checks_against_the_mission_and_the_autopilot(text: str, says: str) -> None:
     with pytest.raises(FaultError) as err:
@@ -89,3 +124,10 @@ def test_the_cli_refuses_a_bad_fault_before_starting_anything(tmp_path: Path) ->
 def test_the_injector_refuses_an_unchecked_fault_for_an_unknown_vehicle() -> None:
     with pytest.raises(FaultError, match="no vehicle with sysid 9 in the mission"):
         FaultInjector([parse_fault("kill:9@1s")], [1, 2], None, None, None, None)  # type: ignore[arg-type]
+
+
+def test_a_forge_needs_a_peer_to_claim() -> None:
+    with pytest.raises(FaultError, match="forge needs a mission of 2 to 199 vehicles"):
+        check_faults([parse_fault("forge:1@1s+1s")], [1], 20.0, PX4_MODES, "OFFBOARD")
+    (forge,) = check_faults([parse_fault("forge:1@1s+1s")], [1, 2], 20.0, PX4_MODES, "OFFBOARD")
+    assert forge.rate_hz == 100.0
