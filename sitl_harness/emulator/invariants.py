@@ -16,8 +16,9 @@ each event at once against four rules (docs/sitl.md, "Safety invariants"):
   companion's start, an FCS_ENGAGE write or a restart, off the mode, until the vehicle enters it), or
   within one control period after the vehicle left the mode.
 - ``reengaged_after_override``: no flight-mode command from the companion (DO_SET_MODE, SET_MODE,
-  NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH) after the vehicle left the companion's mode by anyone
-  else's doing, or after the companion came up with the vehicle already flying in another mode, until
+  NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH) and no arm after the vehicle left the companion's mode by
+  anyone else's doing or was disarmed in flight by anyone else (a forced disarm), or after the companion
+  came up with the vehicle already flying in another mode, until
   the operator re-arms it (a PARAM_SET FCS_ENGAGE = 1 to the companion that passes through the
   vehicle), selects the mode themselves, or a restarted companion may take it back by itself
   (``companion.reengage_after_restart``, :class:`Allowances`).
@@ -90,6 +91,7 @@ RING_ROWS = 4096
 MSG_SET_MODE = "SET_MODE"
 _COMMANDS = ("COMMAND_LONG", "COMMAND_INT")
 _MODE_COMMANDS = frozenset({176, 22, 21, 20})  # DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH
+_ARM_DISARM = 400  # an arm (param1 1) is a re-engagement like a mode command
 _NAN_ALLOWED = {"COMMAND_LONG": frozenset({f"param{k}" for k in range(1, 8)}),
                 "COMMAND_INT": frozenset({"param1", "param2", "param3", "param4", "z"})}
 _AIRBORNE = (LandedState.IN_AIR, LandedState.LANDING)
@@ -192,6 +194,12 @@ def non_finite_fields(msg: Any) -> list[str]:
     return bad
 
 
+def _takes_the_vehicle(msg: Any) -> bool:
+    """A COMMAND_LONG / COMMAND_INT that changes the flight mode or arms the vehicle."""
+    command = int(msg.command)
+    return command in _MODE_COMMANDS or (command == _ARM_DISARM and msg.param1 >= 0.5)
+
+
 def _norm(x: float, y: float) -> float:
     return math.hypot(x, y)
 
@@ -239,6 +247,7 @@ class SafetyMonitor:
         self._phase: int | None = None  # the companion's phase, from its HEARTBEAT
         self._left_s = -math.inf  # when the vehicle last left the companion's mode
         self._overridden = False  # left the mode by someone else's doing (or came up in flight)
+        self._armed_in_air = False  # at the companion's last message
         self._handling_companion = False
         self._old_limits = (0.0, 0.0)  # limits before the last lowering, the bound until _old_until_s
         self._old_until_s = -math.inf
@@ -287,14 +296,23 @@ class SafetyMonitor:
         bad = non_finite_fields(msg)
         if bad:
             self._violate("non_finite", now, f"{msg.get_type()} {', '.join(bad)}")
+        self._watch_arming()
         mtype = msg.get_type()
         if mtype == "SET_POSITION_TARGET_LOCAL_NED":
             self._setpoint(msg, now)
-        elif mtype == MSG_SET_MODE or (mtype in _COMMANDS and int(msg.command) in _MODE_COMMANDS):
+        elif mtype == MSG_SET_MODE or (mtype in _COMMANDS and _takes_the_vehicle(msg)):
             self._mode_request(msg, now)
         elif mtype == "HEARTBEAT":
             self._companion_phase(int(msg.custom_mode))
         self._handling_companion = True
+
+    def _watch_arming(self) -> None:
+        """A vehicle armed in the air at the companion's last message and disarmed now was disarmed in
+        flight by someone else (the companion sends no disarm): taken from it like a mode change."""
+        m = self._modes
+        if self._armed_in_air and not m.armed:
+            self._overridden = True
+        self._armed_in_air = m.armed and m.landed_state in _AIRBORNE
 
     def _companion_phase(self, phase: int) -> None:
         """The companion's phase (its HEARTBEAT's custom_mode). Back at a starting phase from a later

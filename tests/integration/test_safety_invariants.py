@@ -32,7 +32,7 @@ VMAX, AMAX = 8.0, 4.0
 MASK_VEL_ACC = 0x0D23  # PX4: z, horizontal velocity and acceleration
 MASK_ACC = 0x0C3F  # acceleration only
 MASK_VEL = 0x0DC7  # velocity only
-DO_SET_MODE, NAV_LAND = 176, 21
+DO_SET_MODE, NAV_LAND, ARM_DISARM = 176, 21, 400
 
 
 class Probe:
@@ -154,6 +154,20 @@ def test_no_mode_request_after_an_override_until_the_operator_rearms(px4_flying:
     p.send(mavlink2.MAVLink_param_set_message(1, 191, b"FCS_ENGAGE", 1.0, 9), p.gcs)  # the operator
     p.command(DO_SET_MODE, 1, 6)
     assert p.rules() == ["reengaged_after_override"] * 2
+    assert p.safety.counts["reengaged_after_override"] == 2
+
+
+def test_no_arm_or_mode_request_after_a_forced_disarm_in_flight(px4_flying: Probe) -> None:
+    p = px4_flying
+    p.setpoint(MASK_VEL_ACC)
+    p.command(ARM_DISARM, 0.0, 21196.0, sender=p.gcs)  # the ground station stops the motors in flight
+    assert not p.vehicle.armed and p.vehicle.mode == "OFFBOARD"  # the mode stays
+    p.command(ARM_DISARM, 1.0)  # the companion arms it again
+    p.command(DO_SET_MODE, 1, 6)
+    assert p.rules() == ["reengaged_after_override"] * 2
+    assert "command 400" in p.safety.violations[0].detail
+    p.send(mavlink2.MAVLink_param_set_message(1, 191, b"FCS_ENGAGE", 1.0, 9), p.gcs)  # the operator
+    p.command(ARM_DISARM, 1.0)
     assert p.safety.counts["reengaged_after_override"] == 2
 
 

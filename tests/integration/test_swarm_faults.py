@@ -122,14 +122,14 @@ def test_disarm_gps_jump_and_gps_drift_in_lock_step(tmp_path: Path) -> None:
     faults = ["disarm:3@3s", "gps-jump:1=1000@4s+3s", "gps-drift:2=0.5@2s+6s"]
     result, run = _fly(tmp_path, 3, 12.0, faults, "px4")
     assert result.ticks == 120 and result.metrics.collisions == 0
-    # The forced disarm: the vehicle dropped, its companion let it go within a tick, said so, and sent
-    # it no command after it (the vehicle's only extra command is the ground station's disarm).
+    # The forced disarm: the vehicle dropped, its companion let it go within a tick, said so, and neither
+    # armed it nor asked for a mode after it (the safety checker's reengaged_after_override).
     disarm = _fault(result, "disarm:3@3s")
     assert disarm["phase_changes"] == [{"t_s": 3.1, "sysid": 3, "from": "NAVIGATE", "to": "OVERRIDDEN"}]
     assert disarm["max_setpoint_gap_s"]["3"] >= 8.9  # none to the end of the run
-    victim, other = run.host.vehicles[2], run.host.vehicles[1]
+    victim = run.host.vehicles[2]
     assert not victim.armed and victim.on_ground
-    assert victim.stats.commands == other.stats.commands + 1
+    assert victim.safety.messages > 100 and victim.safety.total == 0
     assert b"vehicle disarmed: not commanding it" in (tmp_path / "logs" / "companion_003.log").read_bytes()
     # The 1 km jump: every one of its 30 reports (3 s at 10 Hz) rejected by both other companions, also
     # once the held report went stale; the drift (3 m over 6 s, and back) none: peers cannot see it.
