@@ -210,8 +210,11 @@ personality but its controlled one; PX4's AUTO.X also as X)
   gps-loss:3@20s+5s           vehicle 3 loses its own position for 5 s (no position messages)
   partition:1-5/6-10@30s+20s  the swarm radio split in two groups, which hold every vehicle, for 20 s
   disarm:3@20s                a ground station force-disarms vehicle 3 in flight (ARM_DISARM 0, 21196)
-  flood:3=RATE[xSIZE]@20s+10s junk datagrams to vehicle 3's companion over the radio for 10 s: RATE a second (default 1000), SIZE bytes N or LO-HI (k = 1000; default 10k-65507) or junk (small broken frames)
-  forge:3[=RATE]@20s+10s      an attacker without the swarm key sends vehicle 3's companion forged peer positions, PARAM_SET and COMMAND_LONG, RATE a second (default 100)
+  flood:3=RATExSIZE@20s+5s    junk datagrams to vehicle 3's companion over the radio for 5 s: RATE \
+a second (default 1000; =RATExSIZE optional, xSIZE too), SIZE bytes N or LO-HI (k = 1000; \
+default 10k-65507) or junk (small broken frames)
+  forge:3[=RATE]@20s+10s      an attacker without the swarm key sends vehicle 3's companion forged peer \
+positions, PARAM_SET and COMMAND_LONG, RATE a second (default 100)
   gps-jump:3=1000@20s+5s      vehicle 3 reports its position 1000 m north of the truth for 5 s
   gps-drift:3=0.5@20s+30s     vehicle 3's reported position drifts north at 0.5 m/s for 30 s
   Each fault's effect (phase changes, minimum separation, setpoint gaps, what an attack sent) goes \
