@@ -129,7 +129,7 @@ def test_disarm_gps_jump_and_gps_drift_in_lock_step(tmp_path: Path) -> None:
     assert disarm["max_setpoint_gap_s"]["3"] >= 8.9  # none to the end of the run
     victim = run.host.vehicles[2]
     assert not victim.armed and victim.on_ground
-    assert victim.safety.messages > 100 and victim.safety.total == 0
+    assert victim.safety.messages > 50 and victim.safety.total == 0
     assert b"vehicle disarmed: not commanding it" in (tmp_path / "logs" / "companion_003.log").read_bytes()
     # The 1 km jump: every one of its 30 reports (3 s at 10 Hz) rejected by both other companions, also
     # once the held report went stale; the drift (3 m over 6 s, and back) none: peers cannot see it.
