@@ -156,6 +156,10 @@ class PymavlinkLink:
             raise LinkError(self.name, f"{type(exc).__name__}: {exc}") from None
         self._serial = c.kind == "serial"
         self._tcp_server = c.kind == "tcpin"
+        # pymavlink's udpin keeps every sender it ever heard and sends each write to all of them:
+        # one datagram from each of many source ports would multiply every setpoint and grow that
+        # set without bound. This link replies to the last sender only (docs/mavlink.md).
+        self._udp_server = c.kind == "udpin" and hasattr(self._file, "clients")
         self.datagrams = c.kind in ("udpin", "udpout", "mcast")
         sock = getattr(self._file, "port", None)
         if isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM:
@@ -174,7 +178,7 @@ class PymavlinkLink:
             if left <= 0:
                 break
             try:
-                data = self._file.recv(_UDP_MAX if not self._serial else 4096)
+                data = self._recv()
             except OSError as exc:
                 if exc.errno not in (errno.EAGAIN, errno.EWOULDBLOCK, errno.ECONNREFUSED):
                     log.warning("%s: read failed: %s", self.name, exc)
@@ -189,6 +193,16 @@ class PymavlinkLink:
             out.append(bytes(data))
             left -= len(data)
         return out
+
+    def _recv(self) -> bytes | str:
+        """One chunk (pymavlink answers "" for nothing waiting); a udpin link remembers its sender."""
+        if not self._udp_server:
+            return self._file.recv(_UDP_MAX if not self._serial else 4096)
+        data, addr = self._file.port.recvfrom(_UDP_MAX)
+        if self._file.clients != {addr}:
+            self._file.clients = {addr}
+            self._file.clients_last_alive = {addr: time.time()}  # pymavlink's own clock for them
+        return data
 
     def _drop_closed_client(self) -> None:
         """Close a TCP client that has hung up, so the server accepts the next one.

@@ -191,6 +191,34 @@ def test_udp_listen_and_send_talk_over_loopback(listen: str, send: str) -> None:
         _round_trip(server, client)
 
 
+def test_a_udp_listener_replies_to_the_last_sender_only() -> None:
+    """Datagrams from 200 source ports: the link's packets go to the last sender alone, not to
+    all 200 (pymavlink's own udpin would send every packet to each of them)."""
+    port = _free_port(socket.SOCK_DGRAM)
+    senders = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(200)]
+    try:
+        with _links(f"udpin:127.0.0.1:{port}") as (server,):
+            for s in senders:
+                s.sendto(b"\x00junk", ("127.0.0.1", port))
+            deadline = time.monotonic() + 3.0
+            while sum(len(c) for c in server.read()) < 1 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            while time.monotonic() < deadline and server.read():
+                time.sleep(0.01)
+            rx = Channel(server, 1, 1)
+            rx.send(companion_heartbeat(2))
+            last = senders[-1]
+            last.settimeout(2.0)
+            assert last.recv(65535)  # the last sender hears the reply
+            for s in senders[:-1]:
+                s.setblocking(False)
+                with pytest.raises(BlockingIOError):
+                    s.recv(65535)
+    finally:
+        for s in senders:
+            s.close()
+
+
 @pytest.mark.parametrize(("listen", "connect"), [
     ("tcpin:127.0.0.1:{p}", "tcp:127.0.0.1:{p}"),  # pymavlink
     ("tcpin://127.0.0.1:{p}", "tcpout://127.0.0.1:{p}"),  # MAVSDK
