@@ -41,15 +41,23 @@ COPTER_MODES = {"GUIDED": 4, "LOITER": 5, "BRAKE": 17, "LAND": 9}
 _VERSION_TYPES = {0: "-dev", 64: "-alpha", 128: "-beta", 192: "-rc", 255: ""}
 
 
+def _git_hash(raw: bytes) -> str:
+    """The git hash in AUTOPILOT_VERSION's flight_custom_version: ArduPilot sends its first eight
+    hex digits as text, PX4 the hash's leading bits as a little-endian number."""
+    text = raw.split(b"\0", 1)[0]
+    if len(text) >= 6 and all(chr(c) in "0123456789abcdefABCDEF" for c in text):
+        return text.decode("ascii")
+    return raw[::-1].hex().rstrip("0") if any(raw) else ""
+
+
 def _version_text(msg: Any) -> str:
     """AUTOPILOT_VERSION's flight software version and git hash as text."""
     v = int(msg.flight_sw_version)
     kind = _VERSION_TYPES.get(v & 0xFF, f"-type{v & 0xFF}")
-    git = bytes(int(b) & 0xFF for b in msg.flight_custom_version).split(b"\0", 1)[0]
-    if not v >> 8:
-        return "untagged build (version 0.0.0)" + (f" git {git.decode('ascii', 'replace')}" if git else "")
-    text = f"{v >> 24}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}{kind}"
-    return text + (f" git {git.decode('ascii', 'replace')}" if git else "")
+    git = _git_hash(bytes(int(b) & 0xFF for b in msg.flight_custom_version))
+    text = (f"{v >> 24}.{(v >> 16) & 0xFF}.{(v >> 8) & 0xFF}{kind}" if v >> 8
+            else "untagged build (version 0.0.0)")
+    return text + (f" git {git}" if git else "")
 
 
 class OperatorError(FcsError, RuntimeError):

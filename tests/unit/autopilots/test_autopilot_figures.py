@@ -95,3 +95,19 @@ def test_bad_options_are_refused_with_one_line(argv: list[str], message: str,
     with pytest.raises(SystemExit) as exc:
         build_parser().parse_args(argv)
     assert exc.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_the_version_text_reads_both_autopilots_git_hashes() -> None:
+    """ArduPilot sends its hash's first eight hex digits as text; PX4 (as PX4 SIH answered) the
+    hash's leading bits as a little-endian number, which an untagged build sends with 0.0.0."""
+    from types import SimpleNamespace
+
+    from sitl_harness.autopilots.operator import _version_text
+
+    px4 = SimpleNamespace(flight_sw_version=0xFF, flight_custom_version=bytes.fromhex("0000001216446e5b"))
+    assert _version_text(px4) == "untagged build (version 0.0.0) git 5b6e441612"
+    copter = SimpleNamespace(flight_sw_version=(4 << 24) | (8 << 16), flight_custom_version=b"531699d6")
+    assert _version_text(copter) == "4.8.0-dev git 531699d6"
+    bare = SimpleNamespace(flight_sw_version=(1 << 24) | (15 << 16) | (2 << 8) | 255,
+                           flight_custom_version=bytes(8))
+    assert _version_text(bare) == "1.15.2"
