@@ -30,6 +30,7 @@ _COMMAND_MODULES = (
     "sitl_harness.bench.fuzz",
     "sitl_harness.experiments.cli",
     "sitl_harness.swarm.cli",
+    "sitl_harness.swarm.campaign",
     "sitl_harness.emulator.cli",
     "sitl_harness.autopilots.cli",
 )

@@ -33,8 +33,23 @@ import yaml
 from fcs_companion.errors import FcsError
 from fcs_companion.mission import Mission
 
-__all__ = ["CompanionExit", "Companions", "SwarmError", "TlogWriter", "free_port_range",
+__all__ = ["CompanionExit", "Companions", "SwarmError", "TlogWriter", "free_port_range", "process_usage",
            "write_companion_mission", "write_swarm_key"]
+
+
+def process_usage(pid: int) -> tuple[float, float] | None:
+    """A running process's CPU time so far (user + system) [s] and peak resident memory (VmHWM) [MB],
+    from /proc; None if it is gone."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    # The command name in parentheses may hold spaces: the fields counted from after its ')'.
+    fields = stat[stat.rindex(")") + 2:].split()
+    cpu_s = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime
+    hwm = next((line.split()[1] for line in status.splitlines() if line.startswith("VmHWM:")), "0")
+    return cpu_s, int(hwm) / 1024.0
 
 
 class SwarmError(FcsError, RuntimeError):
@@ -158,6 +173,9 @@ class Companions:
         self._reported: list[bool] = []  # the exit of the current process was returned by exits()
         self._killed: list[bool] = []  # the current process was killed on purpose
         self._ended: list[CompanionExit] = []  # killed by a restart, not yet returned by exits()
+        # CPU and peak memory of each row's processes that the harness ended (sampled just before).
+        self._cpu_ended: list[float] = [0.0] * len(self._sysids)
+        self._rss_ended: list[float] = [0.0] * len(self._sysids)
 
     def start(self, mission_file: Path, seed: int, autopilot_base_port: int,
               swarm_ports: Sequence[int]) -> None:
@@ -195,6 +213,7 @@ class Companions:
         if p.poll() is not None:
             return False
         self._killed[k] = True
+        self._keep_usage(k)
         p.kill()
         p.wait()
         return True
@@ -209,6 +228,24 @@ class Companions:
         self._procs[k] = self._spawn(k)
         self._reported[k] = False
         self._killed[k] = False
+
+    def _keep_usage(self, k: int) -> None:
+        """Add row ``k``'s running process's CPU and peak memory to what its ended ones used."""
+        used = process_usage(self._procs[k].pid)
+        if used is not None:
+            self._cpu_ended[k] += used[0]
+            self._rss_ended[k] = max(self._rss_ended[k], used[1])
+
+    def usage(self) -> list[tuple[float, float]]:
+        """Per row: CPU time [s] of its companion processes so far and their peak resident memory
+        [MB], from /proc (the processes the harness killed included; one that exited by itself
+        counts for what was sampled before)."""
+        out = []
+        for k, p in enumerate(self._procs):
+            used = process_usage(p.pid) if p.poll() is None else None
+            cpu, rss = used if used is not None else (0.0, 0.0)
+            out.append((self._cpu_ended[k] + cpu, max(self._rss_ended[k], rss)))
+        return out
 
     def exits(self) -> list[CompanionExit]:
         """The companions that ended since the last call (each exit once)."""

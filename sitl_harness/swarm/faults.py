@@ -62,6 +62,8 @@ WINDOW_BEFORE_S = 5.0
 """The effect of a fault is observed from this long before it starts ..."""
 WINDOW_AFTER_S = 10.0
 """... to this long after it ends (a fault without a duration ends where it starts)."""
+HOVER_MPS = 0.3
+"""A hit vehicle slower than this hovers (its time to hover: from the fault until it stays below)."""
 
 
 class FaultError(FcsError, ValueError):
@@ -348,6 +350,8 @@ class _Watch:
     gap_s: dict[int, float] = field(default_factory=dict)
     speeds: dict[str, list[float]] = field(default_factory=dict)
     pairs: dict[str, np.ndarray] = field(default_factory=dict)
+    min_sep_hit_after_m: float = math.inf  # from the start to the end of the run, not only the window
+    still_since: dict[int, float | None] = field(default_factory=dict)  # below HOVER_MPS since then
 
 
 class FaultObserver:
@@ -375,6 +379,10 @@ class FaultObserver:
         self._phases: list[int | None] | None = None
         self._last_sp_t = np.zeros(len(sysids))
         self._sp_count = np.zeros(len(sysids), dtype=np.int64)
+        self.max_setpoint_gap_s = np.zeros(len(sysids))
+        """Each vehicle's longest setpoint gap over the whole flight [s]."""
+        self.min_separation_m = math.inf
+        """The smallest distance between any two flying vehicles over the whole flight [m]."""
 
     def phases(self, t_s: float, phases: Sequence[int | None]) -> None:
         """The companions' phases at ``t_s`` (None: not running or not heard); changes are kept."""
@@ -396,13 +404,17 @@ class FaultObserver:
         self._last_sp_t[counts != self._sp_count] = t_s
         self._sp_count = counts
         gap = t_s - self._last_sp_t
-        md: np.ndarray | None = None
+        np.maximum(self.max_setpoint_gap_s, gap, out=self.max_setpoint_gap_s)
+        md, _ = nearest_distances(pos, active)
+        finite = md[np.isfinite(md)]
+        if len(finite):
+            self.min_separation_m = min(self.min_separation_m, float(finite.min()))
         for w in self._watches:
             f = w.fault
+            if t_s + 1e-9 >= f.start_s:
+                self._after_start(w, t_s, md, vel)
             if not f.start_s - WINDOW_BEFORE_S <= t_s + 1e-9 <= f.end_s + WINDOW_AFTER_S:
                 continue
-            if md is None:
-                md, _ = nearest_distances(pos, active)
             finite = md[np.isfinite(md)]
             if len(finite):
                 w.min_sep_m = min(w.min_sep_m, float(finite.min()))
@@ -414,6 +426,19 @@ class FaultObserver:
                 for k in w.rows:
                     w.gap_s[k] = max(w.gap_s.get(k, 0.0), float(gap[k]))
             self._moments(w, t_s, vel)
+
+    def _after_start(self, w: _Watch, t_s: float, md: np.ndarray, vel: np.ndarray) -> None:
+        """From the fault's start to the run's end: the hit vehicles' nearest distance; and, while a
+        lasting fault lasts (one without a duration: to the end), since when each has hovered."""
+        mine = md[w.rows]
+        mine = mine[np.isfinite(mine)]
+        if len(mine):
+            w.min_sep_hit_after_m = min(w.min_sep_hit_after_m, float(mine.min()))
+        if w.fault.duration_s is not None and t_s > w.fault.end_s + 1e-9:
+            return
+        for k in w.rows:
+            since = w.still_since.get(k)
+            w.still_since[k] = (t_s if since is None else since) if np.hypot(*vel[k]) < HOVER_MPS else None
 
     def _moments(self, w: _Watch, t_s: float, vel: np.ndarray) -> None:
         """Speeds and radio counts at the fault's start and end."""
@@ -440,6 +465,9 @@ class FaultObserver:
             "min_separation_of_hit_m": _finite_or_none(w.min_sep_affected_m),
             "max_setpoint_gap_s": {str(self._sysid[k]): round(g, 3) for k, g in w.gap_s.items()},
             "speed_at_start_mps": w.speeds.get("start"), "speed_at_end_mps": w.speeds.get("end"),
+            "min_separation_of_hit_after_m": _finite_or_none(w.min_sep_hit_after_m),
+            "time_to_hover_s": {str(self._sysid[k]): None if t is None else round(max(0.0, t - f.start_s), 3)
+                                for k, t in w.still_since.items()},
         }
         if f.mode:
             entry["mode"] = f.mode

@@ -442,6 +442,7 @@ class SwarmRun:
         realtime0 = time.monotonic()
         prev_vel = np.array([s.vel_ne_mps for s in self.host.states()])
         self._flying, self._flight_clock0 = True, self.clock()
+        usage0 = self.companions.usage()
         self.observer.phases(0.0, self._companion_phases())
         while t < duration_s - 1e-9:
             # A fault at time T is in effect from the step that reaches T on.
@@ -475,15 +476,29 @@ class SwarmRun:
                 missed[0] += r
                 missed[1] += s
         metrics, finish = score.result(self.sysid)
+        flight = self._flight(t, usage0)
         for veh in self.host.vehicles:
             for violation in veh.safety.violations:
                 log.error("safety invariant broken: %s", violation)
         if metrics.escapes is None:
             log.warning("escapes not measured: some ticks came without every companion's FCS_ESC "
                         "(never heard from sysids %s)", referee.silent())
-        return RunResult(metrics=metrics, settings=self._settings(duration_s, boot0, missed),
+        settings = {**self._settings(duration_s, boot0, missed), "flight": flight}
+        return RunResult(metrics=metrics, settings=settings,
                          finish_time_s=finish, ticks=ticks, wall_s=time.perf_counter() - wall0,
                          trajectory=score.trajectory, sysid=self.sysid, formation=referee.formation.copy())
+
+    def _flight(self, flown_s: float, usage0: list[tuple[float, float]]) -> dict[str, Any]:
+        """Whole-flight figures per sysid: the longest setpoint gap, the companions' CPU time over the
+        flight and peak memory (from /proc, start-up excluded from the CPU), and the minimum separation."""
+        usage1 = self.companions.usage()
+        sysids = [str(s) for s in self.sysid]
+        gaps = np.round(self.observer.max_setpoint_gap_s, 3).tolist()
+        return {"flown_s": round(flown_s, 3), "min_separation_m": _rounded(self.observer.min_separation_m),
+                "max_setpoint_gap_s": dict(zip(sysids, gaps, strict=True)),
+                "companion_cpu_s": {s: round(b[0] - a[0], 3)
+                                    for s, a, b in zip(sysids, usage0, usage1, strict=True)},
+                "companion_peak_rss_mb": {s: round(b[1], 1) for s, b in zip(sysids, usage1, strict=True)}}
 
     def _settings(self, duration_s: float, startup_s: float, missed: list[int]) -> dict[str, Any]:
         """How the run was flown, for its result files."""
@@ -498,6 +513,10 @@ class SwarmRun:
                 "companion_phase_changes": self.observer.phase_changes,
                 "invariants": summarise([v.safety for v in self.host.vehicles]),
                 "params": dataclasses.asdict(self.resolved.params), "sim": self.mission.sim.model_dump()}
+
+
+def _rounded(x: float) -> float | None:
+    return round(x, 3) if np.isfinite(x) else None
 
 
 def run_swarm(mission: Mission, out: Path, *, seed: int | None = None, duration_s: float | None = None,
