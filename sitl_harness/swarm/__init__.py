@@ -2,7 +2,8 @@
 per vehicle, flown in lock-step or in real time and scored like the batch engine. ``run`` flies a
 run (``SwarmRun``, ``run_swarm``), ``companions`` starts and supervises the companion processes,
 ``referee`` judges each tick (tasks, escapes, metrics), ``faults`` parses, carries out and observes
-``--fault``, ``cli`` is ``fcs-sitl swarm``.
+``--fault``, ``cli`` is ``fcs-sitl swarm``, ``campaign`` (with ``campaign_page``) is
+``fcs-sitl campaign``, the fault campaign and its page.
 
 May import: ``emulator``, ``radio``, ``batch``, ``metrics``, ``records``, ``progress`` and
 ``fcs_companion``.
