@@ -362,7 +362,8 @@ def register(sub: Any) -> None:
                    help="the Markdown page (default: docs/reliability.md; with --quick DIR/reliability.md)")
     p.add_argument("--seed", type=seed, metavar="S",
                    help="seed of every run (default: the missions' sim.seed)")
-    p.add_argument("--only", metavar="NAME,...", help="only these scenarios (names as in the table)")
+    p.add_argument("--only", metavar="NAME,...",
+                   help=f"only these scenarios, of {', '.join(s.name for s in SCENARIOS)} (default: all)")
     p.add_argument("--page-only", action="store_true",
                    help="fly nothing: rewrite the plot and the page from DIR/campaign.json")
     p.set_defaults(func=_cmd_campaign)
