@@ -127,6 +127,9 @@ def _load_section(load: Path, rel: Callable[[Path], str]) -> list[str]:
     if not load.is_file():
         return [*out, f"Not measured yet: {rel(load)} is missing.", ""]
     data = json.loads(load.read_text(encoding="utf-8"))
+    v = data["settings"]["versions"]
+    out += [f"Measured on {v['platform']} ({data['settings']['cpu_count']} CPUs), fcs-companion "
+            f"{v['fcs_companion']}, Python {v['python']}.", ""]
     for r in data["results"]:
         growth = r["rss_end_mb"] - r["rss_start_mb"]
         out += ["| Figure | Value |", "|---|---|",
@@ -203,7 +206,8 @@ def write_page(payload: dict[str, Any], doc: Path, json_path: Path, plot: Path, 
         "between a hit vehicle and its nearest neighbour from the fault's start to the end of the run;",
         "- **longest setpoint gap**: the longest time, in simulated seconds, any vehicle went "
         "without a setpoint from its companion, for the hit vehicles and for the others (a radio "
-        "fault hits every vehicle);",
+        "fault hits every vehicle); 0 means a setpoint every tick (10 Hz). Setpoints travel on the "
+        "autopilot link, so a radio fault shows here only if it upsets the companion's own tick;",
         "- **time to hover**: from the fault until the hit vehicle's speed stays below "
         f"{s['hover_mps']:g} m/s "
         "(while a lasting fault lasts; \"still moving\": it did not);",
@@ -219,7 +223,7 @@ def write_page(payload: dict[str, Any], doc: Path, json_path: Path, plot: Path, 
         "whose fault kind this version does not know is skipped.", "",
         f"Result: {counts}. Seed: {seed_text}; "
         f"fcs-companion {s['versions']['fcs_companion']}, Python {s['versions']['python']}, "
-        f"{s['versions']['platform']}; {s['wall_s'] / 60:.0f} minutes of wall time.", "",
+        f"{s['versions']['platform']}; {s["wall_s"] / 60:.0f} min of wall time.", "",
         "```sh", command, "```", "",
         f"writes `{rel(json_path)}` (every figure, each fault's observer report, settings, versions), "
         f"`{rel(plot)}` and this page. `--only NAME,...` flies some rows; `--page-only` rewrites the page "
