@@ -223,7 +223,7 @@ def write_page(payload: dict[str, Any], doc: Path, json_path: Path, plot: Path, 
         "whose fault kind this version does not know is skipped.", "",
         f"Result: {counts}. Seed: {seed_text}; "
         f"fcs-companion {s['versions']['fcs_companion']}, Python {s['versions']['python']}, "
-        f"{s['versions']['platform']}; {s["wall_s"] / 60:.0f} min of wall time.", "",
+        f"{s['versions']['platform']}; {s['wall_s'] / 60:.0f} min of wall time.", "",
         "```sh", command, "```", "",
         f"writes `{rel(json_path)}` (every figure, each fault's observer report, settings, versions), "
         f"`{rel(plot)}` and this page. `--only NAME,...` flies some rows; `--page-only` rewrites the page "
