@@ -43,18 +43,20 @@ def save_plot(payload: dict[str, Any], png: Path) -> Path:
         colours = [_VERDICT_COLOUR[_verdict(r)] for r in flown]
         sep = [r["figures"]["min_separation_m"] or 0.0 for r in flown]
         sep_hit = [r["figures"]["min_separation_of_hit_m"] or 0.0 for r in flown]
-        ax_sep.bar([i - 0.2 for i in x], sep, 0.4, color=colours, label="any two vehicles")
-        ax_sep.bar([i + 0.2 for i in x], sep_hit, 0.4, color=colours, alpha=0.45, hatch="//",
-                   label="hit vehicle, after the fault")
+        bars = [ax_sep.bar([i - 0.2 for i in x], sep, 0.4, color=colours, label="any two vehicles"),
+                ax_sep.bar([i + 0.2 for i in x], sep_hit, 0.4, color=colours, alpha=0.45, hatch="//",
+                           label="hit vehicle, after the fault")]
         re_m = next((r["re_m"] for r in flown), None)
         if re_m is not None:
             ax_sep.axhline(re_m, color="crimson", ls="--", lw=1, label=f"Re = {re_m:g} m")
         ax_sep.set_ylabel("minimum separation [m]")
         gap_hit = [r["figures"]["max_setpoint_gap_hit_s"] or 0.0 for r in flown]
         gap_other = [r["figures"]["max_setpoint_gap_others_s"] or 0.0 for r in flown]
-        ax_gap.bar([i - 0.2 for i in x], gap_hit, 0.4, color=colours, alpha=0.45, hatch="//",
-                   label="hit vehicles")
-        ax_gap.bar([i + 0.2 for i in x], gap_other, 0.4, color=colours, label="the others")
+        bars += [ax_gap.bar([i - 0.2 for i in x], gap_hit, 0.4, color=colours, alpha=0.45, hatch="//",
+                            label="hit vehicles"),
+                 ax_gap.bar([i + 0.2 for i in x], gap_other, 0.4, color=colours, label="the others")]
+        for ax, b in zip((ax_sep, ax_sep, ax_gap, ax_gap), bars, strict=True):
+            ax.bar_label(b, fmt="%.1f", fontsize=6)  # the figures themselves: a zero gap has no bar
         ax_gap.axhline(payload["settings"]["max_setpoint_gap_s"], color="crimson", ls="--", lw=1,
                        label=f"{payload['settings']['max_setpoint_gap_s']:g} s")
         ax_gap.set_yscale("symlog", linthresh=1.0)
