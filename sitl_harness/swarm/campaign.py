@@ -23,11 +23,11 @@ from pathlib import Path
 from typing import Any
 
 from fcs_companion.cli_args import out_dir, seed
-from fcs_companion.errors import FcsError
 from fcs_companion.mission import load_mission, with_count
 from sitl_harness.emulator import personality_by_name
 from sitl_harness.radio import NetemConfig
 from sitl_harness.records import versions, write_json
+from sitl_harness.swarm.cli import sigterm_as_interrupt
 from sitl_harness.swarm.faults import FAULT_KINDS, HOVER_MPS, check_faults, parse_fault
 from sitl_harness.swarm.run import CONTROLLED_MODE, SwarmOptions, run_swarm
 
@@ -253,13 +253,13 @@ def _fly_row(case: MissionCase, scenario: Scenario, runs: Path, run_seed: int | 
                                faults=tuple(faults))
         result = run_swarm(mission, folder, seed=run_seed, duration_s=case.duration_s, options=options,
                            record=False)
-    except (FcsError, OSError, RuntimeError, ValueError) as exc:
+        write_json(folder / "result.json", {"settings": result.settings, "metrics": result.metrics.as_dict()})
+        radio = bool(scenario.netem) or any(f.kind == "partition" for f in faults)
+        hit = sysids if radio else sorted({s for f in faults for s in f.sysids})
+        figures = row_figures(result.settings, result.metrics.collisions, hit, scenario.hover)
+    except Exception as exc:  # whatever broke one run, the campaign goes on to the next
         return {**row, "status": "failed", "error": f"{type(exc).__name__}: {exc}",
                 "traceback": traceback.format_exc(limit=5), "wall_s": round(time.monotonic() - wall0, 1)}
-    write_json(folder / "result.json", {"settings": result.settings, "metrics": result.metrics.as_dict()})
-    radio = bool(scenario.netem) or any(f.kind == "partition" for f in faults)
-    hit = sysids if radio else sorted({s for f in faults for s in f.sysids})
-    figures = row_figures(result.settings, result.metrics.collisions, hit, scenario.hover)
     re_m = float(result.settings["params"]["escape_radius_m"])
     return {**row, "status": "ok", "seed": result.settings["seed"], "hit": hit, "figures": figures,
             "checks": check_targets(figures, scenario.targets, re_m), "re_m": re_m,
@@ -326,7 +326,8 @@ def _cmd_campaign(args: Any) -> int:
                   f"{', '.join(s.name for s in SCENARIOS)})", file=sys.stderr)
             return 2
         wall0 = time.monotonic()
-        rows = run_campaign(cases, Path(args.runs) if args.runs else out / "runs", args.seed, only)
+        with sigterm_as_interrupt():  # a timeout's SIGTERM stops the running swarm's companions too
+            rows = run_campaign(cases, Path(args.runs) if args.runs else out / "runs", args.seed, only)
         payload = {"settings": {"quick": args.quick, "seed": args.seed, "only": args.only,
                                 "missions": [asdict(c) for c in cases],
                                 "scenarios": [asdict(s) for s in SCENARIOS],

@@ -39,14 +39,14 @@ from sitl_harness.swarm.companions import SwarmError
 from sitl_harness.swarm.faults import Fault, FaultError, check_faults, parse_fault
 from sitl_harness.swarm.run import CONTROLLED_MODE, SwarmOptions, run_swarm
 
-__all__ = ["EXIT_INVARIANTS", "register", "report_invariants"]
+__all__ = ["EXIT_INVARIANTS", "register", "report_invariants", "sigterm_as_interrupt"]
 
 EXIT_INVARIANTS = 3
 """Exit code of a run that broke a safety invariant (its results are written all the same)."""
 
 
 @contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
+def sigterm_as_interrupt() -> Iterator[None]:
     """Treat SIGTERM like Ctrl-C so the ``finally`` clean-up runs."""
     def handler(_sig: int, _frame: object) -> None:
         raise KeyboardInterrupt
@@ -157,7 +157,7 @@ def _cmd_swarm(args: Any) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"swarm-{mission.name}"
     report = report_stream(args.json)
     try:
-        with _sigterm_as_interrupt(), progress_bar(total=duration, unit="sim-s", desc=mission.name) as bar:
+        with sigterm_as_interrupt(), progress_bar(total=duration, unit="sim-s", desc=mission.name) as bar:
             done = [0.0]
 
             def tick(t: float) -> None:
