@@ -314,7 +314,8 @@ def _cmd_campaign(args: Any) -> int:
     if not args.verbose:  # the per-run lines on stderr are the progress; the runs' own log is in DIR/runs
         logging.getLogger("sitl_harness").setLevel(logging.WARNING)
     cases = QUICK_MISSIONS if args.quick else MISSIONS
-    out = Path(args.out) if args.out else Path("runs") / ("campaign-quick" if args.quick else "campaign")
+    scratch = Path("runs") / ("campaign-quick" if args.quick else "campaign")
+    out = Path(args.out) if args.out else scratch
     json_path = out / "campaign.json"
     if args.page_only:
         payload = json.loads(json_path.read_text(encoding="utf-8"))
@@ -327,7 +328,7 @@ def _cmd_campaign(args: Any) -> int:
             return 2
         wall0 = time.monotonic()
         with sigterm_as_interrupt():  # a timeout's SIGTERM stops the running swarm's companions too
-            rows = run_campaign(cases, Path(args.runs) if args.runs else out / "runs", args.seed, only)
+            rows = run_campaign(cases, Path(args.runs) if args.runs else scratch / "runs", args.seed, only)
         payload = {"settings": {"quick": args.quick, "seed": args.seed, "only": args.only,
                                 "missions": [asdict(c) for c in cases],
                                 "scenarios": [asdict(s) for s in SCENARIOS],
@@ -358,7 +359,8 @@ def register(sub: Any) -> None:
     p.add_argument("--out", type=out_dir, metavar="DIR",
                    help="campaign.json and campaign.png (default: runs/campaign or runs/campaign-quick)")
     p.add_argument("--runs", type=out_dir, metavar="DIR",
-                   help="each run's logs, telemetry logs and result.json (default: DIR/runs)")
+                   help="each run's logs, telemetry logs and result.json (default: runs/campaign/runs or "
+                        "runs/campaign-quick/runs)")
     p.add_argument("--doc", metavar="FILE",
                    help="the Markdown page (default: docs/reliability.md; with --quick DIR/reliability.md)")
     p.add_argument("--seed", type=seed, metavar="S",

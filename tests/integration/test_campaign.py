@@ -22,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[2]
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[int, Path, dict]:
     out = tmp_path_factory.mktemp("campaign")
-    cmd = [sys.executable, "-m", "sitl_harness.cli", "campaign", "--quick", "--out", str(out)]
+    cmd = [sys.executable, "-m", "sitl_harness.cli", "campaign", "--quick", "--out", str(out), "--runs",
+           str(out / "runs")]
     proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=240, check=False)
     assert proc.returncode in (0, 1), proc.stderr[-3000:]
     assert "[4/4]" in proc.stderr  # a progress line per run
