@@ -32,7 +32,7 @@ from sitl_harness.swarm.faults import FAULT_KINDS, HOVER_MPS, check_faults, pars
 from sitl_harness.swarm.run import CONTROLLED_MODE, SwarmOptions, run_swarm
 
 __all__ = ["MISSIONS", "QUICK_MISSIONS", "SCENARIOS", "MissionCase", "Scenario", "check_targets",
-           "exit_status", "register", "row_figures"]
+           "exit_status", "merge_rows", "register", "row_figures"]
 
 ROOT = Path(__file__).resolve().parents[2]
 MAX_GAP_S = 0.5
@@ -52,7 +52,8 @@ class Scenario:
     Attributes:
         name: short name (``--only``).
         faults: ``--fault`` texts with ``{v}`` (the hit vehicle), ``{t}`` (the fault time [s]),
-            ``{t0}`` (5 s before it), ``{a}`` / ``{b}`` (the two halves of the swarm).
+            ``{t0}`` (5 s before it), ``{t2}`` (2 s after it), ``{a}`` / ``{b}`` (the two halves of
+            the swarm).
         expect: what a PX4 / ArduPilot user expects of it.
         netem: the swarm radio for the whole run (loss, latency, jitter).
         targets: the targets checked besides :data:`NO_VIOLATION` (every row's).
@@ -75,9 +76,10 @@ SCENARIOS: tuple[Scenario, ...] = (
              "setpoints stop; PX4 leaves OFFBOARD for POSCTL after COM_OF_LOSS_T (1 s), ArduPilot brakes "
              "after GUID_TIMEOUT (3 s); the vehicle hovers and the others keep clear of it",
              targets=(KILLED_CLEAR,), hover=True),
-    Scenario("restart", ("restart:{v}@{t}",),
-             "the new process rejoins the swarm radio; in flight it waits for the operator instead of "
-             "taking the vehicle back; the vehicle hovers in the autopilot's failsafe", hover=True),
+    Scenario("restart", ("kill:{v}@{t}", "restart:{v}@{t2}"),
+             "a crash and systemd's restart 2 s later (RestartSec=2): PX4 has left OFFBOARD, so the new "
+             "process waits for the operator and the vehicle hovers in POSCTL; ArduPilot is still in "
+             "GUIDED, which counts as engaged, so it navigates again", hover=True),
     Scenario("mode-override", ("mode-override:{v}=LOITER@{t}",),
              "a ground station's Hold (PX4 AUTO.LOITER) / LOITER wins: the companion stops its setpoints "
              "and never asks for the mode back; the vehicle stops", hover=True),
@@ -164,6 +166,7 @@ def _fault_texts(scenario: Scenario, case: MissionCase, sysids: Sequence[int]) -
     half = len(sysids) // 2
     a, b = sysids[:half], sysids[half:]
     fields = {"v": case.hit, "t": f"{case.fault_s:g}s", "t0": f"{case.fault_s - 5:g}s",
+              "t2": f"{case.fault_s + 2:g}s",
               "a": f"{a[0]}-{a[-1]}", "b": f"{b[0]}-{b[-1]}"}
     return [f.format(**fields) for f in scenario.faults]
 
@@ -307,6 +310,20 @@ def run_campaign(cases: Sequence[MissionCase], runs: Path, run_seed: int | None,
     return rows
 
 
+def merge_rows(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """An ``--only`` campaign's rows in place of the same rows of an earlier campaign of the same kind;
+    the earlier settings stay (their command still makes every other row), the re-flown rows are
+    listed in ``settings.reflown`` with their own settings."""
+    kind = ("quick", "seed")
+    if any(old["settings"][k] != new["settings"][k] for k in kind):
+        return new
+    fresh = {(r["mission"], r["scenario"]): r for r in new["rows"]}
+    rows = [fresh.pop((r["mission"], r["scenario"]), r) for r in old["rows"]] + list(fresh.values())
+    settings = {**old["settings"], "scenarios": new["settings"]["scenarios"],
+                "reflown": [*old["settings"].get("reflown", []), new["settings"]]}
+    return {"settings": settings, "rows": rows}
+
+
 def _cmd_campaign(args: Any) -> int:
     from sitl_harness.emulator.invariants import write_report_at_exit
 
@@ -335,6 +352,8 @@ def _cmd_campaign(args: Any) -> int:
                                 "max_setpoint_gap_s": MAX_GAP_S, "hover_mps": HOVER_MPS,
                                 "wall_s": round(time.monotonic() - wall0, 1), "versions": versions()},
                    "rows": rows}
+        if only is not None and json_path.is_file():
+            payload = merge_rows(json.loads(json_path.read_text(encoding="utf-8")), payload)
         write_json(json_path, payload)
         print(f"wrote {json_path}", file=sys.stderr)
     from sitl_harness.swarm.campaign_page import save_plot, write_page
@@ -366,7 +385,9 @@ def register(sub: Any) -> None:
     p.add_argument("--seed", type=seed, metavar="S",
                    help="seed of every run (default: the missions' sim.seed)")
     p.add_argument("--only", metavar="NAME,...",
-                   help=f"only these scenarios, of {', '.join(s.name for s in SCENARIOS)} (default: all)")
+                   help=f"only these scenarios, of {', '.join(s.name for s in SCENARIOS)}; they replace "
+                        "the same rows of an existing DIR/campaign.json of the same kind and seed "
+                        "(default: all)")
     p.add_argument("--page-only", action="store_true",
                    help="fly nothing: rewrite the plot and the page from DIR/campaign.json")
     p.set_defaults(func=_cmd_campaign)

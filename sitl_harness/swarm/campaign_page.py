@@ -226,7 +226,9 @@ def write_page(payload: dict[str, Any], doc: Path, json_path: Path, plot: Path, 
         f"Result: {counts}. Seed: {seed_text}; "
         f"fcs-companion {s['versions']['fcs_companion']}, Python {s['versions']['python']}, "
         f"{s['versions']['platform']}; {s['wall_s'] / 60:.0f} min of wall time.", "",
-        "```sh", command, "```", "",
+        "```sh", command,
+        *(f"{command} --only {r['only']}  # these rows flown again later" for r in s.get("reflown", [])),
+        "```", "",
         f"writes `{rel(json_path)}` (every figure, each fault's observer report, settings, versions), "
         f"`{rel(plot)}` and this page. `--only NAME,...` flies some rows; `--page-only` rewrites the page "
         "from the JSON; exit status 1 when a target is missed or a run failed.", "",

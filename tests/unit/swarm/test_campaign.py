@@ -16,6 +16,7 @@ from sitl_harness.swarm.campaign import (
     _unknown_kind,
     check_targets,
     exit_status,
+    merge_rows,
     row_figures,
 )
 from sitl_harness.swarm.faults import FAULT_KINDS, parse_fault
@@ -28,7 +29,7 @@ def test_every_known_kind_of_the_table_parses_for_both_missions() -> None:
             texts = _fault_texts(sc, case, sysids)
             if _unknown_kind(texts) is None:
                 for text in texts:
-                    assert parse_fault(text).start_s <= case.fault_s
+                    assert case.fault_s - 5 <= parse_fault(text).start_s <= case.fault_s + 2 < case.duration_s
     exp3 = next(c for c in MISSIONS if c.name == "exp3")
     (partition,) = [s for s in SCENARIOS if s.name == "partition"]
     assert _fault_texts(partition, exp3, list(range(1, 21))) == ["partition:1-10/11-20@50s+20s"]
@@ -69,6 +70,20 @@ def test_targets_meet_and_miss_on_the_figures() -> None:
     assert exit_status([ok, {"status": "skipped"}]) == 0
     assert exit_status([ok, {"status": "failed"}]) == 1
     assert exit_status([ok, {"status": "ok", "checks": [{"meets": False}]}]) == 1
+
+
+def test_rows_flown_again_replace_the_same_rows_only() -> None:
+    def payload(rows: list[tuple[str, str, str]], seed: int | None = None) -> dict[str, Any]:
+        return {"settings": {"quick": False, "seed": seed, "scenarios": [rows[0][2]]},
+                "rows": [{"mission": m, "scenario": s, "status": v} for m, s, v in rows]}
+
+    old = payload([("exp1", "kill", "old"), ("exp1", "restart", "old"), ("exp3", "restart", "old")])
+    new = payload([("exp1", "restart", "new"), ("exp3", "restart", "new")])
+    merged = merge_rows(old, new)
+    assert [r["status"] for r in merged["rows"]] == ["old", "new", "new"]
+    assert merged["settings"]["reflown"] == [new["settings"]] and merged["settings"]["scenarios"] == ["new"]
+    assert merge_rows(old, payload([("exp1", "kill", "new")], seed=5))["rows"] == [
+        {"mission": "exp1", "scenario": "kill", "status": "new"}]  # another seed: not merged
 
 
 def test_the_command_is_registered() -> None:
