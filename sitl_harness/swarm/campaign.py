@@ -191,7 +191,8 @@ def row_figures(settings: dict[str, Any], collisions: int, hit: Sequence[int], h
     others = [g for s, g in gaps.items() if s not in hit]
     hit_seps = [f["min_separation_of_hit_after_m"] for f in faults
                 if f["min_separation_of_hit_after_m"] is not None]
-    hovers = [t for f in faults for t in f["time_to_hover_s"].values()] if hover else []
+    # From the first fault (a restart's crash), over its hit vehicles.
+    hovers = list(faults[0]["time_to_hover_s"].values()) if hover and faults else []
     cpu = list(flight["companion_cpu_s"].values())
     flown = flight["flown_s"]
     return {
