@@ -93,9 +93,9 @@ def _row_line(r: dict[str, Any]) -> str:
         faults += "netem " + ", ".join(f"{k} {v:g}" for k, v in r["netem"].items())
     head = f"| **{r['scenario']}** {faults or '(no fault)'} | {r['expect']} "
     if r["status"] == "skipped":
-        return head + f"| skipped: {r['reason']} |||||||| skipped |"
+        return head + f"| skipped: {r['reason']} ||||||| skipped |"
     if r["status"] == "failed":
-        return head + f"| run failed: {r['error']} |||||||| **failed** |"
+        return head + f"| run failed: {r['error']} ||||||| **failed** |"
     f = r["figures"]
     missed = [c["target"] for c in r["checks"] if not c["meets"]]
     verdict = "meets" if not missed else "**misses**: " + ", ".join(missed)
