@@ -26,6 +26,10 @@ def _missions(payload: dict[str, Any]) -> list[tuple[dict[str, Any], list[dict[s
             for case in payload["settings"]["missions"]]
 
 
+def _heights(values: list[float | None]) -> list[float]:
+    return [0.0 if v is None else v for v in values]
+
+
 def save_plot(payload: dict[str, Any], png: Path) -> Path:
     """Per mission, the minimum separation (all and hit vehicles, Re marked) and the longest
     setpoint gap of the hit and the other vehicles (0.5 s marked), one bar group per run."""
@@ -41,30 +45,34 @@ def save_plot(payload: dict[str, Any], png: Path) -> Path:
         names = [r["scenario"] for r in flown]
         x = range(len(flown))
         colours = [_VERDICT_COLOUR[_verdict(r)] for r in flown]
-        sep = [r["figures"]["min_separation_m"] or 0.0 for r in flown]
-        sep_hit = [r["figures"]["min_separation_of_hit_m"] or 0.0 for r in flown]
-        bars = [ax_sep.bar([i - 0.2 for i in x], sep, 0.4, color=colours, label="any two vehicles"),
-                ax_sep.bar([i + 0.2 for i in x], sep_hit, 0.4, color=colours, alpha=0.45, hatch="//",
-                           label="hit vehicle, after the fault")]
+        sep = [r["figures"]["min_separation_m"] for r in flown]
+        sep_hit = [r["figures"]["min_separation_of_hit_m"] for r in flown]
+        bars = [ax_sep.bar([i - 0.2 for i in x], _heights(sep), 0.4, color=colours, label="any two vehicles"),
+                ax_sep.bar([i + 0.2 for i in x], _heights(sep_hit), 0.4, color=colours, alpha=0.45,
+                           hatch="//", label="hit vehicle, after the fault")]
         re_m = next((r["re_m"] for r in flown), None)
         if re_m is not None:
             ax_sep.axhline(re_m, color="crimson", ls="--", lw=1, label=f"Re = {re_m:g} m")
         ax_sep.set_ylabel("minimum separation [m]")
-        gap_hit = [r["figures"]["max_setpoint_gap_hit_s"] or 0.0 for r in flown]
-        gap_other = [r["figures"]["max_setpoint_gap_others_s"] or 0.0 for r in flown]
-        bars += [ax_gap.bar([i - 0.2 for i in x], gap_hit, 0.4, color=colours, alpha=0.45, hatch="//",
-                            label="hit vehicles"),
-                 ax_gap.bar([i + 0.2 for i in x], gap_other, 0.4, color=colours, label="the others")]
-        for ax, b in zip((ax_sep, ax_sep, ax_gap, ax_gap), bars, strict=True):
-            ax.bar_label(b, fmt="%.1f", fontsize=6)  # the figures themselves: a zero gap has no bar
+        gap_hit = [r["figures"]["max_setpoint_gap_hit_s"] for r in flown]
+        gap_other = [r["figures"]["max_setpoint_gap_others_s"] for r in flown]
+        bars += [ax_gap.bar([i - 0.2 for i in x], _heights(gap_hit), 0.4, color=colours, alpha=0.45,
+                            hatch="//", label="hit vehicles"),
+                 ax_gap.bar([i + 0.2 for i in x], _heights(gap_other), 0.4, color=colours,
+                            label="the others")]
+        for ax, b, values in zip((ax_sep, ax_sep, ax_gap, ax_gap), bars, (sep, sep_hit, gap_hit, gap_other),
+                                 strict=True):
+            # The figures themselves (a zero gap has no bar to see); none where there is no such figure.
+            ax.bar_label(b, labels=["" if v is None else f"{v:.1f}" for v in values], fontsize=6)
         ax_gap.axhline(payload["settings"]["max_setpoint_gap_s"], color="crimson", ls="--", lw=1,
                        label=f"{payload['settings']['max_setpoint_gap_s']:g} s")
         ax_gap.set_yscale("symlog", linthresh=1.0)
         ax_gap.set_ylabel("longest setpoint gap [s]")
         for ax in (ax_sep, ax_gap):
             ax.set_xticks(list(x), names, rotation=30, ha="right", fontsize=8)
-            ax.set_title(f"{case['title']} (green meets, red misses)", fontsize=9)
+            ax.set_title(case["title"], fontsize=9)
             ax.legend(fontsize=7)
+    fig.suptitle("green: the run meets its targets, red: it misses one", fontsize=9)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     try:
