@@ -38,7 +38,7 @@ import numpy as np
 
 from fcs_companion.clock import Clock, ManualClock, WallClock
 from fcs_companion.core import FcsParams, compute_accelerations, hold_accelerations, plant_step, saturate
-from fcs_companion.core.reference import ReferenceVelocity, resync_ticks, velocity_tracking_accel
+from fcs_companion.core.reference import ReferenceVelocity, resync_ticks
 from fcs_companion.errors import MissionError
 from fcs_companion.mavlink.autopilots import ArduPilotLayout, AutopilotStrategy, detect
 from fcs_companion.mavlink.clockrate import ClockRate
@@ -122,11 +122,13 @@ _CHANNEL_COUNTERS = ("bad_data", "bad_prefix", "bad_crc", "bad_flags", "truncate
 
 # The finished vehicle's hold (docs/mavlink.md, "Hold"): it keeps clear of vehicles closer than
 # HOLD_SEPARATION_RADII escape radii (the FCM's separation with that radius, and its escape system),
-# and otherwise brakes, then flies back to the point where it stopped with a proportional loop.
+# and otherwise flies a reference that brakes at Amax to the point where it stops, with a proportional
+# correction towards that reference: the autopilot's own loop is not trusted to stop by itself (PX4's
+# velocity integrator, wound up against drag in cruise, carried a vehicle on at 1.5 m/s after V_ref
+# reached zero and still at 0.6 m/s 10 s later).
 HOLD_SEPARATION_RADII = 2.0
-HOLD_GAIN_PER_S = 0.5  # position error to velocity [1/s]
-HOLD_SPEED_MPS = 0.5  # fastest return to the hold point [m/s]
-HOLD_LATCH_SPEED_MPS = 0.2  # the hold point is taken once V_ref is 0 and the vehicle slower [m/s]
+HOLD_GAIN_PER_S = 0.8  # position error to velocity [1/s]
+HOLD_PULL_MPS = 2.0  # largest correction towards the reference [m/s]
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -248,8 +250,9 @@ class Daemon:
         """The own reference velocity V_ref, sent as the velocity setpoint (core/reference.py)."""
         self._fcm_last_tick = False
         """The last tick sent the FCM's setpoint: V_ref restarts from the measured velocity otherwise."""
-        self._hold_point_ne_m: np.ndarray | None = None
-        """Where a finished vehicle holds (None: braking, or pushed aside by a peer)."""
+        self._hold_ref_ne_m: np.ndarray | None = None
+        """The hold's reference position: V_ref integrated while it brakes, then the point where it
+        stopped (None: not holding, or pushed aside by a peer)."""
         self._hold_params: FcsParams | None = None
         self._wait_reason = ""
         self._ess_seen = False
@@ -813,7 +816,7 @@ class Daemon:
 
     def _finish(self, now: float) -> None:
         self.end_action = self._formation_end_action()
-        self._hold_point_ne_m = None
+        self._hold_ref_ne_m = None
         self._handed_off = False
         self._end_tries = 0
         self._end_next_s = -math.inf
@@ -914,36 +917,36 @@ class Daemon:
         if self._fcm_last_tick and self._position_fresh(now):
             self.vref.reset()
         vel_next, _ = self._brake_vref(meas)
-        self._hold_point_ne_m = None
+        self._hold_ref_ne_m = None
         return self._vref_setpoint(vel_next, None)
 
     def _finished_setpoint(self, now: float) -> Setpoint:
-        """FINISHED: brake, then hold the point where the vehicle stopped; a peer that comes closer
-        than the hold's separation radius (or an escape) pushes it aside, and it stops again there."""
+        """FINISHED: brake to a stop and hold that point; a peer that comes closer than the hold's
+        separation radius (or an escape) pushes the vehicle aside, and it stops and holds again there."""
         if not self._position_fresh(now) or self.own is None or self._holding:
             return self._stale_setpoint(now)
         pos = np.asarray(self.own.pos_ne_m, dtype=np.float64)
         vel = np.asarray(self.own.vel_ne_mps, dtype=np.float64)
         push, escaped = self._fcm_row(now, pos, vel, np.full(2, np.nan), self._hold_fcs_params())
         if escaped or np.any(push != 0.0):
-            self._hold_point_ne_m = None
+            self._hold_ref_ne_m = None
             vel_next = self.vref.step(pos[None, :], vel[None, :], push[None, :], self._vmax_hold(), self.dt_s,
                                       resync=False)
             return self._vref_setpoint(vel_next[0], self.own.alt_m)
         vref = self.vref.vref_ne_mps[0]
-        at_rest = not np.isnan(vref[0]) and not np.any(vref != 0.0)
-        if self._hold_point_ne_m is None and at_rest and math.hypot(*vel) < HOLD_LATCH_SPEED_MPS:
-            self._hold_point_ne_m = pos
-            log.info("holding at (%.1f, %.1f) m", pos[0], pos[1])
-        if self._hold_point_ne_m is None:
-            vel_next, _ = self._brake_vref(vel)
-            return self._vref_setpoint(vel_next, self.own.alt_m)
-        # Back to the hold point: V_ref follows the proportional loop's velocity as Amax allows.
-        want = saturate(HOLD_GAIN_PER_S * (self._hold_point_ne_m - pos), HOLD_SPEED_MPS)
-        accel = velocity_tracking_accel(want, vref, self._amax_hold(), self.dt_s)
-        vel_next = self.vref.step(pos[None, :], vel[None, :], accel[None, :], self._vmax_hold(), self.dt_s,
-                                  resync=False)
-        return self._vref_setpoint(vel_next[0], self.own.alt_m)
+        vref_now = vel if np.isnan(vref[0]) else vref
+        first = self._hold_ref_ne_m is None
+        moving = bool(np.any(vref_now != 0.0))
+        if self._hold_ref_ne_m is None:
+            self._hold_ref_ne_m = pos
+        vel_next, accel = self._brake_vref(vel)
+        # The reference position moves with V_ref (trapezoid, as the plant model steps it), so it comes
+        # to rest where a vehicle that flew V_ref exactly would have stopped.
+        self._hold_ref_ne_m = self._hold_ref_ne_m + 0.5 * (vref_now + vel_next) * self.dt_s
+        if (moving or first) and not np.any(vel_next != 0.0):
+            log.info("holding at (%.1f, %.1f) m", *self._hold_ref_ne_m)
+        pull = saturate(HOLD_GAIN_PER_S * (self._hold_ref_ne_m - pos), HOLD_PULL_MPS)
+        return self._setpoint(saturate(vel_next + pull, self._vmax_hold()), accel, self.own.alt_m)
 
     def _hold_fcs_params(self) -> FcsParams:
         """The FCM of a holding vehicle: separation within HOLD_SEPARATION_RADII escape radii (not the

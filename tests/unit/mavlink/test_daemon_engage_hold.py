@@ -10,7 +10,7 @@ import pytest
 from test_autopilots import APM, APM_GUIDED, PX4, Rig
 
 from fcs_companion.geodesy import LocalFrame
-from fcs_companion.mavlink.daemon import HOLD_SPEED_MPS, Phase
+from fcs_companion.mavlink.daemon import HOLD_GAIN_PER_S, HOLD_PULL_MPS, Phase
 from fcs_companion.mavlink.link import Channel, mavlink
 from fcs_companion.mavlink.packets import encode_global_position
 
@@ -78,18 +78,20 @@ def _finish_by_trigger_radius(rig: Rig) -> None:
 
 def test_finished_means_the_end_actions_setpoints_whatever_ends_the_path():
     """FCS_RTP = 500 (its maximum) consumes every trigger point of the 400 m path at once: FINISHED,
-    and the setpoints brake to a standstill at Amax even while the vehicle reports 5.9 m/s."""
+    and the hold's reference brakes to a standstill at Amax even while the vehicle reports 5.9 m/s;
+    a vehicle that has not moved meanwhile is pulled on towards the point where the reference
+    stopped (5.9^2 / (2 Amax) north), no faster than the hold's pull."""
     rig = Rig(PX4)
     try:
         _navigate_at(rig, (5.9, 0.0))
         _finish_by_trigger_radius(rig)
         sps = rig.setpoints(rig.step(n=20))
         assert rig.daemon.phase == Phase.FINISHED
-        speeds = [math.hypot(s.vx, s.vy) for s in sps]
-        assert all(b <= a + 1e-6 for a, b in itertools.pairwise(speeds))  # never speeds up
+        assert all(s.afx <= 1e-6 and abs(s.afy) < 1e-6 for s in sps)  # the feed-forward only brakes
         stop = math.ceil(8.0 / (AMAX * DT)) + 1  # from at most Vmax
-        assert speeds[stop:] == [0.0] * len(speeds[stop:])
         assert all(abs(s.afx) < 1e-6 for s in sps[stop:])
+        assert all(s.vx == pytest.approx(HOLD_PULL_MPS, abs=1e-4) and abs(s.vy) < 1e-6 for s in sps[stop:])
+        assert rig.daemon._hold_ref_ne_m[0] == pytest.approx(5.9**2 / (2 * AMAX), abs=0.35)
     finally:
         rig.close()
 
@@ -104,7 +106,8 @@ def test_a_finished_vehicle_holds_the_point_where_it_stopped(caplog: pytest.LogC
         assert rig.daemon.phase == Phase.FINISHED
         rig.pos = (rig.pos[0] + 3.0, rig.pos[1])  # blown 3 m north of where it stopped
         back = rig.setpoints(rig.step(n=10))[-1]
-        assert back.vx == pytest.approx(-HOLD_SPEED_MPS, abs=1e-4) and abs(back.vy) < 1e-6
+        assert back.vx == pytest.approx(-min(HOLD_GAIN_PER_S * 3.0, HOLD_PULL_MPS), abs=1e-4)
+        assert abs(back.vy) < 1e-6
         assert "holding at (0.0, 0.0) m" in caplog.text.replace("-0.0", "0.0")
     finally:
         rig.close()

@@ -299,6 +299,8 @@ def test_finished_brakes_as_the_vehicle_can_whatever_amax_was_tuned_to():
         rig.gcs.send(_set("FCS_RTP", 500.0, sysid=1))  # every trigger point is now within Rtp
         speeds = fly(20)
         assert rig.daemon.phase == Phase.FINISHED and rig.daemon.tc.state.amax_mps2 == 0.5
-        assert speeds[15] < 0.05, speeds  # stopped within 1.5 s (5 m/s^2 from ~6 m/s), not 12 s
+        # stopped within 1.5 s (5 m/s^2 from ~6 m/s), not 12 s: below 0.3 m/s, what is left being the
+        # hold's pull onto its stopping point (this vehicle flies each setpoint a tick early)
+        assert speeds[15] < 0.3, speeds
     finally:
         rig.close()
