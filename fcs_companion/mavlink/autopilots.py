@@ -65,6 +65,9 @@ class AutopilotStrategy(ABC):
     """Name of the mode the companion controls the vehicle in."""
     setpoint_timeout_s: float
     """The autopilot's default fallback after this long without a setpoint [s]."""
+    hold_pull_per_s: float
+    """Gain of the hold's pull onto its reference position [1/s] (docs/mavlink.md, "Hold"): zero for
+    an autopilot that closes a position loop of its own under velocity targets."""
 
     @abstractmethod
     def is_controlled_mode(self, base_mode: int, custom_mode: int) -> bool:
@@ -112,6 +115,9 @@ class Px4Offboard(AutopilotStrategy):
     autopilot_id = mavlink.MAV_AUTOPILOT_PX4  # 12
     mode_name = "OFFBOARD"
     setpoint_timeout_s = 1.0  # COM_OF_LOSS_T default
+    # Velocity targets are flown by the velocity loop alone, whose integrator (wound up against the
+    # airframe's drag in cruise) carries the vehicle on after a stop: the companion closes position.
+    hold_pull_per_s = 0.8
     MAIN_OFFBOARD = 6
     MAIN_AUTO = 4
     SUB_AUTO_MISSION = 4
@@ -158,6 +164,9 @@ class ArduPilotGuided(AutopilotStrategy):
     autopilot_id = mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA  # 3
     mode_name = "GUIDED"
     setpoint_timeout_s = 3.0  # GUID_TIMEOUT default
+    # GUIDED integrates velocity targets into a position target and closes position itself: a second
+    # position loop in the companion made SITL ring through the hold (3 m/s back, 6.5 s to settle).
+    hold_pull_per_s = 0.0
     GUIDED = 4
     AUTO = 3
 

@@ -123,12 +123,9 @@ _CHANNEL_COUNTERS = ("bad_data", "bad_prefix", "bad_crc", "bad_flags", "truncate
 # The finished vehicle's hold (docs/mavlink.md, "Hold"): it keeps clear of vehicles closer than
 # HOLD_SEPARATION_RADII escape radii (the FCM's separation with that radius, and its escape system),
 # and otherwise flies a reference that brakes at Amax to the point where it stops, with a proportional
-# correction towards that reference: the autopilot's own loop is not trusted to stop by itself (PX4's
-# velocity integrator, wound up against drag in cruise, carried a vehicle on at 1.5 m/s after V_ref
-# reached zero and still at 0.6 m/s 10 s later).
+# pull towards that reference (the strategy's gain) where the autopilot does not close position itself.
 HOLD_SEPARATION_RADII = 2.0
-HOLD_GAIN_PER_S = 0.8  # position error to velocity [1/s]
-HOLD_PULL_MPS = 2.0  # largest correction towards the reference [m/s]
+HOLD_PULL_MPS = 2.0  # largest pull towards the reference [m/s]
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -945,7 +942,8 @@ class Daemon:
         self._hold_ref_ne_m = self._hold_ref_ne_m + 0.5 * (vref_now + vel_next) * self.dt_s
         if (moving or first) and not np.any(vel_next != 0.0):
             log.info("holding at (%.1f, %.1f) m", *self._hold_ref_ne_m)
-        pull = saturate(HOLD_GAIN_PER_S * (self._hold_ref_ne_m - pos), HOLD_PULL_MPS)
+        assert self.strategy is not None
+        pull = saturate(self.strategy.hold_pull_per_s * (self._hold_ref_ne_m - pos), HOLD_PULL_MPS)
         return self._setpoint(saturate(vel_next + pull, self._vmax_hold()), accel, self.own.alt_m)
 
     def _hold_fcs_params(self) -> FcsParams:

@@ -322,9 +322,11 @@ def _free_udp_block(n: int, step: int) -> int:
 
 
 def start_emulated(target: Target, homes_ne_m: list[tuple[float, float]], vmax_mps: float,
-                   amax_mps2: float, takeoff_alt_m: float, log: Path | None) -> list[AutopilotInstance]:
+                   amax_mps2: float, takeoff_alt_m: float, log: Path | None,
+                   response: str = "plant") -> list[AutopilotInstance]:
     """One ``fcs-sitl vehicles`` process with a vehicle per home (sysids 1..n, spaced east along the
-    first home's parallel: the homes must be ``(0, e0 + k * spacing)``)."""
+    first home's parallel: the homes must be ``(0, e0 + k * spacing)``), flying ``response``
+    (docs/sitl.md, "Setpoint response")."""
     n = len(homes_ne_m)
     spacing_m = homes_ne_m[1][1] - homes_ne_m[0][1] if n > 1 else 3.0
     lat, lon, alt = _home_of(target.home, homes_ne_m[0])
@@ -341,7 +343,7 @@ def start_emulated(target: Target, homes_ne_m: list[tuple[float, float]], vmax_m
     proc = popen([sys.executable, "-m", "sitl_harness.cli", "vehicles", "--count", str(n),
                   "--personality", target.personality, f"--home={lat:.7f},{lon:.7f},{alt:.2f}",
                   "--spacing", f"{spacing_m:g}", "--vmax", f"{vmax_mps:g}", "--amax", f"{amax_mps2:g}",
-                  "--takeoff-alt", f"{takeoff_alt_m:g}", "--seed", "1", *ports,
+                  "--takeoff-alt", f"{takeoff_alt_m:g}", "--seed", "1", "--response", response, *ports,
                   # one stage restarts companions whose mission lets them take the vehicle back
                   "--reengage-after-restart"], cwd=None, log=log)
     insts = [AutopilotInstance(target, k + 1, companion[k], f"udpin:{LOOPBACK}:{gcs + 10 * k}", homes_ne_m[k],
@@ -355,12 +357,13 @@ def start_emulated(target: Target, homes_ne_m: list[tuple[float, float]], vmax_m
 # ---------------------------------------------------------------------- all of one flight
 def start_instances(target: Target, homes_ne_m: list[tuple[float, float]], workdir: Path, *,
                     arducopter: Path | None = None, px4: tuple[Path, Path] | None = None,
-                    vmax_mps: float = 6.0, amax_mps2: float = 3.0,
-                    takeoff_alt_m: float = 20.0) -> list[AutopilotInstance]:
-    """One autopilot per home, of ``target``'s kind, all booting at once."""
+                    vmax_mps: float = 6.0, amax_mps2: float = 3.0, takeoff_alt_m: float = 20.0,
+                    response: str = "plant") -> list[AutopilotInstance]:
+    """One autopilot per home, of ``target``'s kind, all booting at once (an emulated one flying
+    ``response``)."""
     if not target.real:
         return start_emulated(target, homes_ne_m, vmax_mps, amax_mps2, takeoff_alt_m,
-                              workdir / "vehicles.log")
+                              workdir / "vehicles.log", response)
     started: list[AutopilotInstance] = []
     try:
         if target.personality == "ardupilot":

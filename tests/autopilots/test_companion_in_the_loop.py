@@ -18,6 +18,10 @@ that reason):
 5. vehicle 3's companion is restarted with a mission that allows re-engagement and ends in ``land``:
    it takes the vehicle back by itself, flies its path alone and lands it.
 
+The emulated vehicles fly the ``autopilot`` response (each firmware's velocity loop as fitted to the
+real one's, docs/sitl.md), not the paper's plant: the plant stops within a tick where PX4 SIH's
+wound-up integrator carries a vehicle on for seconds, so with it the hold check could not fail.
+
 Altitude 8 m and paths of 25 to 40 m keep every target's flight near a minute. Real targets carry the
 ``autopilot`` marker; a real target not found is skipped, saying what to set.
 """
@@ -158,7 +162,7 @@ def _binaries(name: str) -> dict[str, object]:
 def _start(name: str, tmp: Path) -> Flight:
     instances = start_instances(TARGETS[name], SETTINGS.homes_ne_m(N), tmp, vmax_mps=SETTINGS.vmax_mps,
                                 amax_mps2=SETTINGS.amax_mps2, takeoff_alt_m=SETTINGS.altitude_m,
-                                **_binaries(name))  # type: ignore[arg-type]
+                                response="autopilot", **_binaries(name))  # type: ignore[arg-type]
     flight = Flight(name, TARGETS[name].personality, instances, workdir=tmp)
     try:
         flight.mission = flight_mission(SETTINGS, TARGETS[name], [i.sysid for i in instances])

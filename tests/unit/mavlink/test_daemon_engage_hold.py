@@ -3,14 +3,14 @@ vehicle holds (brake, hold the point, keep clear of peers): in-process daemon, i
 
 from __future__ import annotations
 
-import itertools
 import math
 
 import pytest
 from test_autopilots import APM, APM_GUIDED, PX4, Rig
 
 from fcs_companion.geodesy import LocalFrame
-from fcs_companion.mavlink.daemon import HOLD_GAIN_PER_S, HOLD_PULL_MPS, Phase
+from fcs_companion.mavlink.autopilots import ArduPilotGuided, Px4Offboard
+from fcs_companion.mavlink.daemon import HOLD_PULL_MPS, Phase
 from fcs_companion.mavlink.link import Channel, mavlink
 from fcs_companion.mavlink.packets import encode_global_position
 
@@ -106,9 +106,26 @@ def test_a_finished_vehicle_holds_the_point_where_it_stopped(caplog: pytest.LogC
         assert rig.daemon.phase == Phase.FINISHED
         rig.pos = (rig.pos[0] + 3.0, rig.pos[1])  # blown 3 m north of where it stopped
         back = rig.setpoints(rig.step(n=10))[-1]
-        assert back.vx == pytest.approx(-min(HOLD_GAIN_PER_S * 3.0, HOLD_PULL_MPS), abs=1e-4)
+        assert back.vx == pytest.approx(-min(Px4Offboard.hold_pull_per_s * 3.0, HOLD_PULL_MPS), abs=1e-4)
         assert abs(back.vy) < 1e-6
         assert "holding at (0.0, 0.0) m" in caplog.text.replace("-0.0", "0.0")
+    finally:
+        rig.close()
+
+
+def test_guided_holds_its_own_point_without_the_companions_pull():
+    """ArduCopter GUIDED closes position under velocity targets itself: a held vehicle blown 3 m off
+    gets zero velocity, not a second position loop that would ring against the autopilot's."""
+    assert ArduPilotGuided.hold_pull_per_s == 0.0
+    rig = Rig(APM, airborne=True)
+    try:
+        _navigate_at(rig, (0.0, 0.0), ticks=2)
+        _finish_by_trigger_radius(rig)
+        rig.step(n=10)
+        assert rig.daemon.phase == Phase.FINISHED
+        rig.pos = (rig.pos[0] + 3.0, rig.pos[1])
+        back = rig.setpoints(rig.step(n=10))[-1]
+        assert back.vx == 0.0 and back.vy == 0.0 and back.afx == 0.0
     finally:
         rig.close()
 
