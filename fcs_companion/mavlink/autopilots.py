@@ -68,6 +68,9 @@ class AutopilotStrategy(ABC):
     hold_pull_per_s: float
     """Gain of the hold's pull onto its reference position [1/s] (docs/mavlink.md, "Hold"): zero for
     an autopilot that closes a position loop of its own under velocity targets."""
+    hold_unwind_s: float = 1.0
+    """Time constant of the fading pull that keeps a vehicle where it came to rest while the
+    autopilot's velocity integrator unwinds: its P gain over its I gain [s]."""
 
     @abstractmethod
     def is_controlled_mode(self, base_mode: int, custom_mode: int) -> bool:
@@ -118,6 +121,7 @@ class Px4Offboard(AutopilotStrategy):
     # Velocity targets are flown by the velocity loop alone, whose integrator (wound up against the
     # airframe's drag in cruise) carries the vehicle on after a stop: the companion closes position.
     hold_pull_per_s = 0.8
+    hold_unwind_s = 4.5  # MPC_XY_VEL_P_ACC 1.8 / MPC_XY_VEL_I_ACC 0.4 (PX4's defaults)
     MAIN_OFFBOARD = 6
     MAIN_AUTO = 4
     SUB_AUTO_MISSION = 4

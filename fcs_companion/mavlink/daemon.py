@@ -126,6 +126,7 @@ _CHANNEL_COUNTERS = ("bad_data", "bad_prefix", "bad_crc", "bad_flags", "truncate
 # pull towards that reference (the strategy's gain) where the autopilot does not close position itself.
 HOLD_SEPARATION_RADII = 2.0
 HOLD_PULL_MPS = 2.0  # largest pull towards the reference [m/s]
+HOLD_REST_MPS = 0.2  # slower than this once V_ref is zero: the vehicle is at rest, and held there [m/s]
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -250,6 +251,10 @@ class Daemon:
         self._hold_ref_ne_m: np.ndarray | None = None
         """The hold's reference position: V_ref integrated while it brakes, then the point where it
         stopped (None: not holding, or pushed aside by a peer)."""
+        self._hold_pull_mps = np.zeros(2)
+        """The last tick's pull onto the hold's reference [m/s]."""
+        self._hold_bias_mps: np.ndarray | None = None
+        """The fading pull kept since the vehicle came to rest (None: not at rest yet)."""
         self._hold_params: FcsParams | None = None
         self._wait_reason = ""
         self._ess_seen = False
@@ -930,21 +935,28 @@ class Daemon:
             vel_next = self.vref.step(pos[None, :], vel[None, :], push[None, :], self._vmax_hold(), self.dt_s,
                                       resync=False)
             return self._vref_setpoint(vel_next[0], self.own.alt_m)
+        assert self.strategy is not None
+        if self._hold_ref_ne_m is None:
+            self._hold_ref_ne_m, self._hold_bias_mps, self._hold_pull_mps = pos, None, np.zeros(2)
         vref = self.vref.vref_ne_mps[0]
         vref_now = vel if np.isnan(vref[0]) else vref
-        first = self._hold_ref_ne_m is None
-        moving = bool(np.any(vref_now != 0.0))
-        if self._hold_ref_ne_m is None:
-            self._hold_ref_ne_m = pos
         vel_next, accel = self._brake_vref(vel)
         # The reference position moves with V_ref (trapezoid, as the plant model steps it), so it comes
         # to rest where a vehicle that flew V_ref exactly would have stopped.
         self._hold_ref_ne_m = self._hold_ref_ne_m + 0.5 * (vref_now + vel_next) * self.dt_s
-        if (moving or first) and not np.any(vel_next != 0.0):
-            log.info("holding at (%.1f, %.1f) m", *self._hold_ref_ne_m)
-        assert self.strategy is not None
-        pull = saturate(self.strategy.hold_pull_per_s * (self._hold_ref_ne_m - pos), HOLD_PULL_MPS)
-        return self._setpoint(saturate(vel_next + pull, self._vmax_hold()), accel, self.own.alt_m)
+        if self._hold_bias_mps is None and not np.any(vel_next != 0.0) and math.hypot(*vel) < HOLD_REST_MPS:
+            # At rest (past the reference if the autopilot lagged): hold this point, and keep the pull
+            # that stopped the vehicle, fading as the autopilot's integrator unwinds, so the integrator
+            # is not left to carry it on and the point is not flown back to.
+            self._hold_ref_ne_m, self._hold_bias_mps = pos, self._hold_pull_mps
+            log.info("holding at (%.1f, %.1f) m", *pos)
+        bias = np.zeros(2) if self._hold_bias_mps is None else self._hold_bias_mps
+        pull = bias + saturate(self.strategy.hold_pull_per_s * (self._hold_ref_ne_m - pos), HOLD_PULL_MPS)
+        self._hold_pull_mps = saturate(pull, HOLD_PULL_MPS)
+        if self._hold_bias_mps is not None:
+            self._hold_bias_mps = self._hold_bias_mps * math.exp(-self.dt_s / self.strategy.hold_unwind_s)
+        sp_vel = saturate(vel_next + self._hold_pull_mps, self._vmax_hold())
+        return self._setpoint(sp_vel, accel, self.own.alt_m)
 
     def _hold_fcs_params(self) -> FcsParams:
         """The FCM of a holding vehicle: separation within HOLD_SEPARATION_RADII escape radii (not the

@@ -3,6 +3,7 @@ vehicle holds (brake, hold the point, keep clear of peers): in-process daemon, i
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import pytest
@@ -109,6 +110,34 @@ def test_a_finished_vehicle_holds_the_point_where_it_stopped(caplog: pytest.LogC
         assert back.vx == pytest.approx(-min(Px4Offboard.hold_pull_per_s * 3.0, HOLD_PULL_MPS), abs=1e-4)
         assert abs(back.vy) < 1e-6
         assert "holding at (0.0, 0.0) m" in caplog.text.replace("-0.0", "0.0")
+    finally:
+        rig.close()
+
+
+def test_a_vehicle_that_lags_the_brake_is_held_where_it_comes_to_rest(caplog: pytest.LogCaptureFixture):
+    """PX4's wound-up velocity integrator: the vehicle brakes at 2 m/s^2 against the reference's 5 and
+    comes to rest past the reference's stopping point. It is held there (not flown back), with the
+    pull that stopped it kept and fading as the autopilot's integrator unwinds (P over I gain)."""
+    caplog.set_level("INFO", logger="fcs_companion.mavlink.daemon")
+    rig = Rig(PX4)
+    try:
+        _navigate_at(rig, (3.0, 0.0), ticks=2)
+        _finish_by_trigger_radius(rig)
+        speed, sps = 3.0, []
+        for _ in range(40):
+            speed = max(0.0, speed - 2.0 * DT)
+            rig.vel = (speed, 0.0)
+            rig.pos = (rig.pos[0] + speed * DT, rig.pos[1])
+            sps += rig.setpoints(rig.step())
+        assert rig.daemon.phase == Phase.FINISHED
+        rest = rig.pos
+        assert rig.daemon._hold_ref_ne_m == pytest.approx(rest, abs=0.05)  # held where it stopped
+        assert rest[0] > 3.0**2 / (2 * AMAX) + 0.5  # well past the reference's stopping point
+        tail = [s.vx for s in sps[-10:]]
+        assert all(v < -0.05 for v in tail)  # still pulling back against the integrator
+        fade = math.exp(-DT / Px4Offboard.hold_unwind_s)
+        assert [b / a for a, b in itertools.pairwise(tail)] == pytest.approx([fade] * 9, abs=0.02)
+        assert "holding at" in caplog.text
     finally:
         rig.close()
 
