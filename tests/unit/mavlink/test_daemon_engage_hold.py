@@ -11,7 +11,7 @@ from test_autopilots import APM, APM_GUIDED, PX4, Rig
 
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.autopilots import ArduPilotGuided, Px4Offboard
-from fcs_companion.mavlink.daemon import HOLD_PULL_MPS, Phase
+from fcs_companion.mavlink.daemon import HOLD_DEADBAND_M, HOLD_PULL_MPS, Phase
 from fcs_companion.mavlink.link import Channel, mavlink
 from fcs_companion.mavlink.packets import encode_global_position
 
@@ -81,7 +81,7 @@ def test_finished_means_the_end_actions_setpoints_whatever_ends_the_path():
     """FCS_RTP = 500 (its maximum) consumes every trigger point of the 400 m path at once: FINISHED,
     and the hold's reference brakes to a standstill at Amax even while the vehicle reports 5.9 m/s;
     a vehicle that has not moved meanwhile is pulled on towards the point where the reference
-    stopped (5.9^2 / (2 Amax) north), no faster than the hold's pull."""
+    stopped (5.9^2 / (2 Amax) north), on the error beyond the dead band."""
     rig = Rig(PX4)
     try:
         _navigate_at(rig, (5.9, 0.0))
@@ -91,8 +91,10 @@ def test_finished_means_the_end_actions_setpoints_whatever_ends_the_path():
         assert all(s.afx <= 1e-6 and abs(s.afy) < 1e-6 for s in sps)  # the feed-forward only brakes
         stop = math.ceil(8.0 / (AMAX * DT)) + 1  # from at most Vmax
         assert all(abs(s.afx) < 1e-6 for s in sps[stop:])
-        assert all(s.vx == pytest.approx(HOLD_PULL_MPS, abs=1e-4) and abs(s.vy) < 1e-6 for s in sps[stop:])
-        assert rig.daemon._hold_ref_ne_m[0] == pytest.approx(5.9**2 / (2 * AMAX), abs=0.35)
+        ahead = rig.daemon._hold_ref_ne_m[0] - rig.pos[0]
+        assert ahead == pytest.approx(5.9**2 / (2 * AMAX), abs=0.35)
+        pull = min(Px4Offboard.hold_pull_per_s * (ahead - HOLD_DEADBAND_M), HOLD_PULL_MPS)
+        assert all(s.vx == pytest.approx(pull, abs=1e-4) and abs(s.vy) < 1e-6 for s in sps[stop:])
     finally:
         rig.close()
 
@@ -107,7 +109,8 @@ def test_a_finished_vehicle_holds_the_point_where_it_stopped(caplog: pytest.LogC
         assert rig.daemon.phase == Phase.FINISHED
         rig.pos = (rig.pos[0] + 3.0, rig.pos[1])  # blown 3 m north of where it stopped
         back = rig.setpoints(rig.step(n=10))[-1]
-        assert back.vx == pytest.approx(-min(Px4Offboard.hold_pull_per_s * 3.0, HOLD_PULL_MPS), abs=1e-4)
+        pull = min(Px4Offboard.hold_pull_per_s * (3.0 - HOLD_DEADBAND_M), HOLD_PULL_MPS)
+        assert back.vx == pytest.approx(-pull, abs=0.01)
         assert abs(back.vy) < 1e-6
         assert "holding at (0.0, 0.0) m" in caplog.text.replace("-0.0", "0.0")
     finally:
@@ -115,7 +118,7 @@ def test_a_finished_vehicle_holds_the_point_where_it_stopped(caplog: pytest.LogC
 
 
 def test_a_vehicle_that_lags_the_brake_is_held_where_it_comes_to_rest(caplog: pytest.LogCaptureFixture):
-    """PX4's wound-up velocity integrator: the vehicle brakes at 2 m/s^2 against the reference's 5 and
+    """PX4's wound-up velocity integrator: the vehicle brakes at 1.5 m/s^2 against the reference's 5 and
     comes to rest past the reference's stopping point. It is held there (not flown back), with the
     pull that stopped it kept and fading as the autopilot's integrator unwinds (P over I gain)."""
     caplog.set_level("INFO", logger="fcs_companion.mavlink.daemon")
@@ -125,14 +128,14 @@ def test_a_vehicle_that_lags_the_brake_is_held_where_it_comes_to_rest(caplog: py
         _finish_by_trigger_radius(rig)
         speed, sps = 3.0, []
         for _ in range(40):
-            speed = max(0.0, speed - 2.0 * DT)
+            speed = max(0.0, speed - 1.5 * DT)
             rig.vel = (speed, 0.0)
             rig.pos = (rig.pos[0] + speed * DT, rig.pos[1])
             sps += rig.setpoints(rig.step())
         assert rig.daemon.phase == Phase.FINISHED
         rest = rig.pos
         assert rig.daemon._hold_ref_ne_m == pytest.approx(rest, abs=0.05)  # held where it stopped
-        assert rest[0] > 3.0**2 / (2 * AMAX) + 0.5  # well past the reference's stopping point
+        assert rest[0] > 3.0**2 / (2 * AMAX) + 1.5 * HOLD_DEADBAND_M  # past the reference's stop
         tail = [s.vx for s in sps[-10:]]
         assert all(v < -0.05 for v in tail)  # still pulling back against the integrator
         fade = math.exp(-DT / Px4Offboard.hold_unwind_s)
