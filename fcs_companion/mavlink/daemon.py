@@ -127,8 +127,9 @@ _CHANNEL_COUNTERS = ("bad_data", "bad_prefix", "bad_crc", "bad_flags", "truncate
 HOLD_SEPARATION_RADII = 2.0
 HOLD_PULL_MPS = 2.0  # largest pull towards the reference [m/s]
 HOLD_REST_MPS = 0.2  # slower than this once V_ref is zero: the vehicle is at rest, and held there [m/s]
-# No pull this close to the reference: PX4 SIH's position and velocity estimates wander apart by
+# At rest, no pull this close to the point: PX4 SIH's position and velocity estimates wander apart by
 # 0.5 m (and 0.5 m/s) at rest, and a pull on that chased the estimate at 0.4-0.6 m/s for seconds.
+# (Not while stopping: there the full pull is what unwinds the autopilot's integrator.)
 HOLD_DEADBAND_M = 1.0
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
@@ -955,7 +956,8 @@ class Daemon:
             log.info("holding at (%.1f, %.1f) m", *pos)
         bias = np.zeros(2) if self._hold_bias_mps is None else self._hold_bias_mps
         err = self._hold_ref_ne_m - pos
-        err = err - saturate(err, HOLD_DEADBAND_M)  # the error beyond the dead band
+        if self._hold_bias_mps is not None:  # at rest: only the error beyond the dead band
+            err = err - saturate(err, HOLD_DEADBAND_M)
         pull = bias + saturate(self.strategy.hold_pull_per_s * err, HOLD_PULL_MPS)
         self._hold_pull_mps = saturate(pull, HOLD_PULL_MPS)
         if self._hold_bias_mps is not None:

@@ -81,7 +81,7 @@ def test_finished_means_the_end_actions_setpoints_whatever_ends_the_path():
     """FCS_RTP = 500 (its maximum) consumes every trigger point of the 400 m path at once: FINISHED,
     and the hold's reference brakes to a standstill at Amax even while the vehicle reports 5.9 m/s;
     a vehicle that has not moved meanwhile is pulled on towards the point where the reference
-    stopped (5.9^2 / (2 Amax) north), on the error beyond the dead band."""
+    stopped (5.9^2 / (2 Amax) north)."""
     rig = Rig(PX4)
     try:
         _navigate_at(rig, (5.9, 0.0))
@@ -93,7 +93,7 @@ def test_finished_means_the_end_actions_setpoints_whatever_ends_the_path():
         assert all(abs(s.afx) < 1e-6 for s in sps[stop:])
         ahead = rig.daemon._hold_ref_ne_m[0] - rig.pos[0]
         assert ahead == pytest.approx(5.9**2 / (2 * AMAX), abs=0.35)
-        pull = min(Px4Offboard.hold_pull_per_s * (ahead - HOLD_DEADBAND_M), HOLD_PULL_MPS)
+        pull = min(Px4Offboard.hold_pull_per_s * ahead, HOLD_PULL_MPS)  # never at rest: no dead band
         assert all(s.vx == pytest.approx(pull, abs=1e-4) and abs(s.vy) < 1e-6 for s in sps[stop:])
     finally:
         rig.close()
