@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from autopilot_targets import REAL_IDS, SHARED_AUTOPILOTS
+from autopilot_targets import SHARED_AUTOPILOTS
 
 from fcs_companion.mission import Mission
 from sitl_harness.autopilots.figures import altitude_deviation_m, min_separation_m, takeoffs_aborted
@@ -387,10 +387,10 @@ def test_1_takeoff_while_the_companions_run_then_engage(scenarios: dict[str, Sce
 
 def test_2_three_fly_the_path_finish_and_hold(scenarios: dict[str, Scenario], target: str,
                                               request: pytest.FixtureRequest) -> None:
-    if target in REAL_IDS:  # an open defect, kept visible: the check is not loosened
+    if TARGETS[target].personality == "px4":  # an open defect, kept visible: the check is not loosened
         request.applymarker(pytest.mark.xfail(
-            reason="the hold does not settle a real autopilot in time: 5 s after finishing one of three "
-                   "still flies 0.38-0.81 m/s on PX4 SIH and 0.39-0.41 m/s on ArduCopter SITL (< 0.3 wanted)",
+            reason="PX4's hold comes below 0.3 m/s 3-4 s after finishing but does not always stay there: "
+                   "0.56 m/s on PX4 SIH and 0.63 m/s on its emulated velocity loop 5 s after finishing",
             strict=False))
     _report(scenarios, target, "path")
 
