@@ -18,6 +18,10 @@ that reason):
 5. vehicle 3's companion is restarted with a mission that allows re-engagement and ends in ``land``:
    it takes the vehicle back by itself, flies its path alone and lands it.
 
+The emulated vehicles fly the ``autopilot`` response (each firmware's velocity loop as fitted to the
+real one's, docs/sitl.md), not the paper's plant: the plant stops within a tick where PX4 SIH's
+wound-up integrator carries a vehicle on for seconds, so with it the hold check could not fail.
+
 Altitude 8 m and paths of 25 to 40 m keep every target's flight near a minute. Real targets carry the
 ``autopilot`` marker; a real target not found is skipped, saying what to set.
 """
@@ -35,7 +39,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from autopilot_targets import REAL_IDS, SHARED_AUTOPILOTS
+from autopilot_targets import SHARED_AUTOPILOTS
 
 from fcs_companion.mission import Mission
 from sitl_harness.autopilots.figures import altitude_deviation_m, min_separation_m, takeoffs_aborted
@@ -158,7 +162,7 @@ def _binaries(name: str) -> dict[str, object]:
 def _start(name: str, tmp: Path) -> Flight:
     instances = start_instances(TARGETS[name], SETTINGS.homes_ne_m(N), tmp, vmax_mps=SETTINGS.vmax_mps,
                                 amax_mps2=SETTINGS.amax_mps2, takeoff_alt_m=SETTINGS.altitude_m,
-                                **_binaries(name))  # type: ignore[arg-type]
+                                response="autopilot", **_binaries(name))  # type: ignore[arg-type]
     flight = Flight(name, TARGETS[name].personality, instances, workdir=tmp)
     try:
         flight.mission = flight_mission(SETTINGS, TARGETS[name], [i.sysid for i in instances])
@@ -383,10 +387,10 @@ def test_1_takeoff_while_the_companions_run_then_engage(scenarios: dict[str, Sce
 
 def test_2_three_fly_the_path_finish_and_hold(scenarios: dict[str, Scenario], target: str,
                                               request: pytest.FixtureRequest) -> None:
-    if target in REAL_IDS:  # an open defect, kept visible: the check is not loosened
+    if TARGETS[target].personality == "px4":  # an open defect, kept visible: the check is not loosened
         request.applymarker(pytest.mark.xfail(
-            reason="the hold does not settle a real autopilot in time: 5 s after finishing one of three "
-                   "still flies 0.38-0.81 m/s on PX4 SIH and 0.39-0.41 m/s on ArduCopter SITL (< 0.3 wanted)",
+            reason="PX4's hold comes below 0.3 m/s 3-4 s after finishing but does not always stay there: "
+                   "0.56 m/s on PX4 SIH and 0.63 m/s on its emulated velocity loop 5 s after finishing",
             strict=False))
     _report(scenarios, target, "path")
 

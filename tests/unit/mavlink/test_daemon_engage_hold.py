@@ -10,7 +10,8 @@ import pytest
 from test_autopilots import APM, APM_GUIDED, PX4, Rig
 
 from fcs_companion.geodesy import LocalFrame
-from fcs_companion.mavlink.daemon import HOLD_SPEED_MPS, Phase
+from fcs_companion.mavlink.autopilots import ArduPilotGuided, Px4Offboard
+from fcs_companion.mavlink.daemon import HOLD_DEADBAND_M, HOLD_PULL_MPS, Phase
 from fcs_companion.mavlink.link import Channel, mavlink
 from fcs_companion.mavlink.packets import encode_global_position
 
@@ -78,18 +79,22 @@ def _finish_by_trigger_radius(rig: Rig) -> None:
 
 def test_finished_means_the_end_actions_setpoints_whatever_ends_the_path():
     """FCS_RTP = 500 (its maximum) consumes every trigger point of the 400 m path at once: FINISHED,
-    and the setpoints brake to a standstill at Amax even while the vehicle reports 5.9 m/s."""
+    and the hold's reference brakes to a standstill at Amax even while the vehicle reports 5.9 m/s;
+    a vehicle that has not moved meanwhile is pulled on towards the point where the reference
+    stopped (5.9^2 / (2 Amax) north)."""
     rig = Rig(PX4)
     try:
         _navigate_at(rig, (5.9, 0.0))
         _finish_by_trigger_radius(rig)
         sps = rig.setpoints(rig.step(n=20))
         assert rig.daemon.phase == Phase.FINISHED
-        speeds = [math.hypot(s.vx, s.vy) for s in sps]
-        assert all(b <= a + 1e-6 for a, b in itertools.pairwise(speeds))  # never speeds up
+        assert all(s.afx <= 1e-6 and abs(s.afy) < 1e-6 for s in sps)  # the feed-forward only brakes
         stop = math.ceil(8.0 / (AMAX * DT)) + 1  # from at most Vmax
-        assert speeds[stop:] == [0.0] * len(speeds[stop:])
         assert all(abs(s.afx) < 1e-6 for s in sps[stop:])
+        ahead = rig.daemon._hold_ref_ne_m[0] - rig.pos[0]
+        assert ahead == pytest.approx(5.9**2 / (2 * AMAX), abs=0.35)
+        pull = min(Px4Offboard.hold_pull_per_s * ahead, HOLD_PULL_MPS)  # never at rest: no dead band
+        assert all(s.vx == pytest.approx(pull, abs=1e-4) and abs(s.vy) < 1e-6 for s in sps[stop:])
     finally:
         rig.close()
 
@@ -104,8 +109,55 @@ def test_a_finished_vehicle_holds_the_point_where_it_stopped(caplog: pytest.LogC
         assert rig.daemon.phase == Phase.FINISHED
         rig.pos = (rig.pos[0] + 3.0, rig.pos[1])  # blown 3 m north of where it stopped
         back = rig.setpoints(rig.step(n=10))[-1]
-        assert back.vx == pytest.approx(-HOLD_SPEED_MPS, abs=1e-4) and abs(back.vy) < 1e-6
+        pull = min(Px4Offboard.hold_pull_per_s * (3.0 - HOLD_DEADBAND_M), HOLD_PULL_MPS)
+        assert back.vx == pytest.approx(-pull, abs=0.01)
+        assert abs(back.vy) < 1e-6
         assert "holding at (0.0, 0.0) m" in caplog.text.replace("-0.0", "0.0")
+    finally:
+        rig.close()
+
+
+def test_a_vehicle_that_lags_the_brake_is_held_where_it_comes_to_rest(caplog: pytest.LogCaptureFixture):
+    """PX4's wound-up velocity integrator: the vehicle brakes at 1.5 m/s^2 against the reference's 5 and
+    comes to rest past the reference's stopping point. It is held there (not flown back), with the
+    pull that stopped it kept and fading as the autopilot's integrator unwinds (P over I gain)."""
+    caplog.set_level("INFO", logger="fcs_companion.mavlink.daemon")
+    rig = Rig(PX4)
+    try:
+        _navigate_at(rig, (3.0, 0.0), ticks=2)
+        _finish_by_trigger_radius(rig)
+        speed, sps = 3.0, []
+        for _ in range(40):
+            speed = max(0.0, speed - 1.5 * DT)
+            rig.vel = (speed, 0.0)
+            rig.pos = (rig.pos[0] + speed * DT, rig.pos[1])
+            sps += rig.setpoints(rig.step())
+        assert rig.daemon.phase == Phase.FINISHED
+        rest = rig.pos
+        assert rig.daemon._hold_ref_ne_m == pytest.approx(rest, abs=0.05)  # held where it stopped
+        assert rest[0] > 3.0**2 / (2 * AMAX) + 1.5 * HOLD_DEADBAND_M  # past the reference's stop
+        tail = [s.vx for s in sps[-10:]]
+        assert all(v < -0.05 for v in tail)  # still pulling back against the integrator
+        fade = math.exp(-DT / Px4Offboard.hold_unwind_s)
+        assert [b / a for a, b in itertools.pairwise(tail)] == pytest.approx([fade] * 9, abs=0.02)
+        assert "holding at" in caplog.text
+    finally:
+        rig.close()
+
+
+def test_guided_holds_its_own_point_without_the_companions_pull():
+    """ArduCopter GUIDED closes position under velocity targets itself: a held vehicle blown 3 m off
+    gets zero velocity, not a second position loop that would ring against the autopilot's."""
+    assert ArduPilotGuided.hold_pull_per_s == 0.0
+    rig = Rig(APM, airborne=True)
+    try:
+        _navigate_at(rig, (0.0, 0.0), ticks=2)
+        _finish_by_trigger_radius(rig)
+        rig.step(n=10)
+        assert rig.daemon.phase == Phase.FINISHED
+        rig.pos = (rig.pos[0] + 3.0, rig.pos[1])
+        back = rig.setpoints(rig.step(n=10))[-1]
+        assert back.vx == 0.0 and back.vy == 0.0 and back.afx == 0.0
     finally:
         rig.close()
 
