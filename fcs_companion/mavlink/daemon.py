@@ -1031,9 +1031,14 @@ class Daemon:
         if len(obstacles) == 0:
             return peers
         order = np.argsort(np.concatenate([peers.sysid, obstacles.sysid]), kind="stable")
-        pairs = ((peers.sysid, obstacles.sysid), (peers.pos_ne_m, obstacles.pos_ne_m),
-                 (peers.vel_ne_mps, obstacles.vel_ne_mps), (peers.formation, obstacles.formation))
-        return PeerArrays(*(np.concatenate([a, b])[order] for a, b in pairs))
+
+        def joined(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+            return np.concatenate([a, b])[order]
+
+        return PeerArrays(sysid=joined(peers.sysid, obstacles.sysid),
+                          pos_ne_m=joined(peers.pos_ne_m, obstacles.pos_ne_m),
+                          vel_ne_mps=joined(peers.vel_ne_mps, obstacles.vel_ne_mps),
+                          formation=joined(peers.formation, obstacles.formation))
 
     # ------------------------------------------------------------------ stats
 

@@ -190,14 +190,15 @@ class PymavlinkLink:
                 if self._tcp_server:
                     self._drop_closed_client()
                 break
-            out.append(bytes(data))
+            out.append(data)
             left -= len(data)
         return out
 
-    def _recv(self) -> bytes | str:
-        """One chunk (pymavlink answers "" for nothing waiting); a udpin link remembers its sender."""
+    def _recv(self) -> bytes:
+        """One chunk (empty: nothing waiting); a udpin link remembers its sender."""
         if not self._udp_server:
-            return self._file.recv(_UDP_MAX if not self._serial else 4096)
+            data = self._file.recv(_UDP_MAX if not self._serial else 4096)
+            return bytes(data) if data else b""  # pymavlink answers "" for nothing waiting
         data, addr = self._file.port.recvfrom(_UDP_MAX)
         if self._file.clients != {addr}:
             self._file.clients = {addr}
