@@ -129,14 +129,17 @@ def _mission_section(case: dict[str, Any], rows: list[dict[str, Any]]) -> list[s
 
 
 def _load_section(load: Path, rel: Callable[[Path], str]) -> list[str]:
+    data = json.loads(load.read_text(encoding="utf-8")) if load.is_file() else None
+    # bench-daemon runs unsigned unless --signed (a run written before that option was unsigned)
+    signed = bool(data and data["settings"].get("signed", False))
+    kind, flag = ("signed", " --signed") if signed else ("unsigned (`--unsigned`, the fast path)", "")
     out = ["## Load", "",
-           "One companion with 250 signed peers at 10 Hz and 10,000 junk datagrams a second on its "
+           f"One companion with 250 peers at 10 Hz, {kind}, and 10,000 junk datagrams a second on its "
            "swarm link, on the wall clock for 10 minutes:", "",
-           "```sh", f"fcs-sitl bench-daemon --peers 250 --duration 600 --junk 10000 --json {rel(load)}",
+           "```sh", f"fcs-sitl bench-daemon --peers 250 --duration 600 --junk 10000{flag} --json {rel(load)}",
            "```", ""]
-    if not load.is_file():
+    if data is None:
         return [*out, f"Not measured yet: {rel(load)} is missing.", ""]
-    data = json.loads(load.read_text(encoding="utf-8"))
     v = data["settings"]["versions"]
     out += [f"Measured on {v['platform']} ({data['settings']['cpu_count']} CPUs), fcs-companion "
             f"{v['fcs_companion']}, Python {v['python']}.", ""]
