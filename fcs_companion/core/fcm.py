@@ -286,8 +286,7 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
     near = _could_reach(seg, d2, p.escape_radius_m + stray, vel, speed, idx, horizon)
     if len(near.row) == 0:
         return accel, escaped
-    # Gathers by take from contiguous columns: several times cheaper than fancy indexing.
-    pn, pe, vn, ve = (np.ascontiguousarray(c) for c in (pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]))
+    pn, pe, vn, ve = _columns(pos, vel)
     me, other = idx.take(near.row), near.other
     straight = _segment_closest(pn.take(me) - pn.take(other), pe.take(me) - pe.take(other),
                                 vn.take(me) - vn.take(other), ve.take(me) - ve.take(other), t[0], horizon)
@@ -308,6 +307,13 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
     accel = accel.copy()
     accel[escaped] = _escape_commands(pos, vel, speed, vmax, amax, idx, escaped, seg, t, p)
     return accel, escaped
+
+
+def _columns(pos: FloatArray, vel: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """North and east of positions and velocities as contiguous 1-D arrays: gathers from them by
+    ``take`` are several times cheaper than fancy indexing of (N, 2) rows."""
+    return (np.ascontiguousarray(pos[:, 0]), np.ascontiguousarray(pos[:, 1]),
+            np.ascontiguousarray(vel[:, 0]), np.ascontiguousarray(vel[:, 1]))
 
 
 def _strayed(path: FloatArray, start: FloatArray, vel: FloatArray, t: FloatArray) -> FloatArray:
@@ -410,7 +416,7 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     mine = _pairs_of(seg, rows)
     slot = np.searchsorted(rows, mine.row)  # each pair's escaping row, 0..E-1
     me, other = idx.take(mine.row), mine.other
-    pn, pe, vn, vel_e = (np.ascontiguousarray(c) for c in (pos[:, 0], pos[:, 1], vel[:, 0], vel[:, 1]))
+    pn, pe, vn, vel_e = _columns(pos, vel)
     rn, re = pn.take(me) - pn.take(other), pe.take(me) - pe.take(other)
     cn, ce = vn.take(me) - vn.take(other), vel_e.take(me) - vel_e.take(other)
     low = _segment_closest(rn, re, cn, ce, float(t[0]), float(t[-1]))  # <= M_j
