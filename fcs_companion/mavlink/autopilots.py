@@ -71,6 +71,9 @@ class AutopilotStrategy(ABC):
     hold_unwind_s: float = 1.0
     """Time constant of the fading pull that keeps a vehicle where it came to rest while the
     autopilot's velocity integrator unwinds: its P gain over its I gain [s]."""
+    alt_trim_per_s: float = 0.0
+    """Gain of the slow trim on the z position target [1/s] (docs/mavlink.md, "Altitude trim"):
+    zero for a layout whose vz already comes from the companion's own altitude loop."""
 
     @abstractmethod
     def is_controlled_mode(self, base_mode: int, custom_mode: int) -> bool:
@@ -122,6 +125,9 @@ class Px4Offboard(AutopilotStrategy):
     # airframe's drag in cruise) carries the vehicle on after a stop: the companion closes position.
     hold_pull_per_s = 0.8
     hold_unwind_s = 4.5  # MPC_XY_VEL_P_ACC 1.8 / MPC_XY_VEL_I_ACC 0.4 (PX4's defaults)
+    # z is a position in PX4's local frame, whose origin is its EKF's, not the mission's: the trim
+    # closes the gap the companion measures between the two (0.9 m seen on PX4 SIH).
+    alt_trim_per_s = 0.2
     MAIN_OFFBOARD = 6
     MAIN_AUTO = 4
     SUB_AUTO_MISSION = 4

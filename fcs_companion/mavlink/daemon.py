@@ -131,6 +131,9 @@ HOLD_REST_MPS = 0.2  # slower than this once V_ref is zero: the vehicle is at re
 # 0.5 m (and 0.5 m/s) at rest, and a pull on that chased the estimate at 0.4-0.6 m/s for seconds.
 # (Not while stopping: there the full pull is what unwinds the autopilot's integrator.)
 HOLD_DEADBAND_M = 1.0
+# The z target's trim (an autopilot whose local frame's origin is not the mission's) stays within this;
+# a larger gap is a misconfigured origin, which no trim should hide [m].
+ALT_TRIM_MAX_M = 3.0
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -304,6 +307,8 @@ class Daemon:
         self._latency_cpu_s: collections.deque[float] = collections.deque(maxlen=_LATENCY_SAMPLES)
         """The CPU time this process spent over the same span [s]: the latency without pre-emption."""
         self._arrival_cpu_s = 0.0
+        self._alt_trim_m = 0.0
+        """What the z target adds to the formation altitude [m] (``AutopilotStrategy.alt_trim_per_s``)."""
 
     # ------------------------------------------------------------------ time
 
@@ -325,6 +330,21 @@ class Daemon:
     def altitude_target_m(self) -> float:
         """The own formation's altitude above the mission origin [m]."""
         return float(self.resolved.mission.formations[self.tc.state.formation].altitude_m)
+
+    def _update_alt_trim(self, now: float) -> None:
+        """Integrate the gap between the formation altitude and the measured one into the z target.
+
+        Only while the vehicle flies our setpoints near the altitude: a climb, a descent or another
+        mode's hold would wind the trim up, and the vehicle would overshoot once it is ours.
+        """
+        assert self.strategy is not None
+        if not (self.strategy.alt_trim_per_s > 0.0 and self.in_mode and self._position_fresh(now)
+                and self.own is not None):
+            return
+        err = self.altitude_target_m - self.own.alt_m
+        if abs(err) <= self.config.engage_altitude_tolerance_m:
+            trim = self._alt_trim_m + self.strategy.alt_trim_per_s * self.dt_s * err
+            self._alt_trim_m = max(-ALT_TRIM_MAX_M, min(ALT_TRIM_MAX_M, trim))
 
     def _at_altitude(self) -> bool:
         """Near the formation altitude: the take-off is over (never take a vehicle mid-climb)."""
@@ -865,6 +885,7 @@ class Daemon:
             if not (self.in_mode and self._flight_wait()):
                 self._send_setpoint(self._brake_setpoint(now))
         elif phase == Phase.NAVIGATE:
+            self._update_alt_trim(now)
             if self._position_fresh(now) and not self._holding:
                 sp = self._fcm_setpoint(now)
                 if sp is None:  # the path was finished this tick
@@ -877,6 +898,7 @@ class Daemon:
             else:
                 self._send_setpoint(self._stale_setpoint(now))
         elif phase == Phase.FINISHED and not self._handed_off:
+            self._update_alt_trim(now)
             # hold, or keep the vehicle steady until the autopilot takes the end action
             self._send_setpoint(self._finished_setpoint(now))
         self._fcm_last_tick = fcm
@@ -895,7 +917,7 @@ class Daemon:
 
     def _setpoint(self, vel_next: np.ndarray, accel: np.ndarray, alt_m: float | None) -> Setpoint:
         assert self.strategy is not None
-        return self.strategy.setpoint(alt_target_m=self.altitude_target_m, alt_m=alt_m,
+        return self.strategy.setpoint(alt_target_m=self.altitude_target_m + self._alt_trim_m, alt_m=alt_m,
                                       vel_next_ne_mps=(float(vel_next[0]), float(vel_next[1])),
                                       accel_ne_mps2=(float(accel[0]), float(accel[1])))
 
@@ -1056,6 +1078,7 @@ class Daemon:
         out["tc_list_limited"] = self.tc.list_limited
         out["vref_resyncs"] = self.vref.resyncs
         out["vref_gap_max_cms"] = round(self.vref.gap_max_mps * 100.0)
+        out["alt_trim_cm"] = round(self._alt_trim_m * 100.0)
         out["tick_overruns"] = self.watchdog.overruns
         out["tick_gap_max_ms"] = round(self.watchdog.worst_gap_s * 1000.0)
         for key, samples in (("latency", self._latency_s), ("latency_cpu", self._latency_cpu_s)):

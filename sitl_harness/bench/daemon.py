@@ -21,7 +21,7 @@ over loopback UDP:
 
 Figures over the measurement window (after NAVIGATE and a warm-up):
 
-- **CPU** - the companion's utime + stime from ``/proc/PID/stat`` over the
+- **CPU** - the companion's run time from ``/proc/PID/task/*/schedstat`` over the
   window's wall time [% of one core];
 - **setpoint rate** - SET_POSITION_TARGET_LOCAL_NED per second;
 - **memory** - the companion's resident memory at the window's start and end;
@@ -146,10 +146,18 @@ def peer_offsets(peers: int) -> np.ndarray:
 
 
 def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process so far [s], from ``/proc/PID/stat``."""
-    text = Path(f"/proc/{pid}/stat").read_text()
-    fields = text[text.rfind(")") + 2:].split()  # the command name may contain spaces
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    """CPU time of a process so far [s], all its threads.
+
+    The scheduler's nanosecond run times (``/proc/PID/task/*/schedstat``) come first, since
+    a quiet process uses less than a jiffy (10 ms) in a short window and utime + stime
+    would read zero; ``/proc/PID/stat`` is the fallback where schedstat is missing.
+    """
+    try:
+        return sum(int(p.read_text().split()[0]) for p in Path(f"/proc/{pid}/task").glob("*/schedstat")) / 1e9
+    except (OSError, ValueError, IndexError):
+        text = Path(f"/proc/{pid}/stat").read_text()
+        fields = text[text.rfind(")") + 2:].split()  # the command name may contain spaces
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def rss_mb(pid: int) -> float:

@@ -183,3 +183,39 @@ def test_a_passing_peer_pushes_a_holding_vehicle_aside():
         assert len(gpi) >= 5
     finally:
         rig.close()
+
+
+def test_px4_z_target_is_trimmed_onto_the_measured_altitude():
+    """PX4 holds z in its own local frame: a vehicle sitting 0.9 m under the formation altitude in the
+    mission's frame gets a z target that climbs at the trim's rate, and none before it is ours."""
+    rig = Rig(PX4, airborne=True)
+    try:
+        rig.alt = 19.1  # the formation's is 20 m
+        before = rig.setpoints(rig.step(n=25))  # not yet in OFFBOARD: the trim must not wind up
+        assert before and all(s.z == pytest.approx(-20.0, abs=1e-4) for s in before)
+        rig.custom = rig.controlled
+        sps = rig.setpoints(rig.step(n=50))
+        assert rig.daemon.phase == Phase.NAVIGATE
+        # 5 s of a 0.9 m gap at 0.2 /s: the target is 0.9 m higher for every 5 s; the vehicle here never moves
+        climbed = -sps[-1].z - 20.0
+        assert climbed == pytest.approx(Px4Offboard.alt_trim_per_s * 0.9 * len(sps) * DT, rel=0.15)
+        assert all(b.z <= a.z + 1e-9 for a, b in itertools.pairwise(sps))  # only ever up
+        rig.alt = 10.0  # far below (a descent, another mode's work): the trim holds still
+        held = rig.setpoints(rig.step(n=20))
+        assert {round(s.z, 4) for s in held[2:]} == {round(held[2].z, 4)}
+    finally:
+        rig.close()
+
+
+def test_ardupilot_z_needs_no_trim():
+    """ArduPilot's vz comes from the companion's altitude loop on the measured altitude: no trim."""
+    rig = Rig(APM, airborne=True)
+    try:
+        rig.alt = 19.1
+        _navigate_at(rig, (0.0, 0.0), ticks=40)
+        sps = rig.setpoints(rig.step(n=10))
+        assert all(s.z == pytest.approx(-20.0, abs=1e-4) for s in sps)
+        # climb at 1 /s on what lies beyond the dead band
+        assert all(s.vz == pytest.approx(-(0.9 - 0.1), abs=0.02) for s in sps)
+    finally:
+        rig.close()
