@@ -132,7 +132,7 @@ class SwarmNetwork:
         rng: the random generator for loss and jitter (seed it for reproducible runs).
         clock: the emulator's time [s] (simulated in lock-step).
         position_of: member index -> (north, east) [m], for the range limit.
-        on_receive: called with (member, message ids) for every datagram a
+        on_receive: called with (member, datagram) for every datagram a
             member sends (the lock-step orchestrator counts relays with it).
         on_air: member index -> whether it transmits at all (default: everyone).
     """
@@ -140,7 +140,7 @@ class SwarmNetwork:
     def __init__(self, n_members: int, config: NetemConfig, rng: np.random.Generator,
                  clock: Callable[[], float],
                  position_of: Callable[[int], tuple[float, float]] | None = None,
-                 on_receive: Callable[[int, list[int]], None] | None = None,
+                 on_receive: Callable[[int, bytes], None] | None = None,
                  on_air: Callable[[int], bool] | None = None) -> None:
         if n_members < 1:
             raise ParameterError("n_members", n_members, ">= 1")
@@ -240,7 +240,7 @@ class SwarmNetwork:
                     continue
                 self.stats.received += 1
                 if self._on_receive is not None:
-                    self._on_receive(k, mavlink_message_ids(data))
+                    self._on_receive(k, data)
                 self._broadcast(k, data)
         return count
 

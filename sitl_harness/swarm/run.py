@@ -54,11 +54,12 @@ from typing import Any
 import numpy as np
 
 from fcs_companion.mavlink.link import mavlink
+from fcs_companion.mavlink.packets import FORMATION_NAME
 from fcs_companion.mission import Mission, ResolvedMission, resolve
 from sitl_harness.batch.results import RunResult
 from sitl_harness.emulator import ManualClock, SpawnState, VehicleConfig, VehicleHost, personality_by_name
 from sitl_harness.emulator.invariants import Allowances, summarise
-from sitl_harness.radio import NetemConfig, SwarmNetwork
+from sitl_harness.radio import NetemConfig, SwarmNetwork, mavlink_message_ids
 from sitl_harness.swarm.companions import (
     CompanionExit,
     Companions,
@@ -74,9 +75,14 @@ __all__ = ["CONTROLLED_MODE", "SwarmOptions", "SwarmRun", "run_swarm"]
 
 log = logging.getLogger(__name__)
 
-MSG_GLOBAL_POSITION_INT = 33
-MSG_NAMED_VALUE_INT = 251  # FCS_FORM membership
+MSG_GLOBAL_POSITION_INT = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+MSG_NAMED_VALUE_INT = mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT
+_FORMATION_NAME = FORMATION_NAME.encode("ascii")
 PHASE_NAVIGATE = 3  # fcs_companion.mavlink.daemon.Phase
+STARTUP_DEADLINE_S = 0.1
+"""A start-up tick's barrier waits this long [s]: the vehicles are frozen and nothing is measured,
+so a companion still booting only costs ticks; a longer wait made every run's start-up seconds
+longer, since the first HEARTBEAT a companion hears is a second of simulated time in."""
 _STEP_HIT = {"kill": (True, True), "restart": (True, True), "link-block": (True, True),
              "gps-loss": (True, False), "mode-override": (False, True), "partition": (False, False),
              "disarm": (False, True), "flood": (False, False), "forge": (False, False),
@@ -212,10 +218,13 @@ class SwarmRun:
         p = self.host.vehicles[k].pos_ne_m
         return float(p[0]), float(p[1])
 
-    def _on_relay(self, member: int, msg_ids: list[int]) -> None:
+    def _on_relay(self, member: int, datagram: bytes) -> None:
+        msg_ids = mavlink_message_ids(datagram)
         if MSG_GLOBAL_POSITION_INT in msg_ids:
             self._wait.relays.add(member)
-        if MSG_NAMED_VALUE_INT in msg_ids:
+        # FCS_FORM, not the FCS_ESC that shares its message: the new membership must be relayed
+        # before the tick it counts for (the name is the payload's last field, never truncated away).
+        if MSG_NAMED_VALUE_INT in msg_ids and _FORMATION_NAME in datagram:
             self._wait.forms.add(member)
 
     def __enter__(self) -> SwarmRun:
@@ -405,7 +414,7 @@ class SwarmRun:
             # Escapes of the frozen start-up do not count; those of the barrier that ends it
             # do: the first tick is flown with its setpoints.
             self.referee.escapes.take(self.referee.escape_reports())
-            self._barrier(0.5)
+            self._barrier(STARTUP_DEADLINE_S)
             if all(ph == PHASE_NAVIGATE for ph in self.phases()) and \
                     all(v.last_setpoint_boot_ms == self._boot_ms for v in self.host.vehicles):
                 return self.clock()

@@ -41,9 +41,9 @@ CELLS = {
                                            warmup_s=0.0, window="all", stop_when_finished=False),
     "exp3 at 90°, 5 + 5 vehicles": _cell("exp3_angle090.yaml", 5, 100.0),
     "exp4 hexagon, 3 x 5 vehicles": _cell("exp4_hexagon.yaml", 5, 70.0),  # the splits at W, NW, SW, NE, SE
-    "exp5 circle, noise 0.10, 10 vehicles": _cell("exp5_circle.yaml", 10, 90.0, disturbance=0.10),
+    "exp5 circle, noise 0.10, 10 vehicles": _cell("exp5_circle.yaml", 10, 60.0, disturbance=0.10),
     "ablation without linear separation, 10 vehicles": _cell(
-        "exp5_circle.yaml", 10, 90.0, fcs={"linear_separation": False}, disturbance=0.10),
+        "exp5_circle.yaml", 10, 60.0, fcs={"linear_separation": False}, disturbance=0.10),
 }
 
 

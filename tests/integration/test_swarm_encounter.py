@@ -2,9 +2,11 @@
 
 Experiment 3 at 90 degrees with 10 + 10 vehicles, the mission's seed, flown by
 one real companion process per vehicle: in lock-step, over a lossy and late
-radio, and on the wall clock. The encounter (the formations within 10 m of
-each other from about 55 s to 70 s) lies inside the flown 75 s; the one-tick
-reading of the escape system collides there, the default horizon does not.
+radio, and on the wall clock. Both formations start 300 m from the crossing
+instead of the mission's 500 m, so that the encounter (the formations within
+10 m of each other from about 30 s to 43 s) comes within a 50 s flight; the
+one-tick reading of the escape system collides there, the default horizon
+does not.
 """
 
 from __future__ import annotations
@@ -22,15 +24,22 @@ from sitl_harness.swarm.run import SwarmOptions, run_swarm
 pytestmark = [pytest.mark.integration]
 
 ROOT = Path(__file__).resolve().parents[2]
-DURATION_S = 75.0
+DURATION_S = 50.0
 SEED = 1
+START_M = 300.0
+"""How far from the crossing both formations start [m] (the mission's 500 m, less the first 27 s)."""
 
 
 def _encounter(horizon_s: float | None = None) -> Mission:
     mission = with_count(load_mission(ROOT / "mission_files" / "exp3_angle090.yaml"), 10)
-    if horizon_s is None:
-        return mission
-    return mission.model_copy(update={"fcs": mission.fcs.model_copy(update={"escape_horizon_s": horizon_s})})
+    data = mission.model_dump(mode="python")
+    for path, formation, start in zip(data["guide_paths"], data["formations"],
+                                      ([-START_M, 0.0], [0.0, -START_M]), strict=True):
+        path["points_ne_m"][0] = start
+        formation["spawn"]["center_ne_m"] = start
+    if horizon_s is not None:
+        data["fcs"]["escape_horizon_s"] = horizon_s
+    return Mission.model_validate(data)
 
 
 def _closest_pair_m(pos: np.ndarray) -> tuple[float, float]:
