@@ -251,13 +251,18 @@ def start_arducopter(binary: Path, workdir: Path, instance: int, sysid: int,
 
 # ---------------------------------------------------------------------- real PX4 SIH
 def px4_bin_dir(binary: Path, into: Path) -> Path:
-    """A writable copy of PX4's bin folder with its ``px4-<command>`` links (the start-up scripts call
-    the commands through them; a read-only or copied build may have lost them)."""
+    """A writable stand-in for PX4's bin folder with its ``px4-<command>`` links (the start-up scripts
+    call the commands through them; a read-only or copied build may have lost them).
+
+    ``px4`` there is a symbolic link to the binary, not a copy: a copy is a file open for writing, and
+    a child that another thread forks meanwhile inherits that descriptor until it execs, so starting
+    the copy fails with "Text file busy" (seen with three scenarios starting their autopilots at once).
+    """
     if (into / "px4-alias.sh").exists():
         return into  # made for an earlier instance, whose shell may be reading it now: never rewrite it
     into.mkdir(parents=True, exist_ok=True)
     if not (into / "px4").exists():
-        shutil.copy2(binary, into / "px4")
+        (into / "px4").symlink_to(binary.resolve())
     alias = binary.parent / "px4-alias.sh"
     if alias.is_file():
         for line in alias.read_text().splitlines():

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import statistics
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -34,9 +35,9 @@ COPTER_GUIDED = 4
 COPTER_TAKEOFF_ALT_M = 3.0
 
 
-def px4_mode(link: Link, main: int, sub: int = 0) -> int:
-    """DO_SET_MODE to PX4's (main, sub) mode; the result."""
-    return link.command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
+def px4_mode(link: Link, main: int, sub: int = 0, every: Callable[[], None] | None = None) -> int:
+    """DO_SET_MODE to PX4's (main, sub) mode; the result. ``every`` runs meanwhile (a setpoint stream)."""
+    return link.command(MAV_CMD_DO_SET_MODE, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub, every=every)
 
 
 def ready_and_armed(target: Target, link: Link) -> None:

@@ -121,8 +121,12 @@ def _climb_px4(link: Link, alt_m: float) -> None:
                         float("nan")) == MAV_RESULT_ACCEPTED
     link.wait("GLOBAL_POSITION_INT", lambda m: m.relative_alt > 2000, timeout_s=60, what="the take-off")
     _stream(link, MASK_PX4, 1.0, -alt_m, profile=False)
-    assert px4_mode(link, 6) == MAV_RESULT_ACCEPTED
-    link.wait_custom_mode(lambda m: m == PX4_OFFBOARD, timeout_s=5, what="OFFBOARD")
+
+    def rest() -> None:  # the stream goes on while PX4 answers and switches, as an offboard client's does
+        _send(link, MASK_PX4, (0.0, 0.0, 0.0), -alt_m)
+
+    assert px4_mode(link, 6, every=rest) == MAV_RESULT_ACCEPTED
+    link.wait_custom_mode(lambda m: m == PX4_OFFBOARD, timeout_s=5, what="OFFBOARD", every=rest)
     _settle(link, MASK_PX4, alt_m)
 
 
