@@ -134,6 +134,7 @@ HOLD_DEADBAND_M = 1.0
 # The z target's trim (an autopilot whose local frame's origin is not the mission's) stays within this;
 # a larger gap is a misconfigured origin, which no trim should hide [m].
 ALT_TRIM_MAX_M = 3.0
+ALT_TRIM_LEVEL_MPS = 0.2  # the trim integrates only while the vehicle climbs or sinks slower than this
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -334,15 +335,17 @@ class Daemon:
     def _update_alt_trim(self, now: float) -> None:
         """Integrate the gap between the formation altitude and the measured one into the z target.
 
-        Only while the vehicle flies our setpoints near the altitude: a climb, a descent or another
-        mode's hold would wind the trim up, and the vehicle would overshoot once it is ours.
+        Only while the vehicle flies our setpoints, near the altitude and level: a climb, a descent
+        or another mode's hold would wind the trim up (the last 2 m of a climb at 1 m/s alone add
+        0.4 m), and the vehicle would overshoot once it is ours. The trim is for the offset of a
+        vehicle that has come to rest at its z target, not for the way there.
         """
         assert self.strategy is not None
         if not (self.strategy.alt_trim_per_s > 0.0 and self.in_mode and self._position_fresh(now)
                 and self.own is not None):
             return
         err = self.altitude_target_m - self.own.alt_m
-        if abs(err) <= self.config.engage_altitude_tolerance_m:
+        if abs(err) <= self.config.engage_altitude_tolerance_m and abs(self.own.vz_mps) <= ALT_TRIM_LEVEL_MPS:
             trim = self._alt_trim_m + self.strategy.alt_trim_per_s * self.dt_s * err
             self._alt_trim_m = max(-ALT_TRIM_MAX_M, min(ALT_TRIM_MAX_M, trim))
 

@@ -139,6 +139,8 @@ class Rig:
         self.landed: int | None = None
         """An EXTENDED_SYS_STATE landed_state to send instead of the one of ``airborne``."""
         self.pos, self.vel, self.alt = (0.0, 0.0), (0.0, 0.0), 20.0
+        self.vz = 0.0
+        """Vertical velocity reported [m/s, NED: climbing is negative]."""
         self.tb = 0
         self.ap_rx: list = []
         self.sw_rx: list = []
@@ -162,7 +164,7 @@ class Rig:
 
     def position(self):
         alt = self.alt if self.airborne else 0.0
-        self.ap.send(encode_global_position(self.frame, self.tb, self.pos, alt, self.vel))
+        self.ap.send(encode_global_position(self.frame, self.tb, self.pos, alt, self.vel, self.vz))
 
     def step(self, dt=0.1, hb=True, gpi=True, n=1):
         """Advance time, send telemetry, let the daemon run; returns what it sent to the autopilot."""

@@ -186,8 +186,9 @@ def test_a_passing_peer_pushes_a_holding_vehicle_aside():
 
 
 def test_px4_z_target_is_trimmed_onto_the_measured_altitude():
-    """PX4 holds z in its own local frame: a vehicle sitting 0.9 m under the formation altitude in the
-    mission's frame gets a z target that climbs at the trim's rate, and none before it is ours."""
+    """PX4 holds z in its own local frame: a vehicle sitting level 0.9 m under the formation altitude in
+    the mission's frame gets a z target that climbs at the trim's rate; none before it is ours, far
+    from the altitude, or while it still climbs."""
     rig = Rig(PX4, airborne=True)
     try:
         rig.alt = 19.1  # the formation's is 20 m
@@ -200,9 +201,10 @@ def test_px4_z_target_is_trimmed_onto_the_measured_altitude():
         climbed = -sps[-1].z - 20.0
         assert climbed == pytest.approx(Px4Offboard.alt_trim_per_s * 0.9 * len(sps) * DT, rel=0.15)
         assert all(b.z <= a.z + 1e-9 for a, b in itertools.pairwise(sps))  # only ever up
-        rig.alt = 10.0  # far below (a descent, another mode's work): the trim holds still
-        held = rig.setpoints(rig.step(n=20))
-        assert {round(s.z, 4) for s in held[2:]} == {round(held[2].z, 4)}
+        for alt, vz in ((10.0, 0.0), (19.1, -1.0)):  # far below (another mode's work), or still climbing
+            rig.alt, rig.vz = alt, vz
+            held = rig.setpoints(rig.step(n=20))
+            assert {round(s.z, 4) for s in held[2:]} == {round(held[2].z, 4)}, (alt, vz)
     finally:
         rig.close()
 
