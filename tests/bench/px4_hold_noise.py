@@ -1,11 +1,12 @@
 """PX4's own Hold at rest: the ground speed PX4 SIH reports in AUTO.LOITER with no companion.
 
-The yardstick for the companion's hold on PX4 (docs/mavlink.md, "Hold"): a real PX4 SIH (from
-``$PX4_SITL`` or ``../shared/autopilots/px4`` beside the project) is armed, taken off to
+The yardstick for the companion's hold on PX4 (docs/mavlink.md, "Hold"): a real PX4 SIH (the build
+the conformance battery finds, ``$PX4_SITL`` first) is armed, taken off to
 MIS_TAKEOFF_ALT and left in Hold; after the take-off settles, every GLOBAL_POSITION_INT for
 ``--seconds`` is recorded. Prints the speed's median, 95th percentile and maximum, the share of reports
 at or above 0.3 m/s, and the mean gap between GLOBAL_POSITION_INT's relative altitude and
-LOCAL_POSITION_NED's height; ``--out FILE`` writes them as JSON with the settings and the PX4 build.
+LOCAL_POSITION_NED's height; ``--out FILE`` writes them as JSON with the settings and the
+fcs-companion version.
 
     .venv/bin/python tests/bench/px4_hold_noise.py --seconds 30 --out runs/px4_hold_noise.json
 """

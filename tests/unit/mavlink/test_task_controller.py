@@ -186,7 +186,7 @@ def test_daemon_fcs_path_resets_trigger_state_and_form_is_announced():
         rig.net.receive()
         rig.net_gcs.send(_set("FCS_FORM", 1.0, sysid=1))
         sps = [m for m in rig.step(n=2) if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
-        assert sps[-1].z == pytest.approx(-35.0, abs=0.01)  # beta's altitude (with the PX4 trim of a few mm)
+        assert sps[-1].z == pytest.approx(-35.0, abs=1e-3)  # beta's altitude (PX4's trim: 0.03 mm, rounding)
         forms = [m for m in rig.net.receive() if m.get_type() == "NAMED_VALUE_INT"]
         assert forms and forms[0].name == "FCS_FORM" and forms[0].value == 1
         bad = _set("FCS_RS", -5.0, sysid=1)
