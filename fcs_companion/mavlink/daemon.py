@@ -61,7 +61,7 @@ from fcs_companion.mavlink.packets import (
     statustext,
 )
 from fcs_companion.mavlink.params import TaskController, TaskState
-from fcs_companion.mavlink.peers import PeerArrays, PeerTable, SilentPeerModel
+from fcs_companion.mavlink.peers import UTC_MIN_US, PeerArrays, PeerTable, SilentPeerModel
 from fcs_companion.mavlink.restart import StartInFlight
 from fcs_companion.mavlink.sdnotify import SystemdNotifier
 from fcs_companion.mavlink.watchdog import (
@@ -249,6 +249,10 @@ class Daemon:
         self.own: VehicleState | None = None
         self.own_rx_s: float | None = None
         self._last_relay_s = -math.inf
+        self._last_time_relay_s = -math.inf
+        self._contact_holding = False
+        self._utc_seen = False
+        self._time_tries = 0
         # navigation
         self.trigger_index = 0
         self.laps = 0
@@ -296,7 +300,8 @@ class Daemon:
         self._next_wall_hb_s = -math.inf
         self._next_escape_status_s = -math.inf
         self.counters: dict[str, int] = {
-            "ticks": 0, "setpoints": 0, "escapes": 0, "relays": 0, "mode_requests": 0,
+            "ticks": 0, "setpoints": 0, "escapes": 0, "relays": 0, "time_relays": 0, "contact_holds": 0,
+            "mode_requests": 0,
             "autopilot_rejected": 0, "autopilot_foreign": 0, "unknown_autopilot": 0, "tick_errors": 0,
             "handler_errors": 0, "lockstep_time_backwards": 0, "param_replies": 0, "swarm_rate_limited": 0,
         }
@@ -515,7 +520,7 @@ class Daemon:
             self._on_heartbeat(msg)
         elif mtype == "GLOBAL_POSITION_INT":
             self._on_own_position(msg)
-        elif mtype == "SYSTEM_TIME" and self.config.lockstep:
+        elif mtype == "SYSTEM_TIME":
             self._on_system_time(msg)
         elif mtype == "COMMAND_ACK":
             self._on_command_ack(msg)
@@ -527,7 +532,8 @@ class Daemon:
 
     def _on_swarm(self, msg: Any) -> None:
         mtype = msg.get_type()
-        if mtype not in ("NAMED_VALUE_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
+        if mtype not in ("NAMED_VALUE_INT", "SYSTEM_TIME", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
+                         "PARAM_SET"):
             return
         now = self.now()
         if not self._other_buckets.take_one(int(msg.get_srcSystem()), now):
@@ -541,6 +547,9 @@ class Daemon:
                 return
             if form is not None:
                 self.peers.on_formation(int(msg.get_srcSystem()), form, now)
+        elif mtype == "SYSTEM_TIME":
+            self.peers.on_peer_time(int(msg.get_srcSystem()), int(msg.get_srcComponent()),
+                                    int(msg.time_unix_usec), int(msg.time_boot_ms))
         elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             self._on_param(msg, self.swarm)
 
@@ -638,17 +647,41 @@ class Daemon:
         return self.watchdog.tripped or self.clock_rate.mismatched
 
     def _on_system_time(self, msg: Any) -> None:
-        ms = int(msg.time_boot_ms)
-        if self._lockstep_started and ms <= self.clock.ms:  # type: ignore[attr-defined]
-            self.counters["lockstep_time_backwards"] += 1
+        """Our autopilot's clock: the lock-step tick, and UTC for the swarm's common time base."""
+        if self.config.lockstep:
+            ms = int(msg.time_boot_ms)
+            if self._lockstep_started and ms <= self.clock.ms:  # type: ignore[attr-defined]
+                self.counters["lockstep_time_backwards"] += 1
+                return
+            self._drain_swarm()  # the tick's peer relays were delivered before this SYSTEM_TIME
+            self.clock.set_ms(ms)  # type: ignore[attr-defined]
+        self._take_utc(msg)
+        if not self.config.lockstep:
             return
-        self._drain_swarm()  # the tick's peer relays were delivered before this SYSTEM_TIME
-        self.clock.set_ms(ms)  # type: ignore[attr-defined]
         if not self._lockstep_started:
             self._lockstep_started = True
             self._next_second_s = self.now()
             self._next_stats_s = self.now() + self.config.stats_period_s
         self._run_timers(tick=True)
+
+    def _take_utc(self, msg: Any) -> None:
+        """UTC on our clock, and once a second the SYSTEM_TIME relayed to the swarm, so that peers can
+        age our positions by the time they spent on the radio (docs/mavlink.md "Peer table")."""
+        now = self.now()
+        try:
+            unix_us, boot_ms = int(msg.time_unix_usec), int(msg.time_boot_ms)
+        except (AttributeError, TypeError, ValueError):
+            self.counters["autopilot_rejected"] += 1
+            return
+        if unix_us < UTC_MIN_US:
+            return  # no time fix yet: peers are aged by their receipt
+        self._utc_seen = True
+        if self.resolved.mission.companion.peer_time_base == "utc":
+            self.peers.set_own_utc(unix_us, now)
+        if now - self._last_time_relay_s >= 1.0 - 1e-9:
+            self.swarm.send(mavlink.MAVLink_system_time_message(unix_us, boot_ms), AUTOPILOT_COMPID)
+            self._last_time_relay_s = now
+            self.counters["time_relays"] += 1
 
     def _on_command_ack(self, msg: Any) -> None:
         cmd, result = int(msg.command), int(msg.result)
@@ -765,6 +798,12 @@ class Daemon:
                                                      1.0 / self.dt_s), COMPANION_COMPID)
             self._interval_next_s = now + self.config.retry_s
             self._interval_tries += 1
+        if not self.config.lockstep and not self._utc_seen and self._time_tries < 10:
+            # UTC for the common time base; in lock-step the harness's SYSTEM_TIME is the tick itself.
+            self.autopilot.send(set_message_interval(self.sysid, mavlink.MAVLINK_MSG_ID_SYSTEM_TIME, 1.0),
+                                COMPANION_COMPID)
+            self._interval_next_s = now + self.config.retry_s
+            self._time_tries += 1
         if not self._ess_seen and self._ess_tries < 10:
             self.autopilot.send(set_message_interval(self.sysid, mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
                                                      _ESS_RATE_HZ), COMPANION_COMPID)
@@ -889,7 +928,9 @@ class Daemon:
                 self._send_setpoint(self._brake_setpoint(now))
         elif phase == Phase.NAVIGATE:
             self._update_alt_trim(now)
-            if self._position_fresh(now) and not self._holding:
+            if self._position_fresh(now) and not self._holding and self._contact_hold(now):
+                self._send_setpoint(self._finished_setpoint(now))
+            elif self._position_fresh(now) and not self._holding:
                 sp = self._fcm_setpoint(now)
                 if sp is None:  # the path was finished this tick
                     self._finish(now)
@@ -905,6 +946,35 @@ class Daemon:
             # hold, or keep the vehicle steady until the autopilot takes the end action
             self._send_setpoint(self._finished_setpoint(now))
         self._fcm_last_tick = fcm
+
+    def _contact_hold(self, now: float) -> bool:
+        """Whether navigation waits for a silent neighbour: a peer within the FCM's neighbourhood of
+        this vehicle that has not been heard for ``--position-timeout`` (docs/mavlink.md "Contact hold").
+
+        Such a peer is either a vehicle whose companion died, which its autopilot's failsafe brakes to
+        a hover, or one cut off by the radio, whose companion sees this vehicle fall silent too. Both
+        are where the silent-peer model puts them only if a vehicle that loses a neighbour stops as
+        well: so it brakes and holds (keeping clear of every vehicle it still hears and of the silent
+        ones' discs) until the peer is heard again or forgotten.
+        """
+        own = self.own
+        if own is None:
+            return False
+        p = self.tc.state.params
+        reach = max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m)
+        obstacles = self.peers.obstacles(now, np.asarray(own.pos_ne_m, dtype=np.float64))
+        gap = np.hypot(*(obstacles.pos_ne_m - np.asarray(own.pos_ne_m)).T) if len(obstacles) else np.zeros(0)
+        near = [int(s) for s in obstacles.sysid[gap <= reach]]
+        if bool(near) != self._contact_holding:
+            self._contact_holding = bool(near)
+            self._hold_ref_ne_m = None
+            if near:
+                self.counters["contact_holds"] += 1
+                self._status(f"FCS contact lost: peer {near[0]} silent, holding",
+                             mavlink.MAV_SEVERITY_WARNING)
+            else:
+                self._status("FCS contact: no silent neighbour, navigating")
+        return self._contact_holding
 
     def _amax_hold(self) -> float:
         """Amax of a brake: the larger of the task controller's and the mission's, so a hold (the end

@@ -24,6 +24,11 @@ and never raises (docs/mavlink.md "Peer table"):
                    since (plus a second): a forger cannot take a peer's slot with a later time
 =================  ==============================================================
 
+Peers' reports are aged on a common time base where one is known (:meth:`PeerTable.on_peer_time`,
+:meth:`PeerTable.set_own_utc`): each companion relays its autopilot's SYSTEM_TIME, which pairs
+UTC with the ``time_boot_ms`` that autopilot stamps its positions with, so a report's true age
+(radio latency included) is known on our own autopilot's UTC (docs/mavlink.md "Peer table").
+
 A second copy of the report already held (the same ``time_boot_ms`` and the same
 fields: the companion's relay and the autopilot's own message both forwarded onto
 the swarm link) is no rejection: it is counted as ``copies`` and changes nothing.
@@ -52,7 +57,8 @@ from fcs_companion.mavlink.packets import (
     position_problem,
 )
 
-__all__ = ["REJECT_REASONS", "PeerArrays", "PeerEntry", "PeerTable", "SilentPeerModel",
+__all__ = ["MAX_LINK_AGE_S", "REJECT_REASONS", "UTC_MIN_US", "PeerArrays", "PeerEntry", "PeerTable",
+           "SilentPeerModel",
            "obstacle_formation"]
 
 log = logging.getLogger(__name__)
@@ -63,6 +69,13 @@ _CODE = {reason: k + 1 for k, reason in enumerate(REJECT_REASONS)}  # 0: not rej
 _COPY = len(REJECT_REASONS) + 1  # a second copy of the held report: neither accepted nor rejected
 _SLOTS = 256  # a MAVLink sysid indexes its own slot
 _TIME_SLACK_MS = 1000.0  # network jitter: a late report and the next on time arrive together
+MAX_LINK_AGE_S = 0.5
+"""A report is moved on by at most this much more than the time since its receipt: a radio's
+latency beyond it is no longer a radio (and a wrong peer clock cannot move a peer further) [s]."""
+CLOCK_DISAGREE_S = 0.05
+"""A report whose UTC age is this much below the time since its receipt was not taken on our UTC [s]."""
+UTC_MIN_US = 1_500_000_000 * 10**6
+"""SYSTEM_TIME.time_unix_usec below this (before mid-2017) is no UTC: the autopilot has no time fix."""
 
 UNKNOWN_FORMATION = -1
 """Formation of a peer whose membership is not known (only separation applies to it)."""
@@ -246,6 +259,14 @@ class PeerTable:
         self._formation_rx = np.full(_SLOTS, np.nan)
         self._silent = np.zeros(_SLOTS, dtype=bool)
         """The peer has been announced silent (:meth:`watch`) and has not reported since."""
+        self._epoch_ms = np.full(_SLOTS, np.nan)
+        """UTC of each peer autopilot's boot (time_unix_usec - time_boot_ms of its SYSTEM_TIME) [ms]."""
+        self._own_utc_s: float | None = None
+        """UTC minus our clock, from our own autopilot's SYSTEM_TIME [s]; None: no common time."""
+        self.peer_times = 0
+        """SYSTEM_TIMEs taken from peers."""
+        self.time_base_refused = 0
+        """Peer ages on UTC refused because the clocks disagree (each time a position was aged)."""
 
     def _reject(self, reason: str, sysid: object, detail: str = "") -> bool:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -369,6 +390,51 @@ class PeerTable:
             self._formation_rx[sysid] = now_s
         return True
 
+    def on_peer_time(self, sysid: int, compid: int, time_unix_usec: int, time_boot_ms: int) -> bool:
+        """A peer's relayed SYSTEM_TIME: where its autopilot's ``time_boot_ms`` lies on UTC. True if
+        taken; one without UTC (no time fix) or not from the autopilot component is ignored."""
+        if not self._check_sysid(sysid):
+            return False
+        if compid != AUTOPILOT_COMPID:
+            return self._reject("bad_component", sysid, "SYSTEM_TIME")
+        if not (UTC_MIN_US <= time_unix_usec < 2**63 and 0 <= time_boot_ms < 2**32):
+            return False
+        self._epoch_ms[sysid] = time_unix_usec / 1000.0 - time_boot_ms
+        self.peer_times += 1
+        return True
+
+    def set_own_utc(self, time_unix_usec: int, now_s: float) -> bool:
+        """Our own autopilot's SYSTEM_TIME, received at ``now_s`` on our clock: UTC at our clock's
+        time (its latency on the autopilot link, milliseconds, is not made up for). True if taken."""
+        if not UTC_MIN_US <= time_unix_usec < 2**63:
+            return False
+        self._own_utc_s = time_unix_usec / 1e6 - now_s
+        return True
+
+    def _ages(self, slot: NDArray[np.int64], now_s: float) -> NDArray[np.float64]:
+        """How long ago each peer's held report was taken [s], to move it on by.
+
+        On the common time base (both clocks known), the report's age on UTC, to the millisecond
+        its ``time_boot_ms`` carries (one millisecond or less: 0); with ``move_on`` never less than
+        the time since its receipt (it was taken before it arrived) nor more than
+        :data:`MAX_LINK_AGE_S` beyond. Without a
+        time base, the time since receipt with ``move_on``, else 0 (lock-step: a state is read at
+        the time it holds for).
+        """
+        since = now_s - self._rx_s[slot]
+        floor = since if self.move_on else np.zeros(len(slot))
+        if self._own_utc_s is None:
+            return floor
+        sample_ms = self._epoch_ms[slot] + self._fields[slot, 0]
+        utc_age = np.round((now_s + self._own_utc_s) * 1000.0 - sample_ms) / 1000.0
+        # Autopilots stamp whole (truncated) milliseconds: an age within one is no age at all.
+        utc_age[np.abs(utc_age) <= 0.001] = 0.0
+        # A report younger on UTC than the floor (its receipt with move_on, else now), beyond the
+        # stamps' jitter, shows clocks that disagree, not a fast radio: it is aged by its receipt.
+        known = np.isfinite(utc_age) & (utc_age >= floor - CLOCK_DISAGREE_S)
+        self.time_base_refused += int(np.count_nonzero(np.isfinite(utc_age) & ~known))
+        return np.where(known, np.clip(np.where(known, utc_age, 0.0), floor, floor + MAX_LINK_AGE_S), floor)
+
     def prune(self, now_s: float) -> int:
         """Forget entries older than ``drop_after_s``; returns how many were dropped."""
         old = np.flatnonzero(self._have & (now_s - self._rx_s > self.drop_after_s))
@@ -384,10 +450,11 @@ class PeerTable:
     def fresh(self, now_s: float) -> PeerArrays:
         """Fresh peers as FCM input rows: one vectorised geodetic conversion for all of them.
 
-        With ``move_on``, each position is moved on by its velocity over the time
-        since it was received (constant velocity, as the escape system predicts
-        the others, docs/algorithm.md): the daemon reads the swarm link after
-        its tick, so a state waits up to a period in the table.
+        Each position is moved on by its velocity over its age (:meth:`_ages`: constant
+        velocity, as the escape system predicts the others, docs/algorithm.md): the time
+        it spent on the radio, where a common time base tells it, and with ``move_on`` the
+        time since it was received (the daemon reads the swarm link after its tick, so a
+        state waits up to a period in the table).
 
         A peer whose position does not convert to finite local numbers is left
         out (and counted as ``bad_field``): nothing non-finite reaches the FCM.
@@ -400,8 +467,9 @@ class PeerTable:
                 self._reject("bad_field", int(s), "no finite local position")
             self._have[slot[~ok]] = False
             slot, pos, vel = slot[ok], pos[ok], vel[ok]
-        if self.move_on:
-            pos[:, :2] += vel[:, :2] * (now_s - self._rx_s[slot])[:, None]
+        age = self._ages(slot, now_s)
+        moved = age > 0.0  # a state of exactly now stays the same bits (lock-step: swarm = batch)
+        pos[moved, :2] += vel[moved, :2] * age[moved, None]
         return PeerArrays(sysid=slot.astype(np.int64), pos_ne_m=pos[:, :2].copy(),
                           vel_ne_mps=vel[:, :2].copy(), formation=self._formation[slot])
 
@@ -473,7 +541,8 @@ class PeerTable:
     def counters(self) -> dict[str, int]:
         """Accepted / dropped / per-reason rejection counts."""
         return {"accepted": self.accepted, "dropped": self.dropped, "peers": int(self._have.sum()),
-                "copies": self.copies, "silenced": self.silenced, "silent": int(self._silent.sum()),
+                "copies": self.copies, "silenced": self.silenced, "peer_times": self.peer_times,
+                "time_base_refused": self.time_base_refused, "silent": int(self._silent.sum()),
                 **{f"rejected_{k}": v for k, v in self.rejected.items()}}
 
     def sysids(self) -> Iterable[int]:

@@ -452,6 +452,11 @@ class CompanionSection(_Model):
         1.0, description="A silent peer is moved on by its last velocity for at most this long, then "
                          "held (the autopilot's setpoint-loss timeout: PX4 COM_OF_LOSS_T, ArduCopter "
                          "GUID_TIMEOUT) [s]")
+    peer_time_base: Literal["utc", "receipt"] = Field(
+        "utc", description="How old a peer's report is: utc, on the UTC its autopilot's relayed "
+                           "SYSTEM_TIME gives (radio latency included; needs autopilots on GPS time); "
+                           "receipt, since it was received (autopilots that disagree on UTC, such as "
+                           "separate ArduCopter SITL instances)")
 
 
 class SimSection(_Model):

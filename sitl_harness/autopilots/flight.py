@@ -95,6 +95,7 @@ def flight_mission(settings: FlightSettings, target: Target, sysids: list[int]) 
         }],
         "fcs": {"trigger_radius_m": settings.trigger_radius_m,
                 "separation_radius_m": settings.separation_radius_m},
+        "companion": {"peer_time_base": target.peer_time_base},
         "sim": {"duration_s": settings.flight_timeout_s(), "warmup_s": 0, "seed": settings.seed},
     }
     return Mission.model_validate(data)

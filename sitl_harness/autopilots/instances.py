@@ -68,6 +68,10 @@ class Target:
         real: the real binary, not the emulator.
         home: where its vehicles' homes are (the mission's origin).
         ready_timeout_s: how long after start arming may still be refused (EKF, pre-arm checks).
+        peer_time_base: the mission's ``companion.peer_time_base`` for its vehicles: ``receipt`` for
+            ArduCopter, whose SITL instances each start their own UTC (up to a second apart), the
+            emulated personality alike so that the two fly the same companion; ``utc`` for PX4 SIH,
+            whose UTC is the host's.
     """
 
     name: str
@@ -75,13 +79,14 @@ class Target:
     real: bool
     home: LocalFrame
     ready_timeout_s: float
+    peer_time_base: str
 
 
 TARGETS = {t.name: t for t in (
-    Target("arducopter-sitl", "ardupilot", True, ARDUCOPTER_HOME, 150.0),
-    Target("px4-sih", "px4", True, PX4_HOME, 90.0),
-    Target("emulated-ardupilot", "ardupilot", False, ARDUCOPTER_HOME, 20.0),
-    Target("emulated-px4", "px4", False, PX4_HOME, 20.0),
+    Target("arducopter-sitl", "ardupilot", True, ARDUCOPTER_HOME, 150.0, "receipt"),
+    Target("px4-sih", "px4", True, PX4_HOME, 90.0, "utc"),
+    Target("emulated-ardupilot", "ardupilot", False, ARDUCOPTER_HOME, 20.0, "receipt"),
+    Target("emulated-px4", "px4", False, PX4_HOME, 20.0, "utc"),
 )}
 """Every target by name; the emulated personality of each real one has its home."""
 

@@ -205,6 +205,8 @@ class Personality(ABC):
     #: Whether GLOBAL_POSITION_INT and LOCAL_POSITION_NED are streamed before anyone asks (PX4 does;
     #: ArduCopter's serial0 sends them only after a SET_MESSAGE_INTERVAL or a stream-rate request).
     streams_position_unasked: bool = True
+    #: SYSTEM_TIME's interval before anyone asks [s]; None: sent only on SET_MESSAGE_INTERVAL.
+    system_time_s: float | None = None
     #: Modes that need manual control (RC): without it the firmware does not arm in them and, in the
     #: air, does not switch to them on request (a failsafe may still put the vehicle there).
     rc_modes: tuple[str, ...] = ()

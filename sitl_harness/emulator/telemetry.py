@@ -7,11 +7,16 @@ with the configured GPS noise on the true state, and not at all while the positi
 (:attr:`Telemetry.position_valid`, a GPS loss: PX4 then stops publishing them, and SYS_STATUS shows the
 GPS unhealthy); the builders also answer REQUEST_MESSAGE
 (AUTOPILOT_VERSION among them) and make the SYSTEM_TIME the lock-step harness ticks the companion with.
+
+SYSTEM_TIME pairs ``time_boot_ms`` with UTC, as a real autopilot with a GPS fix does. The emulator's
+UTC is the clock plus one offset per process (:data:`UTC_OFFSET_S`), so every vehicle of a harness,
+lock-step or real time, agrees on it to the microsecond, like vehicles on GPS time.
 """
 
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -29,10 +34,14 @@ __all__ = ["MSG_AUTOPILOT_VERSION", "MSG_HEARTBEAT", "Telemetry"]
 MSG_HEARTBEAT = 0
 MSG_SYS_STATUS = 1
 MSG_LOCAL_POSITION_NED = 32
+MSG_SYSTEM_TIME = 2
 MSG_GLOBAL_POSITION_INT = 33
 MSG_AUTOPILOT_VERSION = 148
 MSG_HOME_POSITION = 242
 MSG_EXTENDED_SYS_STATE = 245
+
+UTC_OFFSET_S = time.time() - time.monotonic()
+"""UTC minus the clock [s]: one value for every vehicle of this process (their common GPS time)."""
 
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
@@ -103,6 +112,7 @@ class Telemetry:
             MSG_SYS_STATUS: _Stream(1.0, 1.0),
             MSG_EXTENDED_SYS_STATE: _Stream(0.5, 0.5),
             MSG_HOME_POSITION: _Stream(5.0, 5.0),
+            MSG_SYSTEM_TIME: _Stream(personality.system_time_s, personality.system_time_s),
         }
         self._builders: dict[int, Callable[[], mavlink2.MAVLink_message]] = {
             MSG_HEARTBEAT: self.heartbeat,
@@ -112,6 +122,7 @@ class Telemetry:
             MSG_EXTENDED_SYS_STATE: self.extended_sys_state,
             MSG_HOME_POSITION: self.home_position,
             MSG_AUTOPILOT_VERSION: self.autopilot_version,
+            MSG_SYSTEM_TIME: self.system_time,
         }
 
     # ------------------------------------------------------------------ streams
@@ -227,6 +238,9 @@ class Telemetry:
                                                   0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0,
                                                   0x4643530000000000 | self._sysid)
 
-    def system_time(self, time_boot_ms: int, time_unix_usec: int = 0) -> mavlink2.MAVLink_message:
-        """SYSTEM_TIME (the lock-step harness's tick to the companion)."""
-        return self._mav.system_time_encode(time_unix_usec, time_boot_ms)
+    def system_time(self, time_boot_ms: int | None = None) -> mavlink2.MAVLink_message:
+        """SYSTEM_TIME: UTC [us] with the boot time (now, or the lock-step harness's ``time_boot_ms``)."""
+        boot_ms = self.time_boot_ms() if time_boot_ms is None else int(time_boot_ms)
+        t = self._clock() if time_boot_ms is None else self._boot_s + boot_ms / 1000.0
+        unix_us = round((t + UTC_OFFSET_S) * 1e6)
+        return self._mav.system_time_encode(unix_us, boot_ms)

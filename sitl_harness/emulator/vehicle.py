@@ -244,9 +244,9 @@ class EmulatedVehicle:
         self.safety.forwarded(packet)
         self.outbox.forward(packet)
 
-    def system_time(self, time_boot_ms: int, time_unix_usec: int = 0) -> mavlink2.MAVLink_message:
-        """A SYSTEM_TIME message (the lock-step harness's tick to the companion)."""
-        return self.telemetry.system_time(time_boot_ms, time_unix_usec)
+    def system_time(self, time_boot_ms: int | None = None) -> mavlink2.MAVLink_message:
+        """A SYSTEM_TIME message (UTC with the boot time; the lock-step harness's tick to the companion)."""
+        return self.telemetry.system_time(time_boot_ms)
 
     # ------------------------------------------------------------------ overrides
     def set_limits(self, vmax_mps: float, amax_mps2: float) -> None:

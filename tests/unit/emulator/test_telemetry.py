@@ -8,6 +8,7 @@ and read the message objects (or the packets queued in the outbox).
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -163,8 +164,12 @@ def test_time_boot_and_system_time(flight: Any) -> None:
     f = flight("px4")
     f.clock.advance(12.5)
     assert f.telemetry.global_position_int().time_boot_ms == 12500
-    st = f.telemetry.system_time(777, 5)
-    assert (st.time_boot_ms, st.time_unix_usec) == (777, 5)
+    st = f.telemetry.system_time(777)
+    boot_utc_us = st.time_unix_usec - 777_000  # the vehicle booted at this UTC
+    now = f.telemetry.system_time()
+    assert now.time_boot_ms == 12500
+    assert now.time_unix_usec - 12_500_000 == pytest.approx(boot_utc_us, abs=1)  # one clock, one UTC
+    assert abs(now.time_unix_usec / 1e6 - (time.time() - (time.monotonic() - f.clock()))) < 5.0
 
 
 def test_emit_queues_at_once_in_the_outbox(flight: Any, decoded: Any) -> None:

@@ -165,3 +165,79 @@ def test_the_daemon_keeps_escaping_a_silent_peer_says_so_and_drops_it_after_the_
         assert rig.daemon.stats()["silent"] == 0 and 2 not in rig.daemon.peers.entries
     finally:
         rig.close()
+
+
+def _speed(sp) -> float:
+    return float(np.hypot(sp.vx, sp.vy))
+
+
+@pytest.mark.parametrize("peer_east_m,holds", [(20.0, True), (150.0, False)])
+def test_a_silent_neighbour_holds_navigation_until_it_is_heard_again(peer_east_m, holds):
+    """A neighbour (within the FCM's neighbourhood) that falls silent may be a vehicle cut off by the
+    radio, which sees us fall silent too and holds: so we brake and hold as well, and fly on once it is
+    heard again. A silent peer beyond the neighbourhood holds nothing."""
+    rig = Rig(PX4, airborne=True, mission=MISSION + "companion: {silent_peer_hold_s: 10}\n", lockstep=True)
+    try:
+        _engage(rig)
+        rig.vel = (6.0, 0.0)
+        peer = Channel(rig.sw_b, 2, 1)
+
+        def report(k):
+            peer.send(encode_global_position(rig.frame, 500 + 100 * k, (rig.pos[0], peer_east_m), 20.0,
+                                             (6.0, 0.0)))
+
+        def fly(n):  # the vehicle flies each velocity setpoint exactly
+            msgs = []
+            for _ in range(n):
+                got = rig.step()
+                msgs += got
+                sp = rig.setpoints(got)[-1]
+                rig.vel = (sp.vx, sp.vy)
+                rig.pos = (rig.pos[0] + 0.1 * sp.vx, rig.pos[1] + 0.1 * sp.vy)
+            return msgs
+
+        for k in range(10):
+            report(k)
+            fly(1)
+        flying = _speed(rig.setpoints(fly(2))[-1])
+        assert flying > 5.0
+        msgs = fly(40)  # silent for 4 s (of the 10 s it is held): falls silent at 1 s
+        texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+        held = _speed(rig.setpoints(msgs)[-1])
+        assert ("FCS contact lost: peer 2 silent, holding" in texts) == holds
+        if holds:
+            assert held < 0.5 and rig.daemon.counters["contact_holds"] == 1  # braked to a hover
+            speeds = [_speed(sp) for sp in rig.setpoints(msgs)]
+            assert max(np.diff(speeds)) <= 1e-5  # braking only (float32 fields), never towards anything
+        else:
+            assert held > 5.0 and rig.daemon.counters["contact_holds"] == 0
+        msgs = []
+        for k in range(60, 65):  # heard again
+            report(k)
+            msgs += fly(1)
+        msgs += fly(10)
+        texts = [m.text for m in msgs if m.get_type() == "STATUSTEXT"]
+        assert ("FCS contact: no silent neighbour, navigating" in texts) == holds
+        assert _speed(rig.setpoints(msgs)[-1]) > 1.0  # flying its path again
+    finally:
+        rig.close()
+
+
+def test_the_companion_relays_its_autopilots_utc_once_a_second():
+    rig = Rig(PX4, airborne=True, mission=HOLD, lockstep=True)
+    try:
+        utc0 = 1_800_000_000 * 10**6
+        for _ in range(25):
+            rig.tb += 100
+            rig.heartbeat()
+            rig.position()
+            rig.ap.send(mavlink.MAVLink_system_time_message(utc0 + rig.tb * 1000, rig.tb))
+            rig.daemon.service()
+            rig.ap.receive()
+            rig.sw_rx.extend(rig.net.receive())
+        times = [m for m in rig.sw_rx if m.get_type() == "SYSTEM_TIME"]
+        assert len(times) == 3  # at 0.1, 1.1 and 2.1 s of 2.5 s
+        assert all(m.time_unix_usec - m.time_boot_ms * 1000 == utc0 for m in times)
+        assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 1 for m in times)
+    finally:
+        rig.close()
