@@ -74,7 +74,8 @@ SCENARIOS: tuple[Scenario, ...] = (
              _RADIO),
     Scenario("kill", ("kill:{v}@{t}",),
              "setpoints stop; PX4 leaves OFFBOARD for POSCTL after COM_OF_LOSS_T (1 s), ArduPilot brakes "
-             "after GUID_TIMEOUT (3 s); the vehicle hovers and the others keep clear of it",
+             "after GUID_TIMEOUT (3 s); the vehicle hovers; its neighbours hold while it is silent and "
+             "keep clear of it",
              targets=(KILLED_CLEAR,), hover=True),
     Scenario("restart", ("kill:{v}@{t}", "restart:{v}@{t2}"),
              "a crash and systemd's restart 2 s later (RestartSec=2): PX4 has left OFFBOARD, so the new "
@@ -93,11 +94,12 @@ SCENARIOS: tuple[Scenario, ...] = (
              "a forced disarm in flight stops the motors; the companion stops commanding that vehicle "
              "and never re-arms it"),
     Scenario("radio-loss", (), "30 % loss, 200 ms latency, 50 ms jitter on the swarm radio: the "
-             "formation flies on, without contact", {"loss": 0.3, "latency_s": 0.2, "jitter_s": 0.05},
+             "formation flies on, without contact (each report aged by its time on the radio)",
+             {"loss": 0.3, "latency_s": 0.2, "jitter_s": 0.05},
              _RADIO),
     Scenario("partition", ("partition:{a}/{b}@{t0}+20s",),
-             "the radio split into two halves for 20 s: each half flies on its own peers, then they "
-             "merge again", targets=_RADIO),
+             "the radio split into two halves for 20 s: a vehicle that loses a neighbour brakes and "
+             "holds, clear of all it still hears, and flies on once it hears it again", targets=_RADIO),
     Scenario("flood", ("flood:{v}@{t}+10s",),
              "1000 large datagrams/s at one companion's swarm link: it keeps its 10 Hz setpoints",
              targets=_RADIO),
