@@ -250,6 +250,8 @@ class Daemon:
         self.own_rx_s: float | None = None
         self._last_relay_s = -math.inf
         self._last_time_relay_s = -math.inf
+        self._time_relay: Any = None
+        """The SYSTEM_TIME that goes out with the next position relay (None: none due)."""
         self._contact_holding = False
         self._utc_seen = False
         self._time_tries = 0
@@ -387,8 +389,11 @@ class Daemon:
         self.autopilot.send(hb, COMPANION_COMPID)
         self.swarm.send(hb, COMPANION_COMPID)
 
+    def _formation(self) -> Any:
+        return formation_message(self.boot_ms(), self.tc.state.formation)
+
     def _send_formation(self) -> None:
-        self.swarm.send(formation_message(self.boot_ms(), self.tc.state.formation), COMPANION_COMPID)
+        self.swarm.send(self._formation(), COMPANION_COMPID)
 
     def _send_escapes(self) -> None:
         # On the autopilot link, which a ground station hears through the autopilot (and the SITL
@@ -419,8 +424,7 @@ class Daemon:
                  self.tc.state.vmax_mps, self.tc.state.amax_mps2, self.altitude_target_m,
                  "lock-step" if self.config.lockstep else f"{1 / self.dt_s:g} Hz wall clock")
         self._status(f"FCS {self.phase.name}: companion up")
-        self._send_heartbeat()
-        self._send_formation()
+        self._announce()
         self._send_escapes()
         self._next_wall_hb_s = self.wall_clock.monotonic() + 1.0
 
@@ -620,9 +624,15 @@ class Daemon:
         self._own_arrived = True
         if not self.config.lockstep:
             self._judge_clock(state.time_boot_ms, now)
-        # Relay at once (lock-step relies on it: the harness forwards before SYSTEM_TIME).
+        # Relay at once (lock-step relies on it: the harness forwards before SYSTEM_TIME), with the
+        # SYSTEM_TIME due for relay in the same datagram (the same signing stream: see _take_utc).
         if self.config.lockstep or now - self._last_relay_s >= 0.5 * self.dt_s:
-            self.swarm.send(relay_global_position(msg), AUTOPILOT_COMPID)
+            relays = [relay_global_position(msg)]
+            if self._time_relay is not None:
+                relays.append(self._time_relay)
+                self._time_relay = None
+                self.counters["time_relays"] += 1
+            self.swarm.send_together(relays, AUTOPILOT_COMPID)
             self._last_relay_s = now
             self.counters["relays"] += 1
         self._update_phase(now)
@@ -666,7 +676,10 @@ class Daemon:
 
     def _take_utc(self, msg: Any) -> None:
         """UTC on our clock, and once a second the SYSTEM_TIME relayed to the swarm, so that peers can
-        age our positions by the time they spent on the radio (docs/mavlink.md "Peer table")."""
+        age our positions by the time they spent on the radio (docs/mavlink.md "Peer table"). It goes
+        out with the next position relay, in one datagram: both are signed as (S, 1), and two
+        datagrams sent together may swap places on a jittery radio, where the later timestamp would
+        make the other "old"."""
         now = self.now()
         try:
             unix_us, boot_ms = int(msg.time_unix_usec), int(msg.time_boot_ms)
@@ -679,9 +692,8 @@ class Daemon:
         if self.resolved.mission.companion.peer_time_base == "utc":
             self.peers.set_own_utc(unix_us, now)
         if now - self._last_time_relay_s >= 1.0 - 1e-9:
-            self.swarm.send(mavlink.MAVLink_system_time_message(unix_us, boot_ms), AUTOPILOT_COMPID)
+            self._time_relay = mavlink.MAVLink_system_time_message(unix_us, boot_ms)
             self._last_time_relay_s = now
-            self.counters["time_relays"] += 1
 
     def _on_command_ack(self, msg: Any) -> None:
         cmd, result = int(msg.command), int(msg.result)
@@ -772,9 +784,15 @@ class Daemon:
             return self.phase.name + " (autopilot clock off ours: holding)"
         return self.phase.name + (" (tick overrun: holding)" if self.watchdog.tripped else "")
 
+    def _announce(self) -> None:
+        """HEARTBEAT on both links, with FCS_FORM in the same swarm datagram (one signing stream,
+        (S, 191): a jittery radio cannot swap them)."""
+        hb = companion_heartbeat(int(self.phase))
+        self.autopilot.send(hb, COMPANION_COMPID)
+        self.swarm.send_together([hb, self._formation()], COMPANION_COMPID)
+
     def _second(self, now: float) -> None:
-        self._send_heartbeat()
-        self._send_formation()
+        self._announce()
         self._send_escapes()
         self._request_interval(now)
 

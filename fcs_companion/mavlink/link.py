@@ -675,6 +675,12 @@ class Channel:
         self.link.write(self.pack(msg, src_component))
         self.stats.tx_packets += 1
 
+    def send_together(self, msgs: list[Any], src_component: int | None = None) -> None:
+        """Encode the messages and write them in one datagram, in this order: a radio's jitter cannot
+        reorder them, which would make the later one's signing timestamp old on arrival."""
+        self.link.write(b"".join(self.pack(msg, src_component) for msg in msgs))
+        self.stats.tx_packets += len(msgs)
+
     def parse(self, data: bytes) -> list[Any]:
         """Decode bytes into messages; garbage and rejected signatures only bump counters."""
         return [GlobalPositionInt(*item) if isinstance(item, tuple) else item for item in self._decode(data)]

@@ -400,6 +400,7 @@ class Px4(Personality):
     needs_fresh_setpoint = True
     keeps_setpoint_on_entry = True
     sysid_param = "MAV_SYS_ID"
+    system_time_s = 1.0  # measured on PX4 SIH's onboard link (ArduCopter sends it only when asked)
     # Measured on PX4 SIH without RC: arming in POSCTL, and switching to it in the air, are
     # TEMPORARILY_REJECTED (on the ground the switch is accepted).
     rc_modes = ("MANUAL", "ALTCTL", "POSCTL")

@@ -77,6 +77,7 @@ log = logging.getLogger(__name__)
 
 MSG_GLOBAL_POSITION_INT = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 MSG_NAMED_VALUE_INT = mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT
+MSG_SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
 _FORMATION_NAME = FORMATION_NAME.encode("ascii")
 PHASE_NAVIGATE = 3  # fcs_companion.mavlink.daemon.Phase
 STARTUP_DEADLINE_S = 0.1
@@ -181,6 +182,7 @@ class SwarmRun:
                                        base_port=self._base_port, gcs_port=None, tap=self.tlog)
         allow = Allowances(reengage_after_restart=m.companion.reengage_after_restart)
         for veh, spec in zip(self.host.vehicles, vs, strict=True):
+            veh.telemetry.set_interval(MSG_SYSTEM_TIME, -1)  # the harness's SYSTEM_TIME is the tick
             if options.response == "plant":  # the batch engine's vehicles: the mission's own limits
                 veh.set_limits(spec.vmax_mps, spec.amax_mps2)
             veh.safety.allow = allow

@@ -27,6 +27,7 @@ from autopilot_link import (
     MSG_GLOBAL_POSITION_INT,
     MSG_HEARTBEAT,
     MSG_HOME_POSITION,
+    MSG_SYSTEM_TIME,
     LinkTimeoutError,
 )
 from autopilot_steps import (
@@ -91,6 +92,7 @@ def test_boot_mode_and_what_is_streamed_unasked(target: Target, measured: Callab
     measured(f"boot mode {personality.mode_from_custom(int(hb.custom_mode))}; unasked in 3 s: {seen}")
     assert ("GLOBAL_POSITION_INT" in seen) == personality.streams_position_unasked
     assert ("LOCAL_POSITION_NED" in seen) == personality.streams_position_unasked
+    assert ("SYSTEM_TIME" in seen) == (personality.system_time_s is not None)
 
 
 def test_firmware_version(target: Target) -> None:
@@ -145,6 +147,30 @@ def test_home_position_on_request(target: Target) -> None:
     lat, lon = HOMES[target.personality]
     assert home.latitude / 1e7 == pytest.approx(lat, abs=1e-4)
     assert home.longitude / 1e7 == pytest.approx(lon, abs=1e-4)
+
+
+def test_system_time_on_request_carries_utc(target: Target, measured: Callable[[str], None]) -> None:
+    """SYSTEM_TIME at 5 Hz on SET_MESSAGE_INTERVAL (the companion asks for 1 Hz): UTC near the host's
+    (ArduCopter SITL sends 0 until its GPS is detected, then a UTC up to 1.2 s behind; PX4 SIH the
+    host's), paired with the time_boot_ms its positions carry: the UTC of boot moves by little
+    (PX4 SIH's boot clock runs 0.5 % slow)."""
+    link = target.link
+    assert link.set_interval(MSG_SYSTEM_TIME, 0.2) == MAV_RESULT_ACCEPTED
+    try:
+        first = link.wait("SYSTEM_TIME", lambda m: m.time_unix_usec > 0, timeout_s=target.ready_timeout_s,
+                          what="SYSTEM_TIME with UTC")
+        offset_s = first.time_unix_usec / 1e6 - time.time()
+        later = link.wait("SYSTEM_TIME", lambda m: m.time_boot_ms >= first.time_boot_ms + 2000, timeout_s=5)
+        pos = link.wait("GLOBAL_POSITION_INT", timeout_s=5)
+        drift_ms = ((later.time_unix_usec - first.time_unix_usec) / 1000
+                    - (later.time_boot_ms - first.time_boot_ms))
+        measured(f"UTC {offset_s * 1000:+.0f} ms from the host's; boot's UTC moved {drift_ms:+.1f} ms in "
+                 f"{(later.time_boot_ms - first.time_boot_ms) / 1000:.1f} s")
+        assert -2.0 < offset_s < 0.5
+        assert abs(drift_ms) < 50.0
+        assert abs(pos.time_boot_ms - link.last["SYSTEM_TIME"].time_boot_ms) < 1000  # one clock
+    finally:
+        link.set_interval(MSG_SYSTEM_TIME, -1 if target.personality == "ardupilot" else 1.0)
 
 
 def test_px4_without_rc_does_not_arm_in_posctl(target: Target) -> None:

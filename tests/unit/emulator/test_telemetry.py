@@ -71,12 +71,17 @@ def test_set_message_interval_over_the_wire(bench: Any) -> None:
 # ----------------------------------------------------------------------------- Telemetry itself
 
 
-def _due(f: Any, seconds: float, decoded: Any) -> list[str]:
-    """The message types queued over ``seconds`` of ticks."""
+def _queued(f: Any, seconds: float, decoded: Any) -> list[Any]:
+    """The messages queued over ``seconds`` of ticks."""
     for _ in range(round(seconds / DT)):
         f.clock.advance(DT)
         f.telemetry.emit_due(f.clock(), DT)
-    return [m.get_type() for m in decoded(f.outbox.drain())]
+    return decoded(f.outbox.drain())
+
+
+def _due(f: Any, seconds: float, decoded: Any) -> list[str]:
+    """The message types queued over ``seconds`` of ticks."""
+    return [m.get_type() for m in _queued(f, seconds, decoded)]
 
 
 def test_streams_keep_their_rates(flight: Any, decoded: Any) -> None:
@@ -84,7 +89,16 @@ def test_streams_keep_their_rates(flight: Any, decoded: Any) -> None:
     types = _due(f, 10.0, decoded)
     counts = {t: types.count(t) for t in set(types)}
     assert counts == {"HEARTBEAT": 10, "GLOBAL_POSITION_INT": 100, "LOCAL_POSITION_NED": 100,
-                      "SYS_STATUS": 10, "EXTENDED_SYS_STATE": 20, "HOME_POSITION": 2}
+                      "SYS_STATUS": 10, "EXTENDED_SYS_STATE": 20, "HOME_POSITION": 2, "SYSTEM_TIME": 10}
+
+
+def test_system_time_is_streamed_as_each_autopilot_does(flight: Any, decoded: Any) -> None:
+    """PX4 SIH streams SYSTEM_TIME at 1 Hz on its onboard link unasked; ArduCopter only once asked."""
+    f = flight("ardupilot")
+    assert "SYSTEM_TIME" not in _due(f, 3.0, decoded)
+    f.telemetry.set_interval(mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, 1e6)
+    times = [m for m in _queued(f, 3.0, decoded) if m.get_type() == "SYSTEM_TIME"]
+    assert len(times) == 3 and all(m.time_unix_usec > 1_500_000_000 * 10**6 for m in times)
 
 
 def test_an_interval_can_be_set_switched_off_and_reset(flight: Any, decoded: Any) -> None:

@@ -223,10 +223,14 @@ def test_a_silent_neighbour_holds_navigation_until_it_is_heard_again(peer_east_m
         rig.close()
 
 
-def test_the_companion_relays_its_autopilots_utc_once_a_second():
+def test_the_companion_relays_its_autopilots_utc_once_a_second_with_a_position():
+    """SYSTEM_TIME goes out once a second in the datagram of the next position relay (one signing
+    stream, (S, 1): two datagrams could swap places on a jittery radio); HEARTBEAT and FCS_FORM share
+    theirs, (S, 191)."""
     rig = Rig(PX4, airborne=True, mission=HOLD, lockstep=True)
     try:
         utc0 = 1_800_000_000 * 10**6
+        datagrams = []
         for _ in range(25):
             rig.tb += 100
             rig.heartbeat()
@@ -234,9 +238,16 @@ def test_the_companion_relays_its_autopilots_utc_once_a_second():
             rig.ap.send(mavlink.MAVLink_system_time_message(utc0 + rig.tb * 1000, rig.tb))
             rig.daemon.service()
             rig.ap.receive()
-            rig.sw_rx.extend(rig.net.receive())
-        times = [m for m in rig.sw_rx if m.get_type() == "SYSTEM_TIME"]
-        assert len(times) == 3  # at 0.1, 1.1 and 2.1 s of 2.5 s
+            datagrams += rig.sw_b.read()
+        decoded = [[m.get_type() for m in mavlink.MAVLink(None, 99, 99).parse_buffer(d) or []]
+                   for d in datagrams]
+        with_time = [types for types in decoded if "SYSTEM_TIME" in types]
+        assert with_time == [["GLOBAL_POSITION_INT", "SYSTEM_TIME"]] * 3  # at 0.2, 1.2 and 2.2 s of 2.5 s
+        with_form = [types for types in decoded if "NAMED_VALUE_INT" in types]
+        assert len(with_form) >= 2 and all(types == ["HEARTBEAT", "NAMED_VALUE_INT"] for types in with_form)
+        assert rig.daemon.counters["time_relays"] == 3
+        times = [m for d in datagrams for m in mavlink.MAVLink(None, 99, 99).parse_buffer(d) or []
+                 if m.get_type() == "SYSTEM_TIME"]
         assert all(m.time_unix_usec - m.time_boot_ms * 1000 == utc0 for m in times)
         assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 1 for m in times)
     finally:
