@@ -246,6 +246,7 @@ class Daemon:
         self.hb_rx_s: float | None = None
         self.hb_mode: tuple[int, int] = (0, 0)
         self.in_mode = False
+        self._hb_seen = False  # in_mode holds a heartbeat's word (a change of it is someone's switch)
         self.own: VehicleState | None = None
         self.own_rx_s: float | None = None
         self._last_relay_s = -math.inf
@@ -585,7 +586,10 @@ class Daemon:
         base, custom = int(msg.base_mode), int(msg.custom_mode)
         changed = (base, custom) != self.hb_mode
         self.hb_mode = (base, custom)
-        self.in_mode = self.strategy.is_controlled_mode(base, custom)
+        was_in_mode, self.in_mode = self.in_mode, self.strategy.is_controlled_mode(base, custom)
+        if self.in_mode and not was_in_mode and self._hb_seen and self.start_in_flight.in_flight:
+            self.start_in_flight.release()  # the operator selected the mode: their word, as FCS_ENGAGE
+        self._hb_seen = True
         self.start_in_flight.on_heartbeat(base)
         if changed:
             log.info("autopilot mode: %s", self.strategy.describe_mode(base, custom))
@@ -848,7 +852,9 @@ class Daemon:
         if phase == Phase.ENGAGE:
             waiting = self._flight_wait()
             self._say_wait(waiting)
-            if self.in_mode and not waiting:
+            if self.in_mode and not waiting and self.start_in_flight.holds_back:
+                pass  # came up in flight, already in the mode: waits for the operator (see _engage_reason)
+            elif self.in_mode and not waiting:
                 self.engaged_once = True
                 self._stale = False
                 self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
@@ -891,16 +897,23 @@ class Daemon:
         """The ENGAGE STATUSTEXT; the first time, judge whether the vehicle was already flying."""
         sif = self.start_in_flight
         first = sif.in_flight is None
-        if not sif.judge(self._at_altitude()) or self.in_mode or self.engaged_once:
+        if not sif.judge(self._at_altitude()) or self.engaged_once:
             return f"waiting for {self._mode_name()}"
+        mode = self._mode_name()
+        if sif.reengage:
+            plan = f"engaging in {mode} (companion.reengage_after_restart)"
+        elif self.in_mode:
+            plan = f"not navigating until the operator selects {mode} again or writes FCS_ENGAGE"
+        else:
+            plan = f"not requesting {mode}; waiting for the operator to select it"
         if first:
-            log.warning("vehicle %s when the companion came up (%s): %s", sif.describe(),
-                        self.strategy.describe_mode(*self.hb_mode) if self.strategy else "no autopilot",
-                        f"requesting {self._mode_name()} (companion.reengage_after_restart)" if sif.reengage
-                        else f"not requesting {self._mode_name()}; waiting for the operator to select it")
+            now_in = self.strategy.describe_mode(*self.hb_mode) if self.strategy else "no autopilot"
+            log.warning("vehicle %s when the companion came up (%s): %s", sif.describe(), now_in, plan)
         if not sif.holds_back:
-            return f"in air at start, requesting {self._mode_name()}"
-        return f"in air at start, waiting for {self._mode_name()}"
+            return f"in air at start in {mode}" if self.in_mode else f"in air at start, requesting {mode}"
+        if self.in_mode:
+            return f"in air at start: re-select {mode}"
+        return f"in air at start, waiting for {mode}"
 
     def _mode_name(self) -> str:
         return self.strategy.mode_name if self.strategy is not None else "mode"

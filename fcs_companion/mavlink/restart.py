@@ -2,10 +2,12 @@
 
 A companion that starts while its vehicle is armed and in the air is a restart in flight (a crash
 under systemd's ``Restart=on-failure``, a reboot of the companion computer): the autopilot has
-meanwhile left OFFBOARD/GUIDED for its own failsafe (PX4 Hold, ArduPilot LOITER), and asking for the
-mode again would take the vehicle back every time a crash-looping daemon came up. So the daemon
-streams its hold setpoints (the operator can switch at once) and requests the mode only if the
-mission's ``companion.reengage_after_restart`` allows it or the operator writes FCS_ENGAGE.
+usually left OFFBOARD for its failsafe (PX4), or still is in GUIDED (ArduPilot, which stays there when
+its companion dies); asking for the mode again, or flying on in it, would take the vehicle back every
+time a crash-looping daemon came up. So the daemon streams its hold setpoints (the operator can
+switch at once), requests the mode only if the mission's ``companion.reengage_after_restart`` allows
+it or the operator writes FCS_ENGAGE, and navigates only then or once the operator has selected the
+mode (:meth:`StartInFlight.release`).
 
 "In the air" is the autopilot's EXTENDED_SYS_STATE ``landed_state`` IN_AIR or LANDING (TAKEOFF is an
 operator's take-off under way, which a normal start waits out anyway). An autopilot that sends no
@@ -85,7 +87,7 @@ class StartInFlight:
         return self.in_flight
 
     def release(self) -> None:
-        """The operator re-armed the companion (FCS_ENGAGE): no more waiting for them."""
+        """The operator re-armed the companion (FCS_ENGAGE) or selected the mode: no more waiting."""
         self.released = True
 
     @property

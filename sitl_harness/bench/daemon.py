@@ -406,6 +406,7 @@ def _swarm_main(peers: int, t0: float, until: float, rate_hz: float, junk_hz: fl
     """Stream P peers (and ``junk_hz`` junk datagrams a second) to the companion until ``until``
     (monotonic); prints the bound port first. With ``key_file`` the peers' frames are signed (the
     junk never is: an attacker has no key)."""
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))  # the parent's stop: still say what was sent
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind((LOOPBACK, 0))
     sock.setblocking(False)
@@ -440,46 +441,49 @@ def _swarm_main(peers: int, t0: float, until: float, rate_hz: float, junk_hz: fl
                 sock.sendto(junk[junk_sent % len(junk)], to)
             junk_sent += 1
 
-    while companion is not None and time.monotonic() < until:
-        t = t_slot - t0
-        (n0, e0), _ = own_position(t)
-        ang = omega * t + phase
-        pos = np.stack([n0 + offsets[:, 0] + WOBBLE_M * np.cos(ang),
-                        e0 + offsets[:, 1] + WOBBLE_M * np.sin(ang), np.full(peers, -ALTITUDE_M)], axis=1)
-        vel = np.stack([SPEED_MPS - WOBBLE_M * omega * np.sin(ang), WOBBLE_M * omega * np.cos(ang),
-                        np.zeros(peers)], axis=1)
-        f = encode_gpi(frame, pos, vel)
-        tb = 1000 + round(t * 1000.0)
-        for i in range(peers):
-            due = t_slot + i * dt / peers
-            if junk:
+    try:
+        while companion is not None and time.monotonic() < until:
+            t = t_slot - t0
+            (n0, e0), _ = own_position(t)
+            ang = omega * t + phase
+            pos = np.stack([n0 + offsets[:, 0] + WOBBLE_M * np.cos(ang),
+                            e0 + offsets[:, 1] + WOBBLE_M * np.sin(ang), np.full(peers, -ALTITUDE_M)], axis=1)
+            vel = np.stack([SPEED_MPS - WOBBLE_M * omega * np.sin(ang), WOBBLE_M * omega * np.cos(ang),
+                            np.zeros(peers)], axis=1)
+            f = encode_gpi(frame, pos, vel)
+            tb = 1000 + round(t * 1000.0)
+            for i in range(peers):
+                due = t_slot + i * dt / peers
+                if junk:
+                    send_junk_due(companion)
+                wait = due - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                msgs = [mavlink.MAVLink_global_position_int_message(
+                    tb, int(f.lat[i]), int(f.lon[i]), int(f.alt[i]), int(f.relative_alt[i]), int(f.vx[i]),
+                    int(f.vy[i]), int(f.vz[i]), 65535).pack(pos_enc[i])]
+                if i % 10 == slot % 10:
+                    msgs.append(mavlink.MAVLink_named_value_int_message(
+                        tb, FORMATION_NAME.encode("ascii"), 0).pack(form_enc[i]))
+                for data in msgs:
+                    with contextlib.suppress(OSError):
+                        sock.sendto(data, companion)
+            with contextlib.suppress(OSError):  # the companion's relays and heartbeats: read and drop
+                for _ in range(10000):
+                    sock.recv(65535)
+            slot += 1
+            t_slot += dt
+            now = time.monotonic()
+            if t_slot < now:  # fell behind a whole period: skip, do not burst
+                t_slot = now
+            while junk and time.monotonic() < t_slot:
                 send_junk_due(companion)
-            wait = due - time.monotonic()
+                time.sleep(min(0.0005, max(0.0, t_slot - time.monotonic())))
+            wait = t_slot - time.monotonic()
             if wait > 0:
                 time.sleep(wait)
-            msgs = [mavlink.MAVLink_global_position_int_message(
-                tb, int(f.lat[i]), int(f.lon[i]), int(f.alt[i]), int(f.relative_alt[i]), int(f.vx[i]),
-                int(f.vy[i]), int(f.vz[i]), 65535).pack(pos_enc[i])]
-            if i % 10 == slot % 10:
-                msgs.append(mavlink.MAVLink_named_value_int_message(
-                    tb, FORMATION_NAME.encode("ascii"), 0).pack(form_enc[i]))
-            for data in msgs:
-                with contextlib.suppress(OSError):
-                    sock.sendto(data, companion)
-        with contextlib.suppress(OSError):  # the companion's relays and heartbeats: read and drop
-            for _ in range(10000):
-                sock.recv(65535)
-        slot += 1
-        t_slot += dt
-        now = time.monotonic()
-        if t_slot < now:  # fell behind a whole period: skip, do not burst
-            t_slot = now
-        while junk and time.monotonic() < t_slot:
-            send_junk_due(companion)
-            time.sleep(min(0.0005, max(0.0, t_slot - time.monotonic())))
-        wait = t_slot - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)
+    finally:  # the junk actually sent, for the report (the child's stdout, after its port)
+        print(f"sent {junk_sent} {time.monotonic() - t_junk0:.3f}", flush=True)
     sock.close()
     return 0
 
@@ -494,6 +498,22 @@ def _read_port(proc: subprocess.Popen[str], timeout_s: float) -> int:
     if not line.strip().isdigit():
         raise RuntimeError(f"fake swarm did not start (exit {proc.poll()})")
     return int(line)
+
+
+def _junk_sent(proc: subprocess.Popen[str] | None, timeout_s: float = 5.0) -> tuple[int, float]:
+    """Stop the fake swarm and read what it says it sent: (junk datagrams, over seconds); (0, 0.0) if
+    it said nothing."""
+    if proc is None or proc.stdout is None:
+        return 0, 0.0
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(timeout=timeout_s)
+    for line in proc.stdout.read().splitlines() if proc.poll() is not None else []:
+        words = line.split()
+        if len(words) == 3 and words[0] == "sent":
+            return int(words[1]), float(words[2])
+    return 0, 0.0
 
 
 def _stop(proc: subprocess.Popen[Any] | None, timeout_s: float = 5.0) -> None:
@@ -671,6 +691,7 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
                     next_pos = now + dt
     finally:
         _stop(daemon)
+        junk_sent, junk_s = _junk_sent(swarm)
         _stop(swarm)
         if log_file is not None:
             log_file.close()
@@ -698,7 +719,8 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
     rejected = sum(v for key, v in counters.items() if key.startswith("rejected_"))
     return {
         "mode": "floor" if floor else "lockstep" if lockstep else "wall",
-        "peers": peers, "junk_hz": junk_hz, "signed": signed, "duration_s": wall,
+        "peers": peers, "junk_hz": junk_hz, "junk_sent": junk_sent,
+        "junk_sent_hz": junk_sent / junk_s if junk_s > 0 else 0.0, "signed": signed, "duration_s": wall,
         "rss_start_mb": rss0, "rss_end_mb": rss1, "swarm_bad_data": counters.get("swarm_bad_data", 0),
         "cpu_s": cpu1 - cpu0,
         "cpu_pct_one_core": 100.0 * (cpu1 - cpu0) / wall,

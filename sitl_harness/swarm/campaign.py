@@ -80,7 +80,7 @@ SCENARIOS: tuple[Scenario, ...] = (
     Scenario("restart", ("kill:{v}@{t}", "restart:{v}@{t2}"),
              "a crash and systemd's restart 2 s later (RestartSec=2): PX4 has left OFFBOARD, so the new "
              "process waits for the operator and the vehicle hovers in POSCTL; ArduPilot is still in "
-             "GUIDED, which counts as engaged, so it navigates again", hover=True),
+             "GUIDED, where the new process holds it and waits for the operator too", hover=True),
     Scenario("mode-override", ("mode-override:{v}=LOITER@{t}",),
              "a ground station's Hold (PX4 AUTO.LOITER) / LOITER wins: the companion stops its setpoints "
              "and never asks for the mode back; the vehicle stops", hover=True),

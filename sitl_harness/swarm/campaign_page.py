@@ -128,6 +128,13 @@ def _mission_section(case: dict[str, Any], rows: list[dict[str, Any]]) -> list[s
             *(_row_line(r) for r in rows), ""]
 
 
+def _sent(r: dict[str, Any]) -> str:
+    """The junk the fake swarm says it sent (a run written before it said so: not known)."""
+    if "junk_sent" not in r:
+        return "how many were sent not recorded"
+    return f"{r['junk_sent']:,} sent ({r['junk_sent_hz']:,.0f}/s)"
+
+
 def _load_section(load: Path, rel: Callable[[Path], str]) -> list[str]:
     data = json.loads(load.read_text(encoding="utf-8")) if load.is_file() else None
     # bench-daemon runs unsigned unless --signed (a run written before that option was unsigned)
@@ -147,7 +154,7 @@ def _load_section(load: Path, rel: Callable[[Path], str]) -> list[str]:
         growth = r["rss_end_mb"] - r["rss_start_mb"]
         out += ["| Figure | Value |", "|---|---|",
                 f"| window | {r['duration_s']:.0f} s, {r['peers']} peers, "
-                f"{r['junk_hz']:,.0f} junk datagrams/s "
+                f"{r['junk_hz']:,.0f} junk datagrams/s asked, {_sent(r)} "
                 f"({r['swarm_bad_data']:,} counted as bad data) |",
                 f"| tick lateness p50 / p99 / max | {r['tick_lateness_p50_ms']:g} / "
                 f"{r['tick_lateness_p99_ms']:g} / "

@@ -194,3 +194,18 @@ def test_attacks_and_a_disarm_on_the_wall_clock(tmp_path: Path) -> None:
     counters = _final_counters(tmp_path, 2)
     assert counters["swarm_unsigned_rejected"] + counters["swarm_bad_signature"] == forge["sent"]["datagrams"]
     assert "tc_accepted" not in counters
+
+
+@pytest.mark.timeout(300)
+def test_a_formation_split_by_the_radio_holds_instead_of_flying_blind(tmp_path: Path) -> None:
+    """Experiment 1's formation of 20 cut into two halves by the radio for 20 s: each vehicle loses
+    neighbours and holds until it hears them again (the contact hold), so the halves, which cannot
+    see each other, never come close. Flown blind, two pairs closed to 0.69 m here."""
+    result, _ = _fly(tmp_path, 20, 60.0, ["partition:1-10/11-20@25s+20s"], "px4")
+    split = _fault(result, "partition:1-10/11-20@25s+20s")
+    assert split["heard"]["across_during"] == 0 and split["heard"]["across_after"] > 100
+    assert result.metrics.collisions == 0
+    assert split["min_separation_m"] > 3.0  # Re
+    counters = [_final_counters(tmp_path, s) for s in range(1, 21)]
+    assert sum(c.get("contact_holds", 0) > 0 for c in counters) >= 10  # most of the formation held ...
+    assert all(c.get("silent", 0) == 0 for c in counters)  # ... and heard everyone again

@@ -85,12 +85,41 @@ def test_started_in_flight_reengages_when_the_mission_allows_it():
         rig.close()
 
 
-def test_started_in_flight_in_the_controlled_mode_navigates():
-    """The autopilot's offboard-loss failsafe had not fired yet: it is still in OFFBOARD."""
-    rig = Rig(PX4, airborne=True)
-    rig.custom = PX4_OFFBOARD
+@pytest.mark.parametrize("autopilot", [PX4, APM])
+def test_started_in_flight_in_the_controlled_mode_waits_for_the_operator(autopilot):
+    """Still in OFFBOARD (PX4's offboard-loss failsafe had not fired yet) or GUIDED (ArduPilot stays in
+    GUIDED when its companion dies): a restart holds the vehicle there and does not navigate, so a
+    crash-looping daemon cannot fly it on each time; the operator's word is selecting the mode again
+    or writing FCS_ENGAGE."""
+    mode = "GUIDED" if autopilot == APM else "OFFBOARD"
+    for word in ("reselect", "FCS_ENGAGE"):
+        rig = Rig(autopilot, airborne=True)
+        rig.custom = rig.controlled
+        gcs = Channel(rig.ap_b, 255, 190)
+        try:
+            msgs = rig.step(n=40)
+            assert rig.daemon.phase == Phase.ENGAGE and rig.mode_requests(msgs) == []
+            assert f"FCS ENGAGE: in air at start: re-select {mode}" in rig.daemon.statustexts
+            holds = rig.setpoints(msgs)
+            assert len(holds) > 20 and all(abs(sp.afx) < 1e-6 and abs(sp.afy) < 1e-6 for sp in holds)
+            if word == "reselect":
+                rig.custom = APM_GUIDED + 1 if autopilot == APM else PX4_POSCTL
+                rig.step(n=3)
+                assert rig.daemon.phase == Phase.ENGAGE  # not navigating: nothing to override
+                rig.custom = rig.controlled
+            else:
+                gcs.send(mavlink.MAVLink_param_set_message(1, 191, b"FCS_ENGAGE", 1.0, 9))
+            nav = rig.setpoints(rig.step(n=10))
+            assert rig.daemon.phase == Phase.NAVIGATE and nav[-1].afx > 1.0  # resumes along the path
+        finally:
+            rig.close()
+
+
+def test_started_in_flight_in_the_controlled_mode_navigates_when_the_mission_allows_it():
+    rig = Rig(APM, airborne=True, mission=REENGAGE)
+    rig.custom = rig.controlled
     try:
-        msgs = rig.step(n=20)
+        msgs = rig.step(n=25)
         assert rig.daemon.phase == Phase.NAVIGATE and rig.mode_requests(msgs) == []
     finally:
         rig.close()
@@ -127,10 +156,11 @@ def test_a_vehicle_disarmed_in_flight_is_let_go(autopilot):
     stops commanding at once, says so, and neither re-arms the vehicle nor asks for the mode again,
     not even when the operator writes FCS_ENGAGE (it then waits for them to arm)."""
     rig = Rig(autopilot, airborne=True)
-    rig.custom = rig.controlled
     gcs = Channel(rig.ap_b, 255, 190)
     try:
-        rig.step(n=20)
+        rig.step(n=25)  # in the air in POSCTL / LOITER at start: it waits ...
+        rig.custom = rig.controlled  # ... for the operator's switch
+        rig.step(n=5)
         assert rig.daemon.phase == Phase.NAVIGATE
         rig.airborne, rig.takeoff_ms = False, 10**9  # disarmed, dropped to the ground
         after = rig.step(n=30)
