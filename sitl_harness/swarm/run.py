@@ -54,7 +54,7 @@ from typing import Any
 import numpy as np
 
 from fcs_companion.mavlink.link import mavlink
-from fcs_companion.mavlink.packets import FORMATION_NAME
+from fcs_companion.mavlink.packets import COMPANION_COMPID, FORMATION_NAME
 from fcs_companion.mission import Mission, ResolvedMission, resolve
 from sitl_harness.batch.results import RunResult
 from sitl_harness.emulator import ManualClock, SpawnState, VehicleConfig, VehicleHost, personality_by_name
@@ -79,7 +79,8 @@ MSG_GLOBAL_POSITION_INT = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 MSG_NAMED_VALUE_INT = mavlink.MAVLINK_MSG_ID_NAMED_VALUE_INT
 MSG_SYSTEM_TIME = mavlink.MAVLINK_MSG_ID_SYSTEM_TIME
 _FORMATION_NAME = FORMATION_NAME.encode("ascii")
-PHASE_NAVIGATE = 3  # fcs_companion.mavlink.daemon.Phase
+PHASE_ENGAGE = 2  # fcs_companion.mavlink.daemon.Phase
+PHASE_NAVIGATE = 3
 STARTUP_DEADLINE_S = 0.1
 """A start-up tick's barrier waits this long [s]: the vehicles are frozen and nothing is measured,
 so a companion still booting only costs ticks; a longer wait made every run's start-up seconds
@@ -404,6 +405,7 @@ class SwarmRun:
         """
         self.companions.start(self._mission_file, self.resolved.seed, self._base_port, self.net.ports)
         wall_end = time.monotonic() + self.options.startup_timeout_s
+        worded: set[int] = set()
         if self.options.from_ground:
             self._launch()
         self._advance(move=self.options.from_ground)
@@ -417,10 +419,25 @@ class SwarmRun:
             # do: the first tick is flown with its setpoints.
             self.referee.escapes.take(self.referee.escape_reports())
             self._barrier(STARTUP_DEADLINE_S)
+            if not self.options.from_ground:
+                self._engage_in_flight(worded)
             if all(ph == PHASE_NAVIGATE for ph in self.phases()) and \
                     all(v.last_setpoint_boot_ms == self._boot_ms for v in self.host.vehicles):
                 return self.clock()
             self._advance(move=self.options.from_ground)
+
+    def _engage_in_flight(self, worded: set[int]) -> None:
+        """The vehicles start flying in the companions' mode, as if the operator had flown them there
+        and then started the companions. A companion that comes up so waits for the operator's word
+        (docs/mavlink.md "Start in flight"); the harness gives it as an operator would, FCS_ENGAGE = 1
+        from its ground station, once to each companion that waits in ENGAGE."""
+        for veh in self.host.vehicles:
+            if veh.companion_phase == PHASE_ENGAGE and veh.sysid not in worded:
+                msg = mavlink.MAVLink_param_set_message(veh.sysid, COMPANION_COMPID, b"FCS_ENGAGE", 1.0,
+                                                        mavlink.MAV_PARAM_TYPE_REAL32)
+                veh.forward(bytes(msg.pack(self._gcs)))
+                worded.add(veh.sysid)
+        self.host.flush()
 
     def _launch(self) -> None:
         """What an operator's ground station does before the companions engage: the

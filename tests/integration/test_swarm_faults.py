@@ -171,14 +171,15 @@ def test_forge_and_floods_against_a_clean_run(tmp_path: Path) -> None:
         assert entry["phase_changes"] == [] and max(entry["max_setpoint_gap_s"].values()) <= 0.11
         assert min(entry["heard_by_hit"].values()) > 30  # the radio delivered the genuine peers throughout
     # What the victims made of it: junk counted and dropped, every forged frame refused by signing (none
-    # reached the peer table or the task controller: no rejection of its own there, no parameter taken).
+    # reached the peer table or the task controller: no rejection of its own there, and no parameter
+    # taken but the harness's own FCS_ENGAGE at start-up, the operator's word to engage in flight).
     after = {s: _final_counters(tmp_path / "forged", s) for s in (1, 2, 3)}
     assert after[3]["swarm_bad_data"] > 1000
     assert _final_counters(tmp_path / "flooded", 1)["swarm_bad_data"] > 1000
     assert after[2]["swarm_unsigned_rejected"] + after[2]["swarm_bad_signature"] == 290
     for s in (1, 2, 3):
         assert after[s]["peers"] == 2 and after[s]["accepted"] > 150
-        assert "tc_accepted" not in after[s] and not [k for k in after[s] if k.startswith("rejected_")]
+        assert after[s]["tc_accepted"] == 1 and not [k for k in after[s] if k.startswith("rejected_")]
 
 
 @pytest.mark.timeout(300)
@@ -193,7 +194,7 @@ def test_attacks_and_a_disarm_on_the_wall_clock(tmp_path: Path) -> None:
     forge = _fault(result, "forge:2@2s+2s")
     counters = _final_counters(tmp_path, 2)
     assert counters["swarm_unsigned_rejected"] + counters["swarm_bad_signature"] == forge["sent"]["datagrams"]
-    assert "tc_accepted" not in counters
+    assert counters["tc_accepted"] == 1  # the harness's FCS_ENGAGE at start-up; no forged one
 
 
 @pytest.mark.timeout(300)
