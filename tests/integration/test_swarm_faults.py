@@ -118,6 +118,30 @@ def test_faults_on_the_wall_clock(tmp_path: Path) -> None:
 
 
 @pytest.mark.timeout(300)
+def test_the_other_vehicle_faults_on_the_wall_clock(tmp_path: Path) -> None:
+    """Restart, link-block, mode-override, GPS loss, jump and drift paced by the wall clock, each with
+    the effect it has in lock-step."""
+    # The cut link stays under PX4's COM_OF_LOSS_T (1 s): longer, PX4 falls back to POSCTL, and the
+    # companion's first tick after the cut may set a point before the heartbeat that says so arrives.
+    faults = ["kill:1@2s", "restart:1@3s", "link-block:2@2s+0.8s", "mode-override:3=LOITER@5s",
+              "gps-loss:4@2s+2s", "gps-jump:5=1000@2s+2s", "gps-drift:6=0.5@2s+4s"]
+    result, run = _fly(tmp_path, 6, 7.0, faults, "px4", realtime=True, speed=2.0)
+    assert result.settings["lockstep"] is False and result.ticks == 70
+    restart = _fault(result, "restart:1@3s")
+    assert restart["heard_from_hit"]["after"] > 20 and "NAVIGATE" not in _phases_of(restart, 1)
+    block = _fault(result, "link-block:2@2s+0.8s")
+    assert 0.7 <= block["max_setpoint_gap_s"]["2"] <= 1.2 and _phases_of(block, 2) == []
+    override = _fault(result, "mode-override:3=LOITER@5s")
+    assert _phases_of(override, 3) == ["OVERRIDDEN"] and run.host.vehicles[2].mode == "AUTO.LOITER"
+    gps = _fault(result, "gps-loss:4@2s+2s")
+    assert gps["speed_at_end_mps"][0] < 0.3 * gps["speed_at_start_mps"][0]
+    assert _final_counters(tmp_path, 3)["rejected_jump"] >= 15  # the 1 km jump refused by a peer
+    drift = _fault(result, "gps-drift:6=0.5@2s+4s")
+    assert drift["drift_north_mps"] == 0.5 and drift["max_setpoint_gap_s"]["6"] <= 0.3
+    assert result.metrics.collisions == 0
+
+
+@pytest.mark.timeout(300)
 def test_disarm_gps_jump_and_gps_drift_in_lock_step(tmp_path: Path) -> None:
     faults = ["disarm:3@3s", "gps-jump:1=1000@4s+3s", "gps-drift:2=0.5@2s+6s"]
     result, run = _fly(tmp_path, 3, 12.0, faults, "px4")
