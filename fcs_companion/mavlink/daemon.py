@@ -61,7 +61,7 @@ from fcs_companion.mavlink.packets import (
     statustext,
 )
 from fcs_companion.mavlink.params import TaskController, TaskState
-from fcs_companion.mavlink.peers import UTC_MIN_US, PeerArrays, PeerTable, SilentPeerModel
+from fcs_companion.mavlink.peers import PeerArrays, PeerTable, SilentPeerModel, is_utc
 from fcs_companion.mavlink.restart import StartInFlight
 from fcs_companion.mavlink.sdnotify import SystemdNotifier
 from fcs_companion.mavlink.watchdog import (
@@ -690,7 +690,7 @@ class Daemon:
         except (AttributeError, TypeError, ValueError):
             self.counters["autopilot_rejected"] += 1
             return
-        if unix_us < UTC_MIN_US:
+        if not is_utc(unix_us):
             return  # no time fix yet: peers are aged by their receipt
         self._utc_seen = True
         if self.resolved.mission.companion.peer_time_base == "utc":
@@ -852,9 +852,8 @@ class Daemon:
         if phase == Phase.ENGAGE:
             waiting = self._flight_wait()
             self._say_wait(waiting)
-            if self.in_mode and not waiting and self.start_in_flight.holds_back:
-                pass  # came up in flight, already in the mode: waits for the operator (see _engage_reason)
-            elif self.in_mode and not waiting:
+            # A vehicle already flying when the companion came up waits for the operator's word (holds_back).
+            if self.in_mode and not waiting and not self.start_in_flight.holds_back:
                 self.engaged_once = True
                 self._stale = False
                 self._set_phase(Phase.NAVIGATE, f"{self._mode_name()} active")
@@ -959,9 +958,10 @@ class Daemon:
                 self._send_setpoint(self._brake_setpoint(now))
         elif phase == Phase.NAVIGATE:
             self._update_alt_trim(now)
-            if self._position_fresh(now) and not self._holding and self._contact_hold(now):
+            flying = self._position_fresh(now) and not self._holding
+            if flying and self._contact_hold(now):
                 self._send_setpoint(self._finished_setpoint(now))
-            elif self._position_fresh(now) and not self._holding:
+            elif flying:
                 sp = self._fcm_setpoint(now)
                 if sp is None:  # the path was finished this tick
                     self._finish(now)
@@ -988,13 +988,13 @@ class Daemon:
         well: so it brakes and holds (keeping clear of every vehicle it still hears and of the silent
         ones' discs) until the peer is heard again or forgotten.
         """
-        own = self.own
-        if own is None:
+        if self.own is None:
             return False
         p = self.tc.state.params
         reach = max(p.separation_radius_m, p.alignment_radius_m, p.cohesion_radius_m)
-        obstacles = self.peers.obstacles(now, np.asarray(own.pos_ne_m, dtype=np.float64))
-        gap = np.hypot(*(obstacles.pos_ne_m - np.asarray(own.pos_ne_m)).T) if len(obstacles) else np.zeros(0)
+        own = np.asarray(self.own.pos_ne_m, dtype=np.float64)
+        obstacles = self.peers.obstacles(now, own)
+        gap = np.hypot(*(obstacles.pos_ne_m - own).T) if len(obstacles) else np.zeros(0)
         near = [int(s) for s in obstacles.sysid[gap <= reach]]
         if bool(near) != self._contact_holding:
             self._contact_holding = bool(near)

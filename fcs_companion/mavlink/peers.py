@@ -58,8 +58,7 @@ from fcs_companion.mavlink.packets import (
 )
 
 __all__ = ["MAX_LINK_AGE_S", "REJECT_REASONS", "UTC_MIN_US", "PeerArrays", "PeerEntry", "PeerTable",
-           "SilentPeerModel",
-           "obstacle_formation"]
+           "SilentPeerModel", "is_utc", "obstacle_formation"]
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +75,11 @@ CLOCK_DISAGREE_S = 0.05
 """A report whose UTC age is this much below the time since its receipt was not taken on our UTC [s]."""
 UTC_MIN_US = 1_500_000_000 * 10**6
 """SYSTEM_TIME.time_unix_usec below this (before mid-2017) is no UTC: the autopilot has no time fix."""
+
+
+def is_utc(time_unix_usec: int) -> bool:
+    """Whether a SYSTEM_TIME.time_unix_usec is a UTC (0, no time fix, and absurd values are not)."""
+    return UTC_MIN_US <= time_unix_usec < 2**63
 
 UNKNOWN_FORMATION = -1
 """Formation of a peer whose membership is not known (only separation applies to it)."""
@@ -397,7 +401,7 @@ class PeerTable:
             return False
         if compid != AUTOPILOT_COMPID:
             return self._reject("bad_component", sysid, "SYSTEM_TIME")
-        if not (UTC_MIN_US <= time_unix_usec < 2**63 and 0 <= time_boot_ms < 2**32):
+        if not (is_utc(time_unix_usec) and 0 <= time_boot_ms < 2**32):
             return False
         self._epoch_ms[sysid] = time_unix_usec / 1000.0 - time_boot_ms
         self.peer_times += 1
@@ -406,7 +410,7 @@ class PeerTable:
     def set_own_utc(self, time_unix_usec: int, now_s: float) -> bool:
         """Our own autopilot's SYSTEM_TIME, received at ``now_s`` on our clock: UTC at our clock's
         time (its latency on the autopilot link, milliseconds, is not made up for). True if taken."""
-        if not UTC_MIN_US <= time_unix_usec < 2**63:
+        if not is_utc(time_unix_usec):
             return False
         self._own_utc_s = time_unix_usec / 1e6 - now_s
         return True
@@ -417,9 +421,8 @@ class PeerTable:
         On the common time base (both clocks known), the report's age on UTC, to the millisecond
         its ``time_boot_ms`` carries (one millisecond or less: 0); with ``move_on`` never less than
         the time since its receipt (it was taken before it arrived) nor more than
-        :data:`MAX_LINK_AGE_S` beyond. Without a
-        time base, the time since receipt with ``move_on``, else 0 (lock-step: a state is read at
-        the time it holds for).
+        :data:`MAX_LINK_AGE_S` beyond. Without a time base, the time since receipt with
+        ``move_on``, else 0 (lock-step: a state is read at the time it holds for).
         """
         since = now_s - self._rx_s[slot]
         floor = since if self.move_on else np.zeros(len(slot))

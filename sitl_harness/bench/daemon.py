@@ -500,25 +500,20 @@ def _read_port(proc: subprocess.Popen[str], timeout_s: float) -> int:
     return int(line)
 
 
-def _junk_sent(proc: subprocess.Popen[str] | None, timeout_s: float = 5.0) -> tuple[int, float]:
-    """Stop the fake swarm and read what it says it sent: (junk datagrams, over seconds); (0, 0.0) if
-    it said nothing."""
-    if proc is None or proc.stdout is None:
-        return 0, 0.0
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            proc.wait(timeout=timeout_s)
-    for line in proc.stdout.read().splitlines() if proc.poll() is not None else []:
+def _junk_sent(swarm_output: str) -> tuple[int, float]:
+    """What the fake swarm says it sent as it stopped: (junk datagrams, over seconds); (0, 0.0) if it
+    said nothing (killed)."""
+    for line in swarm_output.splitlines():
         words = line.split()
         if len(words) == 3 and words[0] == "sent":
             return int(words[1]), float(words[2])
     return 0, 0.0
 
 
-def _stop(proc: subprocess.Popen[Any] | None, timeout_s: float = 5.0) -> None:
+def _stop(proc: subprocess.Popen[Any] | None, timeout_s: float = 5.0) -> str:
+    """SIGTERM (then SIGKILL after ``timeout_s``); returns what was left on its piped stdout."""
     if proc is None:
-        return
+        return ""
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
         try:
@@ -526,8 +521,11 @@ def _stop(proc: subprocess.Popen[Any] | None, timeout_s: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=timeout_s)
-    if proc.stdout is not None:
-        proc.stdout.close()
+    if proc.stdout is None:
+        return ""
+    rest = proc.stdout.read()
+    proc.stdout.close()
+    return rest if isinstance(rest, str) else rest.decode(errors="replace")
 
 
 _STATS_RE = re.compile(r"(\w+)=(\d+)")
@@ -691,8 +689,7 @@ def run_case(peers: int, duration_s: float = 20.0, warmup_s: float = 3.0, lockst
                     next_pos = now + dt
     finally:
         _stop(daemon)
-        junk_sent, junk_s = _junk_sent(swarm)
-        _stop(swarm)
+        junk_sent, junk_s = _junk_sent(_stop(swarm))
         if log_file is not None:
             log_file.close()
         ap.close()
