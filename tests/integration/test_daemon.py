@@ -210,6 +210,15 @@ class FakeAutopilot:
             time.sleep(0.02)
         raise AssertionError(f"timed out waiting for {what}")
 
+    def wait_count(self, mtype: str, n: int, since: float, timeout: float) -> list[Received]:
+        """The messages of ``mtype`` received after ``since``, once there are at least ``n``."""
+        deadline = time.monotonic() + timeout
+        while len(got := self.of_type(mtype, since=since)) < n:
+            if time.monotonic() > deadline:
+                raise AssertionError(f"{len(got)} {mtype} in {timeout} s, wanted {n}")
+            time.sleep(0.02)
+        return got
+
     def statustexts(self) -> list[str]:
         return [r.msg.text for r in self.of_type("STATUSTEXT")]
 
@@ -312,9 +321,10 @@ def test_ardupilot_mask_stale_position_hold_and_heartbeat_loss(mission_file: Pat
         ap.send_position = False
         t_stale = time.monotonic()
         ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "stale" in m.text, 4, "stale STATUSTEXT")
-        time.sleep(1.0)
-        held = ap.of_type("SET_POSITION_TARGET_LOCAL_NED", since=t_stale + 1.5)
-        assert len(held) >= 5 and all(abs(r.msg.afx) < 1e-3 and abs(r.msg.vx) < 1e-3 for r in held[-3:])
+        # at least 5 of them, well after the stale report (the 10 Hz stream gives them in 0.5 s; the
+        # deadline only allows for a loaded machine)
+        held = ap.wait_count("SET_POSITION_TARGET_LOCAL_NED", 5, since=t_stale + 1.5, timeout=4.0)
+        assert all(abs(r.msg.afx) < 1e-3 and abs(r.msg.vx) < 1e-3 for r in held[-3:])
         ap.send_position = True
         ap.wait_for(lambda m: m.get_type() == "STATUSTEXT" and "back" in m.text, 4, "position back")
         # the autopilot's heartbeat stops: stop commanding
