@@ -2,9 +2,9 @@
 
 Experiment 3 at 90 degrees with 10 + 10 vehicles, the mission's seed, flown by
 one real companion process per vehicle: in lock-step, over a lossy and late
-radio, and on the wall clock. Both formations start 300 m from the crossing
+radio, and on the wall clock. Both formations start 220 m from the crossing
 instead of the mission's 500 m, so that the encounter (the formations within
-10 m of each other from about 30 s to 43 s) comes within a 50 s flight; the
+10 m of each other from about 22 s to 35 s) comes within a 38 s flight; the
 one-tick reading of the escape system collides there, the default horizon
 does not.
 """
@@ -24,10 +24,10 @@ from sitl_harness.swarm.run import SwarmOptions, run_swarm
 pytestmark = [pytest.mark.integration]
 
 ROOT = Path(__file__).resolve().parents[2]
-DURATION_S = 50.0
+DURATION_S = 38.0
 SEED = 1
-START_M = 300.0
-"""How far from the crossing both formations start [m] (the mission's 500 m, less the first 27 s)."""
+START_M = 220.0
+"""How far from the crossing both formations start [m] (the mission's 500 m, less about its first 38 s)."""
 
 
 def _encounter(horizon_s: float | None = None) -> Mission:
