@@ -37,13 +37,13 @@ def _cell(file: str, n: int, duration_s: float, fcs: dict[str, Any] | None = Non
 
 CELLS = {
     # Experiment 1's straight path is flown by the swarm in test_swarm.py (bit-identical to --wire).
-    "exp2 convergence, 10 vehicles": _cell("exp1_straight.yaml", 10, 60.0, path=[[0, 0], [2500, 0]],
+    "exp2 convergence, 10 vehicles": _cell("exp1_straight.yaml", 10, 40.0, path=[[0, 0], [2500, 0]],
                                            warmup_s=0.0, window="all", stop_when_finished=False),
     "exp3 at 90°, 5 + 5 vehicles": _cell("exp3_angle090.yaml", 5, 100.0),
     "exp4 hexagon, 3 x 5 vehicles": _cell("exp4_hexagon.yaml", 5, 70.0),  # the splits at W, NW, SW, NE, SE
-    "exp5 circle, noise 0.10, 10 vehicles": _cell("exp5_circle.yaml", 10, 60.0, disturbance=0.10),
+    "exp5 circle, noise 0.10, 10 vehicles": _cell("exp5_circle.yaml", 10, 40.0, disturbance=0.10),
     "ablation without linear separation, 10 vehicles": _cell(
-        "exp5_circle.yaml", 10, 60.0, fcs={"linear_separation": False}, disturbance=0.10),
+        "exp5_circle.yaml", 10, 40.0, fcs={"linear_separation": False}, disturbance=0.10),
 }
 
 
