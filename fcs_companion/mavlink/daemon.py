@@ -310,6 +310,8 @@ class Daemon:
         }
         self.statustexts: list[str] = []
         """Every phase/status text sent (for tests and the final log line)."""
+        self._kernel_drops_said: dict[str, int] = {}
+        """Each link's kernel drop count at the last warning about them."""
         self._latency_s: collections.deque[float] = collections.deque(maxlen=_LATENCY_SAMPLES)
         """Wall time from the wake-up that read an own position to its setpoint sent [s] (wall clock
         only): the daemon's own latency, without the operating system's wake-up delay."""
@@ -764,6 +766,7 @@ class Daemon:
         if now >= self._next_stats_s:
             self._next_stats_s = now + self.config.stats_period_s
             self._log_stats("stats")
+            self._say_kernel_drops()
 
     def _judge_tick(self, now: float) -> None:
         """The tick watchdog's verdict on this tick's start (mavlink/watchdog.py), said and logged."""
@@ -1176,6 +1179,7 @@ class Daemon:
             s = ch.stats
             out.update({f"{tag}_rx": s.rx_packets, f"{tag}_tx": s.tx_packets})
             out.update({f"{tag}_{name}": getattr(s, name) for name in _CHANNEL_COUNTERS})
+            out[f"{tag}_kernel_drops"] = ch.link.kernel_drops() or 0
         out["tc_refused"] = self.tc.refused
         out["tc_accepted"] = self.tc.accepted
         out["tc_foreign"] = self.tc.foreign
@@ -1192,6 +1196,17 @@ class Daemon:
                 out[f"{key}_p99_us"] = round(float(np.percentile(lat_us, 99)))
                 out[f"{key}_max_us"] = round(float(lat_us.max()))
         return out
+
+    def _say_kernel_drops(self) -> None:
+        """Warn, once per stats period, about datagrams the kernel dropped since the last period:
+        a full receive buffer (a flood, or reads too slow) loses what no counter of ours sees."""
+        for tag, ch in (("autopilot", self.autopilot), ("swarm", self.swarm)):
+            drops = ch.link.kernel_drops() or 0
+            new = drops - self._kernel_drops_said.get(tag, 0)
+            self._kernel_drops_said[tag] = drops
+            if new > 0:
+                log.warning("%s link: %d datagrams dropped by the kernel since the last stats line "
+                            "(receive buffer full)", tag, new)
 
     def _log_stats(self, what: str) -> None:
         s = self.stats()

@@ -32,6 +32,7 @@ import logging
 import math
 import os
 import socket
+import sys
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -85,6 +86,25 @@ _UNBOUNDED = 1 << 62
 _READ_STEP = 64 * 1024  # a bounded swarm read takes the kernel's queue in pieces this size
 _UDP_RCVBUF = 4 * 1024 * 1024  # asked for; the kernel caps it at net.core.rmem_max
 _GPI = "GLOBAL_POSITION_INT"
+_SO_MEMINFO = 55  # Linux <asm-generic/socket.h>; Python's socket module does not name it
+_SK_MEMINFO_DROPS = 8  # index of the socket's drop count in that array (Linux 4.6 and later)
+
+
+def kernel_drops(sock: object) -> int | None:
+    """Datagrams the kernel dropped on arrival at ``sock`` since it was opened (its receive
+    buffer was full), or None where the platform does not tell (not Linux, not a socket).
+
+    Read with SO_MEMINFO, so the receive path stays a plain recv: no ancillary data per datagram.
+    """
+    if not isinstance(sock, socket.socket) or not sys.platform.startswith("linux") or sock.fileno() < 0:
+        return None
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * (_SK_MEMINFO_DROPS + 1))
+    except OSError:
+        return None
+    if len(raw) < 4 * (_SK_MEMINFO_DROPS + 1):
+        return None
+    return int.from_bytes(raw[4 * _SK_MEMINFO_DROPS:4 * (_SK_MEMINFO_DROPS + 1)], sys.byteorder)
 
 
 @runtime_checkable
@@ -117,6 +137,10 @@ class Link(Protocol):
 
     def wakeup_at(self) -> float | None:
         """Monotonic time at which held-back data becomes due (fault delay), else None."""
+        ...
+
+    def kernel_drops(self) -> int | None:
+        """Datagrams the kernel dropped before we could read them (None: not known here)."""
         ...
 
     def close(self) -> None:
@@ -204,6 +228,10 @@ class PymavlinkLink:
             self._file.clients = {addr}
             self._file.clients_last_alive = {addr: time.time()}  # pymavlink's own clock for them
         return data
+
+    def kernel_drops(self) -> int | None:
+        sock = getattr(self._file, "port", None)
+        return kernel_drops(sock) if self.datagrams else None
 
     def _drop_closed_client(self) -> None:
         """Close a TCP client that has hung up, so the server accepts the next one.
@@ -314,6 +342,9 @@ class BroadcastLink:
             left -= len(data)
         return out
 
+    def kernel_drops(self) -> int | None:
+        return kernel_drops(self._rx)
+
     def write(self, data: bytes) -> None:
         try:
             self._tx.sendto(data, self._dest)
@@ -359,6 +390,9 @@ class MemoryLink:
             left -= len(data)
         return out
 
+    def kernel_drops(self) -> int | None:
+        return kernel_drops(self._sock)
+
     def write(self, data: bytes) -> None:
         try:
             self._sock.send(data)
@@ -389,6 +423,9 @@ class NullLink:
 
     def write(self, data: bytes) -> None:
         """Drops the bytes: there is nobody on the other end."""
+
+    def kernel_drops(self) -> int | None:
+        return None
 
     def wakeup_at(self) -> float | None:
         return None
@@ -561,6 +598,9 @@ class FaultyLink:
         if inner is not None:
             times.append(inner)
         return min(times) if times else None
+
+    def kernel_drops(self) -> int | None:
+        return self.inner.kernel_drops()
 
     def close(self) -> None:
         self.inner.close()

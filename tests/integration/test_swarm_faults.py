@@ -199,7 +199,10 @@ def test_forge_and_floods_against_a_clean_run(tmp_path: Path) -> None:
     # taken but the harness's own FCS_ENGAGE at start-up, the operator's word to engage in flight).
     after = {s: _final_counters(tmp_path / "forged", s) for s in (1, 2, 3)}
     assert after[3]["swarm_bad_data"] > 1000
-    assert _final_counters(tmp_path / "flooded", 1)["swarm_bad_data"] > 1000
+    flooded_counters = _final_counters(tmp_path / "flooded", 1)
+    assert flooded_counters["swarm_bad_data"] > 1000
+    # The large flood overfilled the socket: what the kernel dropped is counted too, the junk (small) is not.
+    assert flooded_counters["swarm_kernel_drops"] > 0 and "swarm_kernel_drops" not in after[3]
     assert after[2]["swarm_unsigned_rejected"] + after[2]["swarm_bad_signature"] == 290
     for s in (1, 2, 3):
         assert after[s]["peers"] == 2 and after[s]["accepted"] > 150
