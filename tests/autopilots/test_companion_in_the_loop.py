@@ -296,10 +296,12 @@ def _takeoff(f: Flight) -> None:
 
 
 def _path(f: Flight) -> None:
+    # The vehicles are up and navigating: the stages after this one fly one vehicle each, which they
+    # can do whether or not all three finish or hold well, so they run even when this stage fails.
+    f.usable = True
     end = time.monotonic() + 90.0
     finished = [f.wait_phase(k, ("FINISHED",), max(1.0, end - time.monotonic())) for k in range(N)]
     time.sleep(max(0.0, max(finished) + 6.0 - time.monotonic()))
-    f.usable = True  # all three finished: what follows does not depend on how well they held
     rec = f.record()
     re_m = f.mission.fcs.escape_radius_m if f.mission else 3.0
     separation = min_separation_m(rec.vehicles)
@@ -390,7 +392,9 @@ def test_2_three_fly_the_path_finish_and_hold(scenarios: dict[str, Scenario], ta
     if TARGETS[target].personality == "px4":  # an open defect, kept visible: the check is not loosened
         request.applymarker(pytest.mark.xfail(
             reason="PX4's hold comes below 0.3 m/s 3-4 s after finishing but does not always stay there: "
-                   "0.56 m/s on PX4 SIH and 0.63 m/s on its emulated velocity loop 5 s after finishing",
+                   "0.56 m/s on PX4 SIH and 0.63 m/s on its emulated velocity loop 5 s after finishing; "
+                   "and a late arrival can stall short of its goal, held off by the vehicles holding there "
+                   "(docs/mavlink.md, Hold)",
             strict=False))
     _report(scenarios, target, "path")
 
