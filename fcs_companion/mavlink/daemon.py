@@ -116,7 +116,6 @@ _SWARM_READ_SHARE = 0.25
 # (FCS_FORM, parameters: a few a second), each with a second's burst.
 _POSITIONS_PER_PERIOD = 4.0
 _OTHERS_PER_S = 20.0
-_GOAL_PROGRESS_M = 1.0  # coming this much closer to the last trigger point restarts the stall watch
 _CHANNEL_COUNTERS = ("bad_data", "bad_prefix", "bad_crc", "bad_flags", "truncated", "unknown_message",
                      "read_cut", "shed", "unsigned_rejected", "bad_signature", "old_timestamp",
                      "future_timestamp", "streams_full")
@@ -239,7 +238,6 @@ class Daemon:
                                                      _POSITIONS_PER_PERIOD / self.dt_s),
                                silent=silent, limits=self._limits_by_sysid)
         self._other_buckets = SourceBuckets(_OTHERS_PER_S, _OTHERS_PER_S)
-        self._goal_stall_s = mission.companion.goal_stall_s
         self.strategy: AutopilotStrategy | None = None
         self.phase = Phase.WAIT_AUTOPILOT
         self.phase_since_s = clock.monotonic()
@@ -309,11 +307,7 @@ class Daemon:
             "mode_requests": 0,
             "autopilot_rejected": 0, "autopilot_foreign": 0, "unknown_autopilot": 0, "tick_errors": 0,
             "handler_errors": 0, "lockstep_time_backwards": 0, "param_replies": 0, "swarm_rate_limited": 0,
-            "goal_stalls": 0,
         }
-        self._goal_best: tuple[float, float] | None = None
-        """(closest distance to the last trigger point so far, when it was reached) while watching
-        for a stall short of the goal."""
         self.statustexts: list[str] = []
         """Every phase/status text sent (for tests and the final log line)."""
         self._kernel_drops_said: dict[str, int] = {}
@@ -1151,38 +1145,13 @@ class Daemon:
         if int(k[0]) != self.trigger_index:
             log.debug("trigger points consumed: next %d of %d", int(k[0]), path.n_points)
         self.trigger_index, self.laps = int(k[0]), int(laps[0])
-        if path.finished(k)[0] or self._stalled_short_of_goal(now, pos, path, target[0], st.params):
+        if path.finished(k)[0]:
             return None
         accel, _ = self._fcm_row(now, pos, vel, target[0], st.params)
         if not self._fcm_last_tick:  # engaging, or after a hold: start from what the vehicle flies
             self.vref.reset()
         vel_next = self.vref.step(pos[None, :], vel[None, :], accel[None, :], st.vmax_mps, self.dt_s)
         return self._vref_setpoint(vel_next[0], self.own.alt_m)
-
-    def _stalled_short_of_goal(self, now: float, pos: np.ndarray, path: Any, target: np.ndarray,
-                               params: FcsParams) -> bool:
-        """Whether the vehicle has come no closer to the last trigger point of its open path for
-        ``companion.goal_stall_s`` while within Rtp + Rs of it: vehicles holding at the goal keep it
-        off (docs/mavlink.md, "Hold"), and hovering there in NAVIGATE for good helps nobody."""
-        stall_s = self._goal_stall_s
-        reach = params.trigger_radius_m + params.separation_radius_m
-        gap = float(np.hypot(*(target - pos)))
-        if (stall_s <= 0.0 or path.loop or self.trigger_index != path.n_points - 1 or gap > reach
-                or not self._fcm_last_tick):  # engaging, or after a hold: the watch starts afresh
-            self._goal_best = None
-            return False
-        best = self._goal_best
-        if best is None or gap < best[0] - _GOAL_PROGRESS_M:
-            self._goal_best = (gap, now)
-            return False
-        if now - best[1] < stall_s:
-            return False
-        log.warning("no closer to the goal for %g s: path done %.1f m short of its last trigger point",
-                    stall_s, gap)
-        self._status(f"FCS goal held: done {gap:.0f} m short", mavlink.MAV_SEVERITY_WARNING)
-        self.counters["goal_stalls"] += 1
-        self._goal_best = None
-        return True
 
     def _peer_rows(self, now: float, own_pos_ne_m: np.ndarray) -> PeerArrays:
         """The fresh peers and the silent peers' obstacles, together in sysid order."""

@@ -452,10 +452,6 @@ class CompanionSection(_Model):
         1.0, description="A silent peer is moved on by its last velocity for at most this long, then "
                          "held (the autopilot's setpoint-loss timeout: PX4 COM_OF_LOSS_T, ArduCopter "
                          "GUID_TIMEOUT) [s]")
-    goal_stall_s: Seconds = Field(
-        10.0, description="A vehicle on its last trigger point, within Rtp + Rs of it, that comes no "
-                          "closer to it for this long (the goal held by vehicles holding there) counts its "
-                          "path as done; 0: never [s]")
     peer_time_base: Literal["utc", "receipt"] = Field(
         "utc", description="How old a peer's report is: utc, on the UTC its autopilot's relayed "
                            "SYSTEM_TIME gives (radio latency included; needs autopilots on GPS time); "

@@ -392,7 +392,9 @@ def test_2_three_fly_the_path_finish_and_hold(scenarios: dict[str, Scenario], ta
     if TARGETS[target].personality == "px4":  # an open defect, kept visible: the check is not loosened
         request.applymarker(pytest.mark.xfail(
             reason="PX4's hold comes below 0.3 m/s 3-4 s after finishing but does not always stay there: "
-                   "0.56 m/s on PX4 SIH and 0.63 m/s on its emulated velocity loop 5 s after finishing",
+                   "0.56 m/s on PX4 SIH and 0.63 m/s on its emulated velocity loop 5 s after finishing; "
+                   "and a late arrival can stall short of its goal, held off by the vehicles holding there "
+                   "(docs/mavlink.md, Hold)",
             strict=False))
     _report(scenarios, target, "path")
 

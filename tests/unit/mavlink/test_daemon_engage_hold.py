@@ -7,7 +7,7 @@ import itertools
 import math
 
 import pytest
-from test_autopilots import APM, APM_GUIDED, MISSION, PX4, Rig
+from test_autopilots import APM, APM_GUIDED, PX4, Rig
 
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.autopilots import ArduPilotGuided, Px4Offboard
@@ -221,48 +221,3 @@ def test_ardupilot_z_needs_no_trim():
         assert all(s.vz == pytest.approx(-(0.9 - 0.1), abs=0.02) for s in sps)
     finally:
         rig.close()
-
-
-def _fly_north_to(rig: Rig, north_m: float) -> None:
-    """Navigate, reporting a vehicle that flies north 2 m a tick up to ``north_m``, then stands."""
-    _navigate_at(rig, (6.0, 0.0), ticks=1)
-    while rig.pos[0] < north_m:
-        rig.pos = (min(rig.pos[0] + 2.0, north_m), 0.0)
-        rig.step()
-    rig.vel = (0.0, 0.0)
-
-
-def test_a_vehicle_held_off_its_goal_counts_its_path_as_done():
-    """On the 400 m path (Rtp 50 m, trigger points every 10 m) a vehicle standing at 345 m has its last
-    trigger point 55 m ahead: held off by others, it finishes once it has come no closer for 10 s."""
-    rig = Rig(PX4)
-    try:
-        _fly_north_to(rig, 345.0)
-        assert rig.daemon.trigger_index == rig.daemon._path().n_points - 1
-        rig.step(n=95)  # 9.5 s without coming closer
-        assert rig.daemon.phase == Phase.NAVIGATE
-        rig.step(n=10)
-        assert rig.daemon.phase == Phase.FINISHED
-        assert "FCS goal held: done 55 m short" in rig.daemon.statustexts
-        assert rig.daemon.stats()["goal_stalls"] == 1
-    finally:
-        rig.close()
-
-
-def test_a_vehicle_still_closing_in_is_not_stalled_and_0_turns_the_rule_off():
-    rig = Rig(PX4)
-    try:
-        _fly_north_to(rig, 342.0)
-        for _ in range(200):  # 20 s creeping at 0.15 m/s: a metre closer every 6.7 s
-            rig.pos = (rig.pos[0] + 0.015, 0.0)
-            rig.step()
-        assert rig.daemon.phase == Phase.NAVIGATE
-    finally:
-        rig.close()
-    off = Rig(PX4, mission=MISSION.replace("rate_hz: 10\n", "rate_hz: 10\ncompanion: {goal_stall_s: 0}\n"))
-    try:
-        _fly_north_to(off, 345.0)
-        off.step(n=300)
-        assert off.daemon.phase == Phase.NAVIGATE  # 0: never
-    finally:
-        off.close()

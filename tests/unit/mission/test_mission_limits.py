@@ -98,7 +98,7 @@ events:
     set: {vmax_mps: 8}
 sim: {duration_s: 120, warmup_s: 20, seed: 1, disturbance: 0.05, param_update_period_s: 30,
       window: all, stop_when_finished: false}
-companion: {silent_peer_hold_s: 20, silent_peer_dead_reckoning_s: 3, goal_stall_s: 15}
+companion: {silent_peer_hold_s: 20, silent_peer_dead_reckoning_s: 3}
 """
 
 Loc = tuple[int | str, ...]
