@@ -765,8 +765,7 @@ class Daemon:
                 log.exception("control tick failed")
         if now >= self._next_stats_s:
             self._next_stats_s = now + self.config.stats_period_s
-            self._log_stats("stats")
-            self._say_kernel_drops()
+            self._say_kernel_drops(self._log_stats("stats"))
 
     def _judge_tick(self, now: float) -> None:
         """The tick watchdog's verdict on this tick's start (mavlink/watchdog.py), said and logged."""
@@ -1197,22 +1196,25 @@ class Daemon:
                 out[f"{key}_max_us"] = round(float(lat_us.max()))
         return out
 
-    def _say_kernel_drops(self) -> None:
-        """Warn, once per stats period, about datagrams the kernel dropped since the last period:
-        a full receive buffer (a flood, or reads too slow) loses what no counter of ours sees."""
-        for tag, ch in (("autopilot", self.autopilot), ("swarm", self.swarm)):
-            drops = ch.link.kernel_drops() or 0
+    def _say_kernel_drops(self, stats: dict[str, int]) -> None:
+        """Warn, once per stats period, about datagrams the kernel dropped since the last period
+        (``stats``: that period's counters): a full receive buffer (a flood, or reads too slow)
+        loses what no counter of ours sees."""
+        for tag in ("autopilot", "swarm"):
+            drops = stats[f"{tag}_kernel_drops"]
             new = drops - self._kernel_drops_said.get(tag, 0)
             self._kernel_drops_said[tag] = drops
             if new > 0:
                 log.warning("%s link: %d datagrams dropped by the kernel since the last stats line "
                             "(receive buffer full)", tag, new)
 
-    def _log_stats(self, what: str) -> None:
+    def _log_stats(self, what: str) -> dict[str, int]:
+        """Log every non-zero counter in one line; the counters logged."""
         s = self.stats()
         nonzero = " ".join(f"{k}={v}" for k, v in s.items() if v)
         log.info("%s: phase %s, trigger %d/%d, %s", what, self.phase.name, self.trigger_index,
                  self._path().n_points, nonzero)
+        return s
 
 
 def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None = None,

@@ -98,13 +98,14 @@ def kernel_drops(sock: object) -> int | None:
     """
     if not isinstance(sock, socket.socket) or not sys.platform.startswith("linux") or sock.fileno() < 0:
         return None
+    end = 4 * (_SK_MEMINFO_DROPS + 1)  # an array of 32-bit counters, up to the drop count
     try:
-        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * (_SK_MEMINFO_DROPS + 1))
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, end)
     except OSError:
         return None
-    if len(raw) < 4 * (_SK_MEMINFO_DROPS + 1):
+    if len(raw) < end:
         return None
-    return int.from_bytes(raw[4 * _SK_MEMINFO_DROPS:4 * (_SK_MEMINFO_DROPS + 1)], sys.byteorder)
+    return int.from_bytes(raw[end - 4:end], sys.byteorder)
 
 
 @runtime_checkable
