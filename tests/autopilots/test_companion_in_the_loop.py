@@ -296,12 +296,13 @@ def _takeoff(f: Flight) -> None:
 
 
 def _path(f: Flight) -> None:
-    # The vehicles are up and navigating: the stages after this one fly one vehicle each, which they
-    # can do whether or not all three finish or hold well, so they run even when this stage fails.
-    f.usable = True
     end = time.monotonic() + 90.0
     finished = [f.wait_phase(k, ("FINISHED",), max(1.0, end - time.monotonic())) for k in range(N)]
     time.sleep(max(0.0, max(finished) + 6.0 - time.monotonic()))
+    # All three finished: what follows does not depend on how well they held. A vehicle that never
+    # finished (a late arrival stalled short of a goal held by others, docs/mavlink.md "Hold") leaves
+    # the flight unusable: run on from there, the re-engage stage failed on PX4 SIH.
+    f.usable = True
     rec = f.record()
     re_m = f.mission.fcs.escape_radius_m if f.mission else 3.0
     separation = min_separation_m(rec.vehicles)
