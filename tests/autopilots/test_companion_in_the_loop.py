@@ -28,6 +28,7 @@ Altitude 8 m and paths of 25 to 40 m keep every target's flight near a minute. R
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import signal
@@ -117,7 +118,21 @@ class Flight:
             time.sleep(0.2)
         raise AssertionError(f"{self.name} sysid {sysid}: companion not in {phases} within {timeout_s:g} s "
                              f"(phases {self.swarm.phases(sysid)[-4:]}; texts "
-                             f"{[t for _, t in self.links[k].record.texts[-4:]]})")
+                             f"{[t for _, t in self.links[k].record.texts[-4:]]}; "
+                             f"at {self.links[k].latest()}; companion log {self.companion_tail(k)})")
+
+    def companion_tail(self, k: int, lines: int = 6) -> list[str]:
+        """The last messages of vehicle ``k``'s companion log, its last stats line among them: what a
+        failed wait needs to be understood after the run's files are gone."""
+        assert self.swarm is not None
+        msgs = []
+        for line in self.swarm.log_path(self.links[k].sysid).read_text(errors="replace").splitlines():
+            try:
+                msgs.append(str(json.loads(line).get("msg", "")))
+            except ValueError:
+                msgs.append(line)
+        stats = [m for m in msgs if m.startswith("stats")][-1:]
+        return [m for m in msgs if not m.startswith("stats")][-lines:] + stats
 
     def check_alive(self) -> None:
         for inst in self.instances:
@@ -126,8 +141,6 @@ class Flight:
     def mode_requests(self, k: int, since: float) -> int:
         """How many times vehicle ``k``'s companion logged that it requests the mode after ``since``."""
         assert self.swarm is not None
-        import json
-
         count = 0
         for line in self.swarm.log_path(self.links[k].sysid).read_text(errors="replace").splitlines():
             try:
