@@ -22,6 +22,15 @@ integrated meanwhile was never flown. The daemon also starts V_ref from
 the measured velocity at every event that begins a stretch of FCM setpoints (engaging, resuming
 after a stale position or a tick-watchdog hold, a new task after a hold).
 
+V_ref also has a *track*: where a vehicle that flew V_ref exactly would be at the next step (the
+plant's Eq. 3, from the measured position). What the measured position is off that track across
+V_ref's direction at a step, accumulated step by step, is the vehicle's cross-track error against
+its own reference (:attr:`ReferenceVelocity.cross_track_ne_m`): zero for a vehicle that follows its
+setpoints, the drift of one whose velocity loop does not (PX4's, docs/mavlink.md "Track pull"). The
+error along V_ref is dropped at every step (an autopilot's lag behind a ramp is no error to fly
+back), and the track starts again from the measured position at every event and below
+:data:`TRACK_MIN_SPEED_MPS`, where V_ref has no direction.
+
 The daemon keeps one row; the batch engine's wire-faithful mode keeps every row and feeds the
 plant through :func:`velocity_tracking_accel` exactly as the emulated autopilot does, so both
 fly the same numbers.
@@ -36,7 +45,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from fcs_companion.core.plant import plant_step, saturate
 
-__all__ = ["RESYNC_AFTER_S", "RESYNC_GAP_MPS", "ReferenceVelocity", "resync_ticks", "velocity_tracking_accel"]
+__all__ = ["RESYNC_AFTER_S", "RESYNC_GAP_MPS", "TRACK_MIN_SPEED_MPS", "ReferenceVelocity", "resync_ticks",
+           "velocity_tracking_accel"]
 
 FloatArray = NDArray[np.float64]
 
@@ -48,6 +58,10 @@ RESYNC_AFTER_S = 2.0
 """How long the divergence must last before V_ref is re-synchronised [s]: longer than an autopilot
 takes to catch up with a full-Amax ramp, short against the seconds a wound-up reference would
 mislead the escape prediction."""
+
+
+TRACK_MIN_SPEED_MPS = 0.5
+"""Below this V_ref has no direction to be off across: the track starts again [m/s]."""
 
 
 def resync_ticks(dt_s: float) -> int:
@@ -79,11 +93,18 @@ class ReferenceVelocity:
         """Re-synchronisations by divergence since start (not counting the events)."""
         self.gap_max_mps = 0.0
         """The largest |V_ref - V_measured| seen at a step [m/s]."""
+        self.track_ne_m: FloatArray = np.full((n, 2), np.nan)
+        """Where a vehicle that flew the last V_ref exactly would be at the next step (NaN: none) [m]."""
+        self.cross_track_ne_m: FloatArray = np.zeros((n, 2))
+        """The track minus the measured position, across V_ref's direction, at the last step [m]."""
+        self.cross_track_max_m = 0.0
+        """The largest |cross_track_ne_m| seen at a step [m]."""
 
     def reset(self, rows: NDArray[Any] | slice = slice(None)) -> None:
         """An event: the next step of these rows starts from their measured velocity."""
         self.vref_ne_mps[rows] = np.nan
         self.divergent_ticks[rows] = 0
+        self.track_ne_m[rows] = np.nan
 
     def step(self, pos_meas_ne_m: ArrayLike, vel_meas_ne_mps: ArrayLike, accel_ne_mps2: ArrayLike,
              vmax_mps: ArrayLike, dt_s: float, rows: NDArray[Any] | slice = slice(None),
@@ -114,10 +135,29 @@ class ReferenceVelocity:
         self.resyncs += int(again.sum())
         base = np.where((fresh | again)[:, None], meas, vref)
         _, nxt = plant_step(np.zeros_like(base), base, accel_ne_mps2, vmax_mps, dt_s)
+        cross = self._cross_track(rows, pos, vref, fresh | again)
+        self.track_ne_m[rows] = pos + cross + nxt * dt_s
         self.vref_ne_mps[rows] = nxt
         self.applied_accel_ne_mps2[rows] = (nxt - base) / dt_s
         self.divergent_ticks[rows] = np.where(again, 0, count)
         return nxt
+
+
+    def _cross_track(self, rows: NDArray[Any] | slice, pos: FloatArray, vref: FloatArray,
+                     restart: NDArray[np.bool_]) -> FloatArray:
+        """The measured positions' offsets from the track across the V_ref flown since the last step
+        (zero where the track starts again); stored and returned."""
+        err = self.track_ne_m[rows] - pos
+        speed = np.hypot(vref[:, 0], vref[:, 1])
+        keep = ~restart & np.isfinite(err).all(axis=1) & (speed >= TRACK_MIN_SPEED_MPS)
+        unit = vref / np.where(keep, speed, 1.0)[:, None]
+        along = np.sum(np.where(keep[:, None], err * unit, 0.0), axis=1)
+        cross = np.where(keep[:, None], err - along[:, None] * unit, 0.0)
+        self.cross_track_ne_m[rows] = cross
+        if len(cross):
+            largest = float(np.hypot(cross[:, 0], cross[:, 1]).max())
+            self.cross_track_max_m = max(self.cross_track_max_m, largest)
+        return cross
 
 
 def velocity_tracking_accel(vel_sp_ne_mps: ArrayLike, vel_ne_mps: ArrayLike, amax_mps2: ArrayLike,

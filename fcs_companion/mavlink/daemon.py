@@ -131,6 +131,10 @@ HOLD_REST_MPS = 0.2  # slower than this once V_ref is zero: the vehicle is at re
 # 0.5 m (and 0.5 m/s) at rest, and a pull on that chased the estimate at 0.4-0.6 m/s for seconds.
 # (Not while stopping: there the full pull is what unwinds the autopilot's integrator.)
 HOLD_DEADBAND_M = 1.0
+# Navigating, PX4's velocity loop drifts off the track V_ref would fly (3 m across a 300 m path on
+# PX4 SIH); the pull back onto it acts only beyond this, so GPS noise and the position fields'
+# centimetres are not chased and a vehicle that flies its setpoints gets none [m].
+TRACK_DEADBAND_M = 0.5
 # The z target's trim (an autopilot whose local frame's origin is not the mission's) stays within this;
 # a larger gap is a misconfigured origin, which no trim should hide [m].
 ALT_TRIM_MAX_M = 3.0
@@ -1150,7 +1154,17 @@ class Daemon:
         if not self._fcm_last_tick:  # engaging, or after a hold: start from what the vehicle flies
             self.vref.reset()
         vel_next = self.vref.step(pos[None, :], vel[None, :], accel[None, :], st.vmax_mps, self.dt_s)
-        return self._vref_setpoint(vel_next[0], self.own.alt_m)
+        sp_vel = saturate(vel_next[0] + self._track_pull(), st.vmax_mps)
+        return self._setpoint(sp_vel, self.vref.applied_accel_ne_mps2[0], self.own.alt_m)
+
+    def _track_pull(self) -> np.ndarray:
+        """Where the autopilot does not close position itself (PX4): a pull back onto V_ref's track
+        across the direction of flight, on the error beyond TRACK_DEADBAND_M, with the hold's gain
+        (docs/mavlink.md "Track pull"). Zero for a vehicle that flies its setpoints."""
+        assert self.strategy is not None
+        err = self.vref.cross_track_ne_m[0]
+        beyond = err - saturate(err, TRACK_DEADBAND_M)
+        return saturate(self.strategy.hold_pull_per_s * beyond, HOLD_PULL_MPS)
 
     def _peer_rows(self, now: float, own_pos_ne_m: np.ndarray) -> PeerArrays:
         """The fresh peers and the silent peers' obstacles, together in sysid order."""
@@ -1185,6 +1199,7 @@ class Daemon:
         out["tc_list_limited"] = self.tc.list_limited
         out["vref_resyncs"] = self.vref.resyncs
         out["vref_gap_max_cms"] = round(self.vref.gap_max_mps * 100.0)
+        out["cross_track_max_cm"] = round(self.vref.cross_track_max_m * 100.0)
         out["alt_trim_cm"] = round(self._alt_trim_m * 100.0)
         out["tick_overruns"] = self.watchdog.overruns
         out["tick_gap_max_ms"] = round(self.watchdog.worst_gap_s * 1000.0)

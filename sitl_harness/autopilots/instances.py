@@ -308,6 +308,8 @@ def _px4_instances(n: int) -> list[int]:
 def start_px4(binary: Path, etc: Path, workdir: Path, instance: int,
               home_ne_m: tuple[float, float]) -> AutopilotInstance:
     """Boot one PX4 SIH instance (sysid instance + 1) at 1x, its home set through PX4_HOME_*."""
+    # Absolute: PX4 runs in its working folder, where a relative path given by the caller is not.
+    workdir, etc = workdir.resolve(), etc.resolve()
     bindir = px4_bin_dir(binary, workdir.parent / "px4-bin")
     workdir.mkdir(parents=True, exist_ok=True)
     lat, lon, alt = _home_of(PX4_HOME, home_ne_m)

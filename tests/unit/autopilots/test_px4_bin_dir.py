@@ -31,3 +31,18 @@ def test_the_binary_is_linked_and_the_commands_reach_it(tmp_path: Path) -> None:
     assert (into / "px4-alias.sh").read_text() == (px4.parent / "px4-alias.sh").read_text()
     assert px4_bin_dir(px4, into) == into  # made once: a second instance reuses it untouched
 
+
+
+def test_px4_starts_from_a_relative_working_folder(tmp_path: Path, monkeypatch) -> None:
+    """``fcs-sitl autopilots -o docs/x``: the instance's folder is relative to the caller, and PX4 runs
+    in it, so its binary and etc/ must be named by absolute paths."""
+    from sitl_harness.autopilots.instances import start_px4
+
+    px4 = _build(tmp_path)
+    etc = tmp_path / "build" / "etc"
+    etc.mkdir()
+    monkeypatch.chdir(tmp_path)
+    inst = start_px4(px4, Path("build/etc"), Path("flights/px4-1"), 1, (0.0, 0.0))
+    assert inst.proc.wait(10.0) == 0
+    out = (tmp_path / "flights" / "px4-1" / "console.log").read_text().split()
+    assert out[0] == "px4" and Path(out[-1]) == etc.resolve()

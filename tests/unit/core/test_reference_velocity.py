@@ -48,3 +48,40 @@ def test_rows_and_the_velocity_loop():
     assert np.isnan(ref.vref_ne_mps[1]).all()
     np.testing.assert_allclose(velocity_tracking_accel([[1.0, 0.0]], [[0.0, 0.0]], [5.0], DT), [[5.0, 0.0]])
     np.testing.assert_allclose(velocity_tracking_accel([[0.1, 0.0]], [[0.0, 0.0]], [5.0], DT), [[1.0, 0.0]])
+
+
+def _fly(ref: ReferenceVelocity, steps: int, flown: tuple[float, float], pos: list[float],
+         accel: tuple[float, float] = (0.0, 0.0)) -> None:
+    """``steps`` steps of a vehicle that flies ``flown`` [m/s] whatever V_ref says."""
+    for _ in range(steps):
+        ref.step([pos], [flown], [accel], 6.0, DT)
+        pos[0] += flown[0] * DT
+        pos[1] += flown[1] * DT
+
+
+def test_the_cross_track_error_is_the_drift_across_vref_and_never_the_lag_along_it():
+    ref = ReferenceVelocity(1, 20)
+    pos = [0.0, 0.0]
+    ref.step([pos], [[6.0, 0.0]], [[0.0, 0.0]], 6.0, DT)  # V_ref 6 m/s north from here on
+    pos[0] += 0.6
+    _fly(ref, 50, (6.0, 0.0), pos)  # flies it: no error
+    assert np.array_equal(ref.cross_track_ne_m, np.zeros((1, 2)))
+    # 5 m/s north (1 m/s of lag along) and 0.2 m/s east: only the east drift counts, 5 s of it.
+    _fly(ref, 50, (5.0, 0.2), pos)
+    np.testing.assert_allclose(ref.cross_track_ne_m[0], [0.0, -0.2 * 4.9], atol=1e-9)
+    assert ref.cross_track_max_m == pytest.approx(0.98)
+
+
+def test_the_track_starts_again_at_an_event_and_when_vref_has_no_direction():
+    ref = ReferenceVelocity(1, 20)
+    pos = [0.0, 0.0]
+    ref.step([pos], [[6.0, 0.0]], [[0.0, 0.0]], 6.0, DT)
+    pos[0] += 0.6
+    _fly(ref, 20, (6.0, 0.5), pos)
+    assert ref.cross_track_ne_m[0, 1] < -0.9
+    ref.reset()
+    ref.step([pos], [[6.0, 0.5]], [[0.0, 0.0]], 6.0, DT)
+    assert np.array_equal(ref.cross_track_ne_m, np.zeros((1, 2)))
+    ref.vref_ne_mps[0] = (0.3, 0.0)  # slower than TRACK_MIN_SPEED_MPS
+    _fly(ref, 5, (0.3, 0.5), pos)
+    assert np.array_equal(ref.cross_track_ne_m, np.zeros((1, 2)))

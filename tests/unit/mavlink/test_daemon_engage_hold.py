@@ -185,6 +185,33 @@ def test_a_passing_peer_pushes_a_holding_vehicle_aside():
         rig.close()
 
 
+@pytest.mark.parametrize("autopilot", [PX4, APM])
+def test_px4_is_pulled_back_onto_its_track_and_guided_is_not(autopilot):
+    """A vehicle that flies its setpoints' speed north but drifts 0.5 m/s east: on PX4, whose velocity
+    loop does not close position, the setpoint carries a pull west beside V_ref once the drift is
+    beyond the 0.5 m dead band, growing with it; ArduPilot's GUIDED closes position itself (the
+    setpoint is V_ref)."""
+    rig = Rig(autopilot)
+    try:
+        _navigate_at(rig, (0.0, 0.0), ticks=2)
+        pulls = []
+        for _ in range(30):
+            sp = rig.setpoints(rig.step())[-1]
+            vref = rig.daemon.vref.vref_ne_mps[0]
+            pulls.append(sp.vy - vref[1])
+            rig.vel = (sp.vx, 0.5)
+            rig.pos = (rig.pos[0] + 0.1 * sp.vx, rig.pos[1] + 0.05)
+        assert rig.daemon.phase == Phase.NAVIGATE
+        assert rig.daemon.stats()["cross_track_max_cm"] >= 100
+        if autopilot == PX4:
+            assert all(abs(p) < 1e-6 for p in pulls[:10])  # within the dead band
+            assert pulls[-1] < pulls[20] < -0.1
+        else:
+            assert all(abs(p) < 1e-6 for p in pulls)
+    finally:
+        rig.close()
+
+
 def test_px4_z_target_is_trimmed_onto_the_measured_altitude():
     """PX4 holds z in its own local frame: a vehicle sitting level 0.9 m under the formation altitude in
     the mission's frame gets a z target that climbs at the trim's rate; none before it is ours, far
