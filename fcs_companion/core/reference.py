@@ -142,7 +142,6 @@ class ReferenceVelocity:
         self.divergent_ticks[rows] = np.where(again, 0, count)
         return nxt
 
-
     def _cross_track(self, rows: NDArray[Any] | slice, pos: FloatArray, vref: FloatArray,
                      restart: NDArray[np.bool_]) -> FloatArray:
         """The measured positions' offsets from the track across the V_ref flown since the last step

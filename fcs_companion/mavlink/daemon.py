@@ -1092,10 +1092,9 @@ class Daemon:
             self._hold_ref_ne_m, self._hold_bias_mps = pos, self._hold_pull_mps
             log.info("holding at (%.1f, %.1f) m", *pos)
         bias = np.zeros(2) if self._hold_bias_mps is None else self._hold_bias_mps
-        err = self._hold_ref_ne_m - pos
-        if self._hold_bias_mps is not None:  # at rest: only the error beyond the dead band
-            err = err - saturate(err, HOLD_DEADBAND_M)
-        pull = bias + saturate(self.strategy.hold_pull_per_s * err, HOLD_PULL_MPS)
+        # At rest: only the error beyond the dead band.
+        deadband_m = HOLD_DEADBAND_M if self._hold_bias_mps is not None else 0.0
+        pull = bias + self._pull(self._hold_ref_ne_m - pos, deadband_m)
         self._hold_pull_mps = saturate(pull, HOLD_PULL_MPS)
         if self._hold_bias_mps is not None:
             self._hold_bias_mps = self._hold_bias_mps * math.exp(-self.dt_s / self.strategy.hold_unwind_s)
@@ -1154,16 +1153,17 @@ class Daemon:
         if not self._fcm_last_tick:  # engaging, or after a hold: start from what the vehicle flies
             self.vref.reset()
         vel_next = self.vref.step(pos[None, :], vel[None, :], accel[None, :], st.vmax_mps, self.dt_s)
-        sp_vel = saturate(vel_next[0] + self._track_pull(), st.vmax_mps)
-        return self._setpoint(sp_vel, self.vref.applied_accel_ne_mps2[0], self.own.alt_m)
+        # Where the autopilot does not close position itself (PX4), a pull back onto V_ref's track
+        # across the direction of flight (docs/mavlink.md "Track pull"); none for a vehicle that
+        # flies its setpoints.
+        track_pull = self._pull(self.vref.cross_track_ne_m[0], TRACK_DEADBAND_M)
+        return self._vref_setpoint(saturate(vel_next[0] + track_pull, st.vmax_mps), self.own.alt_m)
 
-    def _track_pull(self) -> np.ndarray:
-        """Where the autopilot does not close position itself (PX4): a pull back onto V_ref's track
-        across the direction of flight, on the error beyond TRACK_DEADBAND_M, with the hold's gain
-        (docs/mavlink.md "Track pull"). Zero for a vehicle that flies its setpoints."""
+    def _pull(self, err_ne_m: np.ndarray, deadband_m: float) -> np.ndarray:
+        """The strategy's pull towards a reference ``err_ne_m`` away, on the error beyond
+        ``deadband_m``, at most HOLD_PULL_MPS (the hold's and the track's) [m/s]."""
         assert self.strategy is not None
-        err = self.vref.cross_track_ne_m[0]
-        beyond = err - saturate(err, TRACK_DEADBAND_M)
+        beyond = err_ne_m - saturate(err_ne_m, deadband_m)
         return saturate(self.strategy.hold_pull_per_s * beyond, HOLD_PULL_MPS)
 
     def _peer_rows(self, now: float, own_pos_ne_m: np.ndarray) -> PeerArrays:
