@@ -6,8 +6,8 @@ FINISHED; *engaged* is from its first NAVIGATE to the end of the recording (hold
 - cruise speed (<= 1.05 Vmax): 95th percentile of the ground speed while navigating, the fastest
   vehicle's;
 - mean speed (>= 0.90 of the batch engine's): mean ground speed while navigating, over the vehicles,
-  against the batch engine's for the same mission and start positions (each vehicle from t = 0 to
-  its finish);
+  against the batch engine's for the same mission, each vehicle joining at rest when and where its
+  companion engaged (each from its join to its finish);
 - cross-track (<= 2 m): largest lateral distance while navigating from the track the batch engine
   flies for the same vehicle, at the same distance along the path (one vehicle: the guide path);
 - altitude (<= 1 m): largest deviation from the formation's altitude, from the time the engaged
@@ -67,12 +67,32 @@ class BatchReference:
     mean_speed_mps: float
 
 
+def _engagements(rec: FlightRecord) -> dict[int, tuple[float, tuple[float, float]]]:
+    """Per sysid: (seconds after the first vehicle's NAVIGATE, position then) of each vehicle's own
+    first NAVIGATE; a vehicle that never navigated starts with the first at its home."""
+    times = {v.sysid: v.phase_time("NAVIGATE") for v in rec.vehicles}
+    first = min((t for t in times.values() if t is not None), default=0.0)
+    out: dict[int, tuple[float, tuple[float, float]]] = {}
+    for v in rec.vehicles:
+        t = times[v.sysid]
+        if t is None or len(v.t_s) == 0:
+            out[v.sysid] = (0.0, v.home_ne_m)
+        else:
+            out[v.sysid] = (t - first, (float(np.interp(t, v.t_s, v.pos_ne_m[:, 0])),
+                                        float(np.interp(t, v.t_s, v.pos_ne_m[:, 1]))))
+    return out
+
+
 def batch_reference(rec: FlightRecord) -> BatchReference:
-    """Fly the flight's mission with the batch engine, every vehicle starting at rest at its home."""
+    """Fly the flight's mission with the batch engine, each vehicle joining at rest when and where its
+    companion engaged (relative to the first): companions engage seconds apart, and a formation whose
+    vehicles start together flies another weave, metres across, than one whose middle vehicle starts
+    late behind its neighbours."""
     resolved = resolve(rec.mission, rec.settings.seed)
-    homes = {v.sysid: v.home_ne_m for v in rec.vehicles}
-    vehicles = tuple(dataclasses.replace(v, spawn_pos_ne_m=homes.get(v.sysid, v.spawn_pos_ne_m),
-                                         spawn_vel_ne_mps=(0.0, 0.0), join_s=0.0) for v in resolved.vehicles)
+    start = _engagements(rec)
+    vehicles = tuple(dataclasses.replace(v, spawn_pos_ne_m=start[v.sysid][1], spawn_vel_ne_mps=(0.0, 0.0),
+                                         join_s=start[v.sysid][0]) if v.sysid in start else v
+                     for v in resolved.vehicles)
     engine = BatchEngine(dataclasses.replace(resolved, vehicles=vehicles), record=True, metrics=False)
     result = engine.run()
     assert result.trajectory is not None

@@ -162,10 +162,12 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
              "| figure | definition |", "|---|---|",
              "| cruise speed | 95th percentile of the ground speed while navigating, the fastest vehicle's |",
              "| mean speed / batch | mean ground speed while navigating, over the vehicles, divided by the "
-             "batch engine's for the same mission with every vehicle starting at rest at its home |",
+             "batch engine's for the same mission, each vehicle joining it at rest when and where its "
+             "companion engaged |",
              "| cross-track | largest lateral distance while navigating from the guide path (1 vehicle) or "
              "from the track the batch engine flies for the same vehicle at the same distance along "
-             "the path (3 vehicles: the formation spreads by design) |",
+             "the path, from the same engagement times and positions (3 vehicles: the formation spreads "
+             "by design) |",
              "| altitude deviation | largest distance from the formation's altitude, from the moment the "
              "engaged vehicle first came within 1 m of it to the end of the hold (the companion may engage "
              "a little below it and finish the climb; the note says how far off it engaged) |",

@@ -64,6 +64,17 @@ def test_misses_are_reported_as_misses() -> None:
     assert altitude_deviation_m(fast, 20.0) == (None, pytest.approx(2.0))
 
 
+def test_the_batch_reference_starts_each_vehicle_when_and_where_its_companion_engaged() -> None:
+    early, late = _vehicle(1, -8.0), _vehicle(2, 8.0)
+    late.phases = [(1.0, "ENGAGE"), (13.0, "NAVIGATE"), (20.0, "FINISHED")]  # 3 s after the other
+    ref = batch_reference(_record([early, late]))
+    joined = [float(ref.t_s[np.flatnonzero(ref.active[:, k])[0]]) for k in range(2)]
+    assert joined[0] == pytest.approx(0.0, abs=0.11) and joined[1] == pytest.approx(3.0, abs=0.11)
+    # It joins where it was at its NAVIGATE: 3 s into the made-up cruise north at 5 m/s.
+    first = np.flatnonzero(ref.active[:, 1])[0]
+    assert ref.pos_ne_m[first, 1] == pytest.approx([15.0, 8.0], abs=1.0)
+
+
 def test_a_take_off_that_never_reached_the_altitude_is_aborted() -> None:
     grounded = _vehicle(2, 8.0, alt_m=0.1)
     rec = _record([_vehicle(1, 0.0), grounded])

@@ -5,14 +5,12 @@ at a target far beyond the meeting point, so without the escape system they
 would pass through each other. The envelopes are the ones docs/algorithm.md
 states: for a horizon of S = H / dt ticks,
 
-- two vehicles: side_i + side_j >= 1.25 * (R_i + R_j), where
-  side = dt * sum(min(k * Amax * dt, Vmax) for k = 1..S) is how far a vehicle
-  starting from rest can move sideways within the horizon (Amax * H * (H + dt) / 2
-  while Amax * H <= Vmax), starting farther apart than
-  Re + H * (Vmax_i + Vmax_j), at any crossing angle and closing speed up to
-  Vmax_i + Vmax_j;
-- n <= 12 alike vehicles converging on one point: the pair envelope, and
-  Amax >= Vmax / H each.
+- two vehicles: Amax >= Vmax / H each, and side_i + side_j >= 1.25 * (R_i + R_j),
+  where side = dt * sum(min(k * Amax * dt, Vmax) for k = 1..S) is how far a
+  vehicle starting from rest can move sideways within the horizon, starting
+  farther apart than Re + H * (Vmax_i + Vmax_j), at any crossing angle and
+  closing speed up to Vmax_i + Vmax_j;
+- n <= 12 alike vehicles converging on one point: the same envelope.
 """
 
 from __future__ import annotations
@@ -21,7 +19,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import example, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from fcs_companion.core import FcsParams, compute_accelerations, plant_step
@@ -68,7 +66,8 @@ def _side(vmax: float, amax: float) -> float:
 
 
 def _in_pair_envelope(vmax: tuple[float, float], amax: tuple[float, float]) -> bool:
-    return sum(_side(v, a) for v, a in zip(vmax, amax, strict=True)) >= 1.25 * CONTACT_M
+    return (all(a * H >= v for v, a in zip(vmax, amax, strict=True))
+            and sum(_side(v, a) for v, a in zip(vmax, amax, strict=True)) >= 1.25 * CONTACT_M)
 
 
 def _least_amax(vmax: float) -> float:
@@ -81,27 +80,45 @@ def _least_amax(vmax: float) -> float:
 
 
 limits = st.tuples(st.floats(1.0, 15.0), st.floats(1.0, 15.0))
-accels = st.tuples(st.floats(0.5, 10.0), st.floats(0.5, 10.0))
+authority = st.tuples(st.floats(1.0, 3.0), st.floats(1.0, 3.0))  # Amax in units of Vmax / H
 
 
-# Overtaking a vehicle at rest that only then accelerates away at Amax 4 to its Vmax 2: it moves
-# 1.6 m sideways in the horizon, not Vmax * H = 2 m, so this pair (which touched at 1.96 m) lies
-# outside the envelope; it stays here so that the envelope cannot grow back to include it.
-@example(angle=0.0, frac=(1.0, 0.0), vmax=(4.0, 2.0), amax=(1.0, 4.0), extra=0.0, alike=False)
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(angle=st.floats(0.0, 180.0), frac=st.tuples(st.floats(0.0, 1.0), st.floats(0.0, 1.0)),
-       vmax=limits, amax=accels, extra=st.floats(0.0, 30.0), alike=st.booleans())
-def test_two_vehicles_on_a_collision_course_never_touch(angle, frac, vmax, amax, extra, alike) -> None:
+       vmax=limits, authority=authority, extra=st.floats(0.0, 30.0), alike=st.booleans())
+def test_two_vehicles_on_a_collision_course_never_touch(angle, frac, vmax, authority, extra, alike) -> None:
     if alike:  # the symmetric encounters in which both see the same picture
-        frac, vmax, amax = (frac[0], frac[0]), (vmax[0], vmax[0]), (amax[0], amax[0])
+        frac, vmax, authority = (frac[0], frac[0]), (vmax[0], vmax[0]), (authority[0], authority[0])
+    amax = (authority[0] * vmax[0] / H, authority[1] * vmax[1] / H)
     speeds = (frac[0] * vmax[0], frac[1] * vmax[1])
     vel_gap = math.hypot(speeds[0] - speeds[1] * math.cos(math.radians(angle)),
                          speeds[1] * math.sin(math.radians(angle)))
-    if vel_gap < 0.5 or not _in_pair_envelope(vmax, amax):
-        return  # no collision course (same velocity), or outside the stated envelope
+    # No collision course (same velocity), or too little room to move aside in the horizon.
+    assume(vel_gap >= 0.5 and _in_pair_envelope(vmax, amax))
     closest, worst_a = _pair(angle, speeds, vmax, amax, extra)
     assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
     assert worst_a <= 1.0 + 1e-12  # an escape never asks for more than Amax
+
+
+# Pairs that touch, each just outside the envelope, found by hypothesis and by random search: all
+# but the first are a fast vehicle running up on a slower one (or one at rest) from behind, with
+# less Amax than Vmax / H. They stay here so that the envelope cannot grow back to include them;
+# when the escape system gets better and one of them no longer touches, this fails, and the
+# envelope in docs/algorithm.md can be widened.
+@pytest.mark.parametrize(("angle", "frac", "vmax", "amax"), [
+    # Vmax 2 m/s and Amax 4 m/s^2 moves 1.6 m sideways in the horizon, not Vmax * H = 2 m.
+    (0.0, (1.0, 0.0), (4.0, 2.0), (1.0, 4.0)),
+    (0.0, (0.875, 0.0), (9.0, 1.0), (3.0, 3.0)),
+    (0.0, (1.0, 0.0), (5.0, 1.625), (2.0, 5.0)),
+    (0.0, (1.0, 0.0), (14.4, 7.45), (2.0, 4.0)),
+    (0.0, (1.0, 0.98), (4.8, 2.45), (2.55, 7.2)),  # Amax 0.53 Vmax / H
+    (56.8, (0.6, 0.94), (3.0, 11.9), (4.4, 3.2)),  # touched at 0.23 m
+])
+def test_outside_the_envelope_a_pair_can_touch(angle, frac, vmax, amax) -> None:
+    assert not _in_pair_envelope(vmax, amax)
+    closest, worst_a = _pair(angle, (frac[0] * vmax[0], frac[1] * vmax[1]), vmax, amax, 0.0)
+    assert closest < CONTACT_M, f"closest approach {closest:.2f} m: the envelope can be widened"
+    assert worst_a <= 1.0 + 1e-12
 
 
 @pytest.mark.parametrize("angle", [90.0, 150.0, 180.0])
@@ -124,9 +141,7 @@ def test_vehicles_converging_on_one_point_never_touch(n, vmax, frac, extra_amax,
     inward = -np.stack([np.cos(angle), np.sin(angle)], axis=1)
     start_m = P.escape_radius_m + 2.0 * H * vmax + 10.0
     speed = frac * vmax
-    # The least Amax of the pair envelope for alike vehicles (each moves half the margin
-    # sideways), or Vmax / H where more vehicles share the space around the point.
-    amax = max(vmax / H, _least_amax(vmax)) + extra_amax
+    amax = _least_amax(vmax) + extra_amax  # at least Vmax / H, and each moves half the side margin
     assert _in_pair_envelope((vmax, vmax), (amax, amax))
     closest, worst_a = _fly(-inward * start_m, inward * speed, np.full(n, vmax), np.full(n, amax),
                             inward * 5000.0, start_m / speed + 10.0)
