@@ -97,8 +97,6 @@ class ReferenceVelocity:
         """Where a vehicle that flew the last V_ref exactly would be at the next step (NaN: none) [m]."""
         self.cross_track_ne_m: FloatArray = np.zeros((n, 2))
         """The track minus the measured position, across V_ref's direction, at the last step [m]."""
-        self.cross_track_max_m = 0.0
-        """The largest |cross_track_ne_m| seen at a step [m]."""
 
     def reset(self, rows: NDArray[Any] | slice = slice(None)) -> None:
         """An event: the next step of these rows starts from their measured velocity."""
@@ -153,9 +151,6 @@ class ReferenceVelocity:
         along = np.sum(np.where(keep[:, None], err * unit, 0.0), axis=1)
         cross = np.where(keep[:, None], err - along[:, None] * unit, 0.0)
         self.cross_track_ne_m[rows] = cross
-        if len(cross):
-            largest = float(np.hypot(cross[:, 0], cross[:, 1]).max())
-            self.cross_track_max_m = max(self.cross_track_max_m, largest)
         return cross
 
 

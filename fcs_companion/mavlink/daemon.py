@@ -267,6 +267,8 @@ class Daemon:
         """The own reference velocity V_ref, sent as the velocity setpoint (core/reference.py)."""
         self._fcm_last_tick = False
         """The last tick sent the FCM's setpoint: V_ref restarts from the measured velocity otherwise."""
+        self._cross_track_max_m = 0.0
+        """The largest offset across V_ref from the track it commanded, while navigating [m]."""
         self._hold_ref_ne_m: np.ndarray | None = None
         """The hold's reference position: V_ref integrated while it brakes, then the point where it
         stopped (None: not holding, or pushed aside by a peer)."""
@@ -930,6 +932,7 @@ class Daemon:
         self._end_tries = 0
         self._end_next_s = -math.inf
         self._set_phase(Phase.FINISHED, f"guide path done, end action {self.end_action}")
+        self._log_stats("finished")  # how the path was flown (cross-track, resyncs, escapes)
         self._advance_end_action(now)
 
     def _advance_end_action(self, now: float) -> None:
@@ -1156,7 +1159,9 @@ class Daemon:
         # Where the autopilot does not close position itself (PX4), a pull back onto V_ref's track
         # across the direction of flight (docs/mavlink.md "Track pull"); none for a vehicle that
         # flies its setpoints.
-        track_pull = self._pull(self.vref.cross_track_ne_m[0], TRACK_DEADBAND_M)
+        cross = self.vref.cross_track_ne_m[0]
+        self._cross_track_max_m = max(self._cross_track_max_m, math.hypot(*cross))
+        track_pull = self._pull(cross, TRACK_DEADBAND_M)
         return self._vref_setpoint(saturate(vel_next[0] + track_pull, st.vmax_mps), self.own.alt_m)
 
     def _pull(self, err_ne_m: np.ndarray, deadband_m: float) -> np.ndarray:
@@ -1199,7 +1204,7 @@ class Daemon:
         out["tc_list_limited"] = self.tc.list_limited
         out["vref_resyncs"] = self.vref.resyncs
         out["vref_gap_max_cms"] = round(self.vref.gap_max_mps * 100.0)
-        out["cross_track_max_cm"] = round(self.vref.cross_track_max_m * 100.0)
+        out["cross_track_max_cm"] = round(self._cross_track_max_m * 100.0)
         out["alt_trim_cm"] = round(self._alt_trim_m * 100.0)
         out["tick_overruns"] = self.watchdog.overruns
         out["tick_gap_max_ms"] = round(self.watchdog.worst_gap_s * 1000.0)

@@ -8,8 +8,10 @@ FINISHED; *engaged* is from its first NAVIGATE to the end of the recording (hold
 - mean speed (>= 0.90 of the batch engine's): mean ground speed while navigating, over the vehicles,
   against the batch engine's for the same mission, each vehicle joining at rest when and where its
   companion engaged (each from its join to its finish);
-- cross-track (<= 2 m): largest lateral distance while navigating from the track the batch engine
-  flies for the same vehicle, at the same distance along the path (one vehicle: the guide path);
+- cross-track (<= 2 m): one vehicle: largest lateral distance from the guide path while navigating;
+  a formation: the companions' own largest offset across V_ref from the track V_ref commanded, while
+  navigating (logged as each finished), with the batch engine's track beside it in the note (the
+  formation's weave is chaotic, so that distance has no target);
 - altitude (<= 1 m): largest deviation from the formation's altitude, from the time the engaged
   vehicle first came within 1 m of it to the end (the companion may engage up to its engage
   tolerance below it and finish the climb);
@@ -141,23 +143,43 @@ def _mean_speed(rec: FlightRecord, ref: BatchReference) -> Figure:
                 f"{np.mean(values):.2f} m/s against the batch engine's {ref.mean_speed_mps:.2f} m/s")
 
 
-def _cross_track(rec: FlightRecord, ref: BatchReference) -> Figure:
+def _batch_spread_m(rec: FlightRecord, ref: BatchReference) -> float | None:
+    """Largest lateral distance while navigating from the batch engine's track of the same vehicle,
+    at the same distance along the path."""
     worst: float | None = None
     for k, v in enumerate(sorted(rec.vehicles, key=lambda x: x.sysid)):
         w = _window(v, "NAVIGATE", "FINISHED")
-        if not w.any():
+        act = ref.active[:, k]
+        if not w.any() or not act.any():
             continue
-        if len(rec.vehicles) == 1:
-            lateral = np.abs(v.pos_ne_m[w, 1])  # the guide path runs north along east = 0
-        else:
-            act = ref.active[:, k]
-            north, east = ref.pos_ne_m[act, k, 0], ref.pos_ne_m[act, k, 1]
-            order = np.argsort(north, kind="stable")
-            lateral = np.abs(v.pos_ne_m[w, 1] - np.interp(v.pos_ne_m[w, 0], north[order], east[order]))
+        north, east = ref.pos_ne_m[act, k, 0], ref.pos_ne_m[act, k, 1]
+        order = np.argsort(north, kind="stable")
+        lateral = np.abs(v.pos_ne_m[w, 1] - np.interp(v.pos_ne_m[w, 0], north[order], east[order]))
         worst = max(worst or 0.0, float(lateral.max()))
-    ref_text = "the guide path" if len(rec.vehicles) == 1 else "the batch engine's track"
-    return _fig("cross-track", worst, "m", "<= 2", None if worst is None else worst <= 2.0,
-                f"from {ref_text}")
+    return worst
+
+
+def _cross_track(rec: FlightRecord, ref: BatchReference) -> Figure:
+    if len(rec.vehicles) == 1:
+        # Alone, the FCM flies the guide path itself, north along east = 0.
+        v = rec.vehicles[0]
+        w = _window(v, "NAVIGATE", "FINISHED")
+        worst = float(np.abs(v.pos_ne_m[w, 1]).max()) if w.any() else None
+        return _fig("cross-track", worst, "m", "<= 2", None if worst is None else worst <= 2.0,
+                    "from the guide path")
+    # In a formation the FCM weaves by design, and the weave is chaotic: a tracking lag of a metre
+    # moves it by metres further on, so the batch engine's track is no reference to fly. The figure
+    # is the companions' own: how far each vehicle strayed across its V_ref from the track V_ref
+    # commanded, from the same GLOBAL_POSITION_INT the operator records.
+    own = [v.cross_track_m for v in rec.vehicles if v.cross_track_m is not None]
+    worst = max(own) if own else None
+    spread = _batch_spread_m(rec, ref)
+    note = ("from the track each companion's V_ref commanded"
+            + ("" if spread is None else f"; {spread:.1f} m from the batch engine's track, no target"))
+    if len(own) < len(rec.vehicles):
+        return Figure("cross-track", None if worst is None else round(worst, 3), "m", "<= 2", False,
+                      f"{len(rec.vehicles) - len(own)} vehicle(s) never finished; {note}")
+    return _fig("cross-track", worst, "m", "<= 2", None if worst is None else worst <= 2.0, note)
 
 
 def altitude_deviation_m(v: VehicleRecord, alt_m: float) -> tuple[float | None, float | None]:

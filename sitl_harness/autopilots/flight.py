@@ -14,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import re
 import selectors
 import subprocess
 import sys
@@ -117,6 +118,9 @@ class VehicleRecord:
     texts: list[tuple[float, str]]
     takeoff_s: float | None
     """When the operator's NAV_TAKEOFF was accepted (None: never)."""
+    cross_track_m: float | None = None
+    """The companion's own figure, logged as it finished: its largest offset across V_ref from the
+    track V_ref commanded, while navigating (None: it never finished)."""
 
     def phase_time(self, name: str) -> float | None:
         return next((t for t, p in self.phases if p == name), None)
@@ -211,6 +215,18 @@ class Swarm:
         p = self.phases(sysid)
         return p[-1][1] if p else None
 
+    def finish_counters(self, sysid: int) -> dict[str, int] | None:
+        """The counters the companion logged as it first finished its path (None: it never did)."""
+        path = self.log_path(sysid)
+        if not path.exists():
+            return None
+        for line in path.read_text(errors="replace").splitlines():
+            with contextlib.suppress(ValueError, KeyError, TypeError):
+                msg = str(json.loads(line)["msg"])
+                if msg.startswith("finished: "):
+                    return {k: int(v) for k, v in re.findall(r"(\w+)=(-?\d+)", msg)}
+        return None
+
     def stop(self) -> None:
         for proc in self.procs.values():
             if proc.poll() is None:
@@ -288,6 +304,7 @@ def wait_until(pred: Callable[[], bool], timeout_s: float, alive: Callable[[], s
 
 def vehicle_record(link: VehicleLink, swarm: Swarm, t0: float, takeoff: float | None) -> VehicleRecord:
     samples: list[Sample] = list(link.record.samples)
+    counters = swarm.finish_counters(link.sysid)
     t = np.array([s.t_s - t0 for s in samples])
     return VehicleRecord(
         sysid=link.sysid, home_ne_m=link.instance.home_ne_m, t_s=t,
@@ -297,7 +314,8 @@ def vehicle_record(link: VehicleLink, swarm: Swarm, t0: float, takeoff: float | 
         phases=[(tp - t0, p) for tp, p in swarm.phases(link.sysid)],
         modes=[(tm - t0, m, a) for tm, m, a in link.record.modes],
         texts=[(tt - t0, x) for tt, x in link.record.texts],
-        takeoff_s=None if takeoff is None else takeoff - t0)
+        takeoff_s=None if takeoff is None else takeoff - t0,
+        cross_track_m=None if counters is None else counters.get("cross_track_max_cm", 0) / 100.0)
 
 
 # ---------------------------------------------------------------------- the flight

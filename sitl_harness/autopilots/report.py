@@ -164,10 +164,11 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
              "| mean speed / batch | mean ground speed while navigating, over the vehicles, divided by the "
              "batch engine's for the same mission, each vehicle joining it at rest when and where its "
              "companion engaged |",
-             "| cross-track | largest lateral distance while navigating from the guide path (1 vehicle) or "
-             "from the track the batch engine flies for the same vehicle at the same distance along "
-             "the path, from the same engagement times and positions (3 vehicles: the formation spreads "
-             "by design) |",
+             "| cross-track | 1 vehicle: largest lateral distance from the guide path while navigating. 3 "
+             "vehicles (the formation weaves by design): the companions' own largest offset across V_ref "
+             "from the track V_ref commanded while navigating, logged as each finished; the note gives "
+             "the largest lateral distance from the batch engine's track of the same vehicle, from the "
+             "same engagement times and positions, which has no target |",
              "| altitude deviation | largest distance from the formation's altitude, from the moment the "
              "engaged vehicle first came within 1 m of it to the end of the hold (the companion may engage "
              "a little below it and finish the climb; the note says how far off it engaged) |",
@@ -176,7 +177,18 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
              "| separation | smallest horizontal distance between two vehicles over the whole flight "
              "(ground, take-off, path, hold) |",
              "| take-offs aborted | vehicles that never reached 90 % of the formation altitude after the "
-             "operator's take-off |", ""]
+             "operator's take-off |", "",
+             "Why a formation's cross-track is measured against the companions' own V_ref: with Rs 50 m "
+             "three vehicles weave across the path by metres, and the weave is chaotic. A vehicle that "
+             "lags its setpoints by a metre meets its neighbours' separation at another moment, and "
+             "further on the whole formation weaves another way: the batch engine's track of the same "
+             "mission, started at the very engagement times and positions, drifts away from the flown "
+             "one by metres to tens of metres on the real autopilots and by about half a metre on the "
+             "emulator. "
+             "That distance tells how chaotic the formation is, not how well the autopilot flies. "
+             "What an autopilot adds is its tracking error: how far the vehicle strays from the track "
+             "its own V_ref commands, which the companion measures every tick (its track pull on PX4 "
+             "acts on it).", ""]
     index = {(o.target, o.n): o for o in outcomes}
     for personality, (label, real_name, emu_name) in AUTOPILOTS.items():
         ns = sorted({o.n for o in outcomes if o.target in (real_name, emu_name)})

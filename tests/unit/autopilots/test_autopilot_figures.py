@@ -75,6 +75,23 @@ def test_the_batch_reference_starts_each_vehicle_when_and_where_its_companion_en
     assert ref.pos_ne_m[first, 1] == pytest.approx([15.0, 8.0], abs=1.0)
 
 
+def test_a_formation_s_cross_track_is_the_companions_own_and_one_vehicle_s_the_guide_path_s() -> None:
+    left, right = _vehicle(1, -8.0), _vehicle(2, 8.0)
+    left.cross_track_m, right.cross_track_m = 0.4, 2.3
+    rec = _record([left, right])
+    cross = next(f for f in flight_figures(rec, batch_reference(rec)) if f.name == "cross-track")
+    assert cross.value == pytest.approx(2.3) and cross.ok is False
+    assert "batch engine's track, no target" in cross.note
+    right.cross_track_m = None  # never finished: the companion logged no figure
+    cross = next(f for f in flight_figures(rec, batch_reference(rec)) if f.name == "cross-track")
+    assert cross.ok is False and "never finished" in cross.note
+    alone = _vehicle(1, 1.5)
+    alone.cross_track_m = 0.1  # alone, the guide path is the reference, whatever the companion logged
+    rec = _record([alone])
+    cross = next(f for f in flight_figures(rec, batch_reference(rec)) if f.name == "cross-track")
+    assert cross.value == pytest.approx(1.5) and cross.ok is True
+
+
 def test_a_take_off_that_never_reached_the_altitude_is_aborted() -> None:
     grounded = _vehicle(2, 8.0, alt_m=0.1)
     rec = _record([_vehicle(1, 0.0), grounded])

@@ -69,7 +69,6 @@ def test_the_cross_track_error_is_the_drift_across_vref_and_never_the_lag_along_
     # 5 m/s north (1 m/s of lag along) and 0.2 m/s east: only the east drift counts, 5 s of it.
     _fly(ref, 50, (5.0, 0.2), pos)
     np.testing.assert_allclose(ref.cross_track_ne_m[0], [0.0, -0.2 * 4.9], atol=1e-9)
-    assert ref.cross_track_max_m == pytest.approx(0.98)
 
 
 def test_the_track_starts_again_at_an_event_and_when_vref_has_no_direction():
