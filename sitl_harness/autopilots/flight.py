@@ -65,6 +65,9 @@ class FlightSettings:
     first to finish holding near the end)."""
     separation_radius_m: float = 50.0
     """Rs (the mission format's default unless a caller narrows it)."""
+    escape_horizon_s: float = 2.0
+    """H: at least Vmax / Amax (here 6 / 3), so that the vehicles are inside the escape system's
+    envelope (docs/algorithm.md: each must reach its Vmax within the horizon) [s]."""
     end_action: str = "hold"
     hold_s: float = 10.0
     """How long the flight goes on after the last vehicle finished [s]."""
@@ -95,7 +98,8 @@ def flight_mission(settings: FlightSettings, target: Target, sysids: list[int]) 
                       "speed_mps": [0, 0]},
         }],
         "fcs": {"trigger_radius_m": settings.trigger_radius_m,
-                "separation_radius_m": settings.separation_radius_m},
+                "separation_radius_m": settings.separation_radius_m,
+                "escape_horizon_s": settings.escape_horizon_s},
         "companion": {"peer_time_base": target.peer_time_base},
         "sim": {"duration_s": settings.flight_timeout_s(), "warmup_s": 0, "seed": settings.seed},
     }

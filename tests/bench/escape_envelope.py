@@ -1,6 +1,6 @@
 """Search for pairs of vehicles that touch, inside an envelope of the escape system's authority.
 
-    python tests/bench/escape_envelope.py [--authority Q] [--pairs N] [--seed S]
+    python tests/bench/escape_envelope.py [--authority Q] [--horizon H] [--pairs N] [--seed S]
 
 Each pair is the encounter of tests/unit/core/test_escape_properties.py (two vehicles on a
 collision course, guided far beyond the meeting point, starting Re + H (Vmax_i + Vmax_j) apart),
@@ -14,6 +14,7 @@ approach: the figures docs/algorithm.md quotes come from Q = 1, 0.7 and 0.5.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import random
@@ -42,9 +43,13 @@ def _draw(rng: random.Random, authority: float) -> tuple[float, tuple[float, flo
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--authority", type=float, default=1.0, help="Q: Amax >= Q Vmax / H for each vehicle")
+    ap.add_argument("--horizon", type=float, default=pair.H, help="escape horizon H [s]")
     ap.add_argument("--pairs", type=int, default=2000, help="encounters to fly inside the envelope")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
+    # The test module's encounter and envelope read its parameters: fly them at this horizon.
+    pair.P = dataclasses.replace(pair.P, escape_horizon_s=args.horizon)
+    pair.H = pair.P.escape_horizon_s
     rng = random.Random(args.seed)
     flown, touched, closest = 0, 0, (math.inf, {})
     while flown < args.pairs:
@@ -56,7 +61,7 @@ def main() -> None:
         if vel_gap < 0.5 or margin < 1.25:
             continue  # no collision course, or too little room to move aside (the side margin)
         flown += 1
-        gap = pair._pair(angle, speeds, vmax, amax, extra)[0]
+        gap = pair._pair(angle, speeds, vmax, amax, extra, params=pair.P)[0]
         case = {"angle": angle, "frac": frac, "vmax": vmax, "amax": amax, "extra_m": extra, "closest_m": gap}
         if gap < closest[0]:
             closest = (gap, case)
