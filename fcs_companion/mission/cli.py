@@ -36,6 +36,7 @@ from fcs_companion.cli_args import (
     positive_float,
     seed,
 )
+from fcs_companion.core import FcsParams
 from fcs_companion.errors import MissionError
 from fcs_companion.mission.limits import MAX_VEHICLES
 from fcs_companion.mission.loader import load_mission
@@ -113,6 +114,18 @@ def _event_who(e: MissionEvent) -> str:
     return who
 
 
+def _envelope_line(vmax: list[float], amax: list[float], params: FcsParams) -> str:
+    """How many of a formation's drawn vehicles are outside the escape system's envelope, whose
+    guarantee needs each vehicle to reach its Vmax within the horizon: H >= Vmax / Amax."""
+    horizon = params.escape_steps * params.dt_s
+    need = [v / a for v, a in zip(vmax, amax, strict=True)]
+    outside = sum(n > horizon * (1.0 + 1e-9) for n in need)
+    verdict = ("each reaches its Vmax within H" if outside == 0 else
+               f"{_plural(outside, 'vehicle')} cannot reach Vmax within H: outside the escape system's "
+               "envelope, no guarantee against contact (docs/algorithm.md)")
+    return (f"    escape horizon H {horizon:g} s, Vmax / Amax {min(need):.2f}..{max(need):.2f} s: {verdict}")
+
+
 def describe(mission: Mission, seed: int | None = None) -> str:
     """The human summary printed by ``show``."""
     rm = resolve(mission, seed)
@@ -145,6 +158,7 @@ def describe(mission: Mission, seed: int | None = None) -> str:
             f"    spawn: disc r {sp.radius_m:g} m at N {sp.center_ne_m[0]:g} E {sp.center_ne_m[1]:g}, "
             f"spacing >= {sp.min_spacing_m:g} m, speed {sp.speed_mps[0]:g}..{sp.speed_mps[1]:g} m/s, "
             f"from t = {sp.start_s:g} s" + (f" every {sp.join_interval_s:g} s" if sp.join_interval_s else ""),
+            _envelope_line(vm, am, rm.params),
         ]
     lines += ["", f"guide paths ({len(mission.guide_paths)}):"]
     for spec, path in zip(mission.guide_paths, rm.paths, strict=True):

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fcs_companion.core import FcsParams
 from fcs_companion.errors import MissionError
 from fcs_companion.mission import cli, load_mission, parse_mission, resolve, with_count
 from fcs_companion.mission.model import Mission
@@ -117,6 +118,7 @@ def test_show_lists_formations_paths_events_and_sim(split_file: Path,
         "  b: 4 vehicles, sysids 4-7",
         "altitude 40 m, guide path 'p2', end action hold",
         "spawn: disc r 20 m at N 0 E 100, spacing >= 3 m, speed 0..3 m/s",
+        "escape horizon H 1 s, Vmax / Amax ",
         "guide paths (2):",
         "  p1: 500.0 m, 2 vertices, 51 trigger points every 10.00 m (asked 10 m), open",
         "  p2: ",
@@ -251,3 +253,11 @@ def test_mission_model_still_checks_references_without_the_loader() -> None:
     data["formations"][0]["guide_path"] = "nowhere"
     with pytest.raises(ValueError, match=r"formations\.0\.guide_path: unknown guide path 'nowhere'"):
         Mission.model_validate(data)
+
+
+def test_show_says_which_vehicles_are_outside_the_escape_envelope() -> None:
+    # Vmax 6 at Amax 3 needs a 2 s horizon to reach Vmax within it; Amax 6 needs 1 s.
+    line = cli._envelope_line([6.0, 6.0], [3.0, 6.0], FcsParams(escape_horizon_s=1.0))
+    assert "Vmax / Amax 1.00..2.00 s: 1 vehicle cannot reach Vmax within H" in line
+    line = cli._envelope_line([6.0, 6.0], [3.0, 6.0], FcsParams(escape_horizon_s=2.0))
+    assert line.endswith("H 2 s, Vmax / Amax 1.00..2.00 s: each reaches its Vmax within H")
