@@ -201,8 +201,8 @@ class Swarm:
         for k in range(len(self.instances)):
             self.start(k)
 
-    def phases(self, sysid: int) -> list[tuple[float, str]]:
-        """(monotonic time, phase entered) from the companion's log, every start of it."""
+    def _log_records(self, sysid: int) -> list[tuple[float, str]]:
+        """(wall time, message) of every JSON record in the companion's log, every start of it."""
         out: list[tuple[float, str]] = []
         path = self.log_path(sysid)
         if not path.exists():
@@ -210,10 +210,13 @@ class Swarm:
         for line in path.read_text(errors="replace").splitlines():
             with contextlib.suppress(ValueError, KeyError, TypeError):
                 rec = json.loads(line)
-                msg = str(rec["msg"])
-                if msg.startswith("phase ") and " -> " in msg:
-                    out.append((float(rec["time"]) - self.t0_wall, msg.split(" -> ", 1)[1].split(":", 1)[0]))
+                out.append((float(rec["time"]), str(rec["msg"])))
         return out
+
+    def phases(self, sysid: int) -> list[tuple[float, str]]:
+        """(monotonic time, phase entered) from the companion's log, every start of it."""
+        return [(t - self.t0_wall, msg.split(" -> ", 1)[1].split(":", 1)[0])
+                for t, msg in self._log_records(sysid) if msg.startswith("phase ") and " -> " in msg]
 
     def phase(self, sysid: int) -> str | None:
         p = self.phases(sysid)
@@ -221,15 +224,8 @@ class Swarm:
 
     def finish_counters(self, sysid: int) -> dict[str, int] | None:
         """The counters the companion logged as it first finished its path (None: it never did)."""
-        path = self.log_path(sysid)
-        if not path.exists():
-            return None
-        for line in path.read_text(errors="replace").splitlines():
-            with contextlib.suppress(ValueError, KeyError, TypeError):
-                msg = str(json.loads(line)["msg"])
-                if msg.startswith("finished: "):
-                    return {k: int(v) for k, v in re.findall(r"(\w+)=(-?\d+)", msg)}
-        return None
+        msg = next((m for _, m in self._log_records(sysid) if m.startswith("finished: ")), None)
+        return None if msg is None else {k: int(v) for k, v in re.findall(r"(\w+)=(-?\d+)", msg)}
 
     def stop(self) -> None:
         for proc in self.procs.values():

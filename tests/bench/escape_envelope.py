@@ -55,10 +55,7 @@ def main() -> None:
     while flown < args.pairs:
         angle, frac, vmax, amax, extra = _draw(rng, args.authority)
         speeds = (frac[0] * vmax[0], frac[1] * vmax[1])
-        vel_gap = math.hypot(speeds[0] - speeds[1] * math.cos(math.radians(angle)),
-                             speeds[1] * math.sin(math.radians(angle)))
-        margin = sum(pair._side(v, a) for v, a in zip(vmax, amax, strict=True)) / pair.CONTACT_M
-        if vel_gap < 0.5 or margin < 1.25:
+        if pair._closing_speed(angle, speeds) < 0.5 or pair._side_margin(vmax, amax) < 1.25:
             continue  # no collision course, or too little room to move aside (the side margin)
         flown += 1
         gap = pair._pair(angle, speeds, vmax, amax, extra, params=pair.P)[0]

@@ -65,9 +65,19 @@ def _side(vmax: float, amax: float) -> float:
     return dt * sum(min(k * amax * dt, vmax) for k in range(1, P.escape_steps + 1))
 
 
+def _side_margin(vmax: tuple[float, float], amax: tuple[float, float]) -> float:
+    """How far the two can move apart sideways in the horizon, in contact distances."""
+    return sum(_side(v, a) for v, a in zip(vmax, amax, strict=True)) / CONTACT_M
+
+
 def _in_pair_envelope(vmax: tuple[float, float], amax: tuple[float, float]) -> bool:
-    return (all(a * H >= v for v, a in zip(vmax, amax, strict=True))
-            and sum(_side(v, a) for v, a in zip(vmax, amax, strict=True)) >= 1.25 * CONTACT_M)
+    return all(a * H >= v for v, a in zip(vmax, amax, strict=True)) and _side_margin(vmax, amax) >= 1.25
+
+
+def _closing_speed(angle_deg: float, speeds: tuple[float, float]) -> float:
+    """|V_0 - V_1| of the encounter of :func:`_pair` [m/s]."""
+    phi = math.radians(angle_deg)
+    return math.hypot(speeds[0] - speeds[1] * math.cos(phi), speeds[1] * math.sin(phi))
 
 
 def _least_amax(vmax: float) -> float:
@@ -91,10 +101,8 @@ def test_two_vehicles_on_a_collision_course_never_touch(angle, frac, vmax, autho
         frac, vmax, authority = (frac[0], frac[0]), (vmax[0], vmax[0]), (authority[0], authority[0])
     amax = (authority[0] * vmax[0] / H, authority[1] * vmax[1] / H)
     speeds = (frac[0] * vmax[0], frac[1] * vmax[1])
-    vel_gap = math.hypot(speeds[0] - speeds[1] * math.cos(math.radians(angle)),
-                         speeds[1] * math.sin(math.radians(angle)))
     # No collision course (same velocity), or too little room to move aside in the horizon.
-    assume(vel_gap >= 0.5 and _in_pair_envelope(vmax, amax))
+    assume(_closing_speed(angle, speeds) >= 0.5 and _in_pair_envelope(vmax, amax))
     closest, worst_a = _pair(angle, speeds, vmax, amax, extra)
     assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
     assert worst_a <= 1.0 + 1e-12  # an escape never asks for more than Amax
