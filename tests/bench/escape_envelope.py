@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "unit" / "core"))
 import test_escape_properties as pair  # the encounter and the envelope the test uses
 
 import fcs_companion
+from fcs_companion.errors import ParameterError
 
 
 def _draw(rng: random.Random, authority: float) -> tuple[float, tuple[float, float], tuple[float, float],
@@ -47,8 +48,13 @@ def main() -> None:
     ap.add_argument("--pairs", type=int, default=2000, help="encounters to fly inside the envelope")
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
+    if not (args.authority > 0.0 and args.pairs >= 1):
+        ap.error(f"--authority must be above 0 and --pairs at least 1 (got {args.authority:g}, {args.pairs})")
     # The test module's encounter and envelope read its parameters: fly them at this horizon.
-    pair.P = dataclasses.replace(pair.P, escape_horizon_s=args.horizon)
+    try:
+        pair.P = dataclasses.replace(pair.P, escape_horizon_s=args.horizon)
+    except ParameterError as exc:
+        ap.error(str(exc))
     pair.H = pair.P.escape_horizon_s
     rng = random.Random(args.seed)
     flown, touched, closest = 0, 0, (math.inf, {})
