@@ -1,5 +1,10 @@
 """The figures of a companion-in-the-loop flight, each against its target.
 
+The vehicle's figures are what it did: they are measured on the simulator's true track (ArduCopter
+SITL's SIM_STATE, PX4 SIH's HIL_STATE_QUATERNION, the emulator's plant) wherever every vehicle of the
+flight has one, with the same figure on the autopilot's estimate (GLOBAL_POSITION_INT, what the
+companion flies on) beside it in the note; without a true track, on the estimate, and the note says so.
+
 Windows, per vehicle, from the companion's own log: *navigating* is from its first NAVIGATE to its
 FINISHED; *engaged* is from its first NAVIGATE to the end of the recording (hold included).
 
@@ -277,7 +282,31 @@ def takeoffs_aborted(rec: FlightRecord) -> int:
 
 
 def flight_figures(rec: FlightRecord, ref: BatchReference) -> list[Figure]:
-    """Every figure of one flight."""
+    """Every figure of one flight: on the true tracks, the estimate's value in each note (module
+    docstring)."""
+    estimated = _figures(rec, ref)
+    true = [v.true_track() for v in rec.vehicles]
+    if not rec.vehicles or any(v is None for v in true):
+        return [dataclasses.replace(f, note=_joined(f.note, "on the autopilot's estimate: no true track"))
+                for f in estimated]
+    on_truth = _figures(dataclasses.replace(rec, vehicles=[v for v in true if v is not None]), ref)
+    return [_beside(t, e) for t, e in zip(on_truth, estimated, strict=True)]
+
+
+def _joined(note: str, more: str) -> str:
+    return f"{note}; {more}" if note else more
+
+
+def _beside(true: Figure, estimated: Figure) -> Figure:
+    """The true figure, with the estimate's where it differs."""
+    if estimated.value == true.value:
+        return true
+    unit = f" {estimated.unit}" if estimated.unit else ""
+    value = "none" if estimated.value is None else f"{estimated.value:g}{unit}"
+    return dataclasses.replace(true, note=_joined(true.note, f"estimate {value}"))
+
+
+def _figures(rec: FlightRecord, ref: BatchReference) -> list[Figure]:
     aborted = takeoffs_aborted(rec)
     figures = [_cruise(rec), _mean_speed(rec, ref), _cross_track(rec, ref), _altitude(rec), _stop(rec)]
     if len(rec.vehicles) > 1:

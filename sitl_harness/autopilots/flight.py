@@ -12,6 +12,7 @@ logged make the :class:`FlightRecord`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import re
@@ -39,7 +40,7 @@ from sitl_harness.autopilots.operator import OperatorError, Sample, VehicleLink
 from sitl_harness.radio import NetemConfig, SwarmNetwork
 from sitl_harness.swarm.companions import write_companion_mission, write_swarm_key
 
-__all__ = ["FlightRecord", "FlightSettings", "Swarm", "VehicleRecord", "flight_mission", "fly"]
+__all__ = ["FlightRecord", "FlightSettings", "Swarm", "Track", "VehicleRecord", "flight_mission", "fly"]
 
 log = logging.getLogger(__name__)
 
@@ -106,9 +107,27 @@ def flight_mission(settings: FlightSettings, target: Target, sysids: list[int]) 
     return Mission.model_validate(data)
 
 
+@dataclass(frozen=True)
+class Track:
+    """Positions and velocities of one vehicle over time, times in seconds since the flight started."""
+
+    t_s: np.ndarray
+    pos_ne_m: np.ndarray
+    alt_m: np.ndarray
+    vel_ne_mps: np.ndarray
+
+    @classmethod
+    def of(cls, samples: list[Sample], t0: float) -> Track:
+        return cls(t_s=np.array([s.t_s - t0 for s in samples]),
+                   pos_ne_m=np.array([s.pos_ne_m for s in samples]).reshape(-1, 2),
+                   alt_m=np.array([s.alt_m for s in samples]),
+                   vel_ne_mps=np.array([s.vel_ne_mps for s in samples]).reshape(-1, 2))
+
+
 @dataclass
 class VehicleRecord:
-    """What one vehicle did, times in seconds since the flight started."""
+    """What one vehicle did, times in seconds since the flight started: the track as its autopilot
+    estimated it (GLOBAL_POSITION_INT), and the simulator's true one beside it where it sends one."""
 
     sysid: int
     home_ne_m: tuple[float, float]
@@ -125,6 +144,16 @@ class VehicleRecord:
     cross_track_m: float | None = None
     """The companion's own figure, logged as it finished: its largest offset across V_ref from the
     track V_ref commanded, while navigating (None: it never finished)."""
+    truth: Track | None = None
+    """The simulator's true track (None: it sent none)."""
+
+    def true_track(self) -> VehicleRecord | None:
+        """This record with the true track in place of the estimated one (None without one)."""
+        if self.truth is None or len(self.truth.t_s) < 2:
+            return None
+        tr = self.truth
+        return dataclasses.replace(self, t_s=tr.t_s, pos_ne_m=tr.pos_ne_m, alt_m=tr.alt_m,
+                                   vel_ne_mps=tr.vel_ne_mps, truth=None)
 
     def phase_time(self, name: str) -> float | None:
         return next((t for t, p in self.phases if p == name), None)
@@ -303,19 +332,18 @@ def wait_until(pred: Callable[[], bool], timeout_s: float, alive: Callable[[], s
 
 
 def vehicle_record(link: VehicleLink, swarm: Swarm, t0: float, takeoff: float | None) -> VehicleRecord:
-    samples: list[Sample] = list(link.record.samples)
+    est = Track.of(list(link.record.samples), t0)
+    truth = list(link.record.truth)
     counters = swarm.finish_counters(link.sysid)
-    t = np.array([s.t_s - t0 for s in samples])
     return VehicleRecord(
-        sysid=link.sysid, home_ne_m=link.instance.home_ne_m, t_s=t,
-        pos_ne_m=np.array([s.pos_ne_m for s in samples]).reshape(-1, 2),
-        alt_m=np.array([s.alt_m for s in samples]),
-        vel_ne_mps=np.array([s.vel_ne_mps for s in samples]).reshape(-1, 2),
+        sysid=link.sysid, home_ne_m=link.instance.home_ne_m, t_s=est.t_s, pos_ne_m=est.pos_ne_m,
+        alt_m=est.alt_m, vel_ne_mps=est.vel_ne_mps,
         phases=[(tp - t0, p) for tp, p in swarm.phases(link.sysid)],
         modes=[(tm - t0, m, a) for tm, m, a in link.record.modes],
         texts=[(tt - t0, x) for tt, x in link.record.texts],
         takeoff_s=None if takeoff is None else takeoff - t0,
-        cross_track_m=None if counters is None else counters.get("cross_track_max_cm", 0) / 100.0)
+        cross_track_m=None if counters is None else counters.get("cross_track_max_cm", 0) / 100.0,
+        truth=Track.of(truth, t0) if truth else None)
 
 
 # ---------------------------------------------------------------------- the flight

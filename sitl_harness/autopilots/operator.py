@@ -1,5 +1,6 @@
 """The operator's ground station, one MAVLink link per vehicle: it records what the autopilot
-reports (position, mode, arming, landed state, texts) with the wall time it arrived, sends a
+reports (position, mode, arming, landed state, texts) and the simulator's ground truth (see
+:data:`TRUTH_MESSAGE`) with the wall time it arrived, sends a
 ground-station HEARTBEAT every second, and takes off the way each autopilot is flown by hand
 (PX4: arm, NAV_TAKEOFF to MIS_TAKEOFF_ALT; ArduCopter: GUIDED, arm, NAV_TAKEOFF).
 
@@ -36,6 +37,12 @@ COPTER_GUIDED = 4
 PX4_MODES = {"OFFBOARD": 6 << 16, "POSCTL": 3 << 16, "AUTO.LOITER": (4 << 16) | (3 << 24),
              "AUTO.LAND": (4 << 16) | (6 << 24)}
 COPTER_MODES = {"GUIDED": 4, "LOITER": 5, "BRAKE": 17, "LAND": 9}
+TRUTH_MESSAGE = {"ardupilot": mavlink.MAVLINK_MSG_ID_SIM_STATE,
+                 "px4": mavlink.MAVLINK_MSG_ID_HIL_STATE_QUATERNION}
+"""The message in which each autopilot's simulator reports the vehicle's true state, on request:
+ArduPilot SITL's SIM_STATE, PX4 SIH's HIL_STATE_QUATERNION (its ground-truth topics), and the
+emulator's of each personality. GLOBAL_POSITION_INT is the autopilot's estimate, which the companion
+flies on; the truth is what the vehicle did."""
 
 
 _VERSION_TYPES = {0: "-dev", 64: "-alpha", 128: "-beta", 192: "-rc", 255: ""}
@@ -60,6 +67,22 @@ def _version_text(msg: Any) -> str:
     return text + (f" git {git}" if git else "")
 
 
+def _truth_sample(msg: Any, mtype: str, frame: LocalFrame, now: float) -> Sample | None:
+    """The true state in a SIM_STATE or HIL_STATE_QUATERNION, about the mission origin; None for other
+    messages, and for a SIM_STATE without its integer position (older ArduPilot, whose float fields
+    have changed units between versions)."""
+    if mtype == "HIL_STATE_QUATERNION":
+        lat, lon, alt, vel = msg.lat, msg.lon, msg.alt / 1e3, (msg.vx / 100.0, msg.vy / 100.0)
+    elif mtype == "SIM_STATE":
+        lat, lon, alt, vel = msg.lat_int, msg.lon_int, float(msg.alt), (float(msg.vn), float(msg.ve))
+    else:
+        return None
+    if lat == 0 and lon == 0:
+        return None
+    ned = frame.to_ned(lat / 1e7, lon / 1e7, alt)
+    return Sample(now, (float(ned[0]), float(ned[1])), -float(ned[2]), vel)
+
+
 class OperatorError(FcsError, RuntimeError):
     """The autopilot did not do what the operator asked within the time allowed."""
 
@@ -80,6 +103,8 @@ class Sample:
 @dataclass
 class _Record:
     samples: list[Sample] = field(default_factory=list)
+    truth: list[Sample] = field(default_factory=list)
+    """The simulator's true state (:data:`TRUTH_MESSAGE`), when it sends one."""
     modes: list[tuple[float, int, bool]] = field(default_factory=list)
     """(arrival, custom_mode, armed) at every change."""
     landed: list[tuple[float, int]] = field(default_factory=list)
@@ -152,6 +177,10 @@ class VehicleLink:
             ned = self.frame.to_ned(msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3)
             rec.samples.append(Sample(now, (float(ned[0]), float(ned[1])), -float(ned[2]),
                                       (msg.vx / 100.0, msg.vy / 100.0)))
+            return
+        truth = _truth_sample(msg, mtype, self.frame, now)
+        if truth is not None:
+            rec.truth.append(truth)
             return
         with self._lock:
             if (mtype == "HEARTBEAT" and msg.get_srcComponent() == 1
@@ -248,8 +277,10 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ the operator's take-off
     def prepare(self, rate_hz: float) -> None:
-        """Ask for positions at ``rate_hz``, the landed state at 2 Hz and the autopilot's version."""
+        """Ask for positions and the simulator's truth at ``rate_hz``, the landed state at 2 Hz and the
+        autopilot's version."""
         self.set_interval(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate_hz)
+        self.set_interval(TRUTH_MESSAGE[self.instance.target.personality], rate_hz)
         self.set_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
         self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
 

@@ -207,6 +207,9 @@ class Personality(ABC):
     streams_position_unasked: bool = True
     #: SYSTEM_TIME's interval before anyone asks [s]; None: sent only on SET_MESSAGE_INTERVAL.
     system_time_s: float | None = None
+    #: The message in which the simulator reports the true state, sent only on SET_MESSAGE_INTERVAL
+    #: (ArduPilot SITL: SIM_STATE, 108; PX4 SIH: HIL_STATE_QUATERNION, 115, its ground truth).
+    truth_message: int
     #: Modes that need manual control (RC): without it the firmware does not arm in them and, in the
     #: air, does not switch to them on request (a failsafe may still put the vehicle there).
     rc_modes: tuple[str, ...] = ()
@@ -400,6 +403,7 @@ class Px4(Personality):
     needs_fresh_setpoint = True
     keeps_setpoint_on_entry = True
     sysid_param = "MAV_SYS_ID"
+    truth_message = 115  # HIL_STATE_QUATERNION
     system_time_s = 1.0  # measured on PX4 SIH's onboard link (ArduCopter sends it only when asked)
     # Measured on PX4 SIH without RC: arming in POSCTL, and switching to it in the air, are
     # TEMPORARILY_REJECTED (on the ground the switch is accepted).
@@ -527,6 +531,7 @@ class ArduPilotCopter(Personality):
     acks_set_mode_message = True
     setpoint_aborts_takeoff = True
     sysid_param = "MAV_SYSID"
+    truth_message = 108  # SIM_STATE
     streams_position_unasked = False  # measured on ArduCopter SITL's serial0
     # Fitted to ArduCopter SITL's 0x0C07 and 0x0C3F step and ramp responses (response_replay.py).
     velocity_loop = VelocityLoop(kp_per_s=3.095, ki_per_s2=0.0, ff_gain=0.765, drag_per_s=0.002,

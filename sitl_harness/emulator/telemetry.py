@@ -1,7 +1,8 @@
 """The emulated autopilot's telemetry: its message streams and the messages' builders.
 
 :class:`Telemetry` keeps one stream per periodic message (HEARTBEAT, GLOBAL_POSITION_INT,
-LOCAL_POSITION_NED, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION) with its interval, which
+LOCAL_POSITION_NED, SYS_STATUS, EXTENDED_SYS_STATE, HOME_POSITION, and the simulator's true state
+in the personality's truth message, off until asked for) with its interval, which
 SET_MESSAGE_INTERVAL changes, and queues each when it is due. Positions and velocities are reported
 with the configured GPS noise on the true state, and not at all while the position is invalid
 (:attr:`Telemetry.position_valid`, a GPS loss: PX4 then stops publishing them, and SYS_STATUS shows the
@@ -39,6 +40,8 @@ MSG_GLOBAL_POSITION_INT = 33
 MSG_AUTOPILOT_VERSION = 148
 MSG_HOME_POSITION = 242
 MSG_EXTENDED_SYS_STATE = 245
+MSG_SIM_STATE = 108
+MSG_HIL_STATE_QUATERNION = 115
 
 UTC_OFFSET_S = time.time() - time.monotonic()
 """UTC minus the clock [s]: one value for every vehicle of this process (their common GPS time)."""
@@ -113,6 +116,7 @@ class Telemetry:
             MSG_EXTENDED_SYS_STATE: _Stream(0.5, 0.5),
             MSG_HOME_POSITION: _Stream(5.0, 5.0),
             MSG_SYSTEM_TIME: _Stream(personality.system_time_s, personality.system_time_s),
+            personality.truth_message: _Stream(None, period),
         }
         self._builders: dict[int, Callable[[], mavlink2.MAVLink_message]] = {
             MSG_HEARTBEAT: self.heartbeat,
@@ -123,6 +127,8 @@ class Telemetry:
             MSG_HOME_POSITION: self.home_position,
             MSG_AUTOPILOT_VERSION: self.autopilot_version,
             MSG_SYSTEM_TIME: self.system_time,
+            personality.truth_message: self.sim_state if personality.truth_message == MSG_SIM_STATE
+            else self.hil_state_quaternion,
         }
 
     # ------------------------------------------------------------------ streams
@@ -202,6 +208,32 @@ class Telemetry:
             hdg = round(course_deg * 100) % 36000
         return self._mav.global_position_int_encode(self.time_boot_ms(), int(f.lat), int(f.lon), int(f.alt),
                                                     int(f.relative_alt), int(f.vx), int(f.vy), int(f.vz), hdg)
+
+    def _true_fields(self) -> tuple[float, float, float]:
+        """(north, east, down) of the true state, as a GLOBAL_POSITION_INT would carry it."""
+        b = self._body
+        return (float(b.pos_ne_m[0]), float(b.pos_ne_m[1]), -b.alt_m)
+
+    def sim_state(self) -> mavlink2.MAVLink_message:
+        """SIM_STATE (ArduPilot SITL): the true position (integer and float degE7, m AMSL) and
+        velocity [m/s], level attitude."""
+        b = self._body
+        f = encode_gpi(self._frame, self._true_fields(), (0.0, 0.0, 0.0))
+        level = (1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)  # quaternion, roll, pitch, yaw
+        return self._mav.sim_state_encode(*level, 0.0, 0.0, -9.80665, 0.0, 0.0, 0.0, float(f.lat),
+                                          float(f.lon), float(f.alt) / 1e3, 0.0, 0.0,
+                                          float(b.vel_ne_mps[0]), float(b.vel_ne_mps[1]), -b.vz_up_mps,
+                                          int(f.lat), int(f.lon))
+
+    def hil_state_quaternion(self) -> mavlink2.MAVLink_message:
+        """HIL_STATE_QUATERNION (PX4 SIH's ground truth): the true position and velocity, level
+        attitude."""
+        b = self._body
+        f = encode_gpi(self._frame, self._true_fields(), (b.vel_ne_mps[0], b.vel_ne_mps[1], -b.vz_up_mps))
+        return self._mav.hil_state_quaternion_encode(int((self._clock() - self._boot_s) * 1e6),
+                                                     [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(f.lat),
+                                                     int(f.lon), int(f.alt), int(f.vx), int(f.vy), int(f.vz),
+                                                     0, 0, 0, 0, 0)
 
     def local_position_ned(self) -> mavlink2.MAVLink_message:
         """LOCAL_POSITION_NED of the measured state, about home."""

@@ -3,6 +3,8 @@ recordings whose answers are known, and the command line's refusals."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -13,7 +15,7 @@ from sitl_harness.autopilots.figures import (
     min_separation_m,
     takeoffs_aborted,
 )
-from sitl_harness.autopilots.flight import FlightRecord, FlightSettings, VehicleRecord, flight_mission
+from sitl_harness.autopilots.flight import FlightRecord, FlightSettings, Track, VehicleRecord, flight_mission
 from sitl_harness.autopilots.instances import TARGETS
 from sitl_harness.cli import build_parser
 
@@ -90,6 +92,32 @@ def test_a_formation_s_cross_track_is_the_companions_own_and_one_vehicle_s_the_g
     rec = _record([alone])
     cross = next(f for f in flight_figures(rec, batch_reference(rec)) if f.name == "cross-track")
     assert cross.value == pytest.approx(1.5) and cross.ok is True
+
+
+def _with_truth(v: VehicleRecord, truth: VehicleRecord) -> VehicleRecord:
+    return dataclasses.replace(v, truth=Track(truth.t_s, truth.pos_ne_m, truth.alt_m, truth.vel_ne_mps))
+
+
+def test_figures_are_judged_on_the_true_track_with_the_estimate_beside_them() -> None:
+    # The estimate says both stopped within 2 s; the simulator's truth says one took 8 s, and flew at
+    # 7 m/s: the figures are the vehicle's, the estimate's value in the note.
+    est = [_vehicle(1, -8.0), _vehicle(2, 8.0)]
+    true = [_vehicle(1, -8.0), _vehicle(2, 8.0, speed_mps=7.0, stop_after_s=8.0)]
+    rec = _record([_with_truth(e, t) for e, t in zip(est, true, strict=True)])
+    figures = {f.name: f for f in flight_figures(rec, batch_reference(rec))}
+    assert figures["stop after finishing"].value == pytest.approx(8.0 * (1 - 0.3 / 7.0), abs=0.11)
+    assert figures["stop after finishing"].ok is False
+    assert "estimate 1.9 s" in figures["stop after finishing"].note  # 2 s less the last 0.1 s tick
+    assert figures["cruise speed"].ok is False and "estimate 5 m/s" in figures["cruise speed"].note
+    assert figures["separation"].note == ""  # the same on both tracks: nothing beside it
+
+
+def test_without_a_true_track_for_every_vehicle_the_estimate_is_judged_and_said_to_be() -> None:
+    fast = _vehicle(2, 8.0, speed_mps=7.0)
+    rec = _record([_with_truth(_vehicle(1, -8.0), fast), _vehicle(2, 8.0)])
+    figures = {f.name: f for f in flight_figures(rec, batch_reference(rec))}
+    assert figures["cruise speed"].ok is True  # the estimate's 5 m/s: vehicle 2 has no truth
+    assert all("on the autopilot's estimate: no true track" in f.note for f in figures.values())
 
 
 def test_a_take_off_that_never_reached_the_altitude_is_aborted() -> None:

@@ -56,6 +56,31 @@ def test_gps_noise_on_reported_state_only(bench: Any) -> None:
     np.testing.assert_array_equal(b.v.pos_ne_m, [0.0, 0.0])  # truth untouched
 
 
+@pytest.mark.parametrize(("personality", "truth", "other"), [("ardupilot", "SIM_STATE", 115),
+                                                             ("px4", "HIL_STATE_QUATERNION", 108)])
+def test_the_simulator_s_truth_is_sent_once_asked_for_without_the_gps_noise(
+        bench: Any, personality: str, truth: str, other: int) -> None:
+    """As ArduPilot SITL (SIM_STATE) and PX4 SIH (HIL_STATE_QUATERNION, its ground truth) do: off until a
+    SET_MESSAGE_INTERVAL, then the true state at that rate; the other autopilot's message is not had."""
+    cfg = VehicleConfig(gps_pos_noise_m=1.0, gps_vel_noise_mps=0.5)
+    b = bench(personality, config=cfg, spawn=SpawnState(airborne=True, alt_m=10.0, vel_ne_mps=(2.0, -1.0)))
+    assert not any(m.get_type() == truth for m in b.tick(10))
+    msg_id = 108 if truth == "SIM_STATE" else 115
+    assert b.command(511, msg_id, 200_000) == ACCEPTED
+    assert b.command(511, other, 200_000) == UNSUPPORTED
+    msgs = [m for m in b.tick(20) if m.get_type() == truth]
+    assert len(msgs) == 10
+    frame, last = b.v.frame, msgs[-1]
+    if truth == "SIM_STATE":
+        lat, lon, alt, vel = last.lat_int, last.lon_int, last.alt, (last.vn, last.ve)
+    else:
+        lat, lon, alt, vel = last.lat, last.lon, last.alt / 1e3, (last.vx / 100.0, last.vy / 100.0)
+    ned = frame.to_ned(lat / 1e7, lon / 1e7, alt)
+    np.testing.assert_allclose(ned[:2], b.v.pos_ne_m, atol=0.02)  # 1e-7 deg is 1 cm; no 1 m noise
+    assert -ned[2] == pytest.approx(10.0, abs=0.01)
+    np.testing.assert_allclose(vel, b.v.vel_ne_mps, atol=0.01)
+
+
 def test_set_message_interval_over_the_wire(bench: Any) -> None:
     b = bench("px4")
     assert b.command(511, 33, 200_000) == ACCEPTED  # GPI at 5 Hz
