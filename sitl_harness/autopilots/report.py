@@ -157,8 +157,13 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
              "Real autopilots flown (as their AUTOPILOT_VERSION reports them): "
              + ("; ".join(f"{k} {v}" for k, v in autopilots.items()) or "none") + ".", "",
              "## How the figures are measured", "",
-             "Times come from each companion's log (its phases) and positions from the operator's own "
-             "link to each autopilot (GLOBAL_POSITION_INT at 10 Hz). *Navigating* is a vehicle's time "
+             "Times come from each companion's log (its phases), positions and velocities from the "
+             "operator's own link to each autopilot at 10 Hz. The figures are the vehicle's: they are "
+             "measured on the simulator's true state (ArduCopter SITL's SIM_STATE, PX4 SIH's "
+             "HIL_STATE_QUATERNION from its ground-truth topics, the emulator's plant), and where the "
+             "autopilot's estimate (GLOBAL_POSITION_INT, which the companion flies on) gives another "
+             "value, the note says `estimate ...`. A vehicle hovering still can report a speed its "
+             "estimate does not show, and the other way round. *Navigating* is a vehicle's time "
              "from its first NAVIGATE to FINISHED; *engaged* runs from its first NAVIGATE to the end of "
              "the hold.", "",
              "| figure | definition |", "|---|---|",
