@@ -301,9 +301,10 @@ def _beside(true: Figure, estimated: Figure) -> Figure:
     """The true figure, with the estimate's where it differs."""
     if estimated.value == true.value:
         return true
+    if estimated.value is None:  # not measurable, or never (the stop): its note says which
+        return dataclasses.replace(true, note=_joined(true.note, f"estimate: {estimated.note}"))
     unit = f" {estimated.unit}" if estimated.unit else ""
-    value = "none" if estimated.value is None else f"{estimated.value:g}{unit}"
-    return dataclasses.replace(true, note=_joined(true.note, f"estimate {value}"))
+    return dataclasses.replace(true, note=_joined(true.note, f"estimate {estimated.value:g}{unit}"))
 
 
 def _figures(rec: FlightRecord, ref: BatchReference) -> list[Figure]:
