@@ -25,6 +25,7 @@ import collections
 import contextlib
 import dataclasses
 import enum
+import functools
 import logging
 import math
 import os
@@ -105,6 +106,8 @@ class Phase(enum.IntEnum):
     LOST = 5
     OVERRIDDEN = 6
 
+
+_PHASE_CODES = frozenset(p.value for p in Phase)
 
 _ESS_RATE_HZ = 2.0  # EXTENDED_SYS_STATE, asked for by the daemon itself
 _LATENCY_SAMPLES = 10_000  # the last ~17 minutes of own-position-triggered ticks at 10 Hz
@@ -276,7 +279,6 @@ class Daemon:
         """The last tick's pull onto the hold's reference [m/s]."""
         self._hold_bias_mps: np.ndarray | None = None
         """The fading pull kept since the vehicle came to rest (None: not at rest yet)."""
-        self._hold_params: FcsParams | None = None
         self._wait_reason = ""
         self._ess_seen = False
         self._ess_tries = 0
@@ -545,8 +547,8 @@ class Daemon:
 
     def _on_swarm(self, msg: Any) -> None:
         mtype = msg.get_type()
-        if mtype not in ("NAMED_VALUE_INT", "SYSTEM_TIME", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
-                         "PARAM_SET"):
+        if mtype not in ("HEARTBEAT", "NAMED_VALUE_INT", "SYSTEM_TIME", "PARAM_REQUEST_LIST",
+                         "PARAM_REQUEST_READ", "PARAM_SET"):
             return
         now = self.now()
         if not self._other_buckets.take_one(int(msg.get_srcSystem()), now):
@@ -560,11 +562,23 @@ class Daemon:
                 return
             if form is not None:
                 self.peers.on_formation(int(msg.get_srcSystem()), form, now)
+        elif mtype == "HEARTBEAT":
+            self._on_peer_heartbeat(msg, now)
         elif mtype == "SYSTEM_TIME":
             self.peers.on_peer_time(int(msg.get_srcSystem()), int(msg.get_srcComponent()),
                                     int(msg.time_unix_usec), int(msg.time_boot_ms))
         elif mtype in ("PARAM_REQUEST_LIST", "PARAM_REQUEST_READ", "PARAM_SET"):
             self._on_param(msg, self.swarm)
+
+    def _on_peer_heartbeat(self, msg: Any, now: float) -> None:
+        """A peer companion's phase (its HEARTBEAT's custom_mode). Ground stations' and autopilots'
+        HEARTBEATs on the swarm link carry none."""
+        if (msg.get_srcComponent() != COMPANION_COMPID or msg.type != mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+                or msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID):
+            return
+        code = int(msg.custom_mode)
+        self.peers.on_peer_phase(int(msg.get_srcSystem()), code, now,
+                                 valid=code in _PHASE_CODES)
 
     def _on_param(self, msg: Any, channel: Channel) -> None:
         for reply in self.tc.handle(msg, self.now()):
@@ -1073,7 +1087,7 @@ class Daemon:
             return self._stale_setpoint(now)
         pos = np.asarray(self.own.pos_ne_m, dtype=np.float64)
         vel = np.asarray(self.own.vel_ne_mps, dtype=np.float64)
-        push, escaped = self._fcm_row(now, pos, vel, np.full(2, np.nan), self._hold_fcs_params())
+        push, escaped = self._hold_push(now, pos, vel)
         if escaped or np.any(push != 0.0):
             self._hold_ref_ne_m = None
             vel_next = self.vref.step(pos[None, :], vel[None, :], push[None, :], self._vmax_hold(), self.dt_s,
@@ -1104,20 +1118,31 @@ class Daemon:
         sp_vel = saturate(vel_next + self._hold_pull_mps, self._vmax_hold())
         return self._setpoint(sp_vel, accel, self.own.alt_m)
 
-    def _hold_fcs_params(self) -> FcsParams:
-        """The FCM of a holding vehicle: separation within HOLD_SEPARATION_RADII escape radii (not the
-        formation's spacing Rs, which would spread the finished formation) and the escape system."""
-        p = self.tc.state.params
-        if self._hold_params is None or self._hold_params.escape_radius_m != p.escape_radius_m:
-            rs = min(p.separation_radius_m, HOLD_SEPARATION_RADII * p.escape_radius_m)
-            self._hold_params = dataclasses.replace(p, separation_radius_m=rs, local_interaction=False)
-        return self._hold_params
+    def _hold_push(self, now: float, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, bool]:
+        """The hold's FCM (docs/mavlink.md "Hold"): separation within the hold's safety distance from
+        every peer, and the escape system only where a peer that no companion is navigating could
+        reach this vehicle. A peer whose companion navigates gives way itself, and its escape system
+        predicts this vehicle as the still obstacle it is: were the holder to dodge too, each would
+        dodge a vehicle it takes for one that does not."""
+        params = _hold_fcs_params(self.tc.state.params, escape=True)
+        peers = self._peer_rows(now, pos)
+        give_way = peers.phase != Phase.NAVIGATE
+        if give_way.any():
+            _, threat = self._fcm_row(now, pos, vel, np.full(2, np.nan), params,
+                                      _peer_subset(peers, give_way), count=False)
+            if threat:  # the escape, weighing every peer in its choice of heading
+                return self._fcm_row(now, pos, vel, np.full(2, np.nan), params, peers)
+        return self._fcm_row(now, pos, vel, np.full(2, np.nan), _hold_fcs_params(self.tc.state.params, False),
+                             peers)
 
     def _fcm_row(self, now: float, pos: np.ndarray, vel: np.ndarray, target: np.ndarray,
-                 params: FcsParams) -> tuple[np.ndarray, bool]:
-        """The FCM's acceleration of this vehicle (Eq. 4-17) from its state and the fresh peers."""
+                 params: FcsParams, peers: PeerArrays | None = None,
+                 count: bool = True) -> tuple[np.ndarray, bool]:
+        """The FCM's acceleration of this vehicle (Eq. 4-17) from its state and ``peers`` (default:
+        the fresh peers and the silent ones' obstacles); an escape is counted unless ``count`` is off."""
         st = self.tc.state
-        peers = self._peer_rows(now, pos)
+        if peers is None:
+            peers = self._peer_rows(now, pos)
         # Rows in sysid order, as the batch engine keeps them: the FCM then sums every
         # neighbour in the same order, so this row equals the batch engine's bit for bit.
         # (The peers come sorted by sysid; the own row goes in between.)
@@ -1133,7 +1158,7 @@ class Daemon:
         targets[r] = target
         accel, escaped = compute_accelerations(all_pos, all_vel, formation, limits[:, 0], limits[:, 1],
                                                targets, params, rows=[r])
-        if bool(escaped[0]):
+        if bool(escaped[0]) and count:
             self._on_escape(now)
         return accel[0], bool(escaped[0])
 
@@ -1185,7 +1210,8 @@ class Daemon:
         return PeerArrays(sysid=joined(peers.sysid, obstacles.sysid),
                           pos_ne_m=joined(peers.pos_ne_m, obstacles.pos_ne_m),
                           vel_ne_mps=joined(peers.vel_ne_mps, obstacles.vel_ne_mps),
-                          formation=joined(peers.formation, obstacles.formation))
+                          formation=joined(peers.formation, obstacles.formation),
+                          phase=joined(peers.phase, obstacles.phase))
 
     # ------------------------------------------------------------------ stats
 
@@ -1307,3 +1333,18 @@ def serve(daemon: Daemon, should_stop: Callable[[], bool], wake_fd: int | None =
         notifier.stopping("stopping")
         sel.close()
         daemon.shutdown()
+
+
+@functools.lru_cache(maxsize=8)
+def _hold_fcs_params(params: FcsParams, escape: bool) -> FcsParams:
+    """The FCM of a holding vehicle, from the task controller's ``params`` (whatever it changes):
+    separation within HOLD_SEPARATION_RADII escape radii (not the formation's spacing Rs, which would
+    spread the finished formation), no alignment or cohesion, the escape system if ``escape``."""
+    rs = min(params.separation_radius_m, HOLD_SEPARATION_RADII * params.escape_radius_m)
+    return dataclasses.replace(params, separation_radius_m=rs, local_interaction=False,
+                               escape=escape and params.escape)
+
+
+def _peer_subset(peers: PeerArrays, mask: np.ndarray) -> PeerArrays:
+    """The peers where ``mask`` holds, in the same (sysid) order."""
+    return PeerArrays(**{f.name: getattr(peers, f.name)[mask] for f in dataclasses.fields(PeerArrays)})

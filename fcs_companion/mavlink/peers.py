@@ -22,7 +22,12 @@ and never raises (docs/mavlink.md "Peer table"):
 ``rate_limited``   more positions from one sysid than its token bucket allows
 ``time_ahead``     ``time_boot_ms`` further ahead of the one held than our own clock moved
                    since (plus a second): a forger cannot take a peer's slot with a later time
+``bad_phase``      a companion HEARTBEAT whose ``custom_mode`` is no phase of the daemon
 =================  ==============================================================
+
+A peer companion's HEARTBEAT (sent every second and at each change) gives its phase
+(:meth:`PeerTable.on_peer_phase`), known for :data:`PHASE_TIMEOUT_S`: a holding vehicle gives way
+early only to peers no companion of the swarm is flying (docs/mavlink.md "Hold").
 
 Peers' reports are aged on a common time base where one is known (:meth:`PeerTable.on_peer_time`,
 :meth:`PeerTable.set_own_utc`): each companion relays its autopilot's SYSTEM_TIME, which pairs
@@ -57,13 +62,13 @@ from fcs_companion.mavlink.packets import (
     position_problem,
 )
 
-__all__ = ["MAX_LINK_AGE_S", "REJECT_REASONS", "UTC_MIN_US", "PeerArrays", "PeerEntry", "PeerTable",
-           "SilentPeerModel", "is_utc", "obstacle_formation"]
+__all__ = ["MAX_LINK_AGE_S", "NO_PHASE", "PHASE_TIMEOUT_S", "REJECT_REASONS", "UTC_MIN_US", "PeerArrays",
+           "PeerEntry", "PeerTable", "SilentPeerModel", "is_utc", "obstacle_formation"]
 
 log = logging.getLogger(__name__)
 
 REJECT_REASONS = ("bad_field", "jump", "unknown_sysid", "own_sysid", "out_of_order", "duplicate",
-                  "bad_component", "bad_formation", "rate_limited", "time_ahead")
+                  "bad_component", "bad_formation", "rate_limited", "time_ahead", "bad_phase")
 _CODE = {reason: k + 1 for k, reason in enumerate(REJECT_REASONS)}  # 0: not rejected
 _COPY = len(REJECT_REASONS) + 1  # a second copy of the held report: neither accepted nor rejected
 _SLOTS = 256  # a MAVLink sysid indexes its own slot
@@ -73,6 +78,11 @@ MAX_LINK_AGE_S = 0.5
 latency beyond it is no longer a radio (and a wrong peer clock cannot move a peer further) [s]."""
 CLOCK_DISAGREE_S = 0.05
 """A report whose UTC age is this much below the time since its receipt was not taken on our UTC [s]."""
+PHASE_TIMEOUT_S = 3.0
+"""A peer's companion phase is known this long after its last companion HEARTBEAT: three missed, and
+its vehicle is taken as flown by nobody we know of [s]."""
+NO_PHASE = -1
+"""A peer's phase when no companion HEARTBEAT of it is recent (or it is a silent peer's obstacle)."""
 UTC_MIN_US = 1_500_000_000 * 10**6
 """SYSTEM_TIME.time_unix_usec below this (before mid-2017) is no UTC: the autopilot has no time fix."""
 
@@ -150,6 +160,8 @@ class PeerArrays:
     pos_ne_m: NDArray[np.float64]
     vel_ne_mps: NDArray[np.float64]
     formation: NDArray[np.int64]
+    phase: NDArray[np.int64]
+    """Each peer's companion phase from its HEARTBEAT, :data:`NO_PHASE` where none is recent."""
 
     def __len__(self) -> int:
         return len(self.sysid)
@@ -157,7 +169,8 @@ class PeerArrays:
 
 def _no_peers() -> PeerArrays:
     return PeerArrays(sysid=np.zeros(0, dtype=np.int64), pos_ne_m=np.zeros((0, 2)),
-                      vel_ne_mps=np.zeros((0, 2)), formation=np.zeros(0, dtype=np.int64))
+                      vel_ne_mps=np.zeros((0, 2)), formation=np.zeros(0, dtype=np.int64),
+                      phase=np.zeros(0, dtype=np.int64))
 
 
 def _silent_limits(limits: NDArray[np.float64] | None, max_speed_mps: float) -> NDArray[np.float64]:
@@ -271,6 +284,9 @@ class PeerTable:
         """SYSTEM_TIMEs taken from peers."""
         self.time_base_refused = 0
         """Peer ages on UTC refused because the clocks disagree (each time a position was aged)."""
+        self._phase = np.full(_SLOTS, NO_PHASE, dtype=np.int64)
+        self._phase_rx = np.full(_SLOTS, -np.inf)
+        """When each peer's last companion HEARTBEAT arrived [s, our clock]."""
 
     def _reject(self, reason: str, sysid: object, detail: str = "") -> bool:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -407,6 +423,21 @@ class PeerTable:
         self.peer_times += 1
         return True
 
+    def on_peer_phase(self, sysid: int, phase: int, now_s: float, valid: bool = True) -> bool:
+        """A peer companion's HEARTBEAT: its phase (the caller says whether ``phase`` is ``valid``,
+        counted as ``bad_phase`` if not), known for :data:`PHASE_TIMEOUT_S`. True if taken."""
+        if not self._check_sysid(sysid):
+            return False
+        if not valid:
+            return self._reject("bad_phase", sysid, f"custom_mode {phase}")
+        self._phase[sysid] = phase
+        self._phase_rx[sysid] = now_s
+        return True
+
+    def _phases(self, slot: NDArray[np.int64], now_s: float) -> NDArray[np.int64]:
+        recent = now_s - self._phase_rx[slot] <= PHASE_TIMEOUT_S
+        return np.where(recent, self._phase[slot], NO_PHASE)
+
     def set_own_utc(self, time_unix_usec: int, now_s: float) -> bool:
         """Our own autopilot's SYSTEM_TIME, received at ``now_s`` on our clock: UTC at our clock's
         time (its latency on the autopilot link, milliseconds, is not made up for). True if taken."""
@@ -445,6 +476,7 @@ class PeerTable:
             log.info("peer %d dropped (silent for > %.1f s)", slot, self.drop_after_s)
         self._have[old] = False
         self._silent[old] = False
+        self._phase_rx[old] = -np.inf
         for s in [s for s, (_, t) in self._pending_formation.items() if now_s - t > self.drop_after_s]:
             del self._pending_formation[s]
         self.dropped += len(old)
@@ -474,7 +506,8 @@ class PeerTable:
         moved = age > 0.0  # a state of exactly now stays the same bits (lock-step: swarm = batch)
         pos[moved, :2] += vel[moved, :2] * age[moved, None]
         return PeerArrays(sysid=slot.astype(np.int64), pos_ne_m=pos[:, :2].copy(),
-                          vel_ne_mps=vel[:, :2].copy(), formation=self._formation[slot])
+                          vel_ne_mps=vel[:, :2].copy(), formation=self._formation[slot],
+                          phase=self._phases(slot, now_s))
 
     def _silent_slots(self, now_s: float) -> NDArray[np.int64]:
         age = now_s - self._rx_s
@@ -524,7 +557,8 @@ class PeerTable:
         gap = np.maximum(dist - radius, model.min_gap_m)
         point = own - unit * gap[:, None]
         return PeerArrays(sysid=slot.astype(np.int64), pos_ne_m=point,
-                          vel_ne_mps=np.where(moving[:, None], vel, 0.0), formation=obstacle_formation(slot))
+                          vel_ne_mps=np.where(moving[:, None], vel, 0.0), formation=obstacle_formation(slot),
+                          phase=np.full(len(slot), NO_PHASE, dtype=np.int64))
 
     # ------------------------------------------------------------------ inspection
 

@@ -13,7 +13,7 @@ from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.autopilots import ArduPilotGuided, Px4Offboard
 from fcs_companion.mavlink.daemon import HOLD_DEADBAND_M, HOLD_PULL_MPS, Phase
 from fcs_companion.mavlink.link import Channel, mavlink
-from fcs_companion.mavlink.packets import encode_global_position
+from fcs_companion.mavlink.packets import COMPANION_COMPID, companion_heartbeat, encode_global_position
 
 ON_GROUND, IN_AIR, TAKEOFF = (mavlink.MAV_LANDED_STATE_ON_GROUND, mavlink.MAV_LANDED_STATE_IN_AIR,
                               mavlink.MAV_LANDED_STATE_TAKEOFF)
@@ -181,6 +181,38 @@ def test_a_passing_peer_pushes_a_holding_vehicle_aside():
         assert all(s.vy < 0.0 and s.afy < 0.0 for s in pushed[1:])
         gpi = [m for m in rig.sw_rx[relays:] if m.get_type() == "GLOBAL_POSITION_INT"]
         assert len(gpi) >= 5
+    finally:
+        rig.close()
+
+
+@pytest.mark.parametrize(("peer_phase", "gives_way"), [(None, True), (Phase.OVERRIDDEN, True),
+                                                      (Phase.NAVIGATE, False)])
+def test_a_holding_vehicle_dodges_early_only_a_peer_no_companion_navigates(peer_phase, gives_way):
+    """A peer 8 m north closing at 6 m/s: within the escape horizon (1 s) it would come within Re,
+    but it is beyond the hold's safety distance (2 Re = 6 m). A peer whose companion navigates gives
+    way itself (its escape predicts the holder as still): the holder stays. One without a companion
+    HEARTBEAT, or whose companion is overridden (a pilot flies it), is dodged by the escape system."""
+    rig = Rig(PX4)
+    peer = Channel(rig.sw_b, 2, 1)
+    companion = Channel(rig.sw_b, 2, COMPANION_COMPID)
+    frame: LocalFrame = rig.frame
+    try:
+        _navigate_at(rig, (0.0, 0.0), ticks=2)
+        _finish_by_trigger_radius(rig)
+        rig.step(n=10)
+        escapes = rig.daemon.counters["escapes"]
+        sps = []
+        for k in range(3):
+            if peer_phase is not None:
+                companion.send(companion_heartbeat(peer_phase))
+            peer.send(encode_global_position(frame, 10_000 + 100 * k, (8.0 - 0.6 * k, 0.0), 20.0, (-6.0, 0.0)))
+            sps += rig.setpoints(rig.step())
+        assert rig.daemon.phase == Phase.FINISHED
+        moved = max(math.hypot(s.vx, s.vy) for s in sps[1:])
+        if gives_way:
+            assert rig.daemon.counters["escapes"] > escapes and moved > 0.2
+        else:
+            assert rig.daemon.counters["escapes"] == escapes and moved < 1e-6
     finally:
         rig.close()
 

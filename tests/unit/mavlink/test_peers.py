@@ -11,7 +11,7 @@ from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.fastgpi import PositionBatch
 from fcs_companion.mavlink.link import Channel, NullLink, mavlink, memory_pair
 from fcs_companion.mavlink.packets import encode_global_position, fields_of, formation_message
-from fcs_companion.mavlink.peers import REJECT_REASONS, UNKNOWN_FORMATION, PeerTable
+from fcs_companion.mavlink.peers import NO_PHASE, PHASE_TIMEOUT_S, REJECT_REASONS, UNKNOWN_FORMATION, PeerTable
 
 FRAME = LocalFrame(47.397742, 8.545594, 488.0)
 OWN = 1
@@ -48,6 +48,23 @@ def test_fresh_then_stale_then_dropped():
     assert 2 not in t.entries and t.dropped == 1
 
 
+def test_a_peer_s_companion_phase_is_known_for_a_while_and_forgotten_with_the_peer():
+    t = _table()
+    t.on_global_position(_gpi(2, 1000), 0.0)
+    t.on_global_position(_gpi(3, 1000, (50.0, 0.0)), 0.0)
+    assert list(t.fresh(0.1).phase) == [NO_PHASE, NO_PHASE]  # no companion HEARTBEAT yet
+    assert t.on_peer_phase(2, 3, 0.0)
+    assert list(t.fresh(0.1).phase) == [3, NO_PHASE]
+    t.on_global_position(_gpi(2, 1000 + round(1000 * PHASE_TIMEOUT_S)), PHASE_TIMEOUT_S)
+    assert list(t.fresh(PHASE_TIMEOUT_S + 0.05).phase[:1]) == [NO_PHASE]  # three HEARTBEATs missed
+    assert not t.on_peer_phase(2, 99, 0.2, valid=False) and t.rejected["bad_phase"] == 1
+    assert not t.on_peer_phase(77, 3, 0.2) and t.rejected["unknown_sysid"] == 1
+    t.on_peer_phase(3, 4, 19.0)
+    t.prune(20.0)  # peer 3 forgotten (no position for 20 s), its phase with it: the safe side
+    t.on_global_position(_gpi(3, 90_000), 20.1)
+    assert list(t.fresh(20.2).phase) == [NO_PHASE]
+
+
 def test_every_rejection_reason_is_counted():
     t = _table()
     t.on_global_position(_gpi(2, 1000, (0.0, 0.0)), 0.0)
@@ -68,6 +85,7 @@ def test_every_rejection_reason_is_counted():
         assert t.rejected[reason] == before + 1, reason
     assert not t.on_formation(3, 7, 0.1)
     assert t.rejected["bad_formation"] == 1
+    assert not t.on_peer_phase(3, 42, 0.1, valid=False)
     assert set(REJECT_REASONS) <= set(t.rejected)
     assert t.accepted == 1  # nothing rejected reached the table
     assert t.entries[2].state.time_boot_ms == 1000
