@@ -205,7 +205,8 @@ def test_a_holding_vehicle_dodges_early_only_a_peer_no_companion_navigates(peer_
         for k in range(3):
             if peer_phase is not None:
                 companion.send(companion_heartbeat(peer_phase))
-            peer.send(encode_global_position(frame, 10_000 + 100 * k, (8.0 - 0.6 * k, 0.0), 20.0, (-6.0, 0.0)))
+            north = 8.0 - 0.6 * k
+            peer.send(encode_global_position(frame, 10_000 + 100 * k, (north, 0.0), 20.0, (-6.0, 0.0)))
             sps += rig.setpoints(rig.step())
         assert rig.daemon.phase == Phase.FINISHED
         moved = max(math.hypot(s.vx, s.vy) for s in sps[1:])

@@ -11,7 +11,13 @@ from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.fastgpi import PositionBatch
 from fcs_companion.mavlink.link import Channel, NullLink, mavlink, memory_pair
 from fcs_companion.mavlink.packets import encode_global_position, fields_of, formation_message
-from fcs_companion.mavlink.peers import NO_PHASE, PHASE_TIMEOUT_S, REJECT_REASONS, UNKNOWN_FORMATION, PeerTable
+from fcs_companion.mavlink.peers import (
+    NO_PHASE,
+    PHASE_TIMEOUT_S,
+    REJECT_REASONS,
+    UNKNOWN_FORMATION,
+    PeerTable,
+)
 
 FRAME = LocalFrame(47.397742, 8.545594, 488.0)
 OWN = 1
