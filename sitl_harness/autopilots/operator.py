@@ -280,9 +280,10 @@ class VehicleLink:
         """Ask for positions and the simulator's truth at ``rate_hz``, the landed state at 2 Hz and the
         autopilot's version."""
         self.set_interval(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate_hz)
-        self.set_interval(TRUTH_MESSAGE[self.instance.target.personality], rate_hz)
         self.set_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
         self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+        # Last: what the flight needs is asked first (an autopilot without the truth message refuses it).
+        self.set_interval(TRUTH_MESSAGE[self.instance.target.personality], rate_hz)
 
     def arm_when_ready(self, timeout_s: float) -> float:
         """Arm as soon as the autopilot allows it (ArduCopter: in GUIDED, which it enters once its EKF
