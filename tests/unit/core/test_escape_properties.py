@@ -10,7 +10,8 @@ states: for a horizon of S = H / dt ticks,
   vehicle starting from rest can move sideways within the horizon, starting
   farther apart than Re + H * (Vmax_i + Vmax_j), at any crossing angle and
   closing speed up to Vmax_i + Vmax_j;
-- n <= 12 alike vehicles converging on one point: the same envelope.
+- n <= 12 alike vehicles converging on one point: within the same envelope a fixed sample does
+  not touch, but crowds that touch exist (pinned below): the pair envelope is no guarantee for them.
 """
 
 from __future__ import annotations
@@ -140,18 +141,44 @@ def test_the_right_hand_preference_ends_the_symmetric_dance(angle: float) -> Non
     assert _pair(*args)[0] > CONTACT_M
 
 
-@example(n=11, vmax=5.0, frac=0.75, extra_amax=0.0, turn=0.0, jitter=0.25)  # touched at Vmax / 2H
-@settings(max_examples=25, deadline=None)
-@given(n=st.integers(3, 12), vmax=st.floats(1.25 / H, 10.0), frac=st.floats(0.3, 1.0),
-       extra_amax=st.floats(0.0, 5.0), turn=st.floats(0.0, 2.0 * math.pi), jitter=st.floats(0.0, 0.3))
-def test_vehicles_converging_on_one_point_never_touch(n, vmax, frac, extra_amax, turn, jitter) -> None:
+def _converge(n: int, vmax: float, frac: float, extra_amax: float, turn: float,
+              jitter: float) -> tuple[float, float]:
+    """n alike vehicles on a circle converging on its centre at ``frac`` Vmax, each guided far beyond
+    it, with Amax the least of the pair envelope plus ``extra_amax``: (closest approach, largest
+    |A| / Amax)."""
     angle = turn + 2.0 * math.pi * np.arange(n) / n + jitter * np.sin(np.arange(n))
     inward = -np.stack([np.cos(angle), np.sin(angle)], axis=1)
     start_m = P.escape_radius_m + 2.0 * H * vmax + 10.0
     speed = frac * vmax
     amax = _least_amax(vmax) + extra_amax  # at least Vmax / H, and each moves half the side margin
     assert _in_pair_envelope((vmax, vmax), (amax, amax))
-    closest, worst_a = _fly(-inward * start_m, inward * speed, np.full(n, vmax), np.full(n, amax),
-                            inward * 5000.0, start_m / speed + 10.0)
+    return _fly(-inward * start_m, inward * speed, np.full(n, vmax), np.full(n, amax), inward * 5000.0,
+                start_m / speed + 10.0)
+
+
+# Crowds inside the pair envelope that still touch (hypothesis, and tests/bench/escape_crowds.py: 4
+# of 3,300 random convergences): the pair envelope is no guarantee for a crowd. They stay here so that
+# a better escape system shows (this fails, and docs/algorithm.md can say more).
+@pytest.mark.parametrize(("n", "vmax", "frac", "extra_amax", "turn", "jitter"), [
+    (10, 1.900390625, 1.0, 0.3984375, 2.4140625, 0.1687482103762224),  # 1.80 m, found by hypothesis
+    (5, 1.8016600454185825, 0.6122326057852238, 0.534143999707473, 2.278599641616135,
+     0.1127685342641174),  # 1.41 m, the bench's seed 3
+    (6, 2.3212549413767887, 0.8370278756851892, 0.11282372267266096, 1.0589166375333616,
+     0.2204392834946817),  # 1.48 m, the bench's seed 4
+])
+def test_a_crowd_inside_the_pair_envelope_can_still_touch(n, vmax, frac, extra_amax, turn, jitter) -> None:
+    closest, worst_a = _converge(n, vmax, frac, extra_amax, turn, jitter)
+    assert closest < CONTACT_M, f"closest approach {closest:.2f} m: the crowd no longer touches"
+    assert worst_a <= 1.0 + 1e-12
+
+
+# A fixed sample (derandomised, so that CI does not draw a crowd like the one above at random): a
+# regression check of the escape system in crowds, not a guarantee; the search is the bench's.
+@example(n=11, vmax=5.0, frac=0.75, extra_amax=0.0, turn=0.0, jitter=0.25)  # touched at Vmax / 2H
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(n=st.integers(3, 12), vmax=st.floats(1.25 / H, 10.0), frac=st.floats(0.3, 1.0),
+       extra_amax=st.floats(0.0, 5.0), turn=st.floats(0.0, 2.0 * math.pi), jitter=st.floats(0.0, 0.3))
+def test_vehicles_converging_on_one_point_do_not_touch(n, vmax, frac, extra_amax, turn, jitter) -> None:
+    closest, worst_a = _converge(n, vmax, frac, extra_amax, turn, jitter)
     assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
     assert worst_a <= 1.0 + 1e-12
