@@ -294,9 +294,9 @@ def connect(instances: list[AutopilotInstance], mission: Mission,
 
 
 def _take_off(link: VehicleLink, alt_m: float, ready_timeout_s: float, done: dict[int, float],
-              errors: list[str]) -> None:
+              errors: list[str], truth: bool) -> None:
     try:
-        link.prepare(10.0)
+        link.prepare(10.0, truth)
         if link.instance.target.personality == "px4":
             link.set_param("MIS_TAKEOFF_ALT", alt_m)
         link.arm_when_ready(ready_timeout_s)
@@ -307,10 +307,11 @@ def _take_off(link: VehicleLink, alt_m: float, ready_timeout_s: float, done: dic
 
 
 def take_off_all(links: list[VehicleLink], alt_m: float, ready_timeout_s: float,
-                 errors: list[str]) -> dict[int, float]:
-    """Every vehicle armed and sent NAV_TAKEOFF, in parallel; sysid -> time the command was accepted."""
+                 errors: list[str], truth: bool = False) -> dict[int, float]:
+    """Every vehicle armed and sent NAV_TAKEOFF, in parallel; sysid -> time the command was accepted.
+    With ``truth``, the simulator's true state is recorded too (:meth:`VehicleLink.prepare`)."""
     done: dict[int, float] = {}
-    threads = [threading.Thread(target=_take_off, args=(link, alt_m, ready_timeout_s, done, errors))
+    threads = [threading.Thread(target=_take_off, args=(link, alt_m, ready_timeout_s, done, errors, truth))
                for link in links]
     for t in threads:
         t.start()
@@ -371,7 +372,7 @@ def fly(target: Target, n: int, settings: FlightSettings, workdir: Path, *,
         swarm.start_all()
         say(f"{n} companion(s) up; operator taking off "
             f"(autopilots ready within {target.ready_timeout_s:g} s)")
-        takeoffs = take_off_all(links, settings.altitude_m, target.ready_timeout_s, errors)
+        takeoffs = take_off_all(links, settings.altitude_m, target.ready_timeout_s, errors, truth=True)
         say(f"{len(takeoffs)}/{n} take-off(s) commanded; companions flying")
         _fly_to_the_end(swarm, instances, settings, errors, say)
     finally:

@@ -276,14 +276,16 @@ class VehicleLink:
         return self._custom_mode == modes[name]
 
     # ------------------------------------------------------------------ the operator's take-off
-    def prepare(self, rate_hz: float) -> None:
-        """Ask for positions and the simulator's truth at ``rate_hz``, the landed state at 2 Hz and the
-        autopilot's version."""
+    def prepare(self, rate_hz: float, truth: bool = False) -> None:
+        """Ask for positions at ``rate_hz``, the landed state at 2 Hz, the autopilot's version and, with
+        ``truth``, the simulator's true state at ``rate_hz``. The battery does not ask for it: in two of
+        three test runs with it, a PX4 SIH take-off failed (no COMMAND_ACK; SIH's sensors timing out),
+        which the runs before it did not show; the cause is not found."""
         self.set_interval(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate_hz)
         self.set_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
         self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
-        # Last: what the flight needs is asked first (an autopilot without the truth message refuses it).
-        self.set_interval(TRUTH_MESSAGE[self.instance.target.personality], rate_hz)
+        if truth:  # last: what the flight needs is asked first
+            self.set_interval(TRUTH_MESSAGE[self.instance.target.personality], rate_hz)
 
     def arm_when_ready(self, timeout_s: float) -> float:
         """Arm as soon as the autopilot allows it (ArduCopter: in GUIDED, which it enters once its EKF
