@@ -1124,15 +1124,16 @@ class Daemon:
         reach this vehicle. A peer whose companion navigates gives way itself, and its escape system
         predicts this vehicle as the still obstacle it is: were the holder to dodge too, each would
         dodge a vehicle it takes for one that does not."""
-        params = _hold_fcs_params(self.tc.state.params, escape=True)
+        escaping = _hold_fcs_params(self.tc.state.params, escape=True)
+        no_target = np.full(2, np.nan)
         peers = self._peer_rows(now, pos)
         give_way = peers.phase != Phase.NAVIGATE
         if give_way.any():
-            _, threat = self._fcm_row(now, pos, vel, np.full(2, np.nan), params,
-                                      _peer_subset(peers, give_way), count=False)
+            _, threat = self._fcm_row(now, pos, vel, no_target, escaping, _peer_subset(peers, give_way),
+                                      count=False)
             if threat:  # the escape, weighing every peer in its choice of heading
-                return self._fcm_row(now, pos, vel, np.full(2, np.nan), params, peers)
-        return self._fcm_row(now, pos, vel, np.full(2, np.nan), _hold_fcs_params(self.tc.state.params, False),
+                return self._fcm_row(now, pos, vel, no_target, escaping, peers)
+        return self._fcm_row(now, pos, vel, no_target, _hold_fcs_params(self.tc.state.params, escape=False),
                              peers)
 
     def _fcm_row(self, now: float, pos: np.ndarray, vel: np.ndarray, target: np.ndarray,
@@ -1203,15 +1204,8 @@ class Daemon:
         if len(obstacles) == 0:
             return peers
         order = np.argsort(np.concatenate([peers.sysid, obstacles.sysid]), kind="stable")
-
-        def joined(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-            return np.concatenate([a, b])[order]
-
-        return PeerArrays(sysid=joined(peers.sysid, obstacles.sysid),
-                          pos_ne_m=joined(peers.pos_ne_m, obstacles.pos_ne_m),
-                          vel_ne_mps=joined(peers.vel_ne_mps, obstacles.vel_ne_mps),
-                          formation=joined(peers.formation, obstacles.formation),
-                          phase=joined(peers.phase, obstacles.phase))
+        return _peer_fields(lambda name: np.concatenate([getattr(peers, name),
+                                                         getattr(obstacles, name)])[order])
 
     # ------------------------------------------------------------------ stats
 
@@ -1345,6 +1339,11 @@ def _hold_fcs_params(params: FcsParams, escape: bool) -> FcsParams:
                                escape=escape and params.escape)
 
 
+def _peer_fields(field_of: Callable[[str], np.ndarray]) -> PeerArrays:
+    """PeerArrays with every field made by ``field_of(name)`` (rows picked or joined alike)."""
+    return PeerArrays(**{f.name: field_of(f.name) for f in dataclasses.fields(PeerArrays)})
+
+
 def _peer_subset(peers: PeerArrays, mask: np.ndarray) -> PeerArrays:
     """The peers where ``mask`` holds, in the same (sysid) order."""
-    return PeerArrays(**{f.name: getattr(peers, f.name)[mask] for f in dataclasses.fields(PeerArrays)})
+    return _peer_fields(lambda name: getattr(peers, name)[mask])

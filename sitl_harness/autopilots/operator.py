@@ -67,16 +67,18 @@ def _version_text(msg: Any) -> str:
     return text + (f" git {git}" if git else "")
 
 
-def _truth_sample(msg: Any, mtype: str, frame: LocalFrame, now: float) -> Sample | None:
-    """The true state in a SIM_STATE or HIL_STATE_QUATERNION, about the mission origin; None for other
-    messages, and for a SIM_STATE without its integer position (older ArduPilot, whose float fields
-    have changed units between versions)."""
-    if mtype == "HIL_STATE_QUATERNION":
-        lat, lon, alt, vel = msg.lat, msg.lon, msg.alt / 1e3, (msg.vx / 100.0, msg.vy / 100.0)
-    elif mtype == "SIM_STATE":
+_STATE_MESSAGES = ("GLOBAL_POSITION_INT", "HIL_STATE_QUATERNION", "SIM_STATE")
+"""The autopilot's estimate, then the simulators' truth (:data:`TRUTH_MESSAGE`)."""
+
+
+def _state_sample(msg: Any, mtype: str, frame: LocalFrame, now: float) -> Sample | None:
+    """One of :data:`_STATE_MESSAGES` about the mission origin; None without a position (an autopilot
+    with no estimate yet, or a SIM_STATE without its integer position: older ArduPilot, whose float
+    fields have changed units between versions)."""
+    if mtype == "SIM_STATE":
         lat, lon, alt, vel = msg.lat_int, msg.lon_int, float(msg.alt), (float(msg.vn), float(msg.ve))
-    else:
-        return None
+    else:  # GLOBAL_POSITION_INT and HIL_STATE_QUATERNION: the same fields, degE7, mm and cm/s
+        lat, lon, alt, vel = msg.lat, msg.lon, msg.alt / 1e3, (msg.vx / 100.0, msg.vy / 100.0)
     if lat == 0 and lon == 0:
         return None
     ned = frame.to_ned(lat / 1e7, lon / 1e7, alt)
@@ -171,16 +173,10 @@ class VehicleLink:
     def _on(self, msg: Any, now: float) -> None:
         mtype = msg.get_type()
         rec = self.record
-        if mtype == "GLOBAL_POSITION_INT":
-            if msg.lat == 0 and msg.lon == 0:  # no position estimate yet
-                return
-            ned = self.frame.to_ned(msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3)
-            rec.samples.append(Sample(now, (float(ned[0]), float(ned[1])), -float(ned[2]),
-                                      (msg.vx / 100.0, msg.vy / 100.0)))
-            return
-        truth = _truth_sample(msg, mtype, self.frame, now)
-        if truth is not None:
-            rec.truth.append(truth)
+        if mtype in _STATE_MESSAGES:
+            sample = _state_sample(msg, mtype, self.frame, now)
+            if sample is not None:
+                (rec.samples if mtype == "GLOBAL_POSITION_INT" else rec.truth).append(sample)
             return
         with self._lock:
             if (mtype == "HEARTBEAT" and msg.get_srcComponent() == 1
