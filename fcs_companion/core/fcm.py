@@ -261,7 +261,8 @@ def _escape(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: FloatArra
 
     The replacement is the candidate heading with the widest closest predicted
     gap, plus up to ``escape_right_preference * Re`` for headings to the right
-    of the own velocity.
+    of the own velocity (less when the closest approach is near: see
+    :func:`_escape_commands`).
     """
     escaped = np.zeros(len(idx), dtype=bool)
     if len(seg.pairs.row) == 0:
@@ -425,7 +426,8 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     hn, he = rn + cn * t[tick], re + ce * t[tick]
     high = np.sqrt(hn * hn + he * he)  # >= M_j: the straight-line gap at one tick
     nearest = _first_min(slot, high, e_n)  # each escaping row's likely nearest pair
-    score = _closest_gaps(cand[0], cand[1], pos, vel, t, other[nearest])  # (E, K)
+    near_n, near_e = _gaps(cand[0], cand[1], pos, vel, t, other[nearest])
+    score = _min_hypot(near_n, near_e)  # (E, K)
     entry_pair, entry_heading = _uncertain_entries(low, stray, score, slot, nearest)
     flat = score.reshape(-1)
     chunk = max(1, _CHUNK_ELEMENTS // steps)
@@ -441,7 +443,13 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
         own_speed = speed[ve, None]
         right = np.divide(np.stack([-vel[ve, 1], vel[ve, 0]], axis=1), own_speed,
                           out=np.zeros((e_n, 2)), where=own_speed > 0)
-        score = score + p.escape_right_preference * p.escape_radius_m * (right @ heading.T)
+        # The preference is capped by how far the heading's command moves the vehicle by its
+        # closest approach to the nearest vehicle: when that approach is now (already within Re
+        # and turning away), the headings' scores differ by millimetres, and a preference of a
+        # fixed size would pick the right over away, and crowds would circle into each other.
+        t_close = t[np.argmin(near_n * near_n + near_e * near_e, axis=-1)]  # (E, K)
+        moved = 0.5 * amax[ve, None] * t_close * (t_close + p.dt_s)
+        score = score + p.escape_right_preference * np.minimum(p.escape_radius_m, moved) * (right @ heading.T)
     best = np.argmax(score, axis=1)  # first maximum: ties go to the smallest theta
     return cand_a[np.arange(e_n), best]
 
@@ -467,11 +475,17 @@ def _closest_gaps(path_n: FloatArray, path_e: FloatArray, pos: FloatArray, vel: 
                   others: IntArray) -> FloatArray:
     """Closest predicted gap min_k |path[i, ..., k] - (P_j + V_j t_k)|, j = others[i], over the
     ticks (last axis) of the north and east components of predicted paths (R, ..., S)."""
+    return _min_hypot(*_gaps(path_n, path_e, pos, vel, t, others))
+
+
+def _gaps(path_n: FloatArray, path_e: FloatArray, pos: FloatArray, vel: FloatArray, t: FloatArray,
+          others: IntArray) -> tuple[FloatArray, FloatArray]:
+    """North and east of path[i, ..., k] - (P_j + V_j t_k), j = others[i], for predicted paths (R, ..., S)."""
     lead = (len(others),) + (1,) * (path_n.ndim - 2) + (len(t),)
     # Gathers by take from 1-D columns: much cheaper than fancy indexing of (N, 2) rows.
     dn = path_n - (pos[:, 0].take(others)[:, None] + vel[:, 0].take(others)[:, None] * t).reshape(lead)
     de = path_e - (pos[:, 1].take(others)[:, None] + vel[:, 1].take(others)[:, None] * t).reshape(lead)
-    return _min_hypot(dn, de)
+    return dn, de
 
 
 def _min_hypot(dn: FloatArray, de: FloatArray) -> FloatArray:

@@ -13,7 +13,11 @@ from dataclasses import dataclass, fields
 
 from fcs_companion.errors import ParameterError
 
-__all__ = ["FcsParams"]
+__all__ = ["ENVELOPE_AUTHORITY", "FcsParams"]
+
+ENVELOPE_AUTHORITY = 0.5
+"""The escape system's envelope needs Amax H >= this times Vmax for each vehicle: the least
+authority at which random searches of pair encounters found no contact (docs/algorithm.md)."""
 
 _MAX_ESCAPE_STEPS = 100  # bounds the prediction's arrays: steps x headings x pairs
 
@@ -51,7 +55,8 @@ class FcsParams:
     ``dt_s`` is the one-tick reading of Eq. 16."""
     escape_right_preference: float = 0.1
     """How much the escape search prefers headings right of the own velocity, in units of Re
-    (a heading straight to the right scores this much wider); 0 is the paper's pure maximin."""
+    (a heading straight to the right scores this much wider), at most this fraction of how far
+    the heading moves the vehicle by its closest approach; 0 is the paper's pure maximin."""
     escape_headings: int = 72
     """K: number of evenly spaced candidate headings of the escape search (Eq. 17)."""
     linear_separation: bool = True

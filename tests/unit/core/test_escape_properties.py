@@ -5,13 +5,13 @@ at a target far beyond the meeting point, so without the escape system they
 would pass through each other. The envelopes are the ones docs/algorithm.md
 states: for a horizon of S = H / dt ticks,
 
-- two vehicles: Amax >= Vmax / H each, and side_i + side_j >= 1.25 * (R_i + R_j),
+- two vehicles: Amax >= Vmax / 2H each, and side_i + side_j >= 1.25 * (R_i + R_j),
   where side = dt * sum(min(k * Amax * dt, Vmax) for k = 1..S) is how far a
   vehicle starting from rest can move sideways within the horizon, starting
   farther apart than Re + H * (Vmax_i + Vmax_j), at any crossing angle and
   closing speed up to Vmax_i + Vmax_j;
-- n <= 12 alike vehicles converging on one point: within the same envelope a fixed sample does
-  not touch, but crowds that touch exist (pinned below): the pair envelope is no guarantee for them.
+- n <= 12 alike vehicles converging on one point, within the same envelope (a fixed sample here,
+  the random search in tests/bench/escape_crowds.py).
 """
 
 from __future__ import annotations
@@ -23,12 +23,13 @@ import pytest
 from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
-from fcs_companion.core import FcsParams, compute_accelerations, plant_step
+from fcs_companion.core import ENVELOPE_AUTHORITY, FcsParams, compute_accelerations, plant_step
 
 P = FcsParams()
 H = P.escape_horizon_s
 RADIUS_M = 1.0  # every vehicle's disc: contact below 2 m
 CONTACT_M = 2.0 * RADIUS_M
+AUTHORITY = ENVELOPE_AUTHORITY  # the envelope's least Amax, in units of Vmax / H
 
 
 def _fly(pos, vel, vmax, amax, target, seconds, params=P) -> tuple[float, float]:
@@ -72,7 +73,8 @@ def _side_margin(vmax: tuple[float, float], amax: tuple[float, float]) -> float:
 
 
 def _in_pair_envelope(vmax: tuple[float, float], amax: tuple[float, float]) -> bool:
-    return all(a * H >= v for v, a in zip(vmax, amax, strict=True)) and _side_margin(vmax, amax) >= 1.25
+    return (all(a * H >= AUTHORITY * v for v, a in zip(vmax, amax, strict=True))
+            and _side_margin(vmax, amax) >= 1.25)
 
 
 def _closing_speed(angle_deg: float, speeds: tuple[float, float]) -> float:
@@ -91,7 +93,7 @@ def _least_amax(vmax: float) -> float:
 
 
 limits = st.tuples(st.floats(1.0, 15.0), st.floats(1.0, 15.0))
-authority = st.tuples(st.floats(1.0, 3.0), st.floats(1.0, 3.0))  # Amax in units of Vmax / H
+authority = st.tuples(st.floats(AUTHORITY, 3.0), st.floats(AUTHORITY, 3.0))  # Amax in Vmax / H
 
 
 @settings(max_examples=150, deadline=None)
@@ -109,19 +111,13 @@ def test_two_vehicles_on_a_collision_course_never_touch(angle, frac, vmax, autho
     assert worst_a <= 1.0 + 1e-12  # an escape never asks for more than Amax
 
 
-# Pairs that touch, each just outside the envelope, found by hypothesis and by random search: all
-# but the first are a fast vehicle running up on a slower one (or one at rest) from behind, with
-# less Amax than Vmax / H. They stay here so that the envelope cannot grow back to include them;
-# when the escape system gets better and one of them no longer touches, this fails, and the
-# envelope in docs/algorithm.md can be widened.
+# Pairs that touch, each outside the envelope, found by random search (tests/bench/escape_envelope.py
+# --authority 0.2): a fast vehicle with little authority for its speed running up on a slow one. They
+# stay here so that the envelope cannot grow to include them; when the escape system gets better and
+# one of them no longer touches, this fails, and the envelope in docs/algorithm.md can be widened.
 @pytest.mark.parametrize(("angle", "frac", "vmax", "amax"), [
-    # Vmax 2 m/s and Amax 4 m/s^2 moves 1.6 m sideways in the horizon, not Vmax * H = 2 m.
-    (0.0, (1.0, 0.0), (4.0, 2.0), (1.0, 4.0)),
-    (0.0, (0.875, 0.0), (9.0, 1.0), (3.0, 3.0)),
-    (0.0, (1.0, 0.0), (5.0, 1.625), (2.0, 5.0)),
-    (0.0, (1.0, 0.0), (14.4, 7.45), (2.0, 4.0)),
-    (0.0, (1.0, 0.98), (4.8, 2.45), (2.55, 7.2)),  # Amax 0.53 Vmax / H
-    (56.8, (0.6, 0.94), (3.0, 11.9), (4.4, 3.2)),  # touched at 0.23 m
+    (8.252343715214254, (1.0, 0.0), (13.752499738443055, 2.2964997249497228),
+     (2.750499947688611, 2.533179425192844)),  # Amax 0.2 Vmax / H: 1.48 m
 ])
 def test_outside_the_envelope_a_pair_can_touch(angle, frac, vmax, amax) -> None:
     assert not _in_pair_envelope(vmax, amax)
@@ -156,25 +152,16 @@ def _converge(n: int, vmax: float, frac: float, extra_amax: float, turn: float,
                 start_m / speed + 10.0)
 
 
-# Crowds inside the pair envelope that still touch (hypothesis, and tests/bench/escape_crowds.py: 4
-# of 3,300 random convergences): the pair envelope is no guarantee for a crowd. They stay here so that
-# a better escape system shows (this fails, and docs/algorithm.md can say more).
-@pytest.mark.parametrize(("n", "vmax", "frac", "extra_amax", "turn", "jitter"), [
-    (10, 1.900390625, 1.0, 0.3984375, 2.4140625, 0.1687482103762224),  # 1.80 m, found by hypothesis
-    (5, 1.8016600454185825, 0.6122326057852238, 0.534143999707473, 2.278599641616135,
-     0.1127685342641174),  # 1.41 m, the bench's seed 3
-    (6, 2.3212549413767887, 0.8370278756851892, 0.11282372267266096, 1.0589166375333616,
-     0.2204392834946817),  # 1.48 m, the bench's seed 4
-])
-def test_a_crowd_inside_the_pair_envelope_can_still_touch(n, vmax, frac, extra_amax, turn, jitter) -> None:
-    closest, worst_a = _converge(n, vmax, frac, extra_amax, turn, jitter)
-    assert closest < CONTACT_M, f"closest approach {closest:.2f} m: the crowd no longer touches"
-    assert worst_a <= 1.0 + 1e-12
-
-
-# A fixed sample (derandomised, so that CI does not draw a crowd like the one above at random): a
-# regression check of the escape system in crowds, not a guarantee; the search is the bench's.
-@example(n=11, vmax=5.0, frac=0.75, extra_amax=0.0, turn=0.0, jitter=0.25)  # touched at Vmax / 2H
+# A fixed sample (derandomised: the search for crowds that touch is the bench's, and a test that
+# draws anew on every CI run would be one), led by the crowds that touched while the right-hand
+# preference weighed as much at a contact as far from one (docs/algorithm.md): 10 vehicles at
+# 1.80 m, 5 at 1.41 m, 6 at 1.48 m, and 11 at Vmax 5 m/s.
+@example(n=10, vmax=1.900390625, frac=1.0, extra_amax=0.3984375, turn=2.4140625, jitter=0.1687482103762224)
+@example(n=5, vmax=1.8016600454185825, frac=0.6122326057852238, extra_amax=0.534143999707473,
+         turn=2.278599641616135, jitter=0.1127685342641174)
+@example(n=6, vmax=2.3212549413767887, frac=0.8370278756851892, extra_amax=0.11282372267266096,
+         turn=1.0589166375333616, jitter=0.2204392834946817)
+@example(n=11, vmax=5.0, frac=0.75, extra_amax=0.0, turn=0.0, jitter=0.25)
 @settings(max_examples=25, deadline=None, derandomize=True)
 @given(n=st.integers(3, 12), vmax=st.floats(1.25 / H, 10.0), frac=st.floats(0.3, 1.0),
        extra_amax=st.floats(0.0, 5.0), turn=st.floats(0.0, 2.0 * math.pi), jitter=st.floats(0.0, 0.3))
