@@ -7,7 +7,7 @@ alike vehicles on a circle, converging on its centre at 0.3-1 Vmax (Vmax 1.25-10
 far beyond it, with Amax the least of the pair envelope plus 0-5 m/s^2 (half of the draws 0-0.6,
 near the envelope's edge), the circle turned at random and its bearings jittered. Prints every crowd
 that touched as a JSON line, then a summary line with the settings, the version, the count and the
-closest approach: docs/algorithm.md quotes seeds 1-4.
+crowd that came closest: docs/algorithm.md quotes seeds 1-4.
 """
 
 from __future__ import annotations
@@ -34,22 +34,24 @@ def main() -> None:
     if args.crowds < 1:
         ap.error(f"--crowds must be at least 1, got {args.crowds}")
     rng = np.random.default_rng(args.seed)
-    touched, closest_all = 0, math.inf
+    touched, closest = 0, (math.inf, {})
     for k in range(args.crowds):
         n = int(rng.integers(3, 13))
         vmax, frac = float(rng.uniform(1.25, 10.0)), float(rng.uniform(0.3, 1.0))
         extra = float(rng.uniform(0.0, 5.0)) if rng.random() < 0.5 else float(rng.uniform(0.0, 0.6))
         turn, jitter = float(rng.uniform(0.0, 2.0 * math.pi)), float(rng.uniform(0.0, 0.3))
-        closest, _ = crowd._converge(n, vmax, frac, extra, turn, jitter)
-        closest_all = min(closest_all, closest)
-        if closest <= crowd.CONTACT_M:
+        gap, _ = crowd._converge(n, vmax, frac, extra, turn, jitter)
+        case = {"n": n, "vmax": vmax, "frac": frac, "extra_amax": extra, "turn": turn, "jitter": jitter,
+                "closest_m": gap}
+        if gap < closest[0]:
+            closest = (gap, case)
+        if gap <= crowd.CONTACT_M:
             touched += 1
-            print(json.dumps({"n": n, "vmax": vmax, "frac": frac, "extra_amax": extra, "turn": turn,
-                              "jitter": jitter, "closest_m": closest}), flush=True)
+            print(json.dumps(case), flush=True)
         if (k + 1) % 100 == 0:
             print(f"{k + 1}/{args.crowds} crowds, {touched} touched", file=sys.stderr, flush=True)
     print(json.dumps({"settings": vars(args), "version": fcs_companion.__version__, "crowds": args.crowds,
-                      "touched": touched, "closest_m": closest_all}))
+                      "touched": touched, "closest": closest[1]}))
 
 
 if __name__ == "__main__":
