@@ -3,7 +3,7 @@
 Public contract (stable; the daemon, the batch engine and outside checks call it):
 
 - :class:`FcsParams` - Table 1 parameters and the ablation switches;
-  :data:`ENVELOPE_AUTHORITY` - the escape system's measured envelope.
+  :data:`PAIR_AUTHORITY`, :data:`CROWD_AUTHORITY` - the escape system's measured envelopes.
 - :func:`compute_accelerations` - Eq. 4-17 for any subset of rows.
 - :func:`plant_step` - Eq. 2-3, the one plant model.
 - :class:`GuidePath` - trigger points and per-vehicle trigger state (Eq. 6-7).
@@ -16,11 +16,12 @@ Public contract (stable; the daemon, the batch engine and outside checks call it
 from fcs_companion.core.fcm import compute_accelerations, search_radius_m, unit
 from fcs_companion.core.guide_path import GuidePath, GuidePathSet
 from fcs_companion.core.neighbours import ExactPairs, NeighbourList
-from fcs_companion.core.params import ENVELOPE_AUTHORITY, FcsParams
+from fcs_companion.core.params import CROWD_AUTHORITY, PAIR_AUTHORITY, FcsParams
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
 
 __all__ = [
-    "ENVELOPE_AUTHORITY",
+    "CROWD_AUTHORITY",
+    "PAIR_AUTHORITY",
     "ExactPairs",
     "FcsParams",
     "GuidePath",

@@ -13,11 +13,14 @@ from dataclasses import dataclass, fields
 
 from fcs_companion.errors import ParameterError
 
-__all__ = ["ENVELOPE_AUTHORITY", "FcsParams"]
+__all__ = ["CROWD_AUTHORITY", "PAIR_AUTHORITY", "FcsParams"]
 
-ENVELOPE_AUTHORITY = 0.5
-"""The escape system's envelope needs Amax H >= this times Vmax for each vehicle: the least
-authority at which random searches of pair encounters found no contact (docs/algorithm.md)."""
+# The escape system's envelopes (docs/algorithm.md): Amax H >= this times Vmax for each vehicle, the
+# least authority at which random searches of the encounters found no contact with a margin.
+PAIR_AUTHORITY = 0.5
+"""Two vehicles alone on a collision course."""
+CROWD_AUTHORITY = 1.0
+"""Three or more converging on one point (a formation is a crowd)."""
 
 _MAX_ESCAPE_STEPS = 100  # bounds the prediction's arrays: steps x headings x pairs
 

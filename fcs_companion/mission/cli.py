@@ -36,7 +36,7 @@ from fcs_companion.cli_args import (
     positive_float,
     seed,
 )
-from fcs_companion.core import ENVELOPE_AUTHORITY, FcsParams
+from fcs_companion.core import CROWD_AUTHORITY, FcsParams
 from fcs_companion.errors import MissionError
 from fcs_companion.mission.limits import MAX_VEHICLES
 from fcs_companion.mission.loader import load_mission
@@ -115,14 +115,14 @@ def _event_who(e: MissionEvent) -> str:
 
 
 def _envelope_line(vmax: list[float], amax: list[float], params: FcsParams) -> str:
-    """How many of a formation's drawn vehicles are outside the escape system's envelope, whose
-    guarantee needs each vehicle to reach half its Vmax within the horizon: H >= Vmax / 2 Amax."""
+    """How many of a formation's drawn vehicles are outside the escape system's envelope for crowds,
+    whose guarantee needs each vehicle to reach its Vmax within the horizon: H >= Vmax / Amax."""
     horizon = params.escape_steps * params.dt_s
     need = [v / a for v, a in zip(vmax, amax, strict=True)]
-    outside = sum(ENVELOPE_AUTHORITY * n > horizon * (1.0 + 1e-9) for n in need)
-    verdict = ("each reaches half its Vmax within H" if outside == 0 else
-               f"{_plural(outside, 'vehicle')} cannot reach half its Vmax within H: outside the escape "
-               "system's envelope, no guarantee against contact (docs/algorithm.md)")
+    outside = sum(CROWD_AUTHORITY * n > horizon * (1.0 + 1e-9) for n in need)
+    verdict = ("each reaches its Vmax within H" if outside == 0 else
+               f"{_plural(outside, 'vehicle')} cannot reach Vmax within H: outside the escape system's "
+               "envelope for crowds, no guarantee against contact (docs/algorithm.md)")
     return (f"    escape horizon H {horizon:g} s, Vmax / Amax {min(need):.2f}..{max(need):.2f} s: {verdict}")
 
 

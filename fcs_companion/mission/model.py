@@ -352,8 +352,8 @@ class FcsSection(_Model):
                          "(1 to 100 of them); one period (1 / rate_hz) is the one-tick reading")
     escape_right_preference: Fraction = Field(
         0.1, description="Preference of the escape search for headings right of the own velocity, in units "
-                         "of Re (capped by how far a heading moves the vehicle by its closest approach); it makes "
-                         "vehicles meeting head-on pass on opposite sides. 0: pure maximin")
+                         "of Re (capped by how far a heading moves the vehicle by its closest approach); it "
+                         "makes vehicles meeting head-on pass on opposite sides. 0: pure maximin")
     escape_headings: Headings = Field(72, description="K: candidate headings of the escape search")
     linear_separation: Flag = Field(True, description="false: ablation without linear separation (a_i = 1)")
     escape: Flag = Field(True, description="false: ablation without the escape system")

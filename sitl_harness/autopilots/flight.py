@@ -68,7 +68,7 @@ class FlightSettings:
     """Rs (the mission format's default unless a caller narrows it)."""
     escape_horizon_s: float = 2.0
     """H: at least Vmax / Amax (here 6 / 3), so that the vehicles are inside the escape system's
-    envelope (docs/algorithm.md: each must reach its Vmax within the horizon) [s]."""
+    envelope for crowds (docs/algorithm.md: each must reach its Vmax within the horizon) [s]."""
     end_action: str = "hold"
     hold_s: float = 10.0
     """How long the flight goes on after the last vehicle finished [s]."""

@@ -150,7 +150,7 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
              f"Mission: formation altitude {settings.altitude_m:g} m, Vmax {settings.vmax_mps:g} m/s, "
              f"Amax {settings.amax_mps2:g} m/s², control rate {settings.rate_hz:g} Hz, Rtp "
              f"{settings.trigger_radius_m:g} m, Re 3 m, escape horizon {settings.escape_horizon_s:g} s "
-             f"(at least Vmax / Amax, the escape system's envelope); the vehicles' homes "
+             f"(at least Vmax / Amax, the escape system's envelope for crowds); the vehicles' homes "
              f"{settings.spacing_m:g} m apart "
              f"east-west across the path's start; seed {settings.seed}. Every figure and setting is in "
              "`results.json` beside the plots.", "",

@@ -1,10 +1,10 @@
-"""Search for crowds that touch inside the escape system's pair envelope.
+"""Search for crowds that touch inside the escape system's crowd envelope.
 
     python tests/bench/escape_crowds.py [--crowds N] [--seed S]
 
 Each crowd is the encounter of tests/unit/core/test_escape_properties.py's converging test: 3-12
 alike vehicles on a circle, converging on its centre at 0.3-1 Vmax (Vmax 1.25-10 m/s), each guided
-far beyond it, with Amax the least of the pair envelope plus 0-5 m/s^2 (half of the draws 0-0.6,
+far beyond it, with Amax the least of the crowd envelope plus 0-5 m/s^2 (half of the draws 0-0.6,
 near the envelope's edge), the circle turned at random and its bearings jittered. Prints every crowd
 that touched as a JSON line, then a summary line with the settings, the version, the count and the
 crowd that came closest: docs/algorithm.md quotes seeds 1-4.
@@ -40,7 +40,7 @@ def main() -> None:
         vmax, frac = float(rng.uniform(1.25, 10.0)), float(rng.uniform(0.3, 1.0))
         extra = float(rng.uniform(0.0, 5.0)) if rng.random() < 0.5 else float(rng.uniform(0.0, 0.6))
         turn, jitter = float(rng.uniform(0.0, 2.0 * math.pi)), float(rng.uniform(0.0, 0.3))
-        gap, _ = crowd._converge(n, vmax, frac, extra, turn, jitter)
+        gap, _ = crowd._converge(n, vmax, frac, crowd.crowd_amax(vmax, extra), turn, jitter)
         case = {"n": n, "vmax": vmax, "frac": frac, "extra_amax": extra, "turn": turn, "jitter": jitter,
                 "closest_m": gap}
         if gap < closest[0]:

@@ -8,7 +8,7 @@ drawn with ``Amax >= Q * Vmax / H`` each and the side margin of docs/algorithm.m
 the hard cases: a third of them overtaking (0 degrees), half with one vehicle of Vmax 1-3 m/s,
 one vehicle at full speed or the other at rest. Prints every pair that touched as a JSON line,
 with progress on stderr, then a summary line with the settings, the count and the closest
-approach: the figures docs/algorithm.md quotes come from Q = 1, 0.7 and 0.5.
+approach: the figures docs/algorithm.md quotes come from Q = 0.5, 0.3 and 0.2.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "unit" / "core"))
 import test_escape_properties as pair  # the encounter and the envelope the test uses
 
 import fcs_companion
+from fcs_companion.core import PAIR_AUTHORITY
 from fcs_companion.errors import ParameterError
 
 
@@ -43,7 +44,8 @@ def _draw(rng: random.Random, authority: float) -> tuple[float, tuple[float, flo
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--authority", type=float, default=1.0, help="Q: Amax >= Q Vmax / H for each vehicle")
+    ap.add_argument("--authority", type=float, default=PAIR_AUTHORITY,
+                    help="Q: Amax >= Q Vmax / H for each vehicle (default: the envelope's)")
     ap.add_argument("--horizon", type=float, default=pair.H, help="escape horizon H [s]")
     ap.add_argument("--pairs", type=int, default=2000, help="encounters to fly inside the envelope")
     ap.add_argument("--seed", type=int, default=1)

@@ -10,8 +10,8 @@ states: for a horizon of S = H / dt ticks,
   vehicle starting from rest can move sideways within the horizon, starting
   farther apart than Re + H * (Vmax_i + Vmax_j), at any crossing angle and
   closing speed up to Vmax_i + Vmax_j;
-- n <= 12 alike vehicles converging on one point, within the same envelope (a fixed sample here,
-  the random search in tests/bench/escape_crowds.py).
+- n <= 12 alike vehicles converging on one point: the same with Amax >= Vmax / H (a fixed sample
+  here, the random search in tests/bench/escape_crowds.py).
 """
 
 from __future__ import annotations
@@ -23,13 +23,12 @@ import pytest
 from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
-from fcs_companion.core import ENVELOPE_AUTHORITY, FcsParams, compute_accelerations, plant_step
+from fcs_companion.core import CROWD_AUTHORITY, PAIR_AUTHORITY, FcsParams, compute_accelerations, plant_step
 
 P = FcsParams()
 H = P.escape_horizon_s
 RADIUS_M = 1.0  # every vehicle's disc: contact below 2 m
 CONTACT_M = 2.0 * RADIUS_M
-AUTHORITY = ENVELOPE_AUTHORITY  # the envelope's least Amax, in units of Vmax / H
 
 
 def _fly(pos, vel, vmax, amax, target, seconds, params=P) -> tuple[float, float]:
@@ -72,8 +71,10 @@ def _side_margin(vmax: tuple[float, float], amax: tuple[float, float]) -> float:
     return sum(_side(v, a) for v, a in zip(vmax, amax, strict=True)) / CONTACT_M
 
 
-def _in_pair_envelope(vmax: tuple[float, float], amax: tuple[float, float]) -> bool:
-    return (all(a * H >= AUTHORITY * v for v, a in zip(vmax, amax, strict=True))
+def _in_envelope(vmax: tuple[float, float], amax: tuple[float, float],
+                      authority: float = PAIR_AUTHORITY) -> bool:
+    """Inside the envelope: Amax H >= ``authority`` Vmax for each vehicle, and the side margin."""
+    return (all(a * H >= authority * v for v, a in zip(vmax, amax, strict=True))
             and _side_margin(vmax, amax) >= 1.25)
 
 
@@ -83,17 +84,17 @@ def _closing_speed(angle_deg: float, speeds: tuple[float, float]) -> float:
     return math.hypot(speeds[0] - speeds[1] * math.cos(phi), speeds[1] * math.sin(phi))
 
 
-def _least_amax(vmax: float) -> float:
-    """The least Amax that puts two alike vehicles of this Vmax in the pair envelope."""
+def _least_amax(vmax: float, authority: float) -> float:
+    """The least Amax that puts two alike vehicles of this Vmax in the envelope of ``authority``."""
     lo, hi = 0.0, 1e4
     for _ in range(60):
         mid = (lo + hi) / 2.0
-        lo, hi = (lo, mid) if _in_pair_envelope((vmax, vmax), (mid, mid)) else (mid, hi)
+        lo, hi = (lo, mid) if _in_envelope((vmax, vmax), (mid, mid), authority) else (mid, hi)
     return hi
 
 
 limits = st.tuples(st.floats(1.0, 15.0), st.floats(1.0, 15.0))
-authority = st.tuples(st.floats(AUTHORITY, 3.0), st.floats(AUTHORITY, 3.0))  # Amax in Vmax / H
+authority = st.tuples(st.floats(PAIR_AUTHORITY, 3.0), st.floats(PAIR_AUTHORITY, 3.0))  # Amax in Vmax / H
 
 
 @settings(max_examples=150, deadline=None)
@@ -105,7 +106,7 @@ def test_two_vehicles_on_a_collision_course_never_touch(angle, frac, vmax, autho
     amax = (authority[0] * vmax[0] / H, authority[1] * vmax[1] / H)
     speeds = (frac[0] * vmax[0], frac[1] * vmax[1])
     # No collision course (same velocity), or too little room to move aside in the horizon.
-    assume(_closing_speed(angle, speeds) >= 0.5 and _in_pair_envelope(vmax, amax))
+    assume(_closing_speed(angle, speeds) >= 0.5 and _in_envelope(vmax, amax))
     closest, worst_a = _pair(angle, speeds, vmax, amax, extra)
     assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
     assert worst_a <= 1.0 + 1e-12  # an escape never asks for more than Amax
@@ -120,7 +121,7 @@ def test_two_vehicles_on_a_collision_course_never_touch(angle, frac, vmax, autho
      (2.750499947688611, 2.533179425192844)),  # Amax 0.2 Vmax / H: 1.48 m
 ])
 def test_outside_the_envelope_a_pair_can_touch(angle, frac, vmax, amax) -> None:
-    assert not _in_pair_envelope(vmax, amax)
+    assert not _in_envelope(vmax, amax)
     closest, worst_a = _pair(angle, (frac[0] * vmax[0], frac[1] * vmax[1]), vmax, amax, 0.0)
     assert closest < CONTACT_M, f"closest approach {closest:.2f} m: the envelope can be widened"
     assert worst_a <= 1.0 + 1e-12
@@ -137,19 +138,39 @@ def test_the_right_hand_preference_ends_the_symmetric_dance(angle: float) -> Non
     assert _pair(*args)[0] > CONTACT_M
 
 
-def _converge(n: int, vmax: float, frac: float, extra_amax: float, turn: float,
+def _converge(n: int, vmax: float, frac: float, amax: float, turn: float,
               jitter: float) -> tuple[float, float]:
     """n alike vehicles on a circle converging on its centre at ``frac`` Vmax, each guided far beyond
-    it, with Amax the least of the pair envelope plus ``extra_amax``: (closest approach, largest
-    |A| / Amax)."""
+    it: (closest approach, largest |A| / Amax)."""
     angle = turn + 2.0 * math.pi * np.arange(n) / n + jitter * np.sin(np.arange(n))
     inward = -np.stack([np.cos(angle), np.sin(angle)], axis=1)
     start_m = P.escape_radius_m + 2.0 * H * vmax + 10.0
     speed = frac * vmax
-    amax = _least_amax(vmax) + extra_amax  # at least Vmax / H, and each moves half the side margin
-    assert _in_pair_envelope((vmax, vmax), (amax, amax))
     return _fly(-inward * start_m, inward * speed, np.full(n, vmax), np.full(n, amax), inward * 5000.0,
                 start_m / speed + 10.0)
+
+
+def crowd_amax(vmax: float, extra_amax: float) -> float:
+    """The least Amax of the crowd envelope for alike vehicles of this Vmax, plus ``extra_amax``."""
+    amax = _least_amax(vmax, CROWD_AUTHORITY) + extra_amax
+    assert _in_envelope((vmax, vmax), (amax, amax), CROWD_AUTHORITY)
+    return amax
+
+
+# Crowds that touch outside the crowd envelope, inside the pair envelope (tests/bench/escape_crowds.py
+# flown at Amax >= 0.5 Vmax / H, seeds 1 and 2: 5 of 2,300): fast vehicles at about the pair envelope's
+# least Amax. They stay here so that the crowd envelope cannot grow to include them unnoticed.
+@pytest.mark.parametrize(("n", "vmax", "frac", "amax", "turn", "jitter"), [
+    (7, 9.512432924748731, 0.8742041590907943, 4.8844148395055065, 0.45662944275692763, 0.10763517961689292),
+    (7, 9.965688030147362, 0.8120083040428068, 4.9942324768600255, 5.898889075680999, 0.12701539968638398),
+    (7, 8.650913257345035, 0.8882771852002658, 4.340319186785592, 4.12995701505037, 0.15710562412908993),
+])
+def test_outside_the_crowd_envelope_a_crowd_can_touch(n, vmax, frac, amax, turn, jitter) -> None:
+    assert _in_envelope((vmax, vmax), (amax, amax)) and not _in_envelope((vmax, vmax), (amax, amax),
+                                                                         CROWD_AUTHORITY)
+    closest, worst_a = _converge(n, vmax, frac, amax, turn, jitter)
+    assert closest < CONTACT_M, f"closest approach {closest:.2f} m: the crowd envelope can be widened"
+    assert worst_a <= 1.0 + 1e-12
 
 
 # A fixed sample (derandomised: the search for crowds that touch is the bench's, and a test that
@@ -166,6 +187,6 @@ def _converge(n: int, vmax: float, frac: float, extra_amax: float, turn: float,
 @given(n=st.integers(3, 12), vmax=st.floats(1.25 / H, 10.0), frac=st.floats(0.3, 1.0),
        extra_amax=st.floats(0.0, 5.0), turn=st.floats(0.0, 2.0 * math.pi), jitter=st.floats(0.0, 0.3))
 def test_vehicles_converging_on_one_point_do_not_touch(n, vmax, frac, extra_amax, turn, jitter) -> None:
-    closest, worst_a = _converge(n, vmax, frac, extra_amax, turn, jitter)
+    closest, worst_a = _converge(n, vmax, frac, crowd_amax(vmax, extra_amax), turn, jitter)
     assert closest > CONTACT_M, f"closest approach {closest:.2f} m"
     assert worst_a <= 1.0 + 1e-12

@@ -256,8 +256,8 @@ def test_mission_model_still_checks_references_without_the_loader() -> None:
 
 
 def test_show_says_which_vehicles_are_outside_the_escape_envelope() -> None:
-    # Vmax 6 at Amax 2 needs a 1.5 s horizon to reach half its Vmax within it; Amax 6 needs 0.5 s.
-    line = cli._envelope_line([6.0, 6.0], [2.0, 6.0], FcsParams(escape_horizon_s=1.0))
-    assert "Vmax / Amax 1.00..3.00 s: 1 vehicle cannot reach half its Vmax within H" in line
-    line = cli._envelope_line([6.0, 6.0], [2.0, 6.0], FcsParams(escape_horizon_s=1.5))
-    assert line.endswith("H 1.5 s, Vmax / Amax 1.00..3.00 s: each reaches half its Vmax within H")
+    # Vmax 6 at Amax 3 needs a 2 s horizon to reach Vmax within it; Amax 6 needs 1 s.
+    line = cli._envelope_line([6.0, 6.0], [3.0, 6.0], FcsParams(escape_horizon_s=1.0))
+    assert "Vmax / Amax 1.00..2.00 s: 1 vehicle cannot reach Vmax within H: outside" in line
+    line = cli._envelope_line([6.0, 6.0], [3.0, 6.0], FcsParams(escape_horizon_s=2.0))
+    assert line.endswith("H 2 s, Vmax / Amax 1.00..2.00 s: each reaches its Vmax within H")
