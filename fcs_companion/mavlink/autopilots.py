@@ -68,6 +68,9 @@ class AutopilotStrategy(ABC):
     hold_pull_per_s: float
     """Gain of the hold's pull onto its reference position [1/s] (docs/mavlink.md, "Hold"): zero for
     an autopilot that closes a position loop of its own under velocity targets."""
+    track_pull_per_s: float = 0.0
+    """Gain of the navigating pull back onto V_ref's track [1/s] (docs/mavlink.md, "Track pull"): zero
+    for an autopilot that closes a position loop of its own under velocity targets."""
     hold_unwind_s: float = 1.0
     """Time constant of the fading pull that keeps a vehicle where it came to rest while the
     autopilot's velocity integrator unwinds: its P gain over its I gain [s]."""
@@ -124,6 +127,9 @@ class Px4Offboard(AutopilotStrategy):
     # Velocity targets are flown by the velocity loop alone, whose integrator (wound up against the
     # airframe's drag in cruise) carries the vehicle on after a stop: the companion closes position.
     hold_pull_per_s = 0.8
+    # Navigating, the velocity loop flies PX4's velocity estimate, which PX4 SIH had off the true
+    # velocity by up to 0.6 m/s across the path for seconds; only a position pull answers that.
+    track_pull_per_s = 1.5
     hold_unwind_s = 4.5  # MPC_XY_VEL_P_ACC 1.8 / MPC_XY_VEL_I_ACC 0.4 (PX4's defaults)
     # z is a position in PX4's local frame, whose origin is its EKF's, not the mission's: the trim
     # closes the gap the companion measures between the two (0.9 m seen on PX4 SIH).

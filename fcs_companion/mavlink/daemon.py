@@ -135,9 +135,9 @@ HOLD_REST_MPS = 0.2  # slower than this once V_ref is zero: the vehicle is at re
 # (Not while stopping: there the full pull is what unwinds the autopilot's integrator.)
 HOLD_DEADBAND_M = 1.0
 # Navigating, PX4's velocity loop drifts off the track V_ref would fly (3 m across a 300 m path on
-# PX4 SIH); the pull back onto it acts only beyond this, so GPS noise and the position fields'
-# centimetres are not chased and a vehicle that flies its setpoints gets none [m].
-TRACK_DEADBAND_M = 0.5
+# PX4 SIH); the pull back onto it acts only beyond this, so the position fields' centimetres are not
+# chased and a vehicle that flies its setpoints gets none [m].
+TRACK_DEADBAND_M = 0.15
 # The z target's trim (an autopilot whose local frame's origin is not the mission's) stays within this;
 # a larger gap is a misconfigured origin, which no trim should hide [m].
 ALT_TRIM_MAX_M = 3.0
@@ -1111,7 +1111,7 @@ class Daemon:
         bias = np.zeros(2) if self._hold_bias_mps is None else self._hold_bias_mps
         # At rest: only the error beyond the dead band.
         deadband_m = HOLD_DEADBAND_M if self._hold_bias_mps is not None else 0.0
-        pull = bias + self._pull(self._hold_ref_ne_m - pos, deadband_m)
+        pull = bias + self._pull(self._hold_ref_ne_m - pos, deadband_m, self.strategy.hold_pull_per_s)
         self._hold_pull_mps = saturate(pull, HOLD_PULL_MPS)
         if self._hold_bias_mps is not None:
             self._hold_bias_mps = self._hold_bias_mps * math.exp(-self.dt_s / self.strategy.hold_unwind_s)
@@ -1187,15 +1187,14 @@ class Daemon:
         # flies its setpoints.
         cross = self.vref.cross_track_ne_m[0]
         self._cross_track_max_m = max(self._cross_track_max_m, math.hypot(*cross))
-        track_pull = self._pull(cross, TRACK_DEADBAND_M)
+        track_pull = self._pull(cross, TRACK_DEADBAND_M, self.strategy.track_pull_per_s)
         return self._vref_setpoint(saturate(vel_next[0] + track_pull, st.vmax_mps), self.own.alt_m)
 
-    def _pull(self, err_ne_m: np.ndarray, deadband_m: float) -> np.ndarray:
-        """The strategy's pull towards a reference ``err_ne_m`` away, on the error beyond
-        ``deadband_m``, at most HOLD_PULL_MPS (the hold's and the track's) [m/s]."""
-        assert self.strategy is not None
+    def _pull(self, err_ne_m: np.ndarray, deadband_m: float, gain_per_s: float) -> np.ndarray:
+        """A pull towards a reference ``err_ne_m`` away, on the error beyond ``deadband_m``, at most
+        HOLD_PULL_MPS (the hold's and the track's) [m/s]."""
         beyond = err_ne_m - saturate(err_ne_m, deadband_m)
-        return saturate(self.strategy.hold_pull_per_s * beyond, HOLD_PULL_MPS)
+        return saturate(gain_per_s * beyond, HOLD_PULL_MPS)
 
     def _peer_rows(self, now: float, own_pos_ne_m: np.ndarray) -> PeerArrays:
         """The fresh peers and the silent peers' obstacles, together in sysid order."""

@@ -11,7 +11,7 @@ from test_autopilots import APM, APM_GUIDED, PX4, Rig
 
 from fcs_companion.geodesy import LocalFrame
 from fcs_companion.mavlink.autopilots import ArduPilotGuided, Px4Offboard
-from fcs_companion.mavlink.daemon import HOLD_DEADBAND_M, HOLD_PULL_MPS, Phase
+from fcs_companion.mavlink.daemon import HOLD_DEADBAND_M, HOLD_PULL_MPS, TRACK_DEADBAND_M, Phase
 from fcs_companion.mavlink.link import Channel, mavlink
 from fcs_companion.mavlink.packets import COMPANION_COMPID, companion_heartbeat, encode_global_position
 
@@ -222,8 +222,8 @@ def test_a_holding_vehicle_dodges_early_only_a_peer_no_companion_navigates(peer_
 def test_px4_is_pulled_back_onto_its_track_and_guided_is_not(autopilot):
     """A vehicle that flies its setpoints' speed north but drifts 0.5 m/s east: on PX4, whose velocity
     loop does not close position, the setpoint carries a pull west beside V_ref once the drift is
-    beyond the 0.5 m dead band, growing with it; ArduPilot's GUIDED closes position itself (the
-    setpoint is V_ref)."""
+    beyond the dead band, growing with it at the track's gain; ArduPilot's GUIDED closes position
+    itself (the setpoint is V_ref)."""
     rig = Rig(autopilot)
     try:
         _navigate_at(rig, (0.0, 0.0), ticks=2)
@@ -237,8 +237,13 @@ def test_px4_is_pulled_back_onto_its_track_and_guided_is_not(autopilot):
         assert rig.daemon.phase == Phase.NAVIGATE
         assert rig.daemon.stats()["cross_track_max_cm"] >= 100
         if autopilot == PX4:
-            assert all(abs(p) < 1e-6 for p in pulls[:10])  # within the dead band
+            inside = int(TRACK_DEADBAND_M / 0.05)  # ticks of 5 cm drift within the dead band
+            assert all(abs(p) < 1e-6 for p in pulls[:inside])
             assert pulls[-1] < pulls[20] < -0.1
+            # Beyond the band the pull grows by the gain times each tick's drift (until it
+            # saturates or the drift it causes counts against it: here the vehicle ignores it).
+            assert pulls[inside + 5] - pulls[inside + 6] == pytest.approx(
+                Px4Offboard.track_pull_per_s * 0.05, rel=0.1)
         else:
             assert all(abs(p) < 1e-6 for p in pulls)
     finally:
