@@ -1120,14 +1120,18 @@ class Daemon:
 
     def _hold_push(self, now: float, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, bool]:
         """The hold's FCM (docs/mavlink.md "Hold"): separation within the hold's safety distance from
-        every peer, and the escape system only where a peer that no companion is navigating could
-        reach this vehicle. A peer whose companion navigates gives way itself, and its escape system
-        predicts this vehicle as the still obstacle it is: were the holder to dodge too, each would
-        dodge a vehicle it takes for one that does not."""
+        every peer, and the escape system only where a peer that no companion flies could reach this
+        vehicle. A peer whose companion navigates gives way itself, and its escape system predicts
+        this vehicle as the still obstacle it is: were the holder to dodge too, each would dodge a
+        vehicle it takes for one that does not. Once at rest, this vehicle stands on for a holding
+        peer as well: that one is still braking, or at rest itself, and gives way by the same rule."""
         escaping = _hold_fcs_params(self.tc.state.params, escape=True)
         no_target = np.full(2, np.nan)
         peers = self._peer_rows(now, pos)
-        give_way = peers.phase != Phase.NAVIGATE
+        flown = peers.phase == Phase.NAVIGATE
+        if self._hold_bias_mps is not None:  # at rest
+            flown |= peers.phase == Phase.FINISHED
+        give_way = ~flown
         if give_way.any():
             _, threat = self._fcm_row(now, pos, vel, no_target, escaping, _peer_subset(peers, give_way),
                                       count=False)

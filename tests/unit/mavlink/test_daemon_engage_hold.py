@@ -185,13 +185,17 @@ def test_a_passing_peer_pushes_a_holding_vehicle_aside():
         rig.close()
 
 
-@pytest.mark.parametrize(("peer_phase", "gives_way"), [(None, True), (Phase.OVERRIDDEN, True),
-                                                      (Phase.NAVIGATE, False)])
-def test_a_holding_vehicle_dodges_early_only_a_peer_no_companion_navigates(peer_phase, gives_way):
+@pytest.mark.parametrize(("peer_phase", "holder_speed", "gives_way"), [
+    (None, 0.0, True), (Phase.OVERRIDDEN, 0.0, True), (Phase.NAVIGATE, 0.0, False),
+    (Phase.FINISHED, 0.0, False), (Phase.FINISHED, 0.5, True)])
+def test_a_holding_vehicle_dodges_early_only_a_peer_no_companion_flies(peer_phase, holder_speed,
+                                                                        gives_way):
     """A peer 8 m north closing at 6 m/s: within the escape horizon (1 s) it would come within Re,
     but it is beyond the hold's safety distance (2 Re = 6 m). A peer whose companion navigates gives
-    way itself (its escape predicts the holder as still): the holder stays. One without a companion
-    HEARTBEAT, or whose companion is overridden (a pilot flies it), is dodged by the escape system."""
+    way itself (its escape predicts the holder as still): the holder stays. So it does for a peer
+    whose companion holds, once the holder is at rest; still moving (0.5 m/s), it gives way to
+    that one. One without a companion HEARTBEAT, or whose companion is overridden (a pilot flies
+    it), is dodged by the escape system."""
     rig = Rig(PX4)
     peer = Channel(rig.sw_b, 2, 1)
     companion = Channel(rig.sw_b, 2, COMPANION_COMPID)
@@ -199,7 +203,9 @@ def test_a_holding_vehicle_dodges_early_only_a_peer_no_companion_navigates(peer_
     try:
         _navigate_at(rig, (0.0, 0.0), ticks=2)
         _finish_by_trigger_radius(rig)
+        rig.vel = (holder_speed, 0.0)
         rig.step(n=10)
+        assert (rig.daemon._hold_bias_mps is None) == (holder_speed > 0.0)  # at rest, or not yet
         escapes = rig.daemon.counters["escapes"]
         sps = []
         for k in range(3):
