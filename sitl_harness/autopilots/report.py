@@ -165,7 +165,10 @@ def write_page(path: Path, outcomes: list[Outcome], settings: FlightSettings,
              "value, the note says `estimate ...`. A vehicle hovering still can report a speed its "
              "estimate does not show, and the other way round. *Navigating* is a vehicle's time "
              "from its first NAVIGATE to FINISHED; *engaged* runs from its first NAVIGATE to the end of "
-             "the hold.", "",
+             "the hold. PX4 SIH flying a straight line by itself, with no companion "
+             "(`tests/bench/px4_own_flight.py`), misses the altitude on its true state and the stop "
+             "after arriving too: its estimated height is off the true one by up to 0.8 m, and its Hold "
+             "wanders at 0.3-0.65 m/s (docs/mavlink.md, \"Hold\").", "",
              "| figure | definition |", "|---|---|",
              "| cruise speed | 95th percentile of the ground speed while navigating, the fastest vehicle's |",
              "| mean speed / batch | mean ground speed while navigating, over the vehicles, divided by the "
