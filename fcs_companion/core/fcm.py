@@ -399,7 +399,9 @@ def _escape_commands(pos: FloatArray, vel: FloatArray, speed: FloatArray, vmax: 
     far heading h strays from flying on at constant velocity, heading h's gap to j lies
     within M_j +- E_h. The gaps to each row's likely nearest vehicle are predicted for every
     heading first; a (vehicle, heading) whose lower bound is not below that gap cannot be
-    the heading's minimum, so leaving it out changes no score.
+    the heading's minimum, so leaving it out changes no score. The right-hand preference is
+    added last, capped per heading by how far its command moves the vehicle by that heading's
+    closest approach to the likely nearest vehicle (docs/algorithm.md, reading 5).
     """
     steps = len(t)
     rows = np.flatnonzero(escaped)
