@@ -272,6 +272,10 @@ class Daemon:
         """The last tick sent the FCM's setpoint: V_ref restarts from the measured velocity otherwise."""
         self._cross_track_max_m = 0.0
         """The largest offset across V_ref from the track it commanded, while navigating [m]."""
+        self._path_dev_max_m = 0.0
+        """The largest distance from the guide path while navigating [m]."""
+        self._outside_corridor = False
+        """Navigating farther than Rtp from the guide path, and said so (cleared back inside)."""
         self._hold_ref_ne_m: np.ndarray | None = None
         """The hold's reference position: V_ref integrated while it brakes, then the point where it
         stopped (None: not holding, or pushed aside by a peer)."""
@@ -312,7 +316,7 @@ class Daemon:
         self._next_escape_status_s = -math.inf
         self.counters: dict[str, int] = {
             "ticks": 0, "setpoints": 0, "escapes": 0, "relays": 0, "time_relays": 0, "contact_holds": 0,
-            "mode_requests": 0,
+            "mode_requests": 0, "corridor_exits": 0,
             "autopilot_rejected": 0, "autopilot_foreign": 0, "unknown_autopilot": 0, "tick_errors": 0,
             "handler_errors": 0, "lockstep_time_backwards": 0, "param_replies": 0, "swarm_rate_limited": 0,
         }
@@ -1182,7 +1186,9 @@ class Daemon:
         self.trigger_index, self.laps = int(k[0]), int(laps[0])
         if path.finished(k)[0]:
             return None
-        accel, _ = self._fcm_row(now, pos, vel, target[0], st.params)
+        accel, escaped = self._fcm_row(now, pos, vel, target[0], st.params)
+        self._watch_corridor(float(path.distance_to_path(pos[None, :])[0]), st.params.trigger_radius_m,
+                             escaped)
         if not self._fcm_last_tick:  # engaging, or after a hold: start from what the vehicle flies
             self.vref.reset()
         vel_next = self.vref.step(pos[None, :], vel[None, :], accel[None, :], st.vmax_mps, self.dt_s)
@@ -1193,6 +1199,22 @@ class Daemon:
         self._cross_track_max_m = max(self._cross_track_max_m, math.hypot(*cross))
         track_pull = self._pull(cross, TRACK_DEADBAND_M, self.strategy.track_pull_per_s)
         return self._vref_setpoint(saturate(vel_next[0] + track_pull, st.vmax_mps), self.own.alt_m)
+
+    def _watch_corridor(self, off_m: float, corridor_m: float, escaping: bool) -> None:
+        """Say so, once per excursion, when the vehicle navigates farther than Rtp from its guide path
+        (the corridor the paper's formations keep): whether an escape or the formation took it there,
+        a pilot should know."""
+        self._path_dev_max_m = max(self._path_dev_max_m, off_m)
+        if off_m <= corridor_m:
+            self._outside_corridor = False
+            return
+        if not self._outside_corridor:
+            self._outside_corridor = True
+            self.counters["corridor_exits"] += 1
+            why = "escaping" if escaping else "formation"
+            log.warning("%.0f m off the guide path, beyond Rtp %.0f m (%s)", off_m, corridor_m, why)
+            self._status(f"FCS off path: {off_m:.0f} m > Rtp {corridor_m:.0f} m ({why})",
+                         mavlink.MAV_SEVERITY_WARNING)
 
     def _pull(self, err_ne_m: np.ndarray, deadband_m: float, gain_per_s: float) -> np.ndarray:
         """A pull towards a reference ``err_ne_m`` away, on the error beyond ``deadband_m``, at most
@@ -1228,6 +1250,7 @@ class Daemon:
         out["vref_resyncs"] = self.vref.resyncs
         out["vref_gap_max_cms"] = round(self.vref.gap_max_mps * 100.0)
         out["cross_track_max_cm"] = round(self._cross_track_max_m * 100.0)
+        out["path_dev_max_cm"] = round(self._path_dev_max_m * 100.0)
         out["alt_trim_cm"] = round(self._alt_trim_m * 100.0)
         out["tick_overruns"] = self.watchdog.overruns
         out["tick_gap_max_ms"] = round(self.watchdog.worst_gap_s * 1000.0)

@@ -292,3 +292,25 @@ def test_ardupilot_z_needs_no_trim():
         assert all(s.vz == pytest.approx(-(0.9 - 0.1), abs=0.02) for s in sps)
     finally:
         rig.close()
+
+
+def test_leaving_the_guide_path_s_corridor_is_said_once_per_excursion():
+    """A navigating vehicle farther than Rtp from its guide path gets one STATUSTEXT (and a count)
+    when it leaves the corridor, none while it stays out, and another only after coming back in."""
+    rig = Rig(PX4)
+    try:
+        _navigate_at(rig, (0.0, 0.0), ticks=2)
+        rtp = rig.daemon.tc.state.params.trigger_radius_m
+        said = [t for t in rig.daemon.statustexts if t.startswith("FCS off path")]
+        assert said == [] and rig.daemon.counters["corridor_exits"] == 0
+        for east in (rtp + 10.0, rtp + 12.0, 0.0, rtp + 20.0):
+            rig.pos = (rig.pos[0], east)
+            rig.step(n=3)
+        said = [t for t in rig.daemon.statustexts if t.startswith("FCS off path")]
+        assert rig.daemon.phase == Phase.NAVIGATE
+        assert said == [f"FCS off path: {rtp + 10:.0f} m > Rtp {rtp:.0f} m (formation)",
+                        f"FCS off path: {rtp + 20:.0f} m > Rtp {rtp:.0f} m (formation)"]
+        assert rig.daemon.counters["corridor_exits"] == 2
+        assert rig.daemon.stats()["path_dev_max_cm"] == pytest.approx((rtp + 20.0) * 100.0, abs=5)
+    finally:
+        rig.close()
