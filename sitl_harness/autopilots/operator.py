@@ -28,7 +28,7 @@ from fcs_companion.errors import FcsError
 from fcs_companion.geodesy import LocalFrame
 from sitl_harness.autopilots.instances import AutopilotInstance
 
-__all__ = ["OperatorError", "Sample", "VehicleLink"]
+__all__ = ["OperatorError", "Sample", "VehicleLink", "state_sample"]
 
 mavlink = mavutil.mavlink
 GCS_SYSID = 245
@@ -71,7 +71,7 @@ _STATE_MESSAGES = ("GLOBAL_POSITION_INT", "HIL_STATE_QUATERNION", "SIM_STATE")
 """The autopilot's estimate, then the simulators' truth (:data:`TRUTH_MESSAGE`)."""
 
 
-def _state_sample(msg: Any, mtype: str, frame: LocalFrame, now: float) -> Sample | None:
+def state_sample(msg: Any, mtype: str, frame: LocalFrame, now: float) -> Sample | None:
     """One of :data:`_STATE_MESSAGES` about the mission origin; None without a position (an autopilot
     with no estimate yet, or a SIM_STATE without its integer position: older ArduPilot, whose float
     fields have changed units between versions)."""
@@ -91,7 +91,8 @@ class OperatorError(FcsError, RuntimeError):
 
 @dataclass(frozen=True, slots=True)
 class Sample:
-    """One GLOBAL_POSITION_INT as the operator received it."""
+    """One position report (the autopilot's estimate or the simulator's truth) as the operator
+    received it."""
 
     t_s: float
     """Arrival [s, time.monotonic]."""
@@ -174,7 +175,7 @@ class VehicleLink:
         mtype = msg.get_type()
         rec = self.record
         if mtype in _STATE_MESSAGES:
-            sample = _state_sample(msg, mtype, self.frame, now)
+            sample = state_sample(msg, mtype, self.frame, now)
             if sample is not None:
                 (rec.samples if mtype == "GLOBAL_POSITION_INT" else rec.truth).append(sample)
             return

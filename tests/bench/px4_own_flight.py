@@ -36,13 +36,14 @@ from autopilot_targets import real_px4
 
 import fcs_companion
 from fcs_companion.geodesy import LocalFrame
+from sitl_harness.autopilots.figures import STOP_SPEED_MPS
+from sitl_harness.autopilots.operator import state_sample
 
 MAV_CMD_DO_REPOSITION = 192
 MAV_FRAME_GLOBAL = 0
 MSG_HIL_STATE_QUATERNION = 115
 ARRIVED_M = 15.0
 """The stop is timed from coming this close to the point: the companion's trigger radius (Rtp)."""
-STOP_MPS = 0.3
 
 
 def _record(link: Link, frame: LocalFrame, seconds: float, until: Any = None) -> dict[str, list[tuple]]:
@@ -52,11 +53,14 @@ def _record(link: Link, frame: LocalFrame, seconds: float, until: Any = None) ->
     end = time.monotonic() + seconds
     while time.monotonic() < end:
         msg = link.poll(0.1)
-        if msg is None or msg.get_type() not in ("HIL_STATE_QUATERNION", "GLOBAL_POSITION_INT"):
+        mtype = None if msg is None else msg.get_type()
+        if mtype not in ("HIL_STATE_QUATERNION", "GLOBAL_POSITION_INT"):
             continue
-        ned = frame.to_ned(msg.lat / 1e7, msg.lon / 1e7, msg.alt / 1e3)
-        row = (time.monotonic(), float(ned[0]), float(ned[1]), -float(ned[2]), msg.vx / 100.0, msg.vy / 100.0)
-        key = "truth" if msg.get_type() == "HIL_STATE_QUATERNION" else "estimate"
+        s = state_sample(msg, mtype, frame, time.monotonic())
+        if s is None:  # no position yet
+            continue
+        row = (s.t_s, *s.pos_ne_m, s.alt_m, *s.vel_ne_mps)
+        key = "truth" if mtype == "HIL_STATE_QUATERNION" else "estimate"
         rows[key].append(row)
         if until is not None and key == "truth" and until(row):
             break
@@ -80,7 +84,7 @@ def figures(line: np.ndarray, hold: np.ndarray, alt_m: float, length_m: float) -
     arrived = np.flatnonzero(np.hypot(both[:, 1] - length_m, both[:, 2]) <= ARRIVED_M)
     stop: float | None = None
     if len(arrived):
-        fast = np.flatnonzero(speed >= STOP_MPS)
+        fast = np.flatnonzero(speed >= STOP_SPEED_MPS)
         last_fast = fast[-1] if len(fast) else arrived[0]
         if last_fast < len(both) - 1:
             stop = float(both[max(last_fast + 1, arrived[0]), 0] - both[arrived[0], 0])
