@@ -130,6 +130,9 @@ _CHANNEL_COUNTERS = ("bad_data", "bad_prefix", "bad_crc", "bad_flags", "truncate
 HOLD_SEPARATION_RADII = 2.0
 HOLD_PULL_MPS = 2.0  # largest pull towards the reference [m/s]
 HOLD_REST_MPS = 0.2  # slower than this once V_ref is zero: the vehicle is at rest, and held there [m/s]
+# ... or advancing along its brake slower than HOLD_REST_MPS, and slower than this in all: the velocity
+# estimate's bias at rest (PX4 SIH's read up to 0.6 m/s with the vehicle still) [m/s].
+HOLD_REST_BIAS_MPS = 0.6
 # At rest, no pull this close to the point: PX4 SIH's position and velocity estimates wander apart by
 # 0.5 m (and 0.5 m/s) at rest, and a pull on that chased the estimate at 0.4-0.6 m/s for seconds.
 # (Not while stopping: there the full pull is what unwinds the autopilot's integrator.)
@@ -283,6 +286,8 @@ class Daemon:
         """The last tick's pull onto the hold's reference [m/s]."""
         self._hold_bias_mps: np.ndarray | None = None
         """The fading pull kept since the vehicle came to rest (None: not at rest yet)."""
+        self._hold_brake_dir: np.ndarray | None = None
+        """Unit vector of V_ref as the hold's brake began (None: V_ref was already at rest)."""
         self._wait_reason = ""
         self._ess_seen = False
         self._ess_tries = 0
@@ -1098,15 +1103,17 @@ class Daemon:
                                       resync=False)
             return self._vref_setpoint(vel_next[0], self.own.alt_m)
         assert self.strategy is not None
-        if self._hold_ref_ne_m is None:
-            self._hold_ref_ne_m, self._hold_bias_mps, self._hold_pull_mps = pos, None, np.zeros(2)
         vref = self.vref.vref_ne_mps[0]
         vref_now = vel if np.isnan(vref[0]) else vref
+        if self._hold_ref_ne_m is None:
+            self._hold_ref_ne_m, self._hold_bias_mps, self._hold_pull_mps = pos, None, np.zeros(2)
+            speed = math.hypot(*vref_now)
+            self._hold_brake_dir = vref_now / speed if speed >= HOLD_REST_MPS else None
         vel_next, accel = self._brake_vref(vel)
         # The reference position moves with V_ref (trapezoid, as the plant model steps it), so it comes
         # to rest where a vehicle that flew V_ref exactly would have stopped.
         self._hold_ref_ne_m = self._hold_ref_ne_m + 0.5 * (vref_now + vel_next) * self.dt_s
-        if self._hold_bias_mps is None and not np.any(vel_next != 0.0) and math.hypot(*vel) < HOLD_REST_MPS:
+        if self._hold_bias_mps is None and not np.any(vel_next != 0.0) and self._stopped(vel):
             # At rest (past the reference if the autopilot lagged): hold this point, and keep the pull
             # that stopped the vehicle, fading as the autopilot's integrator unwinds, so the integrator
             # is not left to carry it on and the point is not flown back to.
@@ -1121,6 +1128,18 @@ class Daemon:
             self._hold_bias_mps = self._hold_bias_mps * math.exp(-self.dt_s / self.strategy.hold_unwind_s)
         sp_vel = saturate(vel_next + self._hold_pull_mps, self._vmax_hold())
         return self._setpoint(sp_vel, accel, self.own.alt_m)
+
+    def _stopped(self, vel: np.ndarray) -> bool:
+        """The braking vehicle has come to rest: slower than HOLD_REST_MPS, or advancing along its brake
+        slower than that (and slower than HOLD_REST_BIAS_MPS in all). The second holds where the autopilot's
+        velocity estimate carries a bias across the brake (PX4 SIH's read 0.4 m/s sideways for
+        seconds at rest): on speed alone the vehicle counted as moving, and the pull flew it 1.7 m
+        back to the reference's stop."""
+        speed = math.hypot(*vel)
+        if speed < HOLD_REST_MPS:
+            return True
+        return (self._hold_brake_dir is not None and float(vel @ self._hold_brake_dir) < HOLD_REST_MPS
+                and speed < HOLD_REST_BIAS_MPS)
 
     def _hold_push(self, now: float, pos: np.ndarray, vel: np.ndarray) -> tuple[np.ndarray, bool]:
         """The hold's FCM (docs/mavlink.md "Hold"): separation within the hold's safety distance from

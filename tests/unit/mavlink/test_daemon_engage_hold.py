@@ -117,10 +117,14 @@ def test_a_finished_vehicle_holds_the_point_where_it_stopped(caplog: pytest.LogC
         rig.close()
 
 
-def test_a_vehicle_that_lags_the_brake_is_held_where_it_comes_to_rest(caplog: pytest.LogCaptureFixture):
+@pytest.mark.parametrize("east_bias_mps", [0.0, 0.4])
+def test_a_vehicle_that_lags_the_brake_is_held_where_it_comes_to_rest(east_bias_mps: float,
+                                                                      caplog: pytest.LogCaptureFixture):
     """PX4's wound-up velocity integrator: the vehicle brakes at 1.5 m/s^2 against the reference's 5 and
     comes to rest past the reference's stopping point. It is held there (not flown back), with the
-    pull that stopped it kept and fading as the autopilot's integrator unwinds (P over I gain)."""
+    pull that stopped it kept and fading as the autopilot's integrator unwinds (P over I gain). So it
+    is when the velocity estimate reads 0.4 m/s across the brake while the vehicle stands still (PX4
+    SIH's estimate at rest): it has stopped advancing, and that is rest too."""
     caplog.set_level("INFO", logger="fcs_companion.mavlink.daemon")
     rig = Rig(PX4)
     try:
@@ -129,7 +133,7 @@ def test_a_vehicle_that_lags_the_brake_is_held_where_it_comes_to_rest(caplog: py
         speed, sps = 3.0, []
         for _ in range(40):
             speed = max(0.0, speed - 1.5 * DT)
-            rig.vel = (speed, 0.0)
+            rig.vel = (speed, east_bias_mps)
             rig.pos = (rig.pos[0] + speed * DT, rig.pos[1])
             sps += rig.setpoints(rig.step())
         assert rig.daemon.phase == Phase.FINISHED
