@@ -145,6 +145,7 @@ TRACK_DEADBAND_M = 0.15
 # a larger gap is a misconfigured origin, which no trim should hide [m].
 ALT_TRIM_MAX_M = 3.0
 ALT_TRIM_LEVEL_MPS = 0.2  # the trim integrates only while the vehicle climbs or sinks slower than this
+ENGAGE_ALT_BAND_M = 0.3  # engaging waits for a climb to settle unless this close to the formation altitude
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}
 
@@ -881,7 +882,7 @@ class Daemon:
                 self._set_phase(Phase.ENGAGE, self._engage_reason())
             return
         if phase == Phase.ENGAGE:
-            waiting = self._flight_wait()
+            waiting = self._flight_wait() or self._climb_wait()
             self._say_wait(waiting)
             # A vehicle already flying when the companion came up waits for the operator's word (holds_back).
             if self.in_mode and not waiting and not self.start_in_flight.holds_back:
@@ -913,6 +914,17 @@ class Daemon:
         """What the vehicle must still do before it may be navigated ("": nothing): be armed, in the
         air and done with its take-off (docs/mavlink.md, "Engaging")."""
         return self.start_in_flight.wait_for_flight(self._at_altitude())
+
+    def _climb_wait(self) -> str:
+        """"climb to end" while an airborne vehicle still climbs (or sinks) to the formation altitude:
+        PX4 reports its take-off over 1.2 m short of MIS_TAKEOFF_ALT and its Hold climbs on. Taken
+        there, the vehicle finished the climb while it accelerated along the path, which PX4 SIH flew
+        at 0.1-0.2 m/s and 1.2 m low for seconds, winding up the altitude trim. Engaging waits until
+        the vertical speed has settled, or the vehicle is within ENGAGE_ALT_BAND_M (the companion
+        climbs the rest itself from an altitude where the vehicle stays)."""
+        if self.own is None or abs(self.own.vz_mps) <= ALT_TRIM_LEVEL_MPS:
+            return ""
+        return "" if abs(self.altitude_target_m - self.own.alt_m) <= ENGAGE_ALT_BAND_M else "climb to end"
 
     def _say_wait(self, waiting: str) -> None:
         """Tell the operator once what ENGAGE waits for, whenever that changes."""

@@ -64,6 +64,32 @@ def test_px4_is_asked_for_offboard_only_after_its_take_off():
         rig.close()
 
 
+@pytest.mark.parametrize(("alt_m", "vz_mps", "taken"), [
+    (18.8, -1.0, False),  # PX4 says IN_AIR 1.2 m short of its take-off altitude and climbs on
+    (19.75, -1.0, True),  # within the band: the companion climbs the rest
+    (18.5, 0.0, True),  # settled low: taken from where it stays
+    (21.0, 0.5, False),  # still sinking towards it
+])
+def test_an_airborne_vehicle_is_taken_once_its_climb_has_settled(alt_m: float, vz_mps: float,
+                                                               taken: bool):
+    """Engaging waits while an airborne vehicle still climbs or sinks to the formation altitude (20 m),
+    unless it is within 0.3 m: taken mid-climb, PX4 SIH finished the climb while it accelerated
+    along the path and flew 1.2 m low for seconds. Waiting is said."""
+    rig = Rig(PX4, airborne=True)
+    rig.landed, rig.alt, rig.vz = TAKEOFF, 15.0, -1.5  # the companion comes up during the take-off
+    try:
+        rig.step(n=30)
+        rig.landed, rig.alt, rig.vz = IN_AIR, alt_m, vz_mps
+        msgs = rig.step(n=20)
+        assert bool(rig.mode_requests(msgs)) == taken
+        assert ("FCS ENGAGE: waiting for climb to end" in rig.daemon.statustexts) == (not taken)
+        if not taken:
+            rig.vz = 0.0
+            assert rig.mode_requests(rig.step(n=5))  # settled: taken
+    finally:
+        rig.close()
+
+
 def _navigate_at(rig: Rig, vel: tuple[float, float], ticks: int = 10) -> None:
     rig.step(n=25)
     rig.custom = rig.controlled
