@@ -20,14 +20,12 @@ import numpy as np
 
 from fcs_companion.errors import ParameterError
 from sitl_harness.emulator.link import MAV_SEVERITY_INFO, MAV_SEVERITY_WARNING, VehicleLog
-from sitl_harness.emulator.personalities import Behaviour, Personality
+from sitl_harness.emulator.personalities import TAKEOFF_TOLERANCE_M, Behaviour, Personality
 from sitl_harness.emulator.setpoints import SetpointStream
 from sitl_harness.emulator.state import Body, Clock, LandedState, SpawnState
 
 __all__ = ["TAKEOFF_TOLERANCE_M", "Answer", "FlightModes"]
 
-TAKEOFF_TOLERANCE_M = 0.15
-"""A take-off ends within this of its target altitude [m], and must aim higher than it."""
 
 
 class Answer(Enum):

@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate, velocity_disturbance
-from sitl_harness.emulator.modes import TAKEOFF_TOLERANCE_M, FlightModes
+from sitl_harness.emulator.modes import FlightModes
 from sitl_harness.emulator.personalities import (
     Behaviour,
     HorizontalSetpoint,
@@ -97,7 +97,7 @@ class Motion:
         cmd = self._setpoints.command
         if modes.takeoff_target_m is not None:
             target = modes.takeoff_target_m
-            if abs(body.alt_m - target) < TAKEOFF_TOLERANCE_M:
+            if abs(body.alt_m - target) < self._p.takeoff_done_m(self._params):
                 modes.takeoff_reached(target)
         elif modes.descending():
             vz_cmd = -self.land_speed_mps

@@ -31,6 +31,10 @@ from fcs_companion.core.plant import saturate
 from fcs_companion.core.reference import velocity_tracking_accel
 from sitl_harness.emulator.response import VelocityLoop
 
+TAKEOFF_TOLERANCE_M = 0.15
+"""A take-off must aim higher than this [m], and ends within it of its target unless the firmware
+says otherwise (``Personality.takeoff_done_m``)."""
+
 __all__ = [
     "PERSONALITIES",
     "ArduPilotCopter",
@@ -255,6 +259,11 @@ class Personality(ABC):
     def takeoff_altitude_m(self, param7: float, home_amsl_m: float, params: dict[str, float]) -> float:
         """Takeoff target [m above home] from NAV_TAKEOFF's param7 (NaN: the firmware's default)."""
 
+    def takeoff_done_m(self, params: dict[str, float]) -> float:
+        """A take-off ends (landed state IN_AIR, the next mode) this close to its target [m]; the
+        next mode climbs the rest."""
+        return TAKEOFF_TOLERANCE_M
+
     # --- setpoints and their failsafe ----------------------------------------------------
     def accepts_setpoints_in(self, mode: str) -> bool:
         """Whether a SET_POSITION_TARGET_LOCAL_NED is taken at all in ``mode`` (stream bookkeeping)."""
@@ -447,6 +456,7 @@ class Px4(Personality):
         ParamSpec("MIS_TAKEOFF_ALT", 2.5, 0.0, 100.0, description="Takeoff altitude [m above home]"),
         ParamSpec("SYS_HITL", 0, 0, 2, integer=True, description="Hardware in the loop (always 0)"),
         ParamSpec("MAV_SYS_ID", 1, 1, 250, integer=True, description="MAVLink system id", read_only=True),
+        ParamSpec("NAV_MC_ALT_RAD", 0.8, 0.05, 5.0, description="MC altitude acceptance radius [m]"),
     )
 
     def custom_mode(self, mode: str) -> int:
@@ -480,6 +490,11 @@ class Px4(Personality):
     def mode_after_auto_disarm(self, current_mode: str) -> str:
         # Measured on PX4 SIH: disarmed after AUTO.LAND, the vehicle is in Hold and can arm again.
         return "AUTO.LOITER"
+
+    def takeoff_done_m(self, params: dict[str, float]) -> float:
+        # AUTO.TAKEOFF is over within NAV_MC_ALT_RAD, and AUTO.LOITER climbs on to MIS_TAKEOFF_ALT:
+        # the companions' engage on PX4 SIH came 0.9-1.2 m short of 20 m.
+        return params["NAV_MC_ALT_RAD"]
 
     def takeoff_altitude_m(self, param7: float, home_amsl_m: float, params: dict[str, float]) -> float:
         # PX4's NAV_TAKEOFF param7 is AMSL; MAVSDK sends NaN and sets MIS_TAKEOFF_ALT instead.

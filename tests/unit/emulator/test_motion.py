@@ -14,8 +14,8 @@ import pytest
 
 from fcs_companion.core.plant import hold_accelerations, plant_step, saturate
 from sitl_harness.emulator import LandedState, SpawnState, VehicleConfig
-from sitl_harness.emulator.modes import TAKEOFF_TOLERANCE_M
 from sitl_harness.emulator.motion import RTL_ARRIVAL_M
+from sitl_harness.emulator.personalities import TAKEOFF_TOLERANCE_M
 
 DT = 0.1
 
@@ -105,8 +105,22 @@ def test_takeoff_climbs_within_the_limits_lifts_off_and_ends_at_the_target(fligh
     f.motion.step_vertical(DT, f.clock())
     assert f.body.vz_up_mps == 2.0 and f.body.alt_m == pytest.approx(0.2)  # vz_max < MPC_Z_VEL_MAX_UP
     assert not f.body.on_ground and f.modes.landed_state is LandedState.TAKEOFF
+    while f.modes.mode == "AUTO.TAKEOFF":
+        f.move()
+    # PX4 ends AUTO.TAKEOFF within NAV_MC_ALT_RAD (0.8 m) of the target, and its Hold climbs on.
+    assert f.modes.landed_state is LandedState.IN_AIR and f.modes.mode == "AUTO.LOITER"
+    assert 6.0 - 0.8 <= f.body.alt_m < 6.0 - 0.8 + 2.0 * DT
     f.move(100)
-    assert f.modes.mode == "AUTO.LOITER" and f.body.alt_m == pytest.approx(6.0, abs=TAKEOFF_TOLERANCE_M)
+    assert f.body.alt_m == pytest.approx(6.0, abs=TAKEOFF_TOLERANCE_M)
+
+
+def test_arducopter_s_take_off_ends_at_its_target(flight: Any) -> None:
+    f = flight("ardupilot", spawn=SpawnState(mode="GUIDED"))
+    f.modes.arm(force=False)
+    assert f.modes.takeoff(6.0)
+    while f.modes.landed_state is not LandedState.IN_AIR:
+        f.move()
+    assert f.modes.mode == "GUIDED" and f.body.alt_m == pytest.approx(6.0, abs=TAKEOFF_TOLERANCE_M)
 
 
 def test_landing_descends_at_the_land_speed_and_touches_down(flight: Any) -> None:

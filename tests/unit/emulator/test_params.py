@@ -80,11 +80,12 @@ def test_request_list_and_read_answer_in_the_firmwares_encoding(decoded: Any, wi
     p.on_request_list(wire(mavlink2.MAVLink_param_request_list_message(3, 1)))
     answers = _answers(outbox, decoded)
     assert [a[0] for a in answers] == [s.name for s in Px4.param_specs]
-    assert {(a[3], a[4]) for a in answers} == {(8, k) for k in range(8)}
+    n = len(Px4.param_specs)
+    assert {(a[3], a[4]) for a in answers} == {(n, k) for k in range(n)}
     hitl = next(a for a in answers if a[0] == "SYS_HITL")
     assert hitl[2] == INT32 and hitl[1] == Px4().encode_param(Px4.param_specs[6], 0)  # bytewise
     p.on_request_read(wire(mavlink2.MAVLink_param_request_read_message(3, 1, b"", 2)))
-    p.on_request_read(wire(mavlink2.MAVLink_param_request_read_message(3, 1, b"", 8)))  # past the end
+    p.on_request_read(wire(mavlink2.MAVLink_param_request_read_message(3, 1, b"", n)))  # past the end
     p.on_request_read(wire(mavlink2.MAVLink_param_request_read_message(3, 1, b"MIS_TAKEOFF_ALT", -1)))
     assert [(a[0], a[2], a[4]) for a in _answers(outbox, decoded)] == [("MPC_XY_VEL_MAX", REAL32, 2),
                                                                   ("MIS_TAKEOFF_ALT", REAL32, 5)]
