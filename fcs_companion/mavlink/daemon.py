@@ -1159,12 +1159,17 @@ class Daemon:
         vehicle. A peer whose companion navigates gives way itself, and its escape system predicts
         this vehicle as the still obstacle it is: were the holder to dodge too, each would dodge a
         vehicle it takes for one that does not. Once at rest, this vehicle stands on for a holding
-        peer as well: that one is still braking, or at rest itself, and gives way by the same rule."""
-        escaping = _hold_fcs_params(self.tc.state.params, escape=True)
+        peer as well: that one is still braking, or at rest itself, and gives way by the same rule.
+        At rest, a peer that a companion flies pushes it only from within Re: one passing farther
+        keeps its distance itself, and a holder shoved aside by every neighbour that finishes beside
+        it would never come to rest."""
+        st = self.tc.state
+        escaping = _hold_fcs_params(st.params, escape=True)
         no_target = np.full(2, np.nan)
         peers = self._peer_rows(now, pos)
         flown = peers.phase == Phase.NAVIGATE
-        if self._hold_bias_mps is not None:  # at rest
+        resting = self._hold_bias_mps is not None
+        if resting:
             flown |= peers.phase == Phase.FINISHED
         give_way = ~flown
         if give_way.any():
@@ -1172,8 +1177,10 @@ class Daemon:
                                       count=False)
             if threat:  # the escape, weighing every peer in its choice of heading
                 return self._fcm_row(now, pos, vel, no_target, escaping, peers)
-        return self._fcm_row(now, pos, vel, no_target, _hold_fcs_params(self.tc.state.params, escape=False),
-                             peers)
+        if resting:
+            near = np.hypot(*(peers.pos_ne_m - pos).T) < st.params.escape_radius_m
+            peers = _peer_subset(peers, ~flown | near)
+        return self._fcm_row(now, pos, vel, no_target, _hold_fcs_params(st.params, escape=False), peers)
 
     def _fcm_row(self, now: float, pos: np.ndarray, vel: np.ndarray, target: np.ndarray,
                  params: FcsParams, peers: PeerArrays | None = None,

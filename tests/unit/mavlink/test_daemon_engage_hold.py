@@ -192,23 +192,35 @@ def test_guided_holds_its_own_point_without_the_companions_pull():
         rig.close()
 
 
-def test_a_passing_peer_pushes_a_holding_vehicle_aside():
-    """The hold keeps the FCM's separation (within two escape radii) and its escape system: a peer
-    4.5 m east pushes the held vehicle west; it stays an obstacle itself (its positions are relayed)."""
+@pytest.mark.parametrize(("peer_phase", "east_m", "pushed"), [
+    (None, 4.5, True), (Phase.OVERRIDDEN, 4.5, True), (Phase.NAVIGATE, 4.5, False),
+    (Phase.FINISHED, 4.5, False), (Phase.NAVIGATE, 2.5, True), (Phase.FINISHED, 2.5, True)])
+def test_a_peer_beside_a_holding_vehicle_pushes_it_aside(peer_phase, east_m, pushed):
+    """The hold keeps the FCM's separation (within two escape radii): a peer that no companion flies
+    4.5 m east pushes the held vehicle west. A peer that a companion flies (navigating, or holding
+    too) keeps its distance itself, and pushes the holder at rest only from within Re (3 m). The
+    holder stays an obstacle itself (its positions are relayed)."""
     rig = Rig(PX4)
     peer = Channel(rig.sw_b, 2, 1)
+    companion = Channel(rig.sw_b, 2, COMPANION_COMPID)
     frame: LocalFrame = rig.frame
     try:
         _navigate_at(rig, (0.0, 0.0), ticks=2)
         _finish_by_trigger_radius(rig)
         rig.step(n=10)
+        assert rig.daemon._hold_bias_mps is not None  # at rest
         relays = len(rig.sw_rx)
-        pushed = []
+        sps = []
         for k in range(5):
-            peer.send(encode_global_position(frame, 10_000 + 100 * k, (0.0, 4.5), 20.0, (0.0, 0.0)))
-            pushed += rig.setpoints(rig.step())
+            if peer_phase is not None:
+                companion.send(companion_heartbeat(peer_phase))
+            peer.send(encode_global_position(frame, 10_000 + 100 * k, (0.0, east_m), 20.0, (0.0, 0.0)))
+            sps += rig.setpoints(rig.step())
         assert rig.daemon.phase == Phase.FINISHED
-        assert all(s.vy < 0.0 and s.afy < 0.0 for s in pushed[1:])
+        if pushed:
+            assert all(s.vy < 0.0 and s.afy < 0.0 for s in sps[1:])
+        else:
+            assert all(abs(s.vy) < 1e-6 and abs(s.afy) < 1e-6 for s in sps[1:])
         gpi = [m for m in rig.sw_rx[relays:] if m.get_type() == "GLOBAL_POSITION_INT"]
         assert len(gpi) >= 5
     finally:
