@@ -275,9 +275,9 @@ class VehicleLink:
     # ------------------------------------------------------------------ the operator's take-off
     def prepare(self, rate_hz: float, truth: bool = False) -> None:
         """Ask for positions at ``rate_hz``, the landed state at 2 Hz, the autopilot's version and, with
-        ``truth``, the simulator's true state at ``rate_hz``. The battery does not ask for it: in two of
-        three test runs with it, a PX4 SIH take-off failed (no COMMAND_ACK; SIH's sensors timing out),
-        which the runs before it did not show; the cause is not found."""
+        ``truth``, the simulator's true state at ``rate_hz`` (the battery, which judges the estimate,
+        does not ask for it). PX4 SIH's occasional sensor fault after a take-off (docs/sitl.md) comes
+        with and without it."""
         self.set_interval(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, rate_hz)
         self.set_interval(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 2.0)
         self.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)

@@ -32,9 +32,11 @@ import json
 import math
 import os
 import signal
+import subprocess
 import threading
 import time
 import traceback
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -206,6 +208,8 @@ class Scenario(threading.Thread):
         self.target, self.tmp = name, tmp
         self.results: dict[str, StageResult] = {}
         self.done = {stage: threading.Event() for stage in STAGES}
+        self.restarts: list[str] = []
+        """The simulator faults that made the scenario start again (said by the take-off's test)."""
 
     def _end(self, stage: str, result: StageResult) -> None:
         self.results[stage] = result
@@ -217,14 +221,24 @@ class Scenario(threading.Thread):
                 self._end(stage, StageResult(outcome, message))
 
     def run(self) -> None:
-        try:
-            flight = _start(self.target, self.tmp)
-        except pytest.skip.Exception as exc:
-            self._end_all("skipped", str(exc.msg))
-            return
-        except BaseException as exc:
-            self._end_all("failed", f"{self.target} could not be started: {_describe(exc)}")
-            return
+        for attempt in range(2):
+            try:
+                (tmp := self.tmp / f"try{attempt}").mkdir()
+                flight = _start(self.target, tmp)
+            except pytest.skip.Exception as exc:
+                self._end_all("skipped", str(exc.msg))
+                return
+            except BaseException as exc:
+                self._end_all("failed", f"{self.target} could not be started: {_describe(exc)}")
+                return
+            fault = self._fly(flight, retry=attempt == 0)
+            if fault is None:
+                return
+            self.restarts.append(fault)
+
+    def _fly(self, flight: Flight, retry: bool) -> str | None:
+        """Every stage in turn; with ``retry``, a take-off lost to the simulator's own sensor fault is
+        not judged: the fault is returned, and the scenario starts again with fresh autopilots."""
         try:
             for stage in STAGES:
                 t0 = time.monotonic()
@@ -232,14 +246,32 @@ class Scenario(threading.Thread):
                 try:
                     BODIES[stage](flight)
                 except BaseException as exc:
+                    fault = _simulator_fault(flight)
+                    if retry and stage == "takeoff" and fault is not None:
+                        return fault
                     self._end(stage, StageResult("failed", _describe(exc), time.monotonic() - t0))
                     if not flight.usable or not isinstance(exc, AssertionError):
                         self._end_all("skipped", f"{self.target}: stage {stage} failed before this one")
-                        return
+                        return None
                     continue
                 self._end(stage, StageResult("passed", "", time.monotonic() - t0))
         finally:
             flight.stop()
+        return None
+
+
+SIMULATOR_SENSOR_FAULT = "No valid data from Baro"
+"""PX4 SIH's console when its simulated baro and compass stop right after a take-off (then "Failsafe:
+blind land"): one instance in a few runs of three, with or without a companion's setpoints on its
+link before OFFBOARD; the simulator's fault, not the companion's."""
+
+
+def _simulator_fault(flight: Flight) -> str | None:
+    """Which real instance's simulator failed its own sensors (None: none did)."""
+    for inst in flight.instances:
+        if SIMULATOR_SENSOR_FAULT in inst.console_tail(100_000):
+            return f"{flight.name} sysid {inst.sysid}: {SIMULATOR_SENSOR_FAULT} (PX4 SIH's sensors stopped)"
+    return None
 
 
 def _describe(exc: BaseException) -> str:
@@ -399,6 +431,8 @@ BODIES = {"takeoff": _takeoff, "path": _path, "override": _override, "kill": _ki
 # ---------------------------------------------------------------------- the tests, one per stage
 def test_1_takeoff_while_the_companions_run_then_engage(scenarios: dict[str, Scenario], target: str) -> None:
     _report(scenarios, target, "takeoff")
+    for fault in scenarios[target].restarts:  # said, not hidden: the flight that counts is the next one
+        warnings.warn(f"started again after a simulator fault: {fault}", stacklevel=1)
 
 
 def test_2_three_fly_the_path_finish_and_hold(scenarios: dict[str, Scenario], target: str,
@@ -423,3 +457,25 @@ def test_4_kill_9_and_restart_waits_for_the_operator(scenarios: dict[str, Scenar
 
 def test_5_reengaging_restart_flies_alone_and_lands(scenarios: dict[str, Scenario], target: str) -> None:
     _report(scenarios, target, "reengage")
+
+
+def test_only_a_console_that_says_its_sensors_stopped_is_a_simulator_fault(tmp_path: Path) -> None:
+    """The one restart the scenario allows is for PX4 SIH's own sensor fault, found in its console
+    (these lines are PX4 SIH's, from a take-off that ended in a blind landing); a console without
+    it, or an emulated instance (no console), is no excuse for a failed take-off."""
+    lines = {"healthy": "INFO  [commander] Takeoff detected\n",
+             "faulty": "INFO  [commander] Takeoff detected\n"
+                       "WARN  [health_and_arming_checks] Preflight Fail: No valid data from Baro 0\n"
+                       "WARN  [mc_pos_control] Failsafe: blind land\n"}
+    done = subprocess.Popen(["true"])
+    done.wait()
+    instances = []
+    for sysid, (name, text) in enumerate(lines.items(), start=2):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "console.log").write_text(text)
+        instances.append(AutopilotInstance(TARGETS["px4-sih"], sysid, "", "", (0.0, 0.0), done,
+                                           tmp_path / name))
+    emulated = AutopilotInstance(TARGETS["emulated-px4"], 4, "", "", (0.0, 0.0), done)
+    assert _simulator_fault(Flight("px4-sih", "px4", [*instances[:1], emulated])) is None
+    fault = _simulator_fault(Flight("px4-sih", "px4", instances))
+    assert fault is not None and "sysid 3" in fault
