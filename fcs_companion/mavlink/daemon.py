@@ -917,7 +917,7 @@ class Daemon:
 
     def _climb_wait(self) -> str:
         """"climb to end" while an airborne vehicle still climbs (or sinks) to the formation altitude:
-        PX4 reports its take-off over 1.2 m short of MIS_TAKEOFF_ALT and its Hold climbs on. Taken
+        PX4 reports its take-off up to 1.2 m short of MIS_TAKEOFF_ALT and its Hold climbs on. Taken
         there, the vehicle finished the climb while it accelerated along the path, which PX4 SIH flew
         at 0.1-0.2 m/s and 1.2 m low for seconds, winding up the altitude trim. Engaging waits until
         the vertical speed has settled, or the vehicle is within ENGAGE_ALT_BAND_M (the companion
