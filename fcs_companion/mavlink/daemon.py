@@ -144,7 +144,9 @@ TRACK_DEADBAND_M = 0.15
 # The z target's trim (an autopilot whose local frame's origin is not the mission's) stays within this;
 # a larger gap is a misconfigured origin, which no trim should hide [m].
 ALT_TRIM_MAX_M = 3.0
-ALT_TRIM_LEVEL_MPS = 0.2  # the trim integrates only while the vehicle climbs or sinks slower than this
+# Level: climbing or sinking slower than this. The trim integrates only then, and engaging waits for it
+# (or ENGAGE_ALT_BAND_M) [m/s].
+ALT_TRIM_LEVEL_MPS = 0.2
 ENGAGE_ALT_BAND_M = 0.3  # engaging waits for a climb to settle unless this close to the formation altitude
 
 _SEVERITY = {Phase.LOST: mavlink.MAV_SEVERITY_WARNING, Phase.OVERRIDDEN: mavlink.MAV_SEVERITY_WARNING}

@@ -24,8 +24,7 @@ from sitl_harness.emulator.personalities import TAKEOFF_TOLERANCE_M, Behaviour, 
 from sitl_harness.emulator.setpoints import SetpointStream
 from sitl_harness.emulator.state import Body, Clock, LandedState, SpawnState
 
-__all__ = ["TAKEOFF_TOLERANCE_M", "Answer", "FlightModes"]
-
+__all__ = ["Answer", "FlightModes"]
 
 
 class Answer(Enum):
