@@ -262,8 +262,9 @@ class Scenario(threading.Thread):
 
 SIMULATOR_SENSOR_FAULT = "No valid data from Baro"
 """PX4 SIH's console when its simulated baro and compass stop right after a take-off (then "Failsafe:
-blind land"): one instance in a few runs of three, with or without a companion's setpoints on its
-link before OFFBOARD; the simulator's fault, not the companion's."""
+blind land"): one instance in 2 of 12 take-offs of three, with and without the truth stream, while
+its companion still waited in ENGAGE (PX4 refused OFFBOARD); the simulator's fault, not the
+companion's."""
 
 
 def _simulator_fault(flight: Flight) -> str | None:
